@@ -1,0 +1,244 @@
+"""The navigator's hot loop: strapdown integration with online cold-atom calibration.
+
+One compiled function, :func:`run_block`, advances the navigation state over a
+block of IMU increments, applying altimeter fixes and cold-atom windows where
+their time tags fall.  The Monte Carlo runner calls it once per flight; the
+navigator service and replay call it on short blocks.  Because all state lives
+in arrays that persist between calls, and because everything is keyed on data
+time tags, splitting a stream into blocks changes nothing: the output is the
+same to the last bit.
+
+Calibration (Wright et al. 2022, eqs. 12-13).  For each window [t0, t1] the
+classical integral over the window minus the cold-atom integral, divided by the
+window length, is one bias sample z (rad/s or m/s^2, per axis).  Two ways of
+using the samples, selected by bits of ``cal_mode``:
+
+- RUNNING: a per-axis scalar Kalman filter (prior = the grade's bias sigma^2,
+  measurement variance = the classical noise over the window plus the cold-atom
+  sigma^2, optional random-walk process noise) turns the samples into a bias
+  estimate subtracted from every increment after the window (eqs. 12-13).
+  With no process noise this is the minimum-variance estimate of a constant
+  bias: the prior-weighted running mean of all samples so far.
+- WINDOW: the state is restored to the window's start and the window is
+  re-integrated with its own sample z subtracted, so the window's integral
+  equals the cold-atom one (the toolbox's ConceptQuantumFusion).
+- RUNNING | WINDOW ("both"): re-integration inside windows, the running
+  estimate in the dead time.
+
+Arrays (all float64 unless stated):
+    nav   strapdown state (see :mod:`hil.strapdown`), updated in place
+    clock int64[CLOCK_SIZE]: [T_NS] time of ``nav`` (ns), [LAST_ALT_NS] time of
+          the last altitude fix (ns), [HAVE_ALT] 1 once one exists,
+          [NEXT_OUT_NS] the next solution epoch (ns)
+    cal   calibration state [BIAS 0..5] estimates (rad/s x3, m/s^2 x3),
+          [PVAR 6..11] their variances, [T_LAST] time of the last update (s),
+          [LAST_ALT_H] height of the last fix (m), counters from [N_APPLIED]
+    calp  calibration parameters: [MODE], [SENSORS], [VAR_INC 2..7] noise
+          variance of one increment at dt_nom (rad^2, (m/s)^2), [Q 8..13]
+          process noise (units^2/s)
+    imu_t int64[n] end time of each increment (ns); imu (n, 6) dtheta rad, dv m/s
+    win_t0, win_t1 int64[m]; win (m, WIN_SIZE): valid_g, valid_a, integral
+          gyro (3, rad), integral accel (3, m/s), sigma gyro (3, rad/s),
+          sigma accel (3, m/s^2), in the cold-atom sensor's axes
+    alt_t int64[k], alt_h (k,) altimeter fixes (ns, m)
+    out_period_ns: a solution row is written at each increment whose interval
+          crosses a multiple of it; out_t int64[.], out (., OUT_SIZE)
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from hil import strapdown as sd
+
+RUNNING = 1
+WINDOW = 2
+CAL_MODES = {"none": 0, "running": RUNNING, "window": WINDOW, "both": RUNNING | WINDOW}
+GYRO = 1
+ACCEL = 2
+CAL_SENSORS = {"none": 0, "gyro": GYRO, "accel": ACCEL, "both": GYRO | ACCEL}
+
+T_NS, LAST_ALT_NS, HAVE_ALT, NEXT_OUT_NS = 0, 1, 2, 3
+CLOCK_SIZE = 4
+
+BIAS, PVAR, T_LAST, LAST_ALT_H = 0, 6, 12, 13
+N_APPLIED_G, N_APPLIED_A, N_NULL_G, N_NULL_A, N_MISSED, N_ALT = 14, 15, 16, 17, 18, 19
+CAL_SIZE = 20
+
+P_MODE, P_SENSORS, P_VAR_INC, P_Q = 0, 1, 2, 8
+CALP_SIZE = 14
+
+W_VALID_G, W_VALID_A, W_GYRO, W_ACCEL, W_SIG_G, W_SIG_A = 0, 1, 2, 5, 8, 11
+WIN_SIZE = 14
+
+O_LAT, O_LON, O_H, O_VEL, O_QUAT, O_BIAS = 0, 1, 2, 3, 6, 10
+OUT_SIZE = 16
+
+
+@njit(cache=True, inline="always")
+def _advance(mech, nav, clock, cal, alt_t, alt_h, ja, t_end, dth, dv, dt, out_period_ns,
+             out_t, out, o):
+    """One increment: strapdown step, altimeter fixes due by ``t_end``, solution row if due.
+
+    Returns the updated (altitude index, output count).
+    """
+    sd.step(mech, nav, dth, dv, dt)
+    while ja < len(alt_t) and alt_t[ja] <= t_end:
+        h = alt_h[ja]
+        if clock[HAVE_ALT] == 1 and alt_t[ja] > clock[LAST_ALT_NS]:
+            nav[sd.VD] = -(h - cal[LAST_ALT_H]) / ((alt_t[ja] - clock[LAST_ALT_NS]) * 1e-9)
+        nav[sd.H] = h
+        cal[LAST_ALT_H] = h
+        clock[LAST_ALT_NS] = alt_t[ja]
+        clock[HAVE_ALT] = 1
+        cal[N_ALT] += 1.0
+        ja += 1
+    clock[T_NS] = t_end
+    if t_end >= clock[NEXT_OUT_NS] and o < len(out_t):
+        clock[NEXT_OUT_NS] = (t_end // out_period_ns + 1) * out_period_ns
+        sd.sync_attitude(mech, nav)
+        out_t[o] = t_end
+        out[o, O_LAT] = nav[sd.LAT]
+        out[o, O_LON] = nav[sd.LON]
+        out[o, O_H] = nav[sd.H]
+        for j in range(3):
+            out[o, O_VEL + j] = nav[sd.VN + j]
+        for j in range(4):
+            out[o, O_QUAT + j] = nav[sd.QW + j]
+        for j in range(6):
+            out[o, O_BIAS + j] = cal[BIAS + j]
+        o += 1
+    return ja, o
+
+
+@njit(cache=True, inline="always")
+def _correction(mode, sensors, j, bias, dt):
+    """Running-estimate correction of axis ``j`` over ``dt`` s (rad or m/s), 0 if not calibrated."""
+    if mode & RUNNING and ((j < 3 and sensors & GYRO) or (j >= 3 and sensors & ACCEL)):
+        return bias * dt
+    return 0.0
+
+
+@njit(cache=True, nogil=True)
+def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h,
+              out_period_ns, out_t, out):
+    """Advance over all increments of the block; returns (windows consumed, fixes consumed, rows written).
+
+    A window whose end the block does not reach is not consumed (the caller passes
+    it again with the next block).  A window that starts before the state's time
+    when first seen can no longer be applied and is counted in ``cal[N_MISSED]``.
+    """
+    mode = int(calp[P_MODE])
+    sensors = int(calp[P_SENSORS])
+    k = 0
+    ja = 0
+    o = 0
+    in_window = False
+    first = 0
+    snap_nav = nav.copy()
+    snap_clock = clock.copy()
+    snap_alt = np.zeros(2)
+    snap_ja = 0
+    snap_o = 0
+    dth = np.zeros(3)
+    dvv = np.zeros(3)
+    zk = np.zeros(6)
+    var_cls = np.zeros(6)
+    use = np.zeros(6)
+    bias_used = np.zeros(6)
+    for i in range(len(imu_t)):
+        t_start = clock[T_NS]
+        t_end = imu_t[i]
+        dt = (t_end - t_start) * 1e-9
+        if dt <= 0.0:
+            continue
+        while not in_window and k < len(win_t0) and win_t0[k] < t_start:
+            cal[N_MISSED] += 1.0
+            k += 1
+        if not in_window and k < len(win_t0) and t_end > win_t0[k]:
+            in_window = True
+            first = i
+            snap_nav[:] = nav
+            snap_clock[:] = clock
+            snap_alt[0], snap_alt[1] = cal[LAST_ALT_H], cal[N_ALT]
+            snap_ja = ja
+            snap_o = o
+        for j in range(3):
+            dth[j] = imu[i, j] - _correction(mode, sensors, j, cal[BIAS + j], dt)
+            dvv[j] = imu[i, 3 + j] - _correction(mode, sensors, 3 + j, cal[BIAS + 3 + j], dt)
+        ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, t_end, dth, dvv, dt,
+                         out_period_ns, out_t, out, o)
+        if not (in_window and t_end >= win_t1[k]):
+            continue
+        # The window [t0, t1] is complete: classical integral and its noise variance.
+        t0, t1 = win_t0[k], win_t1[k]
+        tw = (t1 - t0) * 1e-9
+        for j in range(6):
+            zk[j] = 0.0
+            var_cls[j] = 0.0
+            use[j] = 0.0
+            bias_used[j] = cal[BIAS + j]
+        ts = snap_clock[T_NS]
+        for q in range(first, i + 1):
+            te = imu_t[q]
+            if te <= ts:
+                continue
+            ov = min(te, t1) - max(ts, t0)
+            if ov > 0:
+                w = ov / (te - ts)
+                for j in range(6):
+                    zk[j] += w * imu[q, j]
+                    var_cls[j] += w * w * calp[P_VAR_INC + j]
+            ts = te
+        # One bias sample per calibrated axis with a valid measurement; filter update.
+        any_used = False
+        for s in range(2):
+            if not sensors & (GYRO if s == 0 else ACCEL):
+                continue
+            if win[k, W_VALID_G + s] < 0.5:
+                cal[N_NULL_G + s] += 1.0
+                continue
+            cal[N_APPLIED_G + s] += 1.0
+            any_used = True
+            elapsed = max(t1 * 1e-9 - cal[T_LAST], 0.0)
+            for a in range(3):
+                j = 3 * s + a
+                z = (zk[j] - win[k, W_GYRO + j]) / tw
+                zk[j] = z
+                use[j] = 1.0
+                sig = win[k, W_SIG_G + j]
+                r = var_cls[j] / (tw * tw) + sig * sig
+                p = cal[PVAR + j] + calp[P_Q + j] * elapsed
+                gain = p / (p + r) if p + r > 0.0 else 0.0
+                cal[BIAS + j] += gain * (z - cal[BIAS + j])
+                cal[PVAR + j] = (1.0 - gain) * p
+        if any_used:
+            cal[T_LAST] = t1 * 1e-9
+        if any_used and mode & WINDOW:
+            # Re-integrate the window from its start with its own bias sample removed.
+            nav[:] = snap_nav
+            clock[:] = snap_clock
+            cal[LAST_ALT_H], cal[N_ALT] = snap_alt[0], snap_alt[1]
+            ja = snap_ja
+            o = snap_o
+            for q in range(first, i + 1):
+                ts = clock[T_NS]
+                te = imu_t[q]
+                dtq = (te - ts) * 1e-9
+                if dtq <= 0.0:
+                    continue
+                ov = max(min(te, t1) - max(ts, t0), 0) * 1e-9
+                for j in range(6):
+                    if use[j] > 0.0:
+                        c = zk[j] * ov + _correction(mode, sensors, j, bias_used[j], dtq - ov)
+                    else:
+                        c = _correction(mode, sensors, j, bias_used[j], dtq)
+                    if j < 3:
+                        dth[j] = imu[q, j] - c
+                    else:
+                        dvv[j - 3] = imu[q, j] - c
+                ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, te, dth, dvv, dtq,
+                                 out_period_ns, out_t, out, o)
+        in_window = False
+        k += 1
+    return k, ja, o

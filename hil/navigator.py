@@ -1,0 +1,244 @@
+"""The navigator: strapdown INS with online cold-atom calibration, behind one API.
+
+:class:`Navigator` is what the Monte Carlo runner, the navigator service and
+replay all call.  Data go in with their own time tags (``add_imu``,
+``add_cold_atom``, ``add_altitude``); ``advance(until_ns)`` integrates everything
+up to that data time and returns the solutions it produced.  The caller decides
+how far the data are final (the service: up to the cold-atom and altimeter
+streams' watermarks; a batch run: the end of the flight), so the solution never
+depends on arrival order or timing, only on the data.
+
+All numerics happen in :func:`hil.kernel.run_block`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hil import kernel as kn
+from hil import strapdown as sd
+from hil.imu_model import NOISE_CONVENTIONS, grade, increment_sigma
+
+
+@dataclass(frozen=True)
+class NavigatorConfig:
+    """How the navigator integrates and calibrates.
+
+    mechanisation: "quaternion" (default, coning/sculling) or "euler" (the paper's eqs. 5-11);
+    calibration: "none", "running", "window" or "both" (see :mod:`hil.kernel`);
+    calibrate: which sensors the cold-atom data calibrate: "gyro", "accel" or "both";
+    imu_grade / noise_convention: the classical IMU's datasheet, which sets the
+    filter's prior (bias sigma^2) and the noise it expects in a window;
+    imu_rate_hz: nominal increment rate; gyro_bias_walk rad/s/sqrt(s) and
+    accel_bias_walk m/s^2/sqrt(s): random-walk process noise of the bias filter
+    (0 = constant biases, the paper's model); output_rate_hz: solution rows per second.
+    """
+    mechanisation: str = "quaternion"
+    calibration: str = "running"
+    calibrate: str = "both"
+    imu_grade: str = "aviation"
+    noise_convention: str = "density"
+    imu_rate_hz: float = 200.0
+    gyro_bias_walk: float = 0.0
+    accel_bias_walk: float = 0.0
+    output_rate_hz: float = 1.0
+
+    def __post_init__(self):
+        checks = (("mechanisation", sd.MECHANISATIONS), ("calibration", kn.CAL_MODES),
+                  ("calibrate", kn.CAL_SENSORS), ("noise_convention", NOISE_CONVENTIONS))
+        for name, allowed in checks:
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"navigator.{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
+        grade(self.imu_grade)
+        if not self.output_rate_hz > 0 or not self.imu_rate_hz > 0:
+            raise ValueError("navigator.output_rate_hz and imu_rate_hz must be > 0")
+
+
+@dataclass
+class Solutions:
+    """Solution rows: t_ns int64 (n,), and per row lat, lon (rad), h (m), vel_ned (m/s),
+    quat_nb (w, x, y, z), gyro_bias (rad/s), accel_bias (m/s^2)."""
+    t_ns: np.ndarray
+    rows: np.ndarray
+
+    @property
+    def lat(self):
+        return self.rows[:, kn.O_LAT]
+
+    @property
+    def lon(self):
+        return self.rows[:, kn.O_LON]
+
+    @property
+    def h(self):
+        return self.rows[:, kn.O_H]
+
+    @property
+    def vel_ned(self):
+        return self.rows[:, kn.O_VEL:kn.O_VEL + 3]
+
+    @property
+    def quat_nb(self):
+        return self.rows[:, kn.O_QUAT:kn.O_QUAT + 4]
+
+    @property
+    def gyro_bias(self):
+        return self.rows[:, kn.O_BIAS:kn.O_BIAS + 3]
+
+    @property
+    def accel_bias(self):
+        return self.rows[:, kn.O_BIAS + 3:kn.O_BIAS + 6]
+
+    @staticmethod
+    def concat(parts: list["Solutions"]) -> "Solutions":
+        if not parts:
+            return Solutions(np.zeros(0, np.int64), np.zeros((0, kn.OUT_SIZE)))
+        return Solutions(np.concatenate([p.t_ns for p in parts]), np.vstack([p.rows for p in parts]))
+
+
+@dataclass
+class InitialState:
+    """Initial condition at time t_ns (ns): lat, lon (rad), h (m), vel_ned (m/s), euler (roll, pitch, yaw rad)."""
+    t_ns: int
+    lat: float
+    lon: float
+    h: float
+    vel_ned: np.ndarray
+    euler: np.ndarray
+
+
+@dataclass
+class _Pending:
+    imu_t: list = field(default_factory=list)
+    imu: list = field(default_factory=list)
+    windows: dict = field(default_factory=dict)
+    alt: list = field(default_factory=list)
+
+
+class Navigator:
+    """Strapdown INS with cold-atom calibration; see the module docstring for the data flow."""
+
+    def __init__(self, config: NavigatorConfig, initial: InitialState):
+        self.config = config
+        self.mech = sd.MECHANISATIONS[config.mechanisation]
+        self.nav = sd.initial_state(initial.lat, initial.lon, initial.h, initial.vel_ned, *initial.euler)
+        self.clock = np.zeros(kn.CLOCK_SIZE, dtype=np.int64)
+        self.clock[kn.T_NS] = initial.t_ns
+        g = grade(config.imu_grade)
+        dt = 1.0 / config.imu_rate_hz
+        s_th, s_dv = increment_sigma(g, config.noise_convention, dt)
+        self.cal = np.zeros(kn.CAL_SIZE)
+        self.cal[kn.PVAR:kn.PVAR + 3] = g.gyro_bias ** 2
+        self.cal[kn.PVAR + 3:kn.PVAR + 6] = g.accel_bias ** 2
+        self.cal[kn.T_LAST] = initial.t_ns * 1e-9
+        self.calp = np.zeros(kn.CALP_SIZE)
+        self.calp[kn.P_MODE] = kn.CAL_MODES[config.calibration]
+        self.calp[kn.P_SENSORS] = kn.CAL_SENSORS[config.calibrate]
+        self.calp[kn.P_VAR_INC:kn.P_VAR_INC + 3] = s_th ** 2
+        self.calp[kn.P_VAR_INC + 3:kn.P_VAR_INC + 6] = s_dv ** 2
+        self.calp[kn.P_Q:kn.P_Q + 3] = config.gyro_bias_walk ** 2
+        self.calp[kn.P_Q + 3:kn.P_Q + 6] = config.accel_bias_walk ** 2
+        self.out_period_ns = int(round(1e9 / config.output_rate_hz))
+        self.clock[kn.NEXT_OUT_NS] = (initial.t_ns // self.out_period_ns + 1) * self.out_period_ns
+        self._pending = _Pending()
+
+    # -- state ------------------------------------------------------------
+    @property
+    def t_ns(self) -> int:
+        """Data time (ns) up to which the navigator has integrated."""
+        return int(self.clock[kn.T_NS])
+
+    @property
+    def bias_estimate(self) -> np.ndarray:
+        """Current bias estimates: gyro (rad/s) x3, accel (m/s^2) x3."""
+        return self.cal[kn.BIAS:kn.BIAS + 6].copy()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Calibration counters: windows applied / null per sensor, windows missed, altimeter fixes."""
+        c = self.cal
+        return {"windows_applied_gyro": int(c[kn.N_APPLIED_G]), "windows_applied_accel": int(c[kn.N_APPLIED_A]),
+                "windows_null_gyro": int(c[kn.N_NULL_G]), "windows_null_accel": int(c[kn.N_NULL_A]),
+                "windows_missed": int(c[kn.N_MISSED]), "altitude_fixes": int(c[kn.N_ALT])}
+
+    # -- batch ------------------------------------------------------------
+    def run(self, imu_t, imu, cold_atom=None, alt_t=None, alt_h=None) -> Solutions:
+        """Integrate a whole recording at once: increments (int64 ns, (n, 6)), optional
+        :class:`hil.cold_atom.ColdAtomMeasurements` and altimeter fixes (ns, m)."""
+        win_t0, win_t1, win = windows_array(cold_atom)
+        alt_t = np.zeros(0, np.int64) if alt_t is None else np.asarray(alt_t, np.int64)
+        alt_h = np.zeros(0) if alt_h is None else np.asarray(alt_h, float)
+        return self._run(np.asarray(imu_t, np.int64), np.asarray(imu, float), win_t0, win_t1, win, alt_t, alt_h)
+
+    def _run(self, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h):
+        n_out = int(np.count_nonzero(np.diff(np.concatenate([[self.t_ns], imu_t]) // self.out_period_ns) > 0))
+        out_t = np.zeros(n_out, np.int64)
+        out = np.zeros((n_out, kn.OUT_SIZE))
+        k, ja, o = kn.run_block(self.mech, self.nav, self.clock, self.cal, self.calp, imu_t, imu,
+                                win_t0, win_t1, win, alt_t, alt_h, self.out_period_ns, out_t, out)
+        self._consumed = (k, ja)
+        return Solutions(out_t[:o], out[:o])
+
+    # -- streaming --------------------------------------------------------
+    def add_imu(self, t_ns: int, increments) -> None:
+        """Queue one increment row (dtheta rad x3, dv m/s x3) ending at ``t_ns``."""
+        self._pending.imu_t.append(int(t_ns))
+        self._pending.imu.append(np.asarray(increments, float))
+
+    def add_cold_atom(self, sensor: str, t0_ns: int, t1_ns: int, integral, sigma, valid: bool) -> None:
+        """Queue one cold-atom measurement: ``sensor`` "gyro" (integral rad, sigma rad/s) or
+        "accel" (m/s, m/s^2) over the window [t0_ns, t1_ns]."""
+        row = self._pending.windows.setdefault((int(t0_ns), int(t1_ns)), np.zeros(kn.WIN_SIZE))
+        s = 0 if sensor == "gyro" else 1
+        row[kn.W_VALID_G + s] = 1.0 if valid else 0.0
+        row[kn.W_GYRO + 3 * s:kn.W_GYRO + 3 * s + 3] = integral if valid else 0.0
+        row[kn.W_SIG_G + 3 * s:kn.W_SIG_G + 3 * s + 3] = sigma
+
+    def add_altitude(self, t_ns: int, h: float) -> None:
+        """Queue one altimeter fix: ellipsoidal height ``h`` (m) at ``t_ns``."""
+        self._pending.alt.append((int(t_ns), float(h)))
+
+    def advance(self, until_ns: int) -> Solutions:
+        """Integrate every queued datum up to data time ``until_ns``; return the new solutions.
+
+        The block stops short of any queued window that has not ended by ``until_ns``,
+        so a window is always integrated whole.
+        """
+        p = self._pending
+        for (t0, t1) in p.windows:
+            if t0 < until_ns < t1:
+                until_ns = t0
+        imu_t = np.asarray(p.imu_t, np.int64)
+        take = imu_t <= until_ns
+        if not take.any():
+            return Solutions.concat([])
+        imu = np.vstack([p.imu[i] for i in np.flatnonzero(take)])
+        keys = sorted(w for w in p.windows if w[1] <= until_ns)
+        win_t0 = np.array([w[0] for w in keys], np.int64)
+        win_t1 = np.array([w[1] for w in keys], np.int64)
+        win = np.array([p.windows[w] for w in keys]).reshape(-1, kn.WIN_SIZE)
+        alts = sorted(a for a in p.alt if a[0] <= until_ns)
+        sol = self._run(imu_t[take], imu, win_t0, win_t1, win,
+                        np.array([a[0] for a in alts], np.int64), np.array([a[1] for a in alts], float))
+        p.imu_t = [t for t, k in zip(p.imu_t, take) if not k]
+        p.imu = [x for x, k in zip(p.imu, take) if not k]
+        for w in keys:
+            del p.windows[w]
+        p.alt = [a for a in p.alt if a[0] > until_ns]
+        return sol
+
+
+def windows_array(cold_atom):
+    """Kernel arrays (t0 int64, t1 int64, rows (m, WIN_SIZE)) from ColdAtomMeasurements or None."""
+    if cold_atom is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, kn.WIN_SIZE))
+    m = len(cold_atom.t0)
+    win = np.zeros((m, kn.WIN_SIZE))
+    win[:, kn.W_VALID_G] = cold_atom.gyro_valid
+    win[:, kn.W_VALID_A] = cold_atom.accel_valid
+    win[:, kn.W_GYRO:kn.W_GYRO + 3] = cold_atom.gyro
+    win[:, kn.W_ACCEL:kn.W_ACCEL + 3] = cold_atom.accel
+    win[:, kn.W_SIG_G:kn.W_SIG_G + 3] = cold_atom.gyro_sigma
+    win[:, kn.W_SIG_A:kn.W_SIG_A + 3] = cold_atom.accel_sigma
+    return np.asarray(cold_atom.t0, np.int64), np.asarray(cold_atom.t1, np.int64), win

@@ -1,0 +1,154 @@
+"""Scenario files: one TOML file per experiment, read with ``tomllib``.
+
+Sections and keys (SI units throughout, names as in the dataclasses they fill):
+
+    [scenario]   name, seed (int), duration_s (0 or absent = fly to the destination)
+    [route]      start_lat_deg, start_lon_deg, end_lat_deg, end_lon_deg, altitude_m,
+                 speed_mps, path ("geodesic" | "rhumb")
+    [[route.manoeuvres]]  kind ("turn" | "climb"), start_s, duration_s, change (deg | m)
+    [imu]        grade ("aviation" | "marine" | "tactical"), rate_hz, noise_convention
+    [cold_atom]  frequency_hz, duty_cycle, gyro_noise (rad/s), accel_noise (m/s^2),
+                 misalignment_deg, gyro_range (rad/s), accel_range (m/s^2), offset_s
+    [altimeter]  rate_hz, noise_m
+    [navigator]  mechanisation, calibration, calibrate, gyro_bias_walk, accel_bias_walk,
+                 output_rate_hz
+
+Any unknown section or key, or a value of the wrong type, fails with one line
+naming the file, the key and what is allowed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from hil.cold_atom import ColdAtomConfig
+from hil.imu_model import NOISE_CONVENTIONS, grade
+from hil.navigator import NavigatorConfig
+from hil.trajectory import Manoeuvre, Route
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """Classical IMU: grade name, increment rate (Hz), noise convention ("density" | "per-sample")."""
+    grade: str = "aviation"
+    rate_hz: float = 200.0
+    noise_convention: str = "density"
+
+    def __post_init__(self):
+        grade(self.grade)
+        if self.noise_convention not in NOISE_CONVENTIONS:
+            raise ValueError(f"imu.noise_convention must be one of {', '.join(NOISE_CONVENTIONS)}")
+        if not self.rate_hz > 0:
+            raise ValueError("imu.rate_hz must be > 0")
+
+
+@dataclass(frozen=True)
+class AltimeterConfig:
+    """Altimeter: fixes per second (Hz) and 1-sigma white noise (m)."""
+    rate_hz: float = 10.0
+    noise_m: float = 0.0
+
+    def __post_init__(self):
+        if not self.rate_hz > 0 or self.noise_m < 0:
+            raise ValueError("altimeter.rate_hz must be > 0 and altimeter.noise_m >= 0")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment: the flight, the sensors and the navigator."""
+    name: str = "brighton-edinburgh"
+    seed: int = 1
+    duration_s: float = 0.0
+    route: Route = field(default_factory=Route)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    cold_atom: ColdAtomConfig = field(default_factory=ColdAtomConfig)
+    altimeter: AltimeterConfig = field(default_factory=AltimeterConfig)
+    navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
+
+    def navigator_config(self, **changes) -> NavigatorConfig:
+        """The navigator configuration with the IMU's datasheet filled in, plus ``changes``."""
+        fill = {"imu_grade": self.imu.grade, "noise_convention": self.imu.noise_convention,
+                "imu_rate_hz": self.imu.rate_hz}
+        return dataclasses.replace(self.navigator, **{**fill, **changes})
+
+
+_SECTIONS = {"route": Route, "imu": ImuConfig, "cold_atom": ColdAtomConfig,
+             "altimeter": AltimeterConfig, "navigator": NavigatorConfig}
+
+
+def _build(cls, table: dict, where: str, skip=()):
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
+    unknown = set(table) - set(fields)
+    if unknown:
+        raise ScenarioError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; "
+                            f"known: {', '.join(fields)}")
+    kwargs = {}
+    for key, value in table.items():
+        default = fields[key].default
+        if isinstance(default, bool) or isinstance(default, str):
+            ok = isinstance(value, type(default))
+        elif isinstance(default, (int, float)):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = type(default)(value) if ok else value
+        else:
+            ok = True
+        if not ok:
+            raise ScenarioError(f"{where}.{key}: expected {type(default).__name__}, got {value!r}")
+        kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+def parse(data: dict, source: str = "<scenario>") -> Scenario:
+    """A :class:`Scenario` from a parsed TOML table."""
+    data = dict(data)
+    top = data.pop("scenario", {})
+    unknown = set(data) - set(_SECTIONS)
+    if unknown:
+        raise ScenarioError(f"{source}: unknown section(s) {', '.join(sorted(unknown))}; "
+                            f"known: scenario, {', '.join(_SECTIONS)}")
+    parts = {}
+    for name, cls in _SECTIONS.items():
+        table = dict(data.get(name, {}))
+        if name == "route":
+            mans = table.pop("manoeuvres", [])
+            route = _build(cls, table, f"{source} [route]", skip=("manoeuvres",))
+            parts[name] = dataclasses.replace(route, manoeuvres=tuple(
+                _build(Manoeuvre, m, f"{source} [[route.manoeuvres]] #{i + 1}") for i, m in enumerate(mans)))
+        else:
+            parts[name] = _build(cls, table, f"{source} [{name}]")
+    head = _build(Scenario, top, f"{source} [scenario]", skip=tuple(_SECTIONS))
+    return dataclasses.replace(head, **parts)
+
+
+def load(path: str | Path | None = None) -> Scenario:
+    """Load a scenario file; None or a bare name loads one shipped in ``hil/scenarios``."""
+    if path is None:
+        path = "brighton-edinburgh"
+    p = Path(path)
+    if not p.suffix and not p.exists():
+        shipped = resources.files("hil") / "scenarios" / f"{path}.toml"
+        if not shipped.is_file():
+            raise ScenarioError(f"no scenario file {path!r} and no shipped scenario of that name; shipped: "
+                                + ", ".join(sorted(f.name[:-5] for f in (resources.files('hil') / 'scenarios').iterdir()
+                                                   if f.name.endswith('.toml'))))
+        text, source = shipped.read_text(), f"{path}.toml"
+    else:
+        try:
+            text, source = p.read_text(), str(p)
+        except OSError as exc:
+            raise ScenarioError(f"cannot read scenario file {p}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return parse(data, source)
