@@ -1,0 +1,290 @@
+"""MCAP channel schemas and JSON message encoders for qhil recordings.
+
+Every channel of a qhil recording uses schema encoding ``jsonschema`` and
+message encoding ``json``, which Foxglove and any MCAP reader decode
+without qhil.  :data:`SCHEMAS` maps each schema name to ``(encoding,
+schema bytes)`` ready for ``mcap.writer.Writer.register_schema``;
+:func:`to_mcap_json` turns a message into the JSON bytes of its channel and
+:func:`schema_name_of` names its schema.
+
+Schemas:
+
+* ``qhil.CanFrame``: one raw CAN or CAN FD frame as seen on the bus.
+* ``qhil.ImuSample``: a decoded IMU sample (rad, m/s, body axes).
+* ``qhil.ColdAtomMeasurement``, ``qhil.AltimeterSample``, ``qhil.TruthSample``,
+  ``qhil.NavSolution``, ``qhil.NavStatus``: JSON mirrors of the Zenoh
+  messages, same field names and units; NaN is written as ``null``.
+* ``qhil.MavlinkPacket``: one MAVLink packet, raw bytes plus its decoded name and fields.
+* ``foxglove.LocationFix``: a solution or truth position, drawn by
+  Foxglove's map panel (degrees, metres, ENU covariance in m^2).
+
+Every message has a ``timestamp`` ``{sec, nsec}`` of scenario time (for a
+cold-atom window, its end ``t1_ns``).  The
+recorder uses it as MCAP publish time and its own clock as log time.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from protocols.errors import ProtocolError, Reason
+from protocols.imu_can import ImuCounts, ImuSample
+from protocols.zenoh_messages import (AltimeterSample, ColdAtomMeasurement, NavSolution, NavStatus,
+                                      TruthSample)
+
+__all__ = ["SCHEMA_ENCODING", "MESSAGE_ENCODING", "SCHEMAS", "CanFrame", "MavlinkPacket",
+           "to_mcap_json", "to_location_fix", "schema_name_of", "timestamp_json"]
+
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+_TIME = {
+    "type": "object", "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0},
+                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
+    "required": ["sec", "nsec"],
+    "description": "scenario time",
+}
+_NS = {"type": "integer", "minimum": 0, "description": "scenario time in ns"}
+_U32 = {"type": "integer", "minimum": 0, "maximum": 4294967295}
+_U16 = {"type": "integer", "minimum": 0, "maximum": 65535}
+
+
+def _num(desc: str, nullable: bool = False) -> dict:
+    return {"type": ["number", "null"] if nullable else "number", "description": desc}
+
+
+def _vec(n: int, desc: str, nullable: bool = False) -> dict:
+    return {"type": "array", "items": {"type": ["number", "null"] if nullable else "number"},
+            "minItems": n, "maxItems": n, "description": desc}
+
+
+def _obj(title: str, desc: str, props: dict) -> dict:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "description": desc,
+            "type": "object", "properties": {"timestamp": _TIME, **props},
+            "required": ["timestamp", *props], "additionalProperties": False}
+
+
+_SCHEMA_DOCS: dict[str, dict] = {
+    "qhil.CanFrame": _obj("qhil.CanFrame", "one CAN or CAN FD frame", {
+        "arbitration_id": {"type": "integer", "minimum": 0, "maximum": 0x1FFFFFFF},
+        "is_fd": {"type": "boolean"},
+        "is_extended": {"type": "boolean", "description": "29-bit identifier"},
+        "dlc": {"type": "integer", "minimum": 0, "maximum": 64,
+                "description": "payload length in bytes (python-can Message.dlc)"},
+        "data": {"type": "string", "contentEncoding": "base64", "description": "payload, base64"},
+        "channel": {"type": "string", "description": "bus, e.g. vcan0 or virtual"},
+    }),
+    "qhil.ImuSample": _obj("qhil.ImuSample", "decoded IMU increments (body x fwd, y right, z down)", {
+        "seq": _U16, "t_ns": _NS,
+        "dtheta": _vec(3, "delta-angle, rad"), "dv": _vec(3, "delta-velocity, m/s"),
+        "status": _U16,
+    }),
+    "qhil.ColdAtomMeasurement": _obj("qhil.ColdAtomMeasurement", "cold-atom measurement window", {
+        "sensor": {"type": "string", "enum": ["gyro", "accel"]},
+        "sensor_id": _U32, "seq": _U32, "t0_ns": _NS, "t1_ns": _NS,
+        "integral": _vec(3, "rad (gyro) or m/s (accel), body axes; null when not valid", True),
+        "sigma": _vec(3, "1-sigma of the window-mean rate, rad/s or m/s^2; null when not valid", True),
+        "valid": {"type": "boolean"},
+    }),
+    "qhil.AltimeterSample": _obj("qhil.AltimeterSample", "altimeter reading", {
+        "seq": _U32, "t_ns": _NS,
+        "altitude_m": _num("WGS-84 ellipsoidal height, m; null when not valid", True),
+        "sigma_m": _num("1-sigma, m; null when not valid", True),
+        "valid": {"type": "boolean"},
+    }),
+    "qhil.TruthSample": _obj("qhil.TruthSample", "true vehicle state", {
+        "t_ns": _NS, "lat_rad": _num("WGS-84 latitude, rad"), "lon_rad": _num("longitude, rad"),
+        "alt_m": _num("ellipsoidal height, m"), "vel_ned": _vec(3, "velocity NED, m/s"),
+        "quat_nb": _vec(4, "attitude w, x, y, z, body to NED"),
+    }),
+    "qhil.NavSolution": _obj("qhil.NavSolution", "navigator solution", {
+        "t_ns": _NS, "lat_rad": _num("WGS-84 latitude, rad"), "lon_rad": _num("longitude, rad"),
+        "alt_m": _num("ellipsoidal height, m"), "vel_ned": _vec(3, "velocity NED, m/s"),
+        "quat_nb": _vec(4, "attitude w, x, y, z, body to NED"),
+        "horiz_accuracy_m": _num("1-sigma horizontal, m"), "vert_accuracy_m": _num("1-sigma vertical, m"),
+        "gyro_bias_est": _vec(3, "rad/s, body"), "accel_bias_est": _vec(3, "m/s^2, body"),
+        "flags": _U32,
+    }),
+    "qhil.NavStatus": _obj("qhil.NavStatus", "navigator status", {
+        "t_ns": _NS,
+        "counters": {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
+        "flags": _U32, "text": {"type": "string"},
+    }),
+    "qhil.MavlinkPacket": _obj("qhil.MavlinkPacket", "one MAVLink packet", {
+        "raw": {"type": "string", "contentEncoding": "base64", "description": "packet bytes, base64"},
+        "msgid": {"type": ["integer", "null"]},
+        "name": {"type": ["string", "null"], "description": "message name, null if undecodable"},
+        "system_id": {"type": ["integer", "null"]},
+        "component_id": {"type": ["integer", "null"]},
+        "seq": {"type": ["integer", "null"]},
+        "signed": {"type": "boolean"},
+        "fields": {"type": "object", "description": "decoded fields in MAVLink units"},
+    }),
+    "foxglove.LocationFix": {
+        "title": "foxglove.LocationFix",
+        "description": "A navigation satellite fix for any Global Navigation Satellite System",
+        "type": "object",
+        "properties": {
+            "timestamp": {**_TIME, "description": "Timestamp of the message"},
+            "frame_id": {"type": "string", "description": "Frame for the sensor. Latitude and longitude "
+                                                          "readings are at the origin of the frame."},
+            "latitude": {"type": "number", "description": "Latitude in degrees"},
+            "longitude": {"type": "number", "description": "Longitude in degrees"},
+            "altitude": {"type": "number", "description": "Altitude in meters"},
+            "position_covariance": {
+                "type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9,
+                "description": "Position covariance (m^2) defined relative to a tangential plane through the "
+                               "reported position. The components are East, North, and Up (ENU), in "
+                               "row-major order."},
+            "position_covariance_type": {
+                "title": "foxglove.PositionCovarianceType", "description": "Type of covariance",
+                "oneOf": [{"title": "UNKNOWN", "const": 0}, {"title": "APPROXIMATED", "const": 1},
+                          {"title": "DIAGONAL_KNOWN", "const": 2}, {"title": "KNOWN", "const": 3}]},
+        },
+    },
+}
+
+SCHEMAS: dict[str, tuple[str, bytes]] = {
+    name: (SCHEMA_ENCODING, json.dumps(doc, indent=1).encode("utf-8")) for name, doc in _SCHEMA_DOCS.items()
+}
+"""Schema name -> (schema encoding, schema bytes)."""
+
+
+@dataclass(frozen=True)
+class CanFrame:
+    """One frame as seen on a CAN bus.
+
+    Attributes:
+        timestamp_ns: reception time, scenario time in ns.
+        arbitration_id: 11- or 29-bit identifier.
+        data: payload bytes.
+        is_fd: CAN FD frame.
+        is_extended: 29-bit identifier.
+        channel: bus name, e.g. ``vcan0``.
+    """
+
+    timestamp_ns: int
+    arbitration_id: int
+    data: bytes
+    is_fd: bool = False
+    is_extended: bool = False
+    channel: str = ""
+
+
+@dataclass(frozen=True)
+class MavlinkPacket:
+    """One MAVLink packet (its bytes) and when it was sent, scenario time in ns."""
+
+    timestamp_ns: int
+    raw: bytes
+
+
+def timestamp_json(t_ns: int) -> dict[str, int]:
+    """ns -> ``{"sec": ..., "nsec": ...}``."""
+    if isinstance(t_ns, bool) or not isinstance(t_ns, int) or t_ns < 0:
+        raise ProtocolError(Reason.RANGE, f"timestamp must be a non-negative int of ns, got {t_ns!r}")
+    sec, nsec = divmod(t_ns, 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe copy: NaN/inf -> null, tuples -> lists, bytes -> base64."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (bytes, bytearray)):
+        return base64.b64encode(bytes(v)).decode("ascii")
+    return v
+
+
+def _dump(doc: dict) -> bytes:
+    return json.dumps(_clean(doc), separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+def _mavlink_doc(p: MavlinkPacket) -> dict:
+    doc: dict[str, Any] = {"timestamp": timestamp_json(p.timestamp_ns),
+                           "raw": base64.b64encode(bytes(p.raw)).decode("ascii"),
+                           "msgid": None, "name": None, "system_id": None, "component_id": None,
+                           "seq": None, "signed": False, "fields": {}}
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    try:
+        msgs = parser.parse_buffer(bytes(p.raw)) or []
+    except mavlink.MAVError:
+        msgs = []
+    good = [m for m in msgs if m.get_type() != "BAD_DATA"]
+    if good:
+        m = good[0]
+        fields = m.to_dict()
+        fields.pop("mavpackettype", None)
+        doc.update(msgid=m.get_msgId(), name=m.get_type(), system_id=m.get_srcSystem(),
+                   component_id=m.get_srcComponent(), seq=m.get_seq(), signed=bool(m.get_signed()),
+                   fields=fields)
+    return doc
+
+
+def to_location_fix(msg: NavSolution | TruthSample, frame_id: str = "nav") -> bytes:
+    """``foxglove.LocationFix`` JSON of a solution or truth sample.
+
+    A solution's covariance is diagonal in ENU: east and north variance
+    ``horiz_accuracy_m^2 / 2`` each (the horizontal accuracy is
+    sqrt(sigma_N^2 + sigma_E^2)), up ``vert_accuracy_m^2``, type APPROXIMATED
+    (1).  Truth has no covariance: zeros, type UNKNOWN (0).  Altitude is the
+    WGS-84 ellipsoidal height.
+    """
+    if isinstance(msg, NavSolution):
+        h2 = msg.horiz_accuracy_m ** 2 / 2.0
+        cov = [h2, 0.0, 0.0, 0.0, h2, 0.0, 0.0, 0.0, msg.vert_accuracy_m ** 2]
+        kind = 1
+    elif isinstance(msg, TruthSample):
+        cov, kind = [0.0] * 9, 0
+    else:
+        raise ProtocolError(Reason.SCHEMA, f"LocationFix needs a NavSolution or TruthSample, not "
+                                           f"{type(msg).__name__}")
+    return _dump({"timestamp": timestamp_json(msg.t_ns), "frame_id": frame_id,
+                  "latitude": math.degrees(msg.lat_rad), "longitude": math.degrees(msg.lon_rad),
+                  "altitude": msg.alt_m, "position_covariance": cov, "position_covariance_type": kind})
+
+
+_NAMES = {CanFrame: "qhil.CanFrame", ImuSample: "qhil.ImuSample", ImuCounts: "qhil.ImuSample",
+          ColdAtomMeasurement: "qhil.ColdAtomMeasurement", AltimeterSample: "qhil.AltimeterSample",
+          TruthSample: "qhil.TruthSample", NavSolution: "qhil.NavSolution", NavStatus: "qhil.NavStatus",
+          MavlinkPacket: "qhil.MavlinkPacket"}
+
+
+def schema_name_of(msg: Any) -> str:
+    """The qhil MCAP schema name of a message (LocationFix channels use :func:`to_location_fix`)."""
+    name = _NAMES.get(type(msg))
+    if name is None:
+        raise ProtocolError(Reason.SCHEMA, f"no MCAP schema for {type(msg).__name__}")
+    return name
+
+
+def to_mcap_json(msg: Any) -> bytes:
+    """JSON message bytes for the channel of ``msg``'s schema (see :func:`schema_name_of`)."""
+    schema_name_of(msg)
+    if isinstance(msg, CanFrame):
+        doc = {"timestamp": timestamp_json(msg.timestamp_ns), "arbitration_id": msg.arbitration_id,
+               "is_fd": bool(msg.is_fd), "is_extended": bool(msg.is_extended), "dlc": len(msg.data),
+               "data": base64.b64encode(bytes(msg.data)).decode("ascii"), "channel": msg.channel}
+    elif isinstance(msg, MavlinkPacket):
+        doc = _mavlink_doc(msg)
+    elif isinstance(msg, (ImuSample, ImuCounts)):
+        s = msg.to_sample() if isinstance(msg, ImuCounts) else msg
+        doc = {"timestamp": timestamp_json(s.t_ns), "seq": s.seq, "t_ns": s.t_ns, "dtheta": list(s.dtheta),
+               "dv": list(s.dv), "status": s.status}
+    else:
+        fields = {k: getattr(msg, k) for k in msg.__dataclass_fields__}
+        t = fields.get("t_ns", fields.get("t1_ns"))
+        doc = {"timestamp": timestamp_json(t), **fields}
+    return _dump(doc)

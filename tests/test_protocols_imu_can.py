@@ -1,0 +1,429 @@
+"""IMU CAN codec: wire layout from the ICD, round trips, fuzzing, reassembly, remainder carry, bus load."""
+
+from __future__ import annotations
+
+import random
+import zlib
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocols import imu_can as ic
+from protocols.errors import ProtocolError, Reason
+
+BASE = 0x100
+
+seqs = st.integers(0, 0xFFFF)
+times = st.integers(0, 2 ** 48 - 1)
+i32 = st.integers(-2 ** 31, 2 ** 31 - 1)
+counts_st = st.builds(ic.ImuCounts, seqs, times, st.tuples(i32, i32, i32), st.tuples(i32, i32, i32), seqs)
+
+
+def le(value: int, n: int) -> bytes:
+    return (value % (1 << (8 * n))).to_bytes(n, "little")
+
+
+def crc16_reference(data: bytes) -> int:
+    """Bitwise CRC-16/CCITT-FALSE straight from its definition (poly 0x1021, init 0xFFFF)."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def fd_by_hand(c: ic.ImuCounts) -> bytes:
+    """The FD payload assembled from the ICD's byte table."""
+    body = (le(c.seq, 2) + le(c.status, 2) + le(c.t_ns, 6) + b"\0\0"
+            + b"".join(le(v, 4) for v in c.dtheta + c.dv) + bytes(24))
+    return body + le(zlib.crc32(body), 4)
+
+
+def classic_by_hand(c: ic.ImuCounts) -> list[tuple[int, bytes]]:
+    """The six classic payloads assembled from the ICD's frame tables."""
+    lo = bytes([c.seq & 0xFF])
+    t = c.t_ns
+    f = [le(c.seq, 2) + le(c.status, 2) + le(c.dtheta[0], 4),
+         lo + le(c.dtheta[1], 4) + le(t & 0xFFFFFF, 3),
+         lo + le(c.dtheta[2], 4) + le(t >> 24, 3),
+         lo + le(c.dv[0], 4),
+         lo + le(c.dv[1], 4),
+         lo + le(c.dv[2], 4)]
+    f[5] += le(crc16_reference(b"".join(f)), 2)
+    return [(BASE + k, p) for k, p in enumerate(f)]
+
+
+EXAMPLE = ic.ImuCounts(0x1234, 300_000_000_005, (858993, -2, 2 ** 31 - 1), (26317, -(2 ** 31), 0), 0x0083)
+
+
+def test_crc_check_values() -> None:
+    assert ic.crc16_ccitt_false(b"123456789") == 0x29B1
+    assert crc16_reference(b"123456789") == 0x29B1
+    assert ic.crc32(b"123456789") == 0xCBF43926
+
+
+def test_fd_bytes_match_icd() -> None:
+    assert ic.encode_fd_counts(EXAMPLE) == fd_by_hand(EXAMPLE)
+    assert ic.decode_fd_counts(fd_by_hand(EXAMPLE)) == EXAMPLE
+
+
+def test_classic_bytes_match_icd() -> None:
+    assert ic.encode_classic_counts(EXAMPLE, BASE) == classic_by_hand(EXAMPLE)
+    r = ic.ClassicReassembler(BASE)
+    got = [r.feed_counts(i, d) for i, d in classic_by_hand(EXAMPLE)]
+    assert got[:5] == [None] * 5 and got[5] == EXAMPLE
+
+
+def test_physical_units() -> None:
+    s = ic.decode_fd(ic.encode_fd_counts(EXAMPLE))
+    assert s.dtheta == (858993 / 2 ** 33, -2 / 2 ** 33, (2 ** 31 - 1) / 2 ** 33)
+    assert s.dv == (26317 / 2 ** 29, -(2 ** 31) / 2 ** 29, 0.0)
+    assert s.t_ns == 300_000_000_005 and s.seq == 0x1234 and s.status == 0x83
+    assert ic.ImuStatus(s.status) == (ic.ImuStatus.GYRO_VALID | ic.ImuStatus.ACCEL_VALID
+                                      | ic.ImuStatus.FAULT_INJECTION_ACTIVE)
+
+
+@settings(max_examples=300, deadline=None)
+@given(counts_st)
+def test_round_trip_counts_both_framings(c: ic.ImuCounts) -> None:
+    assert ic.decode_fd_counts(ic.encode_fd_counts(c)) == c
+    frames = ic.encode_classic_counts(c, 0x340)
+    assert ic.decode_classic_counts([d for _, d in frames]) == c
+    r = ic.ClassicReassembler(0x340)
+    assert [r.feed_counts(i, d) for i, d in frames][-1] == c
+
+
+@settings(max_examples=200, deadline=None)
+@given(counts_st)
+def test_round_trip_physical_exact_to_the_lsb(c: ic.ImuCounts) -> None:
+    s = c.to_sample()
+    assert ic.decode_fd(ic.encode_fd(s)) == s
+    r = ic.ClassicReassembler()
+    assert [r.feed(i, d) for i, d in ic.encode_classic(s)][-1] == s
+    assert s.to_counts() == c
+
+
+@pytest.mark.parametrize("bad", [
+    ic.ImuCounts(65536, 0, (0, 0, 0), (0, 0, 0), 0),
+    ic.ImuCounts(0, 2 ** 48, (0, 0, 0), (0, 0, 0), 0),
+    ic.ImuCounts(0, -1, (0, 0, 0), (0, 0, 0), 0),
+    ic.ImuCounts(0, 0, (2 ** 31, 0, 0), (0, 0, 0), 0),
+    ic.ImuCounts(0, 0, (0, 0, 0), (0, 0, -(2 ** 31) - 1), 0),
+    ic.ImuCounts(0, 0, (0, 0, 0), (0, 0, 0), 1 << 16),
+])
+def test_encode_refuses_unrepresentable(bad: ic.ImuCounts) -> None:
+    for enc in (ic.encode_fd_counts, ic.encode_classic_counts):
+        with pytest.raises(ProtocolError) as e:
+            enc(bad)
+        assert e.value.reason is Reason.RANGE
+
+
+def test_float_sample_needs_finite_values() -> None:
+    with pytest.raises(ProtocolError) as e:
+        ic.encode_fd(ic.ImuSample(0, 0, (float("nan"), 0.0, 0.0), (0.0, 0.0, 0.0), 0))
+    assert e.value.reason is Reason.VALUE
+
+
+# ---------------------------------------------------------------- fuzzing
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=80))
+def test_fd_random_bytes_only_protocol_error(data: bytes) -> None:
+    try:
+        ic.decode_fd(data)
+    except ProtocolError as e:
+        assert e.reason in (Reason.LENGTH, Reason.CRC)
+
+
+def test_fd_truncation_and_extension() -> None:
+    good = ic.encode_fd_counts(EXAMPLE)
+    for n in range(64):
+        with pytest.raises(ProtocolError) as e:
+            ic.decode_fd(good[:n])
+        assert e.value.reason is Reason.LENGTH
+    for extra in (b"\0", b"\0" * 8):
+        with pytest.raises(ProtocolError):
+            ic.decode_fd(good + extra)
+
+
+def test_fd_every_single_bit_flip_detected() -> None:
+    good = bytearray(ic.encode_fd_counts(EXAMPLE))
+    for bit in range(64 * 8):
+        bad = bytearray(good)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        with pytest.raises(ProtocolError) as e:
+            ic.decode_fd(bytes(bad))
+        assert e.value.reason is Reason.CRC
+
+
+def test_classic_every_single_bit_flip_detected() -> None:
+    good = ic.encode_classic_counts(EXAMPLE)
+    nxt = ic.encode_classic_counts(ic.ImuCounts(EXAMPLE.seq + 1, EXAMPLE.t_ns + 5_000_000, (1, 2, 3),
+                                                (4, 5, 6), 3))
+    n_bits = sum(len(d) for _, d in good) * 8
+    assert n_bits == 41 * 8
+    for bit in range(n_bits):
+        r = ic.ClassicReassembler()
+        frames = [(i, bytearray(d)) for i, d in good]
+        pos = bit // 8
+        for k, (_, d) in enumerate(frames):
+            if pos < len(d):
+                d[pos] ^= 1 << (bit % 8)
+                break
+            pos -= len(d)
+        before = r.rejected_total
+        out = [r.feed_counts(i, bytes(d)) for i, d in frames]
+        assert out == [None] * 6, f"bit {bit} flip accepted"
+        assert r.rejected_total == before + 1
+        assert [r.feed_counts(i, d) for i, d in nxt][-1] is not None
+        assert r.accepted == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(BASE - 2, BASE + 9), st.binary(max_size=10)), max_size=40))
+def test_reassembler_never_raises_and_recovers(frames) -> None:
+    r = ic.ClassicReassembler()
+    for can_id, data in frames:
+        r.feed(can_id, data)
+    got = [r.feed_counts(i, d) for i, d in ic.encode_classic_counts(EXAMPLE)]
+    assert got[-1] == EXAMPLE
+
+
+# ---------------------------------------------------------------- reassembly
+
+def _sample(seq: int) -> list[tuple[int, bytes]]:
+    c = ic.ImuCounts(seq, 5_000_000 * seq, (seq, -seq, 7), (1000 + seq, 2, -3), 3)
+    return ic.encode_classic_counts(c)
+
+
+def _run(frames, expect_reason: Reason | None, expect_accepted: int) -> ic.ClassicReassembler:
+    r = ic.ClassicReassembler()
+    out = [r.feed_counts(i, d) for i, d in frames]
+    final = [r.feed_counts(i, d) for i, d in _sample(99)]
+    assert final[-1] is not None and final[-1].seq == 99, "the next good sample must decode"
+    assert r.accepted == expect_accepted + 1
+    assert sum(1 for o in out if o is not None) == expect_accepted
+    if expect_reason is None:
+        assert r.rejected_total == 0
+    else:
+        assert r.rejected[expect_reason] == 1 and r.rejected_total == 1, r.counters()
+        assert r.last_error is not None and r.last_error.reason is expect_reason
+    return r
+
+
+def test_reassembler_good_stream() -> None:
+    _run(_sample(1) + _sample(2) + _sample(3), None, 3)
+
+
+def test_reassembler_wraps_sequence() -> None:
+    _run(_sample(65535) + _sample(0), None, 2)
+
+
+def test_reassembler_incomplete() -> None:
+    a = _sample(1)
+    _run(a[:3] + a[4:] + _sample(2), Reason.INCOMPLETE, 1)
+    _run(a[:5] + _sample(2), Reason.INCOMPLETE, 1)
+    _run(a[1:] + _sample(2), Reason.INCOMPLETE, 1)
+
+
+def test_reassembler_duplicate() -> None:
+    a = _sample(1)
+    _run(a[:3] + a[2:] + _sample(2), Reason.DUPLICATE, 1)
+    _run(a[:1] + a + _sample(2), Reason.DUPLICATE, 1)
+    _run(a + a + _sample(2), Reason.DUPLICATE, 2)
+    _run(a + a[4:5] + _sample(2), Reason.DUPLICATE, 2)
+
+
+def test_reassembler_out_of_order() -> None:
+    a = _sample(1)
+    _run([a[0], a[2], a[1], a[3], a[4], a[5]] + _sample(2), Reason.OUT_OF_ORDER, 1)
+    _run([a[0], a[1], a[2], a[3], a[5], a[4]] + _sample(2), Reason.OUT_OF_ORDER, 1)
+
+
+def test_reassembler_mixed() -> None:
+    a, b = _sample(1), _sample(2)
+    _run(a[:3] + b[3:] + _sample(3), Reason.MIXED, 1)
+
+
+def test_reassembler_mixed_same_low_byte_caught_by_crc() -> None:
+    a, b = _sample(1), _sample(257)
+    _run(a[:3] + b[3:] + _sample(3), Reason.CRC, 1)
+
+
+def test_reassembler_crc() -> None:
+    a = _sample(1)
+    bad = bytearray(a[3][1])
+    bad[2] ^= 0x10
+    _run(a[:3] + [(a[3][0], bytes(bad))] + a[4:] + _sample(2), Reason.CRC, 1)
+
+
+def test_reassembler_length() -> None:
+    a = _sample(1)
+    _run(a[:4] + [(a[4][0], a[4][1][:4])] + a[5:] + _sample(2), Reason.LENGTH, 1)
+    _run(a[:4] + [(a[4][0], a[4][1] + b"\0")] + a[5:] + _sample(2), Reason.LENGTH, 1)
+
+
+def test_reassembler_ignores_other_ids() -> None:
+    a = _sample(1)
+    r = _run(a[:2] + [(0x7FF, b"\1\2"), (BASE + 8, bytes(64)), (BASE + 6, b"")] + a[2:], None, 1)
+    assert r.ignored_frames == 3
+
+
+def test_reassembler_flush() -> None:
+    r = ic.ClassicReassembler()
+    for i, d in _sample(4)[:2]:
+        r.feed(i, d)
+    r.flush()
+    assert r.rejected[Reason.INCOMPLETE] == 1
+
+
+def test_base_id_rules() -> None:
+    ids = ic.ImuCanIds.from_base(0x100)
+    assert ids.classic == (0x100, 0x101, 0x102, 0x103, 0x104, 0x105) and ids.fd == 0x108
+    assert all(i & ids.filter_mask == ids.filter_id for i in ids.classic + (ids.fd,))
+    for bad in (0x101, -16, 0x800, 0x7F8):
+        with pytest.raises(ProtocolError):
+            ic.ImuCanIds.from_base(bad)
+
+
+# ---------------------------------------------------------------- remainder carry
+
+def _exact_errors(values: np.ndarray, counts: np.ndarray, lsb: float) -> tuple[Fraction, Fraction]:
+    """(min, max) of (sum of sent counts) - (exact sum of true increments / LSB), over every prefix."""
+    pairs = [(float(v) / lsb).as_integer_ratio() for v in values]
+    k = max(d.bit_length() - 1 for _, d in pairs)
+    true_scaled = np.cumsum(np.array([n << (k - d.bit_length() + 1) for n, d in pairs], dtype=object))
+    sent_scaled = np.cumsum(counts).astype(object) * (1 << k)
+    err = sent_scaled - true_scaled
+    return Fraction(int(err.min()), 1 << k), Fraction(int(err.max()), 1 << k)
+
+
+def test_carry_checker_can_fail() -> None:
+    values = np.full(1000, 0.3 * 2.0 ** -33)
+    naive = np.round(values / 2.0 ** -33).astype(np.int64)
+    lo, hi = _exact_errors(values, naive, 2.0 ** -33)
+    assert lo < Fraction(-1, 2)
+
+
+def test_carry_constant_input_1e6() -> None:
+    n = 10 ** 6
+    gyro = np.array([7.2921159e-5 * 0.005, -1e-9, 0.3 * 2.0 ** -33])
+    accel = np.array([0.0123456789, -9.80665 * 0.005, 0.49 * 2.0 ** -29])
+    enc = ic.ImuEncoder()
+    dt, dv, sat = enc.quantise_batch(np.tile(gyro, (n, 1)), np.tile(accel, (n, 1)))
+    assert not sat.any()
+    for axis in range(3):
+        for x, counts, lsb in ((gyro[axis], dt[:, axis], 2.0 ** -33), (accel[axis], dv[:, axis], 2.0 ** -29)):
+            num, den = (float(x) / lsb).as_integer_ratio()
+            sent = np.cumsum(counts).astype(object) * den
+            true = np.arange(1, n + 1).astype(object) * num
+            err = sent - true
+            assert -den <= 2 * int(err.min()) and 2 * int(err.max()) <= den
+
+
+def test_carry_random_input_1e6_on_grid() -> None:
+    n = 10 ** 6
+    rng = np.random.default_rng(20221)
+    grid = 2 ** 20
+    num = rng.integers(-2 ** 38, 2 ** 38, size=(n, 6))
+    num[:, 3:] += 26_317 * grid
+    values = num / grid
+    enc = ic.ImuEncoder()
+    dt, dv, _ = enc.quantise_batch(values[:, :3] * 2.0 ** -33, values[:, 3:] * 2.0 ** -29)
+    counts = np.concatenate((dt, dv), axis=1)
+    err = np.cumsum(counts, axis=0) * grid - np.cumsum(num, axis=0)
+    assert np.abs(err).max() <= grid // 2
+    assert np.abs(err[-1]).max() <= grid // 2
+
+
+def test_carry_arbitrary_doubles_scalar_and_batch_agree() -> None:
+    rng = np.random.default_rng(7)
+    n = 4000
+    dt = rng.normal(0.0, 1e-6, (n, 3))
+    dv = rng.normal(0.049, 1e-4, (n, 3))
+    dt[::97, 0] = 3e-14
+    dv[::89, 2] = -7.5e-300
+    dt[1234, 1] = 5e-324
+    scalar = ic.ImuEncoder()
+    rows = [scalar.quantise(a, b) for a, b in zip(dt, dv)]
+    sdt = np.array([r[0] for r in rows])
+    sdv = np.array([r[1] for r in rows])
+    batch = ic.ImuEncoder()
+    parts = [batch.quantise_batch(dt[i:i + 1000], dv[i:i + 1000]) for i in range(0, n, 1000)]
+    assert (np.concatenate([p[0] for p in parts]) == sdt).all()
+    assert (np.concatenate([p[1] for p in parts]) == sdv).all()
+    for axis in range(3):
+        for vals, cnt, lsb in ((dt[:, axis], sdt[:, axis], 2.0 ** -33), (dv[:, axis], sdv[:, axis], 2.0 ** -29)):
+            lo, hi = _exact_errors(vals, cnt, lsb)
+            assert Fraction(-1, 2) <= lo and hi <= Fraction(1, 2)
+    fast = ic.ImuEncoder()
+    smooth_dt, smooth_dv = np.round(dt * 2 ** 50) / 2 ** 50, dv
+    a = fast.quantise_batch(smooth_dt, smooth_dv)
+    b = ic.ImuEncoder()
+    rows = [b.quantise(x, y) for x, y in zip(smooth_dt, smooth_dv)]
+    assert (a[0] == np.array([r[0] for r in rows])).all() and fast.residual_lsb == b.residual_lsb
+
+
+def test_encoder_saturates_and_flags() -> None:
+    enc = ic.ImuEncoder()
+    c = enc.encode(3, 15_000_000, (1.0, 0.0, -1.0), (0.0, -10.0, 1.0))
+    assert c.dtheta == (2 ** 31 - 1, 0, -(2 ** 31)) and c.dv == (0, -(2 ** 31), 2 ** 29)
+    st_ = ic.ImuStatus(c.status)
+    assert ic.ImuStatus.GYRO_SATURATED in st_ and ic.ImuStatus.ACCEL_SATURATED in st_
+    assert ic.ImuStatus.GYRO_VALID in st_
+    assert ic.encode_fd_counts(c)
+    dt, dv, sat = ic.ImuEncoder().quantise_batch(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+                                                 np.zeros((2, 3)))
+    assert sat.tolist() == [0, int(ic.ImuStatus.GYRO_SATURATED)] and dt[1, 0] == 2 ** 31 - 1
+    with pytest.raises(ProtocolError):
+        enc.quantise((float("inf"), 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+def test_encoder_scalar_constant_run() -> None:
+    enc = ic.ImuEncoder()
+    x = 0.1 * 2.0 ** -29
+    sent = 0
+    for i in range(1, 20001):
+        _, dv, _ = enc.quantise((0.0, 0.0, 0.0), (x, 0.0, 0.0))
+        sent += dv[0]
+        assert abs(Fraction(sent) - i * Fraction(x / 2.0 ** -29)) <= Fraction(1, 2)
+    assert sent == 2000
+
+
+# ---------------------------------------------------------------- bus load
+
+def test_frame_bits_by_hand() -> None:
+    # Classic, 11-bit ID, s data bytes: 34 + 8s bits SOF..CRC, floor((33 + 8s)/4) stuff bits, 10 tail, 3 IFS.
+    assert ic.classic_frame_bits(8) == 34 + 64 + 24 + 10 + 3 == 135
+    assert ic.classic_frame_bits(5) == 34 + 40 + 18 + 13 == 105
+    assert ic.classic_frame_bits(7) == 34 + 56 + 22 + 13 == 125
+    assert ic.classic_frame_bits(8, extended=True) == 54 + 64 + 29 + 13 == 160
+    # FD, 64 bytes: nominal 17 + 4 stuff + 13; data 1 + 4 + 512 + (133 - 4) + 4 + 21 + 7.
+    assert ic.fd_frame_bits(64) == (34, 678)
+    # FD, 8 bytes: stuff total floor((17 + 69 - 1)/4) = 21; CRC-17 with 6 fixed stuff bits.
+    assert ic.fd_frame_bits(8) == (34, 69 + 17 + 4 + 17 + 6)
+
+
+def test_bus_load_by_hand() -> None:
+    classic = 200 * (3 * 135 + 2 * 105 + 125) / 1e6
+    assert classic == pytest.approx(0.148, abs=1e-12) and ic.bus_load("classic") == pytest.approx(classic)
+    assert ic.bus_load("classic") <= 0.15
+    assert ic.bus_load("fd", data_bitrate=5e6) == pytest.approx(200 * (34e-6 + 678 / 5e6))
+    assert ic.bus_load("fd", data_bitrate=5e6) == pytest.approx(0.03392)
+    assert ic.bus_load("fd", data_bitrate=2e6) == pytest.approx(0.0746)
+    assert ic.bus_load("fd") == pytest.approx(200 * 712e-6)
+    assert ic.bus_load("classic", nominal_bitrate=500e3) == pytest.approx(0.296)
+
+
+def test_sequence_of_random_samples_through_both_framings() -> None:
+    rnd = random.Random(3)
+    r = ic.ClassicReassembler(0x7F0)
+    for seq in range(300):
+        c = ic.ImuCounts(seq, rnd.randrange(2 ** 48), tuple(rnd.randrange(-2 ** 31, 2 ** 31) for _ in range(3)),
+                         tuple(rnd.randrange(-2 ** 31, 2 ** 31) for _ in range(3)), rnd.randrange(2 ** 16))
+        assert [r.feed_counts(i, d) for i, d in ic.encode_classic_counts(c, 0x7F0)][-1] == c
+        assert ic.decode_fd_counts(ic.encode_fd_counts(c)) == c
