@@ -4,6 +4,7 @@
                    [--noise-convention density|per-sample] [--calibration running|window|both]
                    [--mechanisation euler|quaternion] [--scenario FILE] [--no-matrix] [--workers N]
     qhil benchmark           speed and memory figures of the navigation core
+    qhil run | imu | cold-atom | altimeter | navigator   the services (see services/commands.py)
 """
 from __future__ import annotations
 
@@ -82,6 +83,8 @@ def main(argv=None) -> int:
     b.add_argument("--realisations", type=int, default=50)
     b.add_argument("--full-study", action="store_true", help="also time the whole reproduce with 50 realisations")
     b.set_defaults(func=_benchmark)
+    from services.commands import add_commands
+    add_commands(sub)
     args = parser.parse_args(argv)
     if getattr(args, "realisations", 1) < 1:
         parser.error("--realisations must be at least 1")

@@ -1,0 +1,201 @@
+"""What every qhil service shares: options, pacing, start-up synchronisation, health, shutdown.
+
+Start-up (all over Zenoh, loopback only):
+1. Every service declares a liveliness token ``qhil/<vehicle>/health/<service>``.
+2. The navigator, once it sees the tokens of every emulator it expects, publishes
+   the run's epoch on ``qhil/<vehicle>/clock/start`` (JSON: wall-clock ns at which
+   scenario time 0 falls, and the speed factor), and repeats it while it runs, so
+   an emulator that joins late still gets it.
+3. Each emulator paces its data to that epoch: scenario time t goes out at wall
+   time epoch + t / speed.  Data carry their own time tags; the epoch only sets
+   the pace, never the numerics.
+4. At the end each emulator publishes ``qhil/<vehicle>/clock/done/<service>``
+   (JSON: its last data time and message count), and the navigator finishes once
+   all the emulators it expects are done or have gone (token removed).
+
+Shutdown on SIGINT/SIGTERM: a shared :class:`threading.Event` stops every loop;
+sessions and files are closed by their context managers; exit code 0.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+KEY_START = "qhil/{vehicle}/clock/start"
+KEY_DONE = "qhil/{vehicle}/clock/done/{service}"
+KEY_DONE_ALL = "qhil/{vehicle}/clock/done/*"
+EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options every service takes: vehicle id, speed factor (1.0 = wall clock), duration (s), seed."""
+    vehicle: str = "qhil1"
+    speed: float = 1.0
+    duration_s: float | None = None
+    seed: int = 1
+
+    def __post_init__(self):
+        from protocols.zenoh_messages import validate_chunk
+        validate_chunk(self.vehicle)
+        if not self.speed > 0:
+            raise ValueError(f"--speed must be > 0, got {self.speed}")
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ValueError(f"--duration must be > 0 s, got {self.duration_s}")
+
+
+class Pacer:
+    """Maps scenario time to wall time: t (ns) is due at epoch_wall_ns + t / speed."""
+
+    def __init__(self, epoch_wall_ns: int, speed: float):
+        self.epoch_wall_ns = epoch_wall_ns
+        self.speed = speed
+
+    def now_data_ns(self) -> int:
+        """The scenario time (ns) due now."""
+        return int((time.time_ns() - self.epoch_wall_ns) * self.speed)
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        """Sleep until scenario time ``t_ns`` is due; False if ``stop`` was set meanwhile."""
+        while not stop.is_set():
+            ahead = (t_ns / self.speed + self.epoch_wall_ns - time.time_ns()) * 1e-9
+            if ahead <= 0:
+                return True
+            stop.wait(min(ahead, 0.05))
+        return False
+
+
+def install_signal_handlers(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (main thread only)."""
+    def handler(signum, frame):
+        stop.set()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, handler)
+
+
+def publish_json(session, key: str, doc: dict) -> None:
+    import zenoh
+    session.put(key, json.dumps(doc).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+class StartSignal:
+    """Waits for the navigator's epoch on ``clock/start`` (an emulator's side of start-up)."""
+
+    def __init__(self, session, vehicle: str):
+        self._event = threading.Event()
+        self.epoch_wall_ns = 0
+        self.speed = 1.0
+
+        def on_start(sample):
+            try:
+                doc = json.loads(bytes(sample.payload.to_bytes()))
+                self.epoch_wall_ns, self.speed = int(doc["epoch_wall_ns"]), float(doc["speed"])
+                self._event.set()
+            except (ValueError, KeyError, TypeError):
+                pass
+        self._sub = session.declare_subscriber(KEY_START.format(vehicle=vehicle), on_start)
+
+    def wait(self, stop: threading.Event, timeout_s: float = 120.0) -> Pacer | None:
+        """The pacer once the epoch arrived; None if stopped or timed out."""
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            if self._event.wait(0.05):
+                self._sub.undeclare()
+                return Pacer(self.epoch_wall_ns, self.speed)
+        self._sub.undeclare()
+        return None
+
+
+class PeerWatch:
+    """Tracks which services hold a liveliness token and which emulators reported done."""
+
+    def __init__(self, session, vehicle: str):
+        import zenoh
+        self.alive: set[str] = set()
+        self.done: dict[str, dict] = {}
+        self.ever: set[str] = set()
+        self._lock = threading.Lock()
+        prefix = f"qhil/{vehicle}/health/"
+
+        def on_token(sample):
+            name = str(sample.key_expr)[len(prefix):]
+            with self._lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.alive.add(name)
+                    self.ever.add(name)
+                else:
+                    self.alive.discard(name)
+
+        def on_done(sample):
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            try:
+                doc = json.loads(bytes(sample.payload.to_bytes()))
+            except ValueError:
+                doc = {}
+            with self._lock:
+                self.done[name] = doc
+        self._tokens = session.liveliness().declare_subscriber(prefix + "*", on_token, history=True)
+        self._done = session.declare_subscriber(KEY_DONE_ALL.format(vehicle=vehicle), on_done)
+
+    def all_alive(self, names) -> bool:
+        with self._lock:
+            return set(names) <= self.alive
+
+    def finished(self, names) -> bool:
+        """Every one of ``names`` reported done, or was seen and has gone."""
+        with self._lock:
+            return all(n in self.done or (n in self.ever and n not in self.alive) for n in names)
+
+    def close(self):
+        self._tokens.undeclare()
+        self._done.undeclare()
+
+
+def paced_stream(pacer: Pacer, times_ns, send_range, stop: threading.Event, max_batch: int = 256) -> int:
+    """Send items in time order as their scenario times fall due; returns how many were sent.
+
+    ``send_range(i, j)`` sends items i..j-1.  Items already due go out in
+    batches of at most ``max_batch``, so a slow start catches up without ever
+    skipping an item; the reader sees a burst, and loss (if any) in sequence counters.
+    """
+    n = len(times_ns)
+    i = 0
+    while i < n and not stop.is_set():
+        if not pacer.wait_until(int(times_ns[i]), stop):
+            break
+        due = pacer.now_data_ns()
+        j = i + 1
+        while j < n and j - i < max_batch and times_ns[j] <= due:
+            j += 1
+        send_range(i, j)
+        i = j
+    return i
+
+
+class EmulatorRun:
+    """The life of one emulator: token, wait for the epoch, paced stream, done message.
+
+    ``prepare()`` may be slow (truth computation); it runs before the token is
+    declared, so the navigator does not start the clock before every emulator is ready.
+    """
+
+    def __init__(self, name: str, session, options: RunOptions):
+        self.name = name
+        self.session = session
+        self.options = options
+
+    def run(self, times_ns, send_range, stop: threading.Event) -> int:
+        start = StartSignal(self.session, self.options.vehicle)
+        token = self.session.liveliness().declare_token(f"qhil/{self.options.vehicle}/health/{self.name}")
+        try:
+            pacer = start.wait(stop)
+            sent = 0 if pacer is None else paced_stream(pacer, times_ns, send_range, stop)
+            last = int(times_ns[sent - 1]) if sent else 0
+            publish_json(self.session, KEY_DONE.format(vehicle=self.options.vehicle, service=self.name),
+                         {"t_end_ns": last, "count": sent})
+            return sent
+        finally:
+            token.undeclare()

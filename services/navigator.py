@@ -1,0 +1,322 @@
+"""The navigator service: CAN + Zenoh in, the strapdown/calibration core, MAVLink + Zenoh out.
+
+A thin loop around :class:`hil.navigator.Navigator`:
+
+- A reader thread drains the CAN socket continuously (a slow reader is what
+  loses frames on vcan), decodes each frame with :mod:`protocols.imu_can`
+  (FD frame, or classic frames through the reassembler) and queues the sample.
+  Zenoh callbacks decode cold-atom and altimeter messages and queue them too.
+  Bad input is counted by stream and reason, logged once per reason, and skipped.
+- The main loop feeds the core in data time and advances it to the *horizon*:
+  the latest time up to which no input can still arrive that would change the
+  result (the last IMU sample; the start of the next cold-atom window, from
+  the sensor's observed cycle; the next altimeter epoch).  So the output
+  depends on the data alone, not on arrival order or latency, and is the same
+  in one process, across processes on vcan0, and in replay.
+- Each solution goes out as MAVLink (GLOBAL_POSITION_INT, ATTITUDE_QUATERNION,
+  ATTITUDE, ESTIMATOR_STATUS; HEARTBEAT and SYS_STATUS once per second of data
+  time) and on Zenoh (NavSolution, NavStatus).
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from array import array
+
+import numpy as np
+
+from hil.error_budget import HorizontalErrorModel
+from hil.imu_model import grade, increment_sigma
+from hil.navigator import InitialState, Navigator, Solutions
+from hil.scenario import Scenario
+from hil.trajectory import Trajectory
+from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
+from protocols.errors import ProtocolError
+from protocols.nav_flags import NavFlags
+from services.common import EMULATORS, KEY_START, PeerWatch, RunOptions, publish_json
+
+log = logging.getLogger("qhil.navigator")
+STALE_NS = 3_000_000_000
+"""A stream whose horizon lags the IMU by more than this (ns of data time), from a peer that has
+gone or finished, no longer holds the solution back: the navigator carries on without it, degraded."""
+
+
+class _Counters:
+    def __init__(self):
+        self.c: dict[str, int] = {zm.counter_key(s, w): 0 for s in zm.STREAMS for w in ("received", "rejected", "lost")}
+        self._logged: set = set()
+        self._lock = threading.Lock()
+
+    def add(self, key: str, n: int = 1):
+        with self._lock:
+            self.c[key] = self.c.get(key, 0) + n
+
+    def reject(self, stream: str, reason: str, detail: str):
+        self.add(zm.counter_key(stream, "rejected"))
+        self.add(f"{stream}.rejected.{reason}")
+        if (stream, reason) not in self._logged:
+            self._logged.add((stream, reason))
+            log.warning("%s: rejected input (%s): %s; further ones are counted only", stream, reason, detail)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.c)
+
+
+class NavigatorService:
+    """The navigator process's logic; ``run(stop)`` returns when the emulators are done or ``stop`` is set."""
+
+    name = "navigator"
+
+    def __init__(self, scenario: Scenario, options: RunOptions, bus, session, mavlink=None,
+                 expect=EMULATORS, rate_hz: float = 10.0, base_id: int = imu_can.DEFAULT_BASE_ID,
+                 signing_key: bytes | None = None):
+        self.scenario, self.options, self.bus, self.session, self.mav = scenario, options, bus, session, mavlink
+        self.expect = tuple(expect)
+        cfg = scenario.navigator_config(output_rate_hz=rate_hz)
+        s0 = Trajectory(scenario.route, options.duration_s or scenario.duration_s or None).state(0.0)
+        self.initial = InitialState(0, float(s0["lat"][0]), float(s0["lon"][0]), float(s0["h"][0]),
+                                    s0["vel_ned"][0], s0["euler"][0])
+        self.nav = Navigator(cfg, self.initial)
+        self.use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in self.expect
+        self.use_altimeter = "altimeter-emulator" in self.expect
+        g = grade(cfg.imu_grade)
+        s_th, s_dv = increment_sigma(g, cfg.noise_convention, 1.0 / cfg.imu_rate_hz)
+        rate = np.sqrt(cfg.imu_rate_hz)
+        self._gyro_bias_sigma = g.gyro_bias
+        self.errors = HorizontalErrorModel(self.initial.lat, self.initial.h, s_dv * rate, s_th * rate,
+                                           g.accel_bias, g.gyro_bias)
+        self.ids = imu_can.ImuCanIds.from_base(base_id)
+        self.reassembler = imu_can.ClassicReassembler(base_id)
+        self.counters = _Counters()
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.keys = zm.VehicleKeys(options.vehicle)
+        if mavlink is not None and signing_key is not None:
+            mm.configure_signing(mavlink, signing_key)
+        self.solutions: list[Solutions] = []
+        self.imu_log_t = array("q")
+        self.imu_log = array("d")
+        self.alt_log: list[tuple[int, float]] = []
+        self._last_seq: int | None = None
+        self._last_imu_t = 0
+        self._windows: dict[tuple[int, int], set] = {}
+        self._last_windows: list[tuple[int, int]] = []
+        self._ca_seen_t = -1
+        self._alt_last: list[int] = []
+        self._last_can_rx = time.monotonic()
+        self._status_prev: zm.NavStatus | None = None
+        self._next_status_ns = 0
+        self.flags = int(NavFlags.SOLUTION_VALID)
+
+    # -- inputs -----------------------------------------------------------
+    def _can_reader(self, stop: threading.Event):
+        fd_id, classic = self.ids.fd, set(self.ids.classic)
+        while not stop.is_set():
+            try:
+                msg = self.bus.recv(0.05)
+            except Exception as exc:  # a bus going down must not kill the navigator
+                self.counters.reject("imu", "bus", str(exc))
+                stop.wait(0.1)
+                continue
+            if msg is None:
+                continue
+            self._last_can_rx = time.monotonic()
+            if msg.is_error_frame:
+                self.counters.reject("imu", "error_frame", "CAN error frame")
+                continue
+            try:
+                if msg.arbitration_id == fd_id:
+                    sample = imu_can.decode_fd(bytes(msg.data))
+                elif msg.arbitration_id in classic:
+                    before = self.reassembler.counters
+                    sample = self.reassembler.feed(msg.arbitration_id, bytes(msg.data))
+                    after = self.reassembler.counters
+                    for reason, n in after.items():
+                        if n > before.get(reason, 0):
+                            self.counters.reject("imu", reason, "classic multi-frame sample rejected")
+                    if sample is None:
+                        continue
+                else:
+                    continue
+            except ProtocolError as exc:
+                self.counters.reject("imu", exc.reason.value if hasattr(exc.reason, "value") else str(exc.reason), str(exc))
+                continue
+            self.queue.put(("imu", sample))
+
+    def _on_zenoh(self, stream: str, kind):
+        def cb(sample):
+            try:
+                msg = zm.decode(kind, bytes(sample.payload.to_bytes()))
+            except ProtocolError as exc:
+                self.counters.reject(stream, str(getattr(exc.reason, "value", exc.reason)), str(exc))
+                return
+            self.queue.put((stream, msg))
+        return cb
+
+    def _handle(self, kind: str, msg) -> None:
+        if kind == "imu":
+            if not msg.status & imu_can.ImuStatus.GYRO_VALID or not msg.status & imu_can.ImuStatus.ACCEL_VALID:
+                self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
+                return
+            if msg.t_ns <= self._last_imu_t:
+                self.counters.reject("imu", "order", f"time tag {msg.t_ns} not after {self._last_imu_t}")
+                return
+            if self._last_seq is not None:
+                gap = (msg.seq - self._last_seq - 1) & 0xFFFF
+                if gap:
+                    self.counters.add(zm.counter_key("imu", "lost"), gap)
+            self._last_seq = msg.seq
+            self._last_imu_t = msg.t_ns
+            row = (*msg.dtheta, *msg.dv)
+            self.nav.add_imu(msg.t_ns, row)
+            self.imu_log_t.append(msg.t_ns)
+            self.imu_log.extend(row)
+            self.counters.add(zm.counter_key("imu", "received"))
+        elif kind in ("cold_atom_gyro", "cold_atom_accel"):
+            self.counters.add(zm.counter_key(kind, "received"))
+            if not self.use_cold_atom or msg.t0_ns < self.nav.t_ns:
+                if self.use_cold_atom:
+                    self.counters.reject(kind, "stale", f"window starting {msg.t0_ns} ns is behind the solution")
+                return
+            self.nav.add_cold_atom(msg.sensor, msg.t0_ns, msg.t1_ns, msg.integral, msg.sigma, msg.valid)
+            w = (msg.t0_ns, msg.t1_ns)
+            got = self._windows.setdefault(w, set())
+            got.add(msg.sensor)
+            if got == {"gyro", "accel"}:
+                del self._windows[w]
+                self._last_windows = (self._last_windows + [w])[-2:]
+                self._ca_seen_t = max(self._ca_seen_t, msg.t1_ns)
+        elif kind == "altimeter":
+            self.counters.add(zm.counter_key("altimeter", "received"))
+            if msg.valid and msg.t_ns > self.nav.t_ns:
+                self.nav.add_altitude(msg.t_ns, msg.altitude_m)
+                self.alt_log.append((msg.t_ns, msg.altitude_m))
+                self._alt_last = (self._alt_last + [msg.t_ns])[-2:]
+
+    # -- the horizon ------------------------------------------------------
+    def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
+        h = predicted_next if predicted_next is not None else known_t
+        gone = watch.finished([peer]) or peer not in watch.alive
+        if self._last_imu_t - h > STALE_NS and gone:
+            self.flags |= NavFlags.DEGRADED
+            return self._last_imu_t
+        return h
+
+    def horizon(self, watch: PeerWatch, final: bool = False) -> int:
+        """The data time (ns) up to which every input that can change the solution is known."""
+        h = self._last_imu_t
+        if final:
+            return h
+        if self.use_cold_atom:
+            nxt = None
+            if len(self._last_windows) == 2:
+                (a0, _), (b0, _) = self._last_windows
+                nxt = b0 + (b0 - a0)
+            h = min(h, self._stream_horizon(max(self._ca_seen_t, 0), nxt, "cold-atom-emulator", watch))
+        if self.use_altimeter:
+            nxt = self._alt_last[-1] + (self._alt_last[-1] - self._alt_last[-2]) - 1 if len(self._alt_last) == 2 else None
+            h = min(h, self._stream_horizon(self._alt_last[-1] if self._alt_last else 0, nxt, "altimeter-emulator", watch))
+        return h
+
+    # -- outputs ----------------------------------------------------------
+    def _solution_flags(self) -> int:
+        f = int(self.flags) | NavFlags.IMU_OK
+        c = self.nav.counters
+        if self.use_cold_atom:
+            if c["windows_applied_gyro"]:
+                f |= NavFlags.COLD_ATOM_GYRO_OK | NavFlags.GYRO_CAL_ACTIVE
+            if c["windows_applied_accel"]:
+                f |= NavFlags.COLD_ATOM_ACCEL_OK | NavFlags.ACCEL_CAL_ACTIVE
+            if np.sqrt(np.mean(self.nav.cal[6:9])) > 0.5 * self._gyro_bias_sigma:
+                f |= NavFlags.CALIBRATING
+        if self.use_altimeter and c["altitude_fixes"]:
+            f |= NavFlags.ALTIMETER_OK
+        return f
+
+    def _emit(self, sol: Solutions) -> None:
+        if not len(sol.t_ns):
+            return
+        self.solutions.append(sol)
+        for i in range(len(sol.t_ns)):
+            t = int(sol.t_ns[i])
+            if self.use_cold_atom:
+                self.errors.set_bias_variances(float(np.mean(self.nav.cal[9:12])), float(np.mean(self.nav.cal[6:9])))
+            acc = self.errors.advance(t * 1e-9)
+            flags = self._solution_flags()
+            r = sol.rows[i]
+            ns = zm.NavSolution(t, float(r[0]), float(r[1]), float(r[2]), tuple(map(float, r[3:6])),
+                                tuple(map(float, r[6:10])), acc, 1.0, tuple(map(float, r[10:13])),
+                                tuple(map(float, r[13:16])), flags)
+            self.session.put(self.keys.nav_solution, zm.encode(ns))
+            if self.mav is not None:
+                for m in mm.solution_messages(ns, home_alt_m=self.initial.h):
+                    self.mav.mav.send(m)
+            if t >= self._next_status_ns:
+                self._next_status_ns = (t // 1_000_000_000 + 1) * 1_000_000_000
+                self._status(t, flags)
+
+    def _status(self, t: int, flags: int) -> None:
+        counters = self.counters.snapshot()
+        st = zm.NavStatus(t, {k: v for k, v in counters.items() if v >= 0}, flags, "")
+        self.session.put(self.keys.nav_status, zm.encode(st))
+        if self.mav is not None:
+            self.mav.mav.send(mm.heartbeat(flags))
+            present = ["imu", "altimeter"] + (["cold_atom_gyro", "cold_atom_accel"] if self.use_cold_atom else [])
+            self.mav.mav.send(mm.sys_status(st, self._status_prev, present))
+        self._status_prev = st
+
+    # -- the loop ---------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        subs = [self.session.declare_subscriber(self.keys.cold_atom_gyro, self._on_zenoh("cold_atom_gyro", zm.ColdAtomMeasurement)),
+                self.session.declare_subscriber(self.keys.cold_atom_accel, self._on_zenoh("cold_atom_accel", zm.ColdAtomMeasurement)),
+                self.session.declare_subscriber(self.keys.altimeter, self._on_zenoh("altimeter", zm.AltimeterSample))]
+        watch = PeerWatch(self.session, self.options.vehicle)
+        token = self.session.liveliness().declare_token(self.keys.health(self.name))
+        reader_stop = threading.Event()
+        reader = threading.Thread(target=self._can_reader, args=(reader_stop,), name="can-reader", daemon=True)
+        reader.start()
+        try:
+            while not stop.is_set() and not watch.all_alive(self.expect):
+                stop.wait(0.02)
+            epoch = time.time_ns() + 300_000_000
+            start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
+            publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
+            last_start = time.monotonic()
+            while not stop.is_set():
+                if not reader.is_alive():
+                    break
+                try:
+                    item = self.queue.get(timeout=0.02)
+                    self._handle(*item)
+                    while True:
+                        self._handle(*self.queue.get_nowait())
+                except queue.Empty:
+                    pass
+                self._emit(self.nav.advance(self.horizon(watch)))
+                if time.monotonic() - last_start > 0.5:
+                    publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
+                    last_start = time.monotonic()
+                if watch.finished(self.expect) and self.queue.empty() and time.monotonic() - self._last_can_rx > 0.3:
+                    break
+            while not self.queue.empty():
+                self._handle(*self.queue.get_nowait())
+            self._emit(self.nav.advance(self.horizon(watch, final=True)))
+            if self.solutions:
+                t_last = int(self.solutions[-1].t_ns[-1])
+                self._status(t_last, self._solution_flags())
+        finally:
+            reader_stop.set()
+            reader.join(1.0)
+            token.undeclare()
+            watch.close()
+            for s in subs:
+                s.undeclare()
+
+    def received_imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every accepted IMU sample: end times (int64 ns) and increments (n, 6)."""
+        return np.frombuffer(self.imu_log_t, dtype=np.int64).copy(), np.frombuffer(self.imu_log).reshape(-1, 6).copy()
+
+    def all_solutions(self) -> Solutions:
+        return Solutions.concat(self.solutions)

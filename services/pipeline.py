@@ -1,0 +1,203 @@
+"""``qhil run``: the whole pipeline, embedded in one process or as separate processes.
+
+Embedded default (no ``--can``): every service in this process, as threads, over
+python-can's ``virtual`` bus and one in-process Zenoh session that listens
+nowhere, so it runs on any machine.  With ``--can INTERFACE:CHANNEL`` the same
+services start as separate processes (``qhil imu``, ``qhil cold-atom``,
+``qhil altimeter``, ``qhil navigator``), the navigator listening on the Zenoh
+endpoint and the emulators connecting to it.
+
+At the end it prints, for a person, the horizontal error of the calibrated
+navigator against the truth beside the same IMU stream navigated without
+calibration, and writes a plot (and, with ``--record``, an MCAP recording).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil import earth
+from hil.montecarlo import Flight
+from hil.navigator import Navigator, Solutions
+from hil.scenario import Scenario
+from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
+from services.common import EMULATORS, RunOptions
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What a pipeline run produced: the navigator's solutions, the replayed uncalibrated ones, counters."""
+    calibrated: Solutions
+    uncalibrated: Solutions
+    counters: dict
+    nav_counters: dict
+    wall_s: float
+
+
+def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: float) -> Solutions:
+    """The received IMU stream navigated again by the core with calibration off."""
+    nav = Navigator(scenario.navigator_config(calibration="none", output_rate_hz=rate_hz), initial)
+    alt_t = np.array([a[0] for a in alt], np.int64)
+    alt_h = np.array([a[1] for a in alt], float)
+    return nav.run(imu_t, imu, None, alt_t, alt_h)
+
+
+def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
+                 rate_hz: float = 10.0, record: str | None = None, stop: threading.Event | None = None,
+                 flight: Flight | None = None) -> RunResult:
+    """All services in this process over the virtual CAN bus and an in-process Zenoh session."""
+    from services.connections import open_can, open_mavlink, open_zenoh
+    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    from services.navigator import NavigatorService
+    stop = stop or threading.Event()
+    flight = flight or Flight(scenario, options.duration_s)
+    channel = f"virtual:qhil-{os.getpid()}-{id(stop)}"
+    t_start = time.monotonic()
+    with open_zenoh(None, True) as session, open_can(channel) as bus_tx, open_can(channel) as bus_rx:
+        mav = open_mavlink(mavlink, DEFAULT_SYSTEM_ID, DEFAULT_COMPONENT_ID) if mavlink else None
+        recorder = None
+        if record:
+            from services.recorder import Recorder
+            recorder = Recorder(record, session, [open_can(channel)], options, scenario)
+            recorder.start()
+        emulators = [ImuEmulator(flight, options, bus_tx, session, framing),
+                     ColdAtomEmulator(flight, options, session), AltimeterEmulator(flight, options, session)]
+        nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz)
+        threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
+        for t in threads:
+            t.start()
+        try:
+            nav.run(stop)
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(5.0)
+            for e in emulators[1:]:
+                e.close()
+            if recorder is not None:
+                recorder.stop()
+            if mav is not None:
+                mav.close()
+    imu_t, imu = nav.received_imu()
+    unc = uncalibrated_replay(scenario, nav.initial, imu_t, imu, nav.alt_log, rate_hz)
+    return RunResult(nav.all_solutions(), unc, nav.counters.snapshot(), nav.nav.counters, time.monotonic() - t_start)
+
+
+def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str, mavlink: str | None,
+                  framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
+                  stop: threading.Event | None = None) -> int:
+    """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code."""
+    exe = [sys.executable, "-m", "hil.cli"]
+    common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed),
+              "--zenoh", zenoh]
+    if options.duration_s:
+        common += ["--duration", str(options.duration_s)]
+    if scenario_path:
+        common += ["--scenario", scenario_path]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    nav_cmd = exe + ["navigator", "--can", can, "--listen", "--rate", str(rate_hz), "--out", str(out_dir)] + common
+    if mavlink:
+        nav_cmd += ["--mavlink", mavlink]
+    cmds = [nav_cmd,
+            exe + ["imu", "--can", can, "--framing", framing] + common,
+            exe + ["cold-atom"] + common,
+            exe + ["altimeter"] + common]
+    if record:
+        cmds.append(exe + ["record", record, "--can", can] + common)
+    procs = []
+    try:
+        for i, c in enumerate(cmds):
+            procs.append(subprocess.Popen(c))
+            if i == 0:
+                time.sleep(0.5)
+        while any(p.poll() is None for p in procs[:4]):
+            if stop is not None and stop.is_set():
+                for p in procs:
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGINT)
+            time.sleep(0.1)
+        return max(p.returncode for p in procs[:4])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+
+
+def save_navigator_run(nav, path: Path) -> None:
+    """Save a navigator service's solutions, accepted inputs and counters (``navigator.npz``)."""
+    sol = nav.all_solutions()
+    imu_t, imu = nav.received_imu()
+    alt = np.array(nav.alt_log, float).reshape(-1, 2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, t_ns=sol.t_ns, rows=sol.rows, imu_t=imu_t, imu=imu, alt_t=alt[:, 0].astype(np.int64),
+             alt_h=alt[:, 1], initial=np.array([nav.initial.lat, nav.initial.lon, nav.initial.h,
+                                                 *nav.initial.vel_ned, *nav.initial.euler]),
+             counters=json.dumps(nav.counters.snapshot()), nav_counters=json.dumps(nav.nav.counters))
+    os.replace(tmp, path)
+
+
+def load_navigator_run(path: Path, scenario: Scenario, rate_hz: float) -> RunResult:
+    """A :class:`RunResult` from a saved ``navigator.npz``; the uncalibrated replay is recomputed."""
+    from hil.navigator import InitialState
+    d = np.load(path)
+    ini = d["initial"]
+    initial = InitialState(0, float(ini[0]), float(ini[1]), float(ini[2]), ini[3:6].copy(), ini[6:9].copy())
+    alt = list(zip(d["alt_t"].tolist(), d["alt_h"].tolist()))
+    unc = uncalibrated_replay(scenario, initial, d["imu_t"], d["imu"], alt, rate_hz)
+    return RunResult(Solutions(d["t_ns"], d["rows"]), unc, json.loads(str(d["counters"])),
+                     json.loads(str(d["nav_counters"])), float("nan"))
+
+
+def horizontal_errors(flight: Flight, sol: Solutions) -> np.ndarray:
+    """Horizontal error (m) of each solution row against the flight's truth."""
+    truth = flight.trajectory.state(sol.t_ns * 1e-9)
+    return earth.horizontal_error(sol.lat, sol.lon, sol.h, truth["lat"], truth["lon"])
+
+
+def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
+    """The result a person reads, and a plot of both errors against time in ``out_dir``."""
+    e_cal = horizontal_errors(flight, result.calibrated)
+    e_unc = horizontal_errors(flight, result.uncalibrated)
+    c = result.counters
+    t = result.calibrated.t_ns * 1e-9
+    wall = (f" in {result.wall_s:.1f} s wall ({t[-1] / max(result.wall_s, 1e-9):.0f}x real time)"
+            if np.isfinite(result.wall_s) else "")
+    lines = [f"qhil run: {t[-1]:.0f} s of flight{wall}",
+             f"  IMU samples received {c.get('imu.received', 0)}, rejected {c.get('imu.rejected', 0)}, "
+             f"lost {c.get('imu.lost', 0)}; cold-atom windows applied "
+             f"{result.nav_counters['windows_applied_gyro']} (gyro), {result.nav_counters['windows_applied_accel']} (accel), "
+             f"null {result.nav_counters['windows_null_gyro']}",
+             f"  horizontal error at {t[-1] / 60:.1f} min:  uncalibrated {e_unc[-1]:8.1f} m   "
+             f"calibrated online {e_cal[-1]:8.1f} m"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(result.uncalibrated.t_ns / 60e9, e_unc, "b-", label="uncalibrated (same IMU stream)")
+    ax.plot(t / 60, e_cal, "r-", label="calibrated online with the cold-atom sensor")
+    ax.set_xlabel("time (min)")
+    ax.set_ylabel("horizontal error (m)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "run_error.png", dpi=110)
+    plt.close(fig)
+    np.savez(out_dir / "run_solutions.npz", t_ns=result.calibrated.t_ns, rows=result.calibrated.rows,
+             unc_t_ns=result.uncalibrated.t_ns, unc_rows=result.uncalibrated.rows)
+    lines.append(f"  wrote {out_dir / 'run_error.png'} and {out_dir / 'run_solutions.npz'}")
+    return "\n".join(lines)
