@@ -128,3 +128,20 @@ def test_frames_encoded_by_cantools_decode_in_qhil(c: ic.ImuCounts) -> None:
     body = bytearray(db.get_message_by_name("IMU_FD").encode(values, scaling=False))
     body[60:64] = zlib.crc32(bytes(body[:60])).to_bytes(4, "little")
     assert ic.decode_fd_counts(bytes(body)) == c
+
+
+def test_icd_table_matches_frame_layout() -> None:
+    """The bit-layout table of protocols/IMU_CAN_ICD.md lists exactly the signals of FRAMES."""
+    from pathlib import Path
+
+    from protocols import imu_can as ic
+    icd = (Path(ic.__file__).parent / "IMU_CAN_ICD.md").read_text()
+    rows = set()
+    for line in icd.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 9 and cells[0].startswith("IMU_"):
+            rows.add((cells[0], int(cells[1].split()[0], 16), int(cells[2]), cells[3], int(cells[4]), int(cells[5]),
+                      cells[6] == "int"))
+    expected = {(f.name, ic.DEFAULT_BASE_ID + f.id_offset, f.length, s.name, s.start_bit, s.length, s.signed)
+                for f in ic.FRAMES for s in f.signals}
+    assert rows == expected
