@@ -152,3 +152,33 @@ def load(path: str | Path | None = None) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
     return parse(data, source)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def dumps(s: Scenario) -> str:
+    """TOML text of a scenario, every field written, such that ``parse(tomllib.loads(dumps(s))) == s``.
+
+    Floats are written with ``repr`` (shortest round-trip form), so no value
+    changes on the way.  Recordings store this text in their metadata.
+    """
+    lines = ["[scenario]"]
+    lines += [f"{f.name} = {_toml_value(getattr(s, f.name))}" for f in dataclasses.fields(Scenario)
+              if f.name not in _SECTIONS]
+    for name in _SECTIONS:
+        part = getattr(s, name)
+        lines += ["", f"[{name}]"]
+        lines += [f"{f.name} = {_toml_value(getattr(part, f.name))}" for f in dataclasses.fields(part)
+                  if f.name != "manoeuvres"]
+        for m in getattr(part, "manoeuvres", ()):
+            lines += ["", "[[route.manoeuvres]]"]
+            lines += [f"{f.name} = {_toml_value(getattr(m, f.name))}" for f in dataclasses.fields(m)]
+    return "\n".join(lines) + "\n"

@@ -15,12 +15,16 @@ Schemas:
   ``qhil.NavSolution``, ``qhil.NavStatus``: JSON mirrors of the Zenoh
   messages, same field names and units; NaN is written as ``null``.
 * ``qhil.MavlinkPacket``: one MAVLink packet, raw bytes plus its decoded name and fields.
+* ``qhil.ZenohSample``: any other Zenoh sample (clock messages, or a payload
+  that fails to decode), key expression, encoding and raw bytes.
 * ``foxglove.LocationFix``: a solution or truth position, drawn by
   Foxglove's map panel (degrees, metres, ENU covariance in m^2).
 
 Every message has a ``timestamp`` ``{sec, nsec}`` of scenario time (for a
 cold-atom window, its end ``t1_ns``).  The
 recorder uses it as MCAP publish time and its own clock as log time.
+:func:`from_mcap_json` turns a channel's JSON back into the message it
+mirrors (the replayer's side).
 """
 
 from __future__ import annotations
@@ -39,7 +43,8 @@ from protocols.zenoh_messages import (AltimeterSample, ColdAtomMeasurement, NavS
                                       TruthSample)
 
 __all__ = ["SCHEMA_ENCODING", "MESSAGE_ENCODING", "SCHEMAS", "CanFrame", "MavlinkPacket",
-           "to_mcap_json", "to_location_fix", "schema_name_of", "timestamp_json"]
+           "to_mcap_json", "to_location_fix", "schema_name_of", "timestamp_json", "zenoh_sample_json",
+           "from_mcap_json"]
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -71,8 +76,14 @@ def _obj(title: str, desc: str, props: dict) -> dict:
             "required": ["timestamp", *props], "additionalProperties": False}
 
 
+def _with_optional(doc: dict, props: dict) -> dict:
+    """``doc`` with extra properties that a message may leave out."""
+    doc["properties"].update(props)
+    return doc
+
+
 _SCHEMA_DOCS: dict[str, dict] = {
-    "qhil.CanFrame": _obj("qhil.CanFrame", "one CAN or CAN FD frame", {
+    "qhil.CanFrame": _with_optional(_obj("qhil.CanFrame", "one CAN or CAN FD frame", {
         "arbitration_id": {"type": "integer", "minimum": 0, "maximum": 0x1FFFFFFF},
         "is_fd": {"type": "boolean"},
         "is_extended": {"type": "boolean", "description": "29-bit identifier"},
@@ -80,6 +91,18 @@ _SCHEMA_DOCS: dict[str, dict] = {
                 "description": "payload length in bytes (python-can Message.dlc)"},
         "data": {"type": "string", "contentEncoding": "base64", "description": "payload, base64"},
         "channel": {"type": "string", "description": "bus, e.g. vcan0 or virtual"},
+    }), {
+        "bitrate_switch": {"type": "boolean", "description": "CAN FD bit rate switch (BRS)"},
+        "error_state_indicator": {"type": "boolean", "description": "CAN FD error state indicator (ESI)"},
+        "is_error_frame": {"type": "boolean", "description": "a CAN error frame"},
+        "is_remote_frame": {"type": "boolean", "description": "a remote transmission request"},
+    }),
+    "qhil.ZenohSample": _obj("qhil.ZenohSample", "a Zenoh sample kept as raw bytes (no qhil schema "
+                                                 "fits it, or its payload does not decode)", {
+        "key_expr": {"type": "string", "description": "the sample's key expression"},
+        "encoding": {"type": "string", "description": "the sample's Zenoh encoding, e.g. application/json"},
+        "kind": {"type": "string", "enum": ["put", "delete"]},
+        "payload": {"type": "string", "contentEncoding": "base64", "description": "payload bytes, base64"},
     }),
     "qhil.ImuSample": _obj("qhil.ImuSample", "decoded IMU increments (body x fwd, y right, z down)", {
         "seq": _U16, "t_ns": _NS,
@@ -168,6 +191,8 @@ class CanFrame:
         is_fd: CAN FD frame.
         is_extended: 29-bit identifier.
         channel: bus name, e.g. ``vcan0``.
+        bitrate_switch, error_state_indicator: the CAN FD BRS and ESI flags.
+        is_error_frame, is_remote_frame: an error frame or an RTR frame.
     """
 
     timestamp_ns: int
@@ -176,6 +201,10 @@ class CanFrame:
     is_fd: bool = False
     is_extended: bool = False
     channel: str = ""
+    bitrate_switch: bool = False
+    error_state_indicator: bool = False
+    is_error_frame: bool = False
+    is_remote_frame: bool = False
 
 
 @dataclass(frozen=True)
@@ -277,6 +306,10 @@ def to_mcap_json(msg: Any) -> bytes:
         doc = {"timestamp": timestamp_json(msg.timestamp_ns), "arbitration_id": msg.arbitration_id,
                "is_fd": bool(msg.is_fd), "is_extended": bool(msg.is_extended), "dlc": len(msg.data),
                "data": base64.b64encode(bytes(msg.data)).decode("ascii"), "channel": msg.channel}
+        for flag in ("bitrate_switch", "error_state_indicator", "is_error_frame", "is_remote_frame"):
+            if getattr(msg, flag):
+                doc[flag] = True
+        return json.dumps(doc, separators=(",", ":")).encode("utf-8")
     elif isinstance(msg, MavlinkPacket):
         doc = _mavlink_doc(msg)
     elif isinstance(msg, (ImuSample, ImuCounts)):
@@ -288,3 +321,61 @@ def to_mcap_json(msg: Any) -> bytes:
         t = fields.get("t_ns", fields.get("t1_ns"))
         doc = {"timestamp": timestamp_json(t), **fields}
     return _dump(doc)
+
+
+def zenoh_sample_json(t_ns: int, key_expr: str, encoding: str, payload: bytes, kind: str = "put") -> bytes:
+    """``qhil.ZenohSample`` JSON of one raw Zenoh sample (``t_ns``: scenario time, ns)."""
+    return _dump({"timestamp": timestamp_json(t_ns), "key_expr": key_expr, "encoding": encoding, "kind": kind,
+                  "payload": base64.b64encode(bytes(payload)).decode("ascii")})
+
+
+def _floats(v: Any) -> tuple:
+    return tuple(math.nan if x is None else float(x) for x in v)
+
+
+def _num_or_nan(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def from_mcap_json(schema_name: str, data: bytes) -> Any:
+    """The message a channel's JSON mirrors: a Zenoh message class, :class:`CanFrame` or
+    :class:`MavlinkPacket`; ``qhil.ZenohSample`` gives a dict with ``payload`` as bytes.
+
+    ``null`` comes back as NaN, arrays as tuples, so a Zenoh message re-encodes
+    to the bytes that were on the wire.
+
+    Raises:
+        ProtocolError: ``SCHEMA`` for a schema without a decoder, ``VALUE`` for
+            JSON that does not fit the schema.
+    """
+    try:
+        d = json.loads(data)
+        if schema_name == "qhil.CanFrame":
+            return CanFrame(d["timestamp"]["sec"] * 1_000_000_000 + d["timestamp"]["nsec"], int(d["arbitration_id"]),
+                            base64.b64decode(d["data"]), bool(d["is_fd"]), bool(d["is_extended"]), d["channel"],
+                            bool(d.get("bitrate_switch", False)), bool(d.get("error_state_indicator", False)),
+                            bool(d.get("is_error_frame", False)), bool(d.get("is_remote_frame", False)))
+        if schema_name == "qhil.ColdAtomMeasurement":
+            return ColdAtomMeasurement(d["sensor"], d["sensor_id"], d["seq"], d["t0_ns"], d["t1_ns"],
+                                       _floats(d["integral"]), _floats(d["sigma"]), bool(d["valid"]))
+        if schema_name == "qhil.AltimeterSample":
+            return AltimeterSample(d["seq"], d["t_ns"], _num_or_nan(d["altitude_m"]), _num_or_nan(d["sigma_m"]),
+                                   bool(d["valid"]))
+        if schema_name == "qhil.TruthSample":
+            return TruthSample(d["t_ns"], float(d["lat_rad"]), float(d["lon_rad"]), float(d["alt_m"]),
+                               _floats(d["vel_ned"]), _floats(d["quat_nb"]))
+        if schema_name == "qhil.NavSolution":
+            return NavSolution(d["t_ns"], float(d["lat_rad"]), float(d["lon_rad"]), float(d["alt_m"]),
+                               _floats(d["vel_ned"]), _floats(d["quat_nb"]), float(d["horiz_accuracy_m"]),
+                               float(d["vert_accuracy_m"]), _floats(d["gyro_bias_est"]),
+                               _floats(d["accel_bias_est"]), int(d["flags"]))
+        if schema_name == "qhil.NavStatus":
+            return NavStatus(d["t_ns"], {str(k): int(v) for k, v in d["counters"].items()}, int(d["flags"]), d["text"])
+        if schema_name == "qhil.MavlinkPacket":
+            return MavlinkPacket(d["timestamp"]["sec"] * 1_000_000_000 + d["timestamp"]["nsec"],
+                                 base64.b64decode(d["raw"]))
+        if schema_name == "qhil.ZenohSample":
+            return {**d, "payload": base64.b64decode(d["payload"])}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ProtocolError(Reason.VALUE, f"{schema_name} JSON does not fit its schema: {exc!r}") from None
+    raise ProtocolError(Reason.SCHEMA, f"no decoder for MCAP schema {schema_name!r}")

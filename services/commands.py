@@ -153,7 +153,10 @@ def _cmd_run(args) -> int:
     if args.can is None:
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
               f"{scn.name} at {options.speed:g}x", file=sys.stderr)
-        result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight)
+        from services.emulators import ImuFaults
+        faults = ImuFaults(args.imu_drop_every, args.imu_corrupt_every)
+        result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
+                                       faults)
     else:
         parse_can(args.can)
         zenoh = args.zenoh or DEFAULT_ZENOH
@@ -180,6 +183,10 @@ def add_commands(sub) -> None:
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
     r.add_argument("--rate", type=float, default=10.0, help="solution rate in Hz (default 10)")
     r.add_argument("--record", default=None, help="record every bus to this MCAP file")
+    r.add_argument("--imu-drop-every", type=int, default=0, metavar="N",
+                   help="embedded: do not send every Nth IMU sample (a lost frame; default 0 = off)")
+    r.add_argument("--imu-corrupt-every", type=int, default=0, metavar="M",
+                   help="embedded: flip one payload bit of every Mth IMU sample (a CRC failure; default 0 = off)")
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
     r.set_defaults(func=_cmd_run)
 

@@ -16,6 +16,7 @@ Monte Carlo study with that seed.  Each is a thin paced loop: encode with
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,13 +33,47 @@ def _publisher(session, key: str, msg_type):
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
+@dataclass(frozen=True)
+class ImuFaults:
+    """Deterministic bus faults for testing a receiver (0 = off).
+
+    drop_every N: sample k is not sent when (k + 1) % N == 0 (its sequence
+    number is skipped, so a receiver counts it lost).  corrupt_every M: one
+    bit of sample k's payload is flipped after encoding when (k + 1) % M == 0
+    (bit 0 of byte 12 of the FD frame, in the delta-angle x field; of byte 1
+    of classic frame 2), so its CRC fails and a receiver rejects it.
+    """
+    drop_every: int = 0
+    corrupt_every: int = 0
+
+    def __post_init__(self):
+        if self.drop_every < 0 or self.corrupt_every < 0:
+            raise ValueError("IMU fault periods must be >= 0")
+
+    def drop(self, k: int) -> bool:
+        return self.drop_every > 0 and (k + 1) % self.drop_every == 0
+
+    def corrupt(self, k: int) -> bool:
+        return self.corrupt_every > 0 and (k + 1) % self.corrupt_every == 0
+
+    def as_dict(self) -> dict:
+        return {"drop_every": self.drop_every, "corrupt_every": self.corrupt_every}
+
+
+def _flip(data: bytes, byte: int) -> bytes:
+    b = bytearray(data)
+    b[byte] ^= 0x01
+    return bytes(b)
+
+
 class ImuEmulator:
-    """Streams the classical IMU's increments on a CAN bus (``framing`` "fd" or "classic")."""
+    """Streams the classical IMU's increments on a CAN bus (``framing`` "fd" or "classic"),
+    optionally with deterministic :class:`ImuFaults`."""
 
     name = "imu-emulator"
 
     def __init__(self, flight: Flight, options: RunOptions, bus, session, framing: str = "fd",
-                 base_id: int = imu_can.DEFAULT_BASE_ID):
+                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: ImuFaults | None = None):
         if framing not in ("fd", "classic"):
             raise ValueError(f"--framing must be fd or classic, not {framing!r}")
         scn = flight.scenario
@@ -50,6 +85,7 @@ class ImuEmulator:
         self.dtheta_counts, self.dv_counts, self.sat = self.encoder.quantise_batch(imu[:, :3], imu[:, 3:])
         self.t_ns = flight.imu_t
         self.send_errors = 0
+        self.faults = faults or ImuFaults()
 
     def _send(self, msg) -> None:
         import can
@@ -63,16 +99,22 @@ class ImuEmulator:
 
     def send_range(self, i: int, j: int) -> None:
         import can
+        faults = self.faults
         for k in range(i, j):
+            if faults.drop(k):
+                continue
+            bad = faults.corrupt(k)
             counts = imu_can.ImuCounts(k & 0xFFFF, int(self.t_ns[k]), tuple(int(x) for x in self.dtheta_counts[k]),
                                        tuple(int(x) for x in self.dv_counts[k]),
                                        int(imu_can.NOMINAL_STATUS | int(self.sat[k])))
             if self.framing == "fd":
-                self._send(can.Message(arbitration_id=self.ids.fd, data=imu_can.encode_fd(counts), is_fd=True,
+                data = imu_can.encode_fd(counts)
+                self._send(can.Message(arbitration_id=self.ids.fd, data=_flip(data, 12) if bad else data, is_fd=True,
                                        bitrate_switch=True, is_extended_id=False))
             else:
-                for can_id, data in imu_can.encode_classic_counts(counts, self.base_id):
-                    self._send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+                for n, (can_id, data) in enumerate(imu_can.encode_classic_counts(counts, self.base_id)):
+                    self._send(can.Message(arbitration_id=can_id, data=_flip(data, 1) if bad and n == 2 else data,
+                                           is_extended_id=False))
 
     def run(self, stop: threading.Event) -> int:
         return EmulatorRun(self.name, self.session, self.options).run(self.t_ns, self.send_range, stop)

@@ -53,10 +53,16 @@ def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: f
 
 def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
                  rate_hz: float = 10.0, record: str | None = None, stop: threading.Event | None = None,
-                 flight: Flight | None = None) -> RunResult:
-    """All services in this process over the virtual CAN bus and an in-process Zenoh session."""
+                 flight: Flight | None = None, faults=None) -> RunResult:
+    """All services in this process over the virtual CAN bus and an in-process Zenoh session.
+
+    ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
+    the navigator's MAVLink is tapped from its own connection).  ``faults``: an
+    :class:`services.emulators.ImuFaults` for the IMU emulator.
+    """
     from services.connections import open_can, open_mavlink, open_zenoh
-    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults
+    faults = faults or ImuFaults()
     from services.navigator import NavigatorService
     stop = stop or threading.Event()
     flight = flight or Flight(scenario, options.duration_s)
@@ -67,9 +73,13 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
         recorder = None
         if record:
             from services.recorder import Recorder
-            recorder = Recorder(record, session, [open_can(channel)], options, scenario)
+            recorder = Recorder(record, session, [("virtual", open_can(channel))], options, scenario,
+                                metadata={"mode": "embedded", "framing": framing, "rate_hz": rate_hz,
+                                          "expect": list(EMULATORS), "faults": faults.as_dict()})
             recorder.start()
-        emulators = [ImuEmulator(flight, options, bus_tx, session, framing),
+            if mav is not None:
+                recorder.tap_mavlink(mav)
+        emulators = [ImuEmulator(flight, options, bus_tx, session, framing, faults=faults),
                      ColdAtomEmulator(flight, options, session), AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz)
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]

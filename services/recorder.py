@@ -1,0 +1,398 @@
+"""The recorder: every CAN frame, every Zenoh sample under ``qhil/**`` and the navigator's MAVLink, into one MCAP file.
+
+Inputs, each drained by its own thread or callback into one queue that a
+single writer thread empties (layout of the file: :mod:`services.recording`):
+
+- CAN: every frame of each bus given, classic or FD, with its flags, as received.
+- Zenoh: a subscriber on ``qhil/**``.  A sample whose key names a qhil
+  message (``cold_atom/gyro``, ``altimeter``, ``nav/solution``, ...) and whose
+  payload decodes and re-encodes to the same bytes is written as that
+  message's JSON mirror on a channel named by the key; anything else
+  (clock messages, corrupt payloads) is kept raw (``qhil.ZenohSample``).
+  Each NavSolution is also written as a ``foxglove.LocationFix`` on
+  ``/nav/location`` (TruthSample on ``/truth/location``).
+- MAVLink: a pymavlink connection to listen on (``udpin:127.0.0.1:PORT``,
+  a serial port, ...), or, in the embedded pipeline, a tap on the navigator's
+  own connection (:meth:`Recorder.tap_mavlink`: every packet exactly as it was
+  written to the link, none lost to a UDP socket buffer).
+
+Times: ``log_time`` = wall-clock ns at receipt.  ``publish_time`` = source
+time, scenario ns: a Zenoh message's own time tag (cold-atom: window end
+``t1_ns``); for a CAN frame, the time tag of the latest IMU sample completed
+on that bus up to and including this frame (an FD frame carries its own; the
+six classic frames of a sample get it from the sixth, the first five carry
+the previous sample's); a MAVLink packet's ``time_boot_ms``/``time_usec``, else
+the latest such time seen; otherwise the latest source time of any stream.
+
+Crash safety: the open chunk is closed and written every ``flush_period_s``
+(default 0.5 s), so a SIGKILL loses at most that much plus whatever was still
+queued; :func:`recover` salvages the rest.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import struct
+import threading
+import time
+import zlib
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
+from protocols.errors import ProtocolError
+from services.recording import (RAW_ZENOH_PREFIX, TOPIC_MAVLINK, TOPIC_NAV_LOCATION, TOPIC_TRUTH_LOCATION,
+                                RecordingWriter, can_topic, copy_records)
+
+log = logging.getLogger("qhil.recorder")
+
+KEY_SPACE = "qhil/**"
+_SUFFIX_TYPES = {"cold_atom/gyro": zm.ColdAtomMeasurement, "cold_atom/accel": zm.ColdAtomMeasurement,
+                 "altimeter": zm.AltimeterSample, "truth": zm.TruthSample, "nav/solution": zm.NavSolution,
+                 "nav/status": zm.NavStatus}
+_FD_TIME = struct.Struct("<IH")
+
+
+def qhil_version() -> str:
+    try:
+        return importlib_metadata.version("qhil")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def message_type_of_key(key: str):
+    """The qhil message class a key ``qhil/<vehicle>/<suffix>`` carries, or None."""
+    parts = key.split("/", 2)
+    if len(parts) < 3 or parts[0] != "qhil":
+        return None
+    return _SUFFIX_TYPES.get(parts[2])
+
+
+def run_metadata(options=None, scenario=None, **extra) -> dict[str, dict[str, str]]:
+    """The ``qhil`` and ``scenario`` metadata records of a recording (MCAP metadata is str -> str;
+    structured values are JSON)."""
+    from hil.scenario import dumps
+    meta = {"version": qhil_version(), "started_wall_ns": str(time.time_ns())}
+    if options is not None:
+        meta.update(vehicle=options.vehicle, seed=str(options.seed), speed=repr(options.speed),
+                    duration_s=json.dumps(options.duration_s))
+    for k, v in extra.items():
+        meta[k] = v if isinstance(v, str) else json.dumps(v)
+    out = {"qhil": meta}
+    if scenario is not None:
+        out["scenario"] = {"name": scenario.name, "toml": dumps(scenario)}
+    return out
+
+
+class _CanClock:
+    """Source time of CAN frames on one bus from the IMU's own time tags (see the module docstring)."""
+
+    def __init__(self, base_id: int):
+        ids = imu_can.ImuCanIds.from_base(base_id)
+        self.fd_id = ids.fd
+        self.classic = set(ids.classic)
+        self.reassembler = imu_can.ClassicReassembler(base_id)
+        self.t_ns = 0
+
+    def time_of(self, arbitration_id: int, data: bytes) -> int:
+        if arbitration_id == self.fd_id:
+            if len(data) == imu_can.FD_LENGTH and zlib.crc32(data[:60]) == int.from_bytes(data[60:64], "little"):
+                lo, hi = _FD_TIME.unpack_from(data, 4)
+                self.t_ns = lo | hi << 32
+        elif arbitration_id in self.classic:
+            counts = self.reassembler.feed_counts(arbitration_id, data)
+            if counts is not None:
+                self.t_ns = counts.t_ns
+        return self.t_ns
+
+
+class Recorder:
+    """Records the buses into ``path`` until :meth:`stop`.
+
+    Args:
+        path: the MCAP file to write.
+        session: an open Zenoh session to subscribe on (or None).
+        buses: CAN buses to drain: python-can buses or ``(name, bus)`` pairs;
+            ``name`` becomes the topic ``/can/<name>``.  The recorder owns them
+            and shuts them down in :meth:`stop`.
+        options, scenario: the run's :class:`~services.common.RunOptions` and
+            :class:`~hil.scenario.Scenario`, written as metadata.
+        mavlink: a pymavlink connection string to listen on, e.g.
+            ``udpin:127.0.0.1:14551`` (or None).
+        metadata: extra ``qhil`` metadata (str or JSON-able values).
+        flush_period_s: the longest a received message waits before its chunk
+            is on disk (s).
+        chunk_size, compression: MCAP chunking (bytes) and compression.
+    """
+
+    def __init__(self, path, session=None, buses=(), options=None, scenario=None, mavlink: str | None = None,
+                 metadata: dict | None = None, flush_period_s: float = 0.5, chunk_size: int = 512 * 1024,
+                 compression: str = "zstd", key_expr: str = KEY_SPACE, base_id: int = imu_can.DEFAULT_BASE_ID):
+        self.path = Path(path)
+        self.session = session
+        self.buses = [b if isinstance(b, tuple) else (self._bus_name(b, i), b) for i, b in enumerate(buses)]
+        self.mavlink_spec = mavlink
+        self.flush_period_s = flush_period_s
+        self.key_expr = key_expr
+        self.base_id = base_id
+        self._meta = run_metadata(options, scenario, **(metadata or {}))
+        self._chunk_size, self._compression = chunk_size, compression
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop_inputs = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._writer_thread: threading.Thread | None = None
+        self._sub = None
+        self._token = None
+        self._mav = None
+        self._source_ns = 0
+        self._mav_ns = 0
+        self.counts: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
+        self.last_flush_wall_ns = 0
+        self.max_queue = 0
+        self._received = 0
+        self._started = False
+
+    @staticmethod
+    def _bus_name(bus, i: int) -> str:
+        ch = getattr(bus, "channel", None) or getattr(bus, "channel_id", None)
+        name = str(ch) if ch else f"can{i}"
+        return name.replace("/", "_").replace(" ", "_")
+
+    # -- life -------------------------------------------------------------
+    def start(self) -> "Recorder":
+        """Open the file, write the metadata, start draining every input."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._w = RecordingWriter(self._file, self._chunk_size, self._compression)
+        for name, data in self._meta.items():
+            self._w.metadata(name, data)
+        self._w.flush()
+        self._writer_thread = threading.Thread(target=self._write_loop, name="recorder-writer", daemon=True)
+        self._writer_thread.start()
+        for name, bus in self.buses:
+            t = threading.Thread(target=self._can_loop, args=(name, bus), name=f"recorder-can-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        if self.session is not None:
+            self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
+            vehicle = self._meta["qhil"].get("vehicle")
+            if vehicle:
+                self._token = self.session.liveliness().declare_token(zm.key_health(vehicle, "recorder"))
+        if self.mavlink_spec:
+            from services.connections import open_mavlink
+            self._mav = open_mavlink(self.mavlink_spec, 255, 190)
+            t = threading.Thread(target=self._mavlink_loop, name="recorder-mavlink", daemon=True)
+            t.start()
+            self._threads.append(t)
+        self._started = True
+        return self
+
+    def tap_mavlink(self, connection) -> None:
+        """Record every packet sent on a pymavlink connection of this process, as written to the link."""
+        def on_send(msg):
+            self._q.put(("m", time.time_ns(), bytes(msg.get_msgbuf())))
+        connection.mav.set_send_callback(on_send)
+
+    def stop(self, drain_s: float = 0.2) -> dict[str, int]:
+        """Stop the inputs, write what is queued, finish the file; returns message counts per topic."""
+        if not self._started:
+            return self.counts
+        time.sleep(drain_s)
+        self._stop_inputs.set()
+        for t in self._threads:
+            t.join(2.0)
+        if self._sub is not None:
+            self._sub.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+        if self._mav is not None:
+            self._mav.close()
+        for _, bus in self.buses:
+            bus.shutdown()
+        self._q.put(None)
+        if self._writer_thread is not None:
+            self._writer_thread.join()
+        self._started = False
+        return self.counts
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop(drain_s=0.0)
+
+    @property
+    def received(self) -> int:
+        return self._received
+
+    # -- inputs -----------------------------------------------------------
+    def _can_loop(self, name: str, bus) -> None:
+        q, stop = self._q, self._stop_inputs
+        while True:
+            try:
+                msg = bus.recv(0.05)
+            except Exception as exc:  # a bus that goes away must not kill the recorder
+                self._error("can", exc)
+                if stop.wait(0.1):
+                    return
+                continue
+            if msg is None:
+                if stop.is_set():
+                    return
+                continue
+            q.put(("c", time.time_ns(), name, msg))
+
+    def _on_sample(self, sample) -> None:
+        self._q.put(("z", time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding),
+                     "delete" if str(sample.kind).upper().endswith("DELETE") else "put"))
+
+    def _mavlink_loop(self) -> None:
+        while not self._stop_inputs.is_set():
+            try:
+                m = self._mav.recv_match(blocking=True, timeout=0.05)
+            except Exception as exc:
+                self._error("mavlink", exc)
+                continue
+            if m is not None:
+                self._q.put(("m", time.time_ns(), bytes(m.get_msgbuf())))
+
+    def _error(self, what: str, exc: Exception) -> None:
+        n = self.errors.get(what, 0)
+        self.errors[what] = n + 1
+        if n == 0:
+            log.warning("recorder: %s input error: %s; further ones are counted only", what, exc)
+
+    # -- the writer -------------------------------------------------------
+    def _write_loop(self) -> None:
+        w, q = self._w, self._q
+        clocks: dict[str, _CanClock] = {}
+        chans: dict = {}
+        next_flush = time.monotonic() + self.flush_period_s
+        done = False
+        while not done:
+            try:
+                item = q.get(timeout=min(0.05, self.flush_period_s))
+            except queue.Empty:
+                item = ()
+            n = 0
+            while item is not None:
+                if item:
+                    try:
+                        self._write(item, clocks, chans)
+                    except Exception as exc:  # one bad item must not end the recording
+                        self._error("write", exc)
+                    n += 1
+                now = time.monotonic()
+                if now >= next_flush:
+                    w.flush()
+                    self.last_flush_wall_ns = time.time_ns()
+                    next_flush = now + self.flush_period_s
+                    self.max_queue = max(self.max_queue, q.qsize())
+                if n >= 4096:
+                    break
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+            if item is None:
+                done = True
+        w.finish()
+        self._file.close()
+
+    def _count(self, topic: str) -> None:
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._received += 1
+
+    def _write(self, item, clocks, chans) -> None:
+        kind, log_ns = item[0], item[1]
+        w = self._w
+        if kind == "c":
+            name, msg = item[2], item[3]
+            clock = clocks.get(name)
+            if clock is None:
+                clock = clocks[name] = _CanClock(self.base_id)
+            data = bytes(msg.data)
+            t = clock.time_of(msg.arbitration_id, data)
+            if t > self._source_ns:
+                self._source_ns = t
+            topic = can_topic(name)
+            cid = chans.get(topic)
+            if cid is None:
+                cid = chans[topic] = w.channel(topic, "qhil.CanFrame", {"can_bus": name})
+            frame = ms.CanFrame(t, msg.arbitration_id, data, bool(msg.is_fd), bool(msg.is_extended_id), name,
+                                bool(msg.bitrate_switch), bool(msg.error_state_indicator), bool(msg.is_error_frame),
+                                bool(msg.is_remote_frame))
+            w.add(cid, log_ns, t, ms.to_mcap_json(frame))
+            self._count(topic)
+        elif kind == "z":
+            self._write_zenoh(log_ns, *item[2:], chans=chans)
+        elif kind == "m":
+            raw = item[2]
+            t = self._mavlink_time(raw)
+            cid = chans.get(TOPIC_MAVLINK)
+            if cid is None:
+                cid = chans[TOPIC_MAVLINK] = w.channel(TOPIC_MAVLINK, "qhil.MavlinkPacket")
+            w.add(cid, log_ns, t, ms.to_mcap_json(ms.MavlinkPacket(t, raw)))
+            self._count(TOPIC_MAVLINK)
+
+    def _write_zenoh(self, log_ns, key, payload, encoding, sample_kind, chans) -> None:
+        w = self._w
+        cls = message_type_of_key(key) if sample_kind == "put" else None
+        msg = None
+        if cls is not None:
+            try:
+                msg = zm.decode(cls, payload)
+                if zm.encode(msg) != payload:
+                    msg = None
+            except ProtocolError:
+                msg = None
+        meta = {"zenoh_key": key, "zenoh_encoding": encoding}
+        if msg is None:
+            topic = RAW_ZENOH_PREFIX + key
+            cid = chans.get(topic)
+            if cid is None:
+                cid = chans[topic] = w.channel(topic, "qhil.ZenohSample", meta)
+            t = self._source_ns
+            w.add(cid, log_ns, t, ms.zenoh_sample_json(t, key, encoding, payload, sample_kind))
+            self._count(topic)
+            return
+        t = msg.t1_ns if isinstance(msg, zm.ColdAtomMeasurement) else msg.t_ns
+        if t > self._source_ns:
+            self._source_ns = t
+        cid = chans.get(key)
+        if cid is None:
+            cid = chans[key] = w.channel(key, ms.schema_name_of(msg), meta)
+        w.add(cid, log_ns, t, ms.to_mcap_json(msg))
+        self._count(key)
+        if isinstance(msg, (zm.NavSolution, zm.TruthSample)):
+            topic = TOPIC_NAV_LOCATION if isinstance(msg, zm.NavSolution) else TOPIC_TRUTH_LOCATION
+            cid = chans.get(topic)
+            if cid is None:
+                cid = chans[topic] = w.channel(topic, "foxglove.LocationFix", {"source_key": key})
+            w.add(cid, log_ns, t, ms.to_location_fix(msg, "nav" if topic == TOPIC_NAV_LOCATION else "truth"))
+            self._count(topic)
+
+    def _mavlink_time(self, raw: bytes) -> int:
+        """Source time of a MAVLink packet from its own time field, else the last one seen (ns)."""
+        from pymavlink.dialects.v20 import common as mavlink
+        try:
+            parser = mavlink.MAVLink(None)
+            parser.robust_parsing = True
+            msgs = [m for m in (parser.parse_buffer(raw) or []) if m.get_type() != "BAD_DATA"]
+        except Exception:
+            msgs = []
+        if msgs:
+            m = msgs[0]
+            if hasattr(m, "time_boot_ms"):
+                self._mav_ns = int(m.time_boot_ms) * 1_000_000
+            elif hasattr(m, "time_usec"):
+                self._mav_ns = int(m.time_usec) * 1_000
+        return self._mav_ns or self._source_ns
+
+
+def recover(broken: str | Path, fixed: str | Path) -> dict[str, int]:
+    """Salvage a recording whose writer died before finishing: every record up to the last
+    complete chunk, rewritten as a valid, indexed MCAP file.  Returns counts of what was kept."""
+    return copy_records(broken, fixed)
