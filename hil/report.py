@@ -158,10 +158,14 @@ def claims(results: dict[str, CaseResult]) -> list[tuple[str, str, str, str]]:
     rows.append(("5.2: misalignment up to 0.005 deg deviates little from the perfect case",
                  f"{m1:.0f} m vs perfect {perf:.0f} m", "within 25 % of the perfect case",
                  "reproduced" if abs(m1 - perf) <= 0.25 * perf else "differs"))
+    mx = lambda n: float(results[n].mean.max()) if n in results else float("nan")  # noqa: E731
+    p2, p3, pu, pp = mx("misalign_0.01deg"), mx("misalign_0.02deg"), mx("uncalibrated"), mx("calibrated_perfect")
     rows.append(("5.2: above 0.01 deg the error grows significantly, and well above it is worse than uncalibrated",
-                 f"0.01 deg {m2:.0f} m, 0.02 deg {m3:.0f} m, uncalibrated {unc:.0f} m",
-                 "0.01 deg at least 25 % above perfect and 0.02 deg above uncalibrated",
-                 "reproduced" if m2 >= 1.25 * perf and m3 > unc else "differs"))
+                 f"largest mean error over the flight: 0.01 deg {p2:.0f} m, 0.02 deg {p3:.0f} m, perfect {pp:.0f} m, "
+                 f"uncalibrated {pu:.0f} m (final: {m2:.0f}, {m3:.0f}, {perf:.0f}, {unc:.0f} m)",
+                 "largest mean error (the paper's Figure 3 compares curves): 0.01 deg at least 25 % above perfect, "
+                 "0.02 deg above uncalibrated",
+                 "reproduced" if p2 >= 1.25 * pp and p3 > pu else "differs"))
     n1, n2, n3 = f("gyro_noise_0.05urad"), f("gyro_noise_0.10urad"), f("gyro_noise_0.20urad")
     ok = abs(n1 - m1) <= 0.15 * m1 and abs(n2 - m1) <= 0.15 * m1 and n3 >= 1.25 * m1
     rows.append(("5.3: cold-atom gyro noise up to 0.10 urad/s degrades little; 0.20 urad/s increases the error significantly",
@@ -183,6 +187,46 @@ def claims(results: dict[str, CaseResult]) -> list[tuple[str, str, str, str]]:
     return rows
 
 
+def why_they_differ(results: dict[str, CaseResult]) -> dict[str, str]:
+    """For claims by their opening words, the physical reason a measured difference is expected.
+
+    The numbers are computed from the configuration of the cases run, not from their results.
+    """
+    from hil.imu_model import grade, increment_sigma
+    why = {}
+    base = results.get("calibrated_perfect")
+    if base is None:
+        return why
+    nav, ca = base.case.navigator, base.case.cold_atom
+    g = grade(nav.imu_grade)
+    window_s = ca.duty_cycle / ca.frequency_hz
+    dt = 1.0 / nav.imu_rate_hz
+
+    def window_rate_sigma(convention):
+        """1-sigma of the classical gyro's mean rate over one window (rad/s): s_increment / (sqrt(N) dt)."""
+        return increment_sigma(g, convention, dt)[0] / (np.sqrt(window_s / dt) * dt)
+    classical, per_sample, density = (window_rate_sigma(c) for c in (nav.noise_convention, "per-sample", "density"))
+    why["5.3:"] = (f"Under the `{nav.noise_convention}` reading the classical gyro's own noise over one "
+                  f"{window_s:.2f} s window is {classical:.1e} rad/s ({classical / 0.2e-6:.0f} times the largest "
+                  f"cold-atom noise of 0.20 urad/s), so the cold-atom noise is buried in the classical noise and "
+                  f"cannot change the result. Under the per-sample reading the classical window noise is "
+                  f"{per_sample:.1e} rad/s, comparable to 0.20 urad/s, and the paper's trend is expected there "
+                  f"(density reading: {density:.1e} rad/s).")
+    b = np.radians(0.02) * 9.80665
+    omega2 = 9.80665 / 6.39e6  # Schuler frequency squared, g / R with R ~ 6390 km at 3000 m
+    why["5.2: above"] = (f"A misaligned cold-atom accelerometer sees gravity tilted by delta and the calibration learns a "
+                  f"false horizontal accelerometer bias g delta ({b:.1e} m/s^2 at 0.02 deg), which drives a Schuler "
+                  f"oscillation of amplitude up to 2 g delta / omega_s^2 ({2 * b / omega2:.0f} m): the "
+                  f"error peaks near half a Schuler period and falls again, so the final value understates the "
+                  f"damage; the largest error over the flight is the fair comparison with the paper's curves.")
+    why["5.4: 0.5-2 Hz"] = ("With the duty cycle fixed, the sensitive time per second and the dead-time fraction are the same "
+                   "at every frequency; the running filter's information about a constant bias grows with the total "
+                   "sensitive time and window re-integration removes the error of the sensitive fraction, so to first "
+                   "order neither depends on frequency. This run's spread between frequencies is what remains; the "
+                   "paper's gain at 4-5 Hz is not predicted by this argument and is not reproduced here.")
+    return why
+
+
 def report_md(results: dict[str, CaseResult], meta: dict, figures: list[str], flight) -> str:
     """The REPORT.md text: what was run, each claim beside its measurement, all cases, the convention matrix."""
     lat_mid = 0.5 * (flight.initial.lat + np.radians(flight.scenario.route.end_lat_deg))
@@ -199,6 +243,16 @@ def report_md(results: dict[str, CaseResult], meta: dict, figures: list[str], fl
         "| claim | measured here | rule | verdict |", "|---|---|---|---|"]
     for c in claims(results):
         lines.append("| " + " | ".join(c) + " |")
+    why = why_they_differ(results)
+    differs = [c for c in claims(results) if c[3] == "differs"]
+    if differs:
+        lines += ["", "### Where this run differs from the paper, and why", ""]
+        for c in differs:
+            text = next((v for k, v in why.items() if c[0].startswith(k)), None)
+            if text is None and meta["duration_s"] < ts:
+                text = (f"This run flew {meta['duration_s']:.0f} s, less than one Schuler period ({ts:.0f} s): the "
+                        "bias-driven errors the paper compares have not yet grown out of the noise.")
+            lines.append(f"- **{c[0]}** {text or 'No physical argument for the difference is offered here.'}")
     lines += ["", f"Schuler period at mid-route: {ts / 60:.1f} min (2 pi sqrt(R/g)); the paper quotes 87 min "
               "(Section 5.1), about 3 % longer than the physical value.", ""]
     lines += ["## Every case", "", "| case | final mean error (m) | max mean error (m) | std of final error (m) |",
