@@ -30,11 +30,16 @@ seeking, no summary), so a finished file and a file salvaged by
 from __future__ import annotations
 
 import json
+import struct
+import zlib
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Callable, Iterator
 
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -164,30 +169,92 @@ class Recording:
         return [(lt, pt, d) for c, lt, pt, d in self.messages if c in ids]
 
 
+_MSG_HEAD = struct.Struct("<HIQQ")
+
+
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    if chunk.compression == "zstd":
+        import zstandard
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unsupported MCAP chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("MCAP chunk CRC mismatch")
+    return data
+
+
 def read(path: str | Path) -> Recording:
-    """Read a recording (finished or salvaged) with the non-seeking StreamReader."""
+    """Read a recording (finished or salvaged) with the non-seeking StreamReader.
+
+    The StreamReader walks the file and hands over whole chunks; the records
+    inside a chunk are unpacked here (messages with one ``struct`` call each,
+    about five times faster than a record object per message).
+    """
     rec = Recording(str(path))
     schemas: dict[int, str] = {}
     msgs = rec.messages
-    for r in iter_records(path):
-        if isinstance(r, Message):
-            msgs.append((r.channel_id, r.log_time, r.publish_time, r.data))
-        elif isinstance(r, Channel):
+    append = msgs.append
+    unpack = _MSG_HEAD.unpack_from
+    u64 = struct.Struct("<Q").unpack_from
+
+    def other(r) -> None:
+        if isinstance(r, Channel):
             rec.channels[r.id] = ChannelInfo(r.id, r.topic, schemas.get(r.schema_id, ""), dict(r.metadata))
         elif isinstance(r, Schema):
             schemas[r.id] = r.name
         elif isinstance(r, Metadata):
             rec.metadata[r.name] = dict(r.metadata)
+        elif isinstance(r, Message):
+            append((r.channel_id, r.log_time, r.publish_time, r.data))
+
+    with open(path, "rb") as f:
+        it = iter(StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=True).records)
+        while True:
+            try:
+                r = next(it)
+            except StopIteration:
+                break
+            except Exception:
+                break            # a truncated tail: keep what came before
+            if not isinstance(r, Chunk):
+                other(r)
+                continue
+            try:
+                buf = _chunk_bytes(r)
+            except Exception:
+                break
+            pos, end = 0, len(buf)
+            while pos + 9 <= end:
+                op = buf[pos]
+                length = u64(buf, pos + 1)[0]
+                body = pos + 9
+                if op == Opcode.MESSAGE:
+                    cid, _, lt, pt = unpack(buf, body)
+                    append((cid, lt, pt, buf[body + 22:body + length]))
+                elif op == Opcode.CHANNEL:
+                    other(Channel.read(ReadDataStream(BytesIO(buf[body:body + length]))))
+                elif op == Opcode.SCHEMA:
+                    other(Schema.read(ReadDataStream(BytesIO(buf[body:body + length]))))
+                pos = body + length
     return rec
 
 
 def copy_records(src: str | Path, dst: str | Path, transform: Callable | None = None,
-                 extra_metadata: dict[str, dict[str, str]] | None = None) -> dict[str, int]:
+                 extra_metadata: dict[str, dict[str, str]] | None = None,
+                 replace_metadata: dict[str, dict[str, str]] | None = None) -> dict[str, int]:
     """Write every readable record of ``src`` into a new, finished MCAP file ``dst``.
 
     ``transform(topic, schema, log_ns, publish_ns, data)`` may return new
     ``data`` for a message (or None to drop it).  Schema and channel ids are
-    renumbered as they are registered again.  Returns counts of what was copied.
+    renumbered as they are registered again.  Metadata records named in
+    ``replace_metadata`` are written with its values instead; ``extra_metadata``
+    records are added at the end.  ``dst`` may be ``src`` (written to a
+    temporary file, then renamed).  Returns counts of what was copied.
     """
     counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0}
     dst = Path(dst)
@@ -219,7 +286,7 @@ def copy_records(src: str | Path, dst: str | Path, transform: Callable | None = 
                               publish_time=r.publish_time, sequence=r.sequence)
                 counts["messages"] += 1
             elif isinstance(r, Metadata):
-                w.add_metadata(r.name, dict(r.metadata))
+                w.add_metadata(r.name, dict((replace_metadata or {}).get(r.name, r.metadata)))
                 counts["metadata"] += 1
             elif isinstance(r, Attachment):
                 w.add_attachment(r.log_time, r.create_time, r.name, r.media_type, r.data)

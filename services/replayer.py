@@ -1,0 +1,556 @@
+"""The replayer: a recording back onto the buses, or through the navigator core as a regression check.
+
+Check (:func:`check`): the inputs the navigator service accepted are rebuilt
+from the recording exactly as the service builds them
+(:meth:`services.navigator.NavigatorService._handle`): IMU samples decoded
+from the recorded CAN frames (FD frame or the classic reassembler; CRC
+failures, invalid status and out-of-order time tags rejected), cold-atom
+windows and altimeter fixes from the recorded Zenoh samples.  They go through
+:class:`hil.navigator.Navigator` at full speed with the scenario's
+``navigator_config(output_rate_hz=rate)`` (scenario and rate from the
+recording's metadata, optionally changed), and the result is compared with the
+recorded ``NavSolution`` stream at the same epochs: the largest position
+difference (m, ECEF distance), velocity difference (m/s, norm of the NED
+difference) and attitude difference (rad, rotation angle between the two
+quaternions).  Because the service's output depends on the data alone (its
+horizon), replay matches the live run to the last bit unless the code changed.
+
+Bless (:func:`bless`): rewrite a recording's solution stream (and its
+``/nav/location`` fixes) with the current core's output after an intended
+change, printing what changed; MAVLink packets stay as recorded.
+
+Bus replay (:func:`replay_to_buses`): every recorded message in receipt
+order, paced by its source time at ``speed`` (1.0 = the scenario's own pace):
+CAN frames on a python-can bus, Zenoh samples on their keys with their
+encodings, MAVLink packets on a pymavlink link.  ``as_emulators`` instead
+stands in for the emulators in front of a live navigator: their liveliness
+tokens, the navigator's start epoch, inputs only, then their done messages.
+"""
+from __future__ import annotations
+
+import base64
+import dataclasses
+import json
+import math
+import threading
+import time
+import tomllib
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from hil import kernel as kn
+from hil.navigator import InitialState, Navigator, Solutions
+from hil.scenario import Scenario, dumps, parse
+from hil.trajectory import Trajectory
+from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
+from protocols.errors import ProtocolError
+from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording, copy_records, json_field,
+                                qhil_metadata, read)
+
+DEFAULT_TOL_POSITION_M = 1e-4
+DEFAULT_TOL_VELOCITY_MPS = 1e-6
+DEFAULT_TOL_ATTITUDE_RAD = 1e-8
+_WGS84_A = 6378137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+# ---------------------------------------------------------------------------
+# What the recording says about the run.
+
+@dataclass(frozen=True)
+class RunInfo:
+    """The run a recording came from: scenario, solution rate (Hz), flight duration (s or None),
+    the emulators the navigator expected, the vehicle id."""
+    scenario: Scenario
+    rate_hz: float
+    duration_s: float | None
+    expect: tuple[str, ...]
+    vehicle: str
+
+
+def run_info(rec: Recording) -> RunInfo:
+    meta = qhil_metadata(rec)
+    if "scenario" not in rec.metadata or "toml" not in rec.metadata["scenario"]:
+        raise ValueError(f"{rec.path}: no scenario metadata; cannot rebuild the navigator")
+    scn = parse(tomllib.loads(rec.metadata["scenario"]["toml"]), f"{rec.path} [scenario metadata]")
+    from services.common import EMULATORS
+    return RunInfo(scn, float(meta.get("rate_hz", "10.0")), json_field(meta, "duration_s"),
+                   tuple(json_field(meta, "expect", list(EMULATORS))), meta.get("vehicle", "qhil1"))
+
+
+# ---------------------------------------------------------------------------
+# The navigator's inputs, rebuilt.
+
+@dataclass
+class NavInputs:
+    """Accepted inputs: IMU end times (int64 ns) and increments (n, 6: rad x3, m/s x3); cold-atom
+    window rows keyed (t0, t1) as :meth:`hil.navigator.Navigator.add_cold_atom` builds them;
+    altimeter fixes (ns, m); counters of what was rejected and why."""
+    imu_t: np.ndarray
+    imu: np.ndarray
+    windows: dict
+    alt_t: np.ndarray
+    alt_h: np.ndarray
+    counters: dict = field(default_factory=dict)
+
+
+def _count(c: dict, key: str, n: int = 1) -> None:
+    c[key] = c.get(key, 0) + n
+
+
+_FD_DTYPE = np.dtype([("seq", "<u2"), ("status", "<u2"), ("tlo", "<u4"), ("thi", "<u2"), ("pad", "<u2"),
+                      ("counts", "<i4", (6,)), ("reserved", "V24"), ("crc", "<u4")])
+_LSB = np.array([imu_can.LSB_DTHETA_RAD] * 3 + [imu_can.LSB_DV_MPS] * 3)
+
+
+def _imu_samples(rec: Recording, base_id: int, counters: dict):
+    """Every IMU sample the recorded CAN frames carry, in bus order: frame index, t_ns, seq, status,
+    increments (n, 6); frames that fail to decode are counted by reason and skipped.
+
+    FD frames are decoded in one vectorised pass (the layout and CRC-32 of
+    :func:`protocols.imu_can.decode_fd`); classic frames go through
+    :class:`protocols.imu_can.ClassicReassembler` one by one."""
+    ids = imu_can.ImuCanIds.from_base(base_id)
+    fd_id, classic = ids.fd, set(ids.classic)
+    reasm = imu_can.ClassicReassembler(base_id)
+    can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
+    loads, b64 = json.loads, base64.b64decode
+    fd_order, fd_data = [], []
+    cl = []
+    order = 0
+    for cid, _, _, data in rec.messages:
+        if cid not in can_ids:
+            continue
+        order += 1
+        d = loads(data)
+        if d.get("is_error_frame"):
+            _count(counters, "imu.rejected.error_frame")
+            continue
+        arb = d["arbitration_id"]
+        if arb == fd_id:
+            payload = b64(d["data"])
+            if len(payload) != imu_can.FD_LENGTH:
+                _count(counters, "imu.rejected.length")
+                continue
+            fd_order.append(order)
+            fd_data.append(payload)
+        elif arb in classic:
+            before = reasm.rejected_total
+            smp = reasm.feed(arb, b64(d["data"]))
+            if reasm.rejected_total > before:
+                _count(counters, "imu.rejected.classic", reasm.rejected_total - before)
+            if smp is not None:
+                cl.append((order, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
+    blob = b"".join(fd_data)
+    arr = np.frombuffer(blob, _FD_DTYPE)
+    crc = zlib.crc32
+    crc_ok = np.fromiter((crc(blob[i:i + 60]) for i in range(0, len(blob), 64)), np.uint32, len(arr)) == arr["crc"]
+    if not crc_ok.all():
+        _count(counters, "imu.rejected.crc", int((~crc_ok).sum()))
+    arr = arr[crc_ok]
+    c = np.array(cl, float).reshape(-1, 10)
+    idx = np.concatenate([np.asarray(fd_order, np.int64)[crc_ok], c[:, 0].astype(np.int64)])
+    t = np.concatenate([arr["tlo"].astype(np.int64) | arr["thi"].astype(np.int64) << 32,
+                        np.array([x[1] for x in cl], np.int64)])
+    seq = np.concatenate([arr["seq"].astype(np.int64), c[:, 2].astype(np.int64)])
+    status = np.concatenate([arr["status"].astype(np.int64), c[:, 3].astype(np.int64)])
+    inc = np.concatenate([arr["counts"] * _LSB, c[:, 4:]])
+    if len(cl) and len(arr):
+        o = np.argsort(idx, kind="stable")
+        t, seq, status, inc = t[o], seq[o], status[o], inc[o]
+    return t, seq, status, inc
+
+
+def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID) -> NavInputs:
+    """The inputs the navigator service accepted, from the recorded CAN frames and Zenoh samples.
+
+    The IMU rules are the service's: a sample flagged invalid in its status
+    word is rejected; so is one whose time tag is not after the last accepted
+    one; gaps in the sequence counter of accepted samples count as lost.
+    """
+    counters: dict[str, int] = {}
+    t, seq, status, inc = _imu_samples(rec, base_id, counters)
+    valid_bits = int(imu_can.ImuStatus.GYRO_VALID | imu_can.ImuStatus.ACCEL_VALID)
+    ok = (status & valid_bits) == valid_bits
+    if (~ok).any():
+        _count(counters, "imu.rejected.invalid", int((~ok).sum()))
+    t, seq, inc = t[ok], seq[ok], inc[ok]
+    # accepted iff after every earlier sample (a rejected one never raises the running maximum)
+    prev_max = np.maximum.accumulate(np.concatenate([[0], t[:-1]])) if len(t) else t
+    keep = t > prev_max
+    if (~keep).any():
+        _count(counters, "imu.rejected.order", int((~keep).sum()))
+    imu_t, seq, imu = t[keep], seq[keep], np.ascontiguousarray(inc[keep])
+    lost = int(((np.diff(seq) - 1) & 0xFFFF).sum()) if len(seq) > 1 else 0
+    if lost:
+        counters["imu.lost"] = lost
+    k = len(imu_t)
+    counters["imu.received"] = k
+    cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
+    use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
+    use_alt = "altimeter-emulator" in info.expect
+    windows: dict = {}
+    alts: list[tuple[int, float]] = []
+    for ch, _, _, data in rec.of_schema("qhil.ColdAtomMeasurement"):
+        if not use_cold_atom:
+            break
+        m = ms.from_mcap_json("qhil.ColdAtomMeasurement", data)
+        row = windows.setdefault((m.t0_ns, m.t1_ns), np.zeros(kn.WIN_SIZE))
+        s = 0 if m.sensor == "gyro" else 1
+        row[kn.W_VALID_G + s] = 1.0 if m.valid else 0.0
+        row[kn.W_GYRO + 3 * s:kn.W_GYRO + 3 * s + 3] = m.integral if m.valid else 0.0
+        row[kn.W_SIG_G + 3 * s:kn.W_SIG_G + 3 * s + 3] = m.sigma
+        _count(counters, f"cold_atom_{m.sensor}.received")
+    for ch, _, _, data in rec.of_schema("qhil.AltimeterSample"):
+        if not use_alt:
+            break
+        a = ms.from_mcap_json("qhil.AltimeterSample", data)
+        _count(counters, "altimeter.received")
+        if a.valid:
+            alts.append((a.t_ns, a.altitude_m))
+    alts.sort()
+    return NavInputs(imu_t[:k], imu[:k], windows, np.array([a[0] for a in alts], np.int64),
+                     np.array([a[1] for a in alts], float), counters)
+
+
+def initial_state(info: RunInfo) -> InitialState:
+    """The navigator service's initial condition: the truth at t = 0."""
+    s0 = Trajectory(info.scenario.route, info.duration_s or info.scenario.duration_s or None).state(0.0)
+    return InitialState(0, float(s0["lat"][0]), float(s0["lon"][0]), float(s0["h"][0]), s0["vel_ned"][0],
+                        s0["euler"][0])
+
+
+def navigate(inputs: NavInputs, info: RunInfo, **config_changes) -> Solutions:
+    """Run the navigator core over the inputs at full speed (one batch)."""
+    cfg = info.scenario.navigator_config(**{"output_rate_hz": info.rate_hz, **config_changes})
+    nav = Navigator(cfg, initial_state(info))
+    keys = sorted(inputs.windows)
+    rows = np.array([inputs.windows[w] for w in keys]).reshape(-1, kn.WIN_SIZE)
+    cold = SimpleNamespace(t0=np.array([w[0] for w in keys], np.int64), t1=np.array([w[1] for w in keys], np.int64),
+                           gyro_valid=rows[:, kn.W_VALID_G], accel_valid=rows[:, kn.W_VALID_A],
+                           gyro=rows[:, kn.W_GYRO:kn.W_GYRO + 3], accel=rows[:, kn.W_ACCEL:kn.W_ACCEL + 3],
+                           gyro_sigma=rows[:, kn.W_SIG_G:kn.W_SIG_G + 3], accel_sigma=rows[:, kn.W_SIG_A:kn.W_SIG_A + 3])
+    if cfg.calibration == "none":
+        cold = None
+    return nav.run(inputs.imu_t, inputs.imu, cold, inputs.alt_t, inputs.alt_h)
+
+
+# ---------------------------------------------------------------------------
+# Comparison.
+
+def recorded_solutions(rec: Recording, info: RunInfo) -> list[zm.NavSolution]:
+    """The recorded NavSolution stream of the run's vehicle, in time order."""
+    key = zm.key_nav_solution(info.vehicle)
+    sols = [ms.from_mcap_json("qhil.NavSolution", d) for _, _, d in rec.of_topic(key)]
+    return sorted(sols, key=lambda s: s.t_ns)
+
+
+def _ecef(lat, lon, h):
+    sl, cl = np.sin(lat), np.cos(lat)
+    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * sl * sl)
+    return np.stack([(n + h) * cl * np.cos(lon), (n + h) * cl * np.sin(lon), (n * (1.0 - _WGS84_E2) + h) * sl], -1)
+
+
+def quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Rotation angle (rad) between unit quaternions (w, x, y, z), rows of (n, 4); sign-insensitive."""
+    w1, v1 = q1[:, :1], q1[:, 1:]
+    w2, v2 = q2[:, :1], q2[:, 1:]
+    # q1* q2 = (w1 w2 + v1.v2, w1 v2 - w2 v1 - v1 x v2)
+    w = (w1 * w2 + np.sum(v1 * v2, axis=1, keepdims=True))[:, 0]
+    v = w1 * v2 - w2 * v1 - np.cross(v1, v2)
+    return 2.0 * np.arctan2(np.linalg.norm(v, axis=1), np.abs(w))
+
+
+@dataclass
+class CheckResult:
+    """Largest differences between the recorded solutions and the replayed ones, and whether they pass."""
+    n_recorded: int
+    n_replayed: int
+    n_compared: int
+    max_position_m: float
+    max_velocity_mps: float
+    max_attitude_rad: float
+    worst_t_s: float
+    tolerances: tuple[float, float, float]
+    inputs: dict
+    notes: list[str]
+    replayed: Solutions | None = None
+
+    @property
+    def passed(self) -> bool:
+        tp, tv, ta = self.tolerances
+        return (self.n_compared > 0 and self.n_recorded == self.n_replayed == self.n_compared
+                and self.max_position_m <= tp and self.max_velocity_mps <= tv and self.max_attitude_rad <= ta)
+
+    def text(self) -> str:
+        tp, tv, ta = self.tolerances
+        c = self.inputs
+        lines = [f"replay check: {self.n_compared} solutions compared (recorded {self.n_recorded}, "
+                 f"replayed {self.n_replayed})",
+                 f"  inputs: IMU {c.get('imu.received', 0)} accepted, "
+                 f"{sum(v for k, v in c.items() if k.startswith('imu.rejected'))} rejected, {c.get('imu.lost', 0)} lost; "
+                 f"cold-atom {c.get('cold_atom_gyro.received', 0)} gyro + {c.get('cold_atom_accel.received', 0)} accel; "
+                 f"altimeter {c.get('altimeter.received', 0)}",
+                 f"  max position difference {self.max_position_m:.3e} m   (tolerance {tp:g})",
+                 f"  max velocity difference {self.max_velocity_mps:.3e} m/s (tolerance {tv:g})",
+                 f"  max attitude difference {self.max_attitude_rad:.3e} rad (tolerance {ta:g})"]
+        if self.n_compared:
+            lines.append(f"  worst epoch t = {self.worst_t_s:.3f} s")
+        lines += [f"  note: {n}" for n in self.notes]
+        lines.append("  PASS" if self.passed else "  FAIL")
+        return "\n".join(lines)
+
+
+def compare(recorded: list[zm.NavSolution], replayed: Solutions,
+            tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS, DEFAULT_TOL_ATTITUDE_RAD),
+            inputs: dict | None = None, notes: list[str] | None = None) -> CheckResult:
+    """Compare at common epochs (ns)."""
+    notes = list(notes or [])
+    t_rec = np.array([s.t_ns for s in recorded], np.int64)
+    common, i_rec, i_rep = np.intersect1d(t_rec, replayed.t_ns, return_indices=True)
+    if len(common) != len(t_rec) or len(common) != len(replayed.t_ns):
+        notes.append(f"epochs differ: {len(t_rec) - len(common)} recorded only, "
+                     f"{len(replayed.t_ns) - len(common)} replayed only")
+    if not len(common):
+        return CheckResult(len(t_rec), len(replayed.t_ns), 0, math.inf, math.inf, math.inf, math.nan,
+                           tuple(tolerances), inputs or {}, notes, replayed)
+    rec = [recorded[i] for i in i_rec]
+    rows = replayed.rows[i_rep]
+    p1 = _ecef(np.array([s.lat_rad for s in rec]), np.array([s.lon_rad for s in rec]), np.array([s.alt_m for s in rec]))
+    p2 = _ecef(rows[:, kn.O_LAT], rows[:, kn.O_LON], rows[:, kn.O_H])
+    dp = np.linalg.norm(p1 - p2, axis=1)
+    dv = np.linalg.norm(np.array([s.vel_ned for s in rec]) - rows[:, kn.O_VEL:kn.O_VEL + 3], axis=1)
+    da = quat_angle(np.array([s.quat_nb for s in rec]), rows[:, kn.O_QUAT:kn.O_QUAT + 4])
+    tp, tv, ta = tolerances
+    worst = int(np.argmax(np.maximum.reduce([dp / tp, dv / tv, da / ta])))
+    return CheckResult(len(t_rec), len(replayed.t_ns), len(common), float(dp.max()), float(dv.max()),
+                       float(da.max()), float(common[worst]) * 1e-9, tuple(tolerances), inputs or {}, notes, replayed)
+
+
+def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs) -> list[str]:
+    """Things the live navigator reported that replay cannot reproduce (stale windows depend on timing)."""
+    notes = []
+    key = zm.key_nav_status(info.vehicle)
+    last = None
+    for _, _, d in rec.of_topic(key):
+        last = ms.from_mcap_json("qhil.NavStatus", d)
+    if last is not None:
+        stale = {k: v for k, v in last.counters.items() if k.endswith(".rejected.stale") and v}
+        if stale:
+            notes.append(f"the live navigator rejected late cold-atom windows {stale}; replay uses every window")
+        live_imu = last.counters.get("imu.received")
+        if live_imu is not None and live_imu != inputs.counters.get("imu.received"):
+            notes.append(f"the live navigator accepted {live_imu} IMU samples (last status), the recording "
+                         f"holds {inputs.counters.get('imu.received')}")
+    return notes
+
+
+def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS, DEFAULT_TOL_ATTITUDE_RAD),
+          rec: Recording | None = None, **config_changes) -> CheckResult:
+    """Replay a recording's inputs through the current navigator core and compare with its recorded output.
+
+    ``config_changes`` override :class:`hil.navigator.NavigatorConfig` fields (e.g. ``gyro_bias_walk``).
+    """
+    rec = rec or read(path)
+    info = run_info(rec)
+    inputs = decode_inputs(rec, info)
+    replayed = navigate(inputs, info, **config_changes)
+    return compare(recorded_solutions(rec, info), replayed, tolerances, inputs.counters,
+                   _live_notes(rec, info, inputs))
+
+
+def bless(path: str | Path, out: str | Path | None = None, result: CheckResult | None = None,
+          **config_changes) -> CheckResult:
+    """Rewrite a recording's solutions with the current core's output (after an intended change).
+
+    The recorded NavSolution stream and its ``/nav/location`` fixes get the
+    replayed position, velocity, attitude and bias estimates (accuracy and
+    flags kept); with ``config_changes`` the scenario metadata gets them too,
+    so the next check uses them.  A ``blessed`` metadata record says when, by
+    which version and by how much the solutions moved.  ``out`` defaults to
+    rewriting ``path`` in place.
+    """
+    rec = read(path)
+    info = run_info(rec)
+    if result is None:
+        result = check(path, rec=rec, **config_changes)
+    rep = result.replayed
+    if result.n_compared != result.n_recorded or result.n_replayed != result.n_recorded:
+        raise ValueError(f"{path}: replay gives different solution epochs ({result.n_replayed} vs "
+                         f"{result.n_recorded} recorded); regenerate the recording with its documented command")
+    by_t = {int(t): rep.rows[i] for i, t in enumerate(rep.t_ns)}
+    key = zm.key_nav_solution(info.vehicle)
+
+    def new_solution(data: bytes) -> zm.NavSolution:
+        s = ms.from_mcap_json("qhil.NavSolution", data)
+        r = by_t[s.t_ns]
+        return dataclasses.replace(s, lat_rad=float(r[kn.O_LAT]), lon_rad=float(r[kn.O_LON]), alt_m=float(r[kn.O_H]),
+                                   vel_ned=tuple(map(float, r[kn.O_VEL:kn.O_VEL + 3])),
+                                   quat_nb=tuple(map(float, r[kn.O_QUAT:kn.O_QUAT + 4])),
+                                   gyro_bias_est=tuple(map(float, r[kn.O_BIAS:kn.O_BIAS + 3])),
+                                   accel_bias_est=tuple(map(float, r[kn.O_BIAS + 3:kn.O_BIAS + 6])))
+    last_solution: list[zm.NavSolution] = []
+
+    def transform(topic, schema, log_ns, pub_ns, data):
+        if topic == key and schema == "qhil.NavSolution":
+            s = new_solution(data)
+            last_solution[:] = [s]
+            return ms.to_mcap_json(s)
+        if topic == TOPIC_NAV_LOCATION:
+            t = json.loads(data)["timestamp"]
+            t_ns = t["sec"] * 1_000_000_000 + t["nsec"]
+            if last_solution and last_solution[0].t_ns == t_ns:
+                return ms.to_location_fix(last_solution[0], json.loads(data).get("frame_id", "nav"))
+        return data
+
+    meta_changes = {}
+    if config_changes:
+        scn = dataclasses.replace(info.scenario, navigator=dataclasses.replace(info.scenario.navigator, **config_changes))
+        meta_changes["scenario"] = {"name": scn.name, "toml": dumps(scn)}
+    from services.recorder import qhil_version
+    blessed = {"wall_ns": str(time.time_ns()), "version": qhil_version(), "changes": json.dumps(config_changes),
+               "max_position_m": repr(result.max_position_m), "max_velocity_mps": repr(result.max_velocity_mps),
+               "max_attitude_rad": repr(result.max_attitude_rad)}
+    out = Path(out or path)
+    copy_records(path, out, transform, extra_metadata={"blessed": blessed}, replace_metadata=meta_changes)
+    return result
+
+
+# ---------------------------------------------------------------------------
+# Back onto the buses.
+
+@dataclass
+class ReplayStats:
+    sent: dict = field(default_factory=dict)
+    send_errors: int = 0
+    wall_s: float = 0.0
+
+
+_INPUT_SCHEMAS = {"qhil.CanFrame", "qhil.ColdAtomMeasurement", "qhil.AltimeterSample", "qhil.TruthSample"}
+
+
+def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, mav=None,
+                    inputs_only: bool = False, as_emulators: bool = False,
+                    stop: threading.Event | None = None) -> ReplayStats:
+    """Put a recording back on the buses, paced by source time at ``speed`` (see the module docstring).
+
+    Messages for a bus that is not given are skipped.  ``inputs_only``: only
+    the sensors' streams (CAN, cold-atom, altimeter, truth), not the
+    navigator's outputs or clock messages.
+    """
+    import can
+    from services.common import KEY_DONE, Pacer, StartSignal, publish_json
+    stop = stop or threading.Event()
+    info = run_info(rec)
+    stats = ReplayStats()
+    if not speed > 0:
+        raise ValueError(f"--speed must be > 0, got {speed}")
+    inputs_only = inputs_only or as_emulators
+    tokens = []
+    t_wall = time.monotonic()
+    if as_emulators:
+        if session is None:
+            raise ValueError("replay as emulators needs a Zenoh session")
+        start = StartSignal(session, info.vehicle)
+        tokens = [session.liveliness().declare_token(zm.key_health(info.vehicle, e)) for e in info.expect]
+        pacer = start.wait(stop)
+        if pacer is None:
+            for t in tokens:
+                t.undeclare()
+            return stats
+        pacer = Pacer(pacer.epoch_wall_ns, speed)
+    else:
+        first = min((m[2] for m in rec.messages), default=0)
+        pacer = Pacer(time.time_ns() - int(first / speed), speed)
+    encodings: dict[int, object] = {}
+    due = 0
+    try:
+        for cid, _, pub_ns, data in rec.messages:
+            if stop.is_set():
+                break
+            ch = rec.channels[cid]
+            if inputs_only and ch.schema not in _INPUT_SCHEMAS:
+                continue
+            due = max(due, pub_ns)
+            if not pacer.wait_until(due, stop):
+                break
+            if ch.schema == "qhil.CanFrame":
+                if bus is None:
+                    continue
+                f = ms.from_mcap_json(ch.schema, data)
+                msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_fd=f.is_fd,
+                                  is_extended_id=f.is_extended, bitrate_switch=f.bitrate_switch,
+                                  error_state_indicator=f.error_state_indicator, is_error_frame=f.is_error_frame,
+                                  is_remote_frame=f.is_remote_frame)
+                for _ in range(100):
+                    try:
+                        bus.send(msg)
+                        break
+                    except can.CanOperationError:
+                        time.sleep(0.0005)
+                else:
+                    stats.send_errors += 1
+                    continue
+            elif ch.schema == "qhil.MavlinkPacket":
+                if mav is None:
+                    continue
+                mav.write(ms.from_mcap_json(ch.schema, data).raw)
+            elif ch.schema == "foxglove.LocationFix":
+                continue
+            else:
+                if session is None or "zenoh_key" not in ch.metadata:
+                    continue
+                import zenoh
+                enc = encodings.get(cid)
+                if enc is None:
+                    enc = encodings[cid] = zenoh.Encoding(ch.metadata.get("zenoh_encoding", "zenoh/bytes"))
+                if ch.schema == "qhil.ZenohSample":
+                    doc = ms.from_mcap_json(ch.schema, data)
+                    if doc["kind"] == "delete":
+                        session.delete(doc["key_expr"])
+                    else:
+                        session.put(doc["key_expr"], doc["payload"], encoding=enc)
+                else:
+                    session.put(ch.metadata["zenoh_key"], zm.encode(ms.from_mcap_json(ch.schema, data)), encoding=enc)
+            stats.sent[ch.topic] = stats.sent.get(ch.topic, 0) + 1
+        if as_emulators:
+            for e in info.expect:
+                publish_json(session, KEY_DONE.format(vehicle=info.vehicle, service=e), {"t_end_ns": due, "count": 0})
+    finally:
+        for t in tokens:
+            t.undeclare()
+    stats.wall_s = time.monotonic() - t_wall
+    return stats
+
+
+def export_can(rec: Recording, out: str | Path, clock: str = "source", topic: str | None = None) -> int:
+    """Write a recording's CAN frames with python-can's ``can.Logger`` (format from the suffix:
+    ``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``).  ``clock`` "source": timestamps are scenario
+    seconds; "log": wall-clock receipt seconds.  Returns the number of frames written."""
+    import can
+    if clock not in ("source", "log"):
+        raise ValueError(f"--clock must be source or log, not {clock!r}")
+    n = 0
+    logger = can.Logger(str(out))
+    try:
+        for ch, log_ns, pub_ns, data in rec.of_schema("qhil.CanFrame"):
+            if topic is not None and ch.topic != topic:
+                continue
+            f = ms.from_mcap_json(ch.schema, data)
+            t = (pub_ns if clock == "source" else log_ns) * 1e-9
+            logger.on_message_received(can.Message(
+                timestamp=t, arbitration_id=f.arbitration_id, data=f.data, is_fd=f.is_fd, is_extended_id=f.is_extended,
+                bitrate_switch=f.bitrate_switch, error_state_indicator=f.error_state_indicator,
+                is_error_frame=f.is_error_frame, is_remote_frame=f.is_remote_frame, channel=f.channel or None))
+            n += 1
+    finally:
+        logger.stop()
+    return n
+
+
+__all__ = ["RunInfo", "run_info", "NavInputs", "decode_inputs", "navigate", "recorded_solutions", "compare",
+           "CheckResult", "check", "bless", "replay_to_buses", "export_can", "quat_angle", "RAW_ZENOH_PREFIX"]
