@@ -1,4 +1,5 @@
-"""The service subcommands of ``qhil``: run, imu, cold-atom, altimeter, navigator.
+"""The service subcommands of ``qhil``: run, imu, cold-atom, altimeter, navigator, record, recover,
+replay, export-can.
 
 Every command takes the same options where they apply:
 
@@ -173,6 +174,118 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_record(args) -> int:
+    import time
+    from services.common import EMULATORS, PeerWatch
+    from services.connections import check_mavlink, open_can
+    from services.recorder import Recorder
+    options, scn = _options(args), _scenario(args)
+    if args.mavlink:
+        check_mavlink(args.mavlink)
+    stop = _stop_event()
+    expect = [e for e in EMULATORS if e not in (args.without or [])]
+    buses = [(spec.split(":", 1)[1].replace("/", "_"), open_can(spec)) for spec in (args.can or [])]
+    with _session(args, args.zenoh_listen) as session:
+        rec = Recorder(args.file, session, buses, options, scn, args.mavlink,
+                       metadata={"mode": "record", "rate_hz": args.rate, "expect": expect,
+                                 "can": args.can or [], "zenoh": args.zenoh},
+                       flush_period_s=args.flush_period)
+        watch = PeerWatch(session, options.vehicle) if args.until_done else None
+        rec.start()
+        print(f"qhil record: recording to {args.file} (Ctrl-C to stop)", file=sys.stderr)
+        t0 = time.monotonic()
+        last_n, last_change = 0, time.monotonic()
+        try:
+            while not stop.wait(0.1):
+                now = time.monotonic()
+                if args.max_wall and now - t0 >= args.max_wall:
+                    break
+                if rec.received != last_n:
+                    last_n, last_change = rec.received, now
+                if watch is not None and watch.finished(expect) and now - last_change > 1.0:
+                    break
+        finally:
+            if watch is not None:
+                watch.close()
+            counts = rec.stop()
+    total = sum(counts.values())
+    print(f"qhil record: {total} messages on {len(counts)} channels in {args.file}", file=sys.stderr)
+    for topic, n in sorted(counts.items()):
+        print(f"  {n:9d}  {topic}", file=sys.stderr)
+    return 0
+
+
+def _cmd_recover(args) -> int:
+    from services.recorder import recover
+    counts = recover(args.broken, args.fixed)
+    print(f"qhil recover: wrote {args.fixed}: {counts['messages']} messages, {counts['channels']} channels, "
+          f"{counts['metadata']} metadata records")
+    return 0
+
+
+def _nav_changes(items) -> dict:
+    from services.connections import ConfigError
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--nav-set {item!r}: expected KEY=VALUE, e.g. gyro_bias_walk=1e-7")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = float(v) if any(ch in v for ch in ".eE") or v.lstrip("-").isdigit() else v
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def _cmd_replay(args) -> int:
+    from services import recording, replayer
+    from services.connections import check_mavlink, open_can, open_mavlink
+    changes = _nav_changes(args.nav_set)
+    if args.check or args.bless:
+        tol = (args.tol_position, args.tol_velocity, args.tol_attitude)
+        result = replayer.check(args.file, tol, **changes)
+        print(result.text())
+        if args.bless:
+            replayer.bless(args.file, args.out, result, **changes)
+            print(f"blessed: {args.out or args.file} now holds the current navigator's solutions "
+                  f"(they moved by up to {result.max_position_m:.3e} m, {result.max_velocity_mps:.3e} m/s, "
+                  f"{result.max_attitude_rad:.3e} rad)")
+            return 0
+        return 0 if result.passed else 1
+    rec = recording.read(args.file)
+    stop = _stop_event()
+    if args.mavlink:
+        check_mavlink(args.mavlink)
+    bus = open_can(args.can) if args.can else None
+    mav = open_mavlink(args.mavlink, 1, 191) if args.mavlink else None
+    try:
+        if args.zenoh:
+            with _session(args, args.zenoh_listen) as session:
+                stats = replayer.replay_to_buses(rec, args.speed, bus, session, mav, args.inputs_only,
+                                                 args.as_emulators, stop)
+        else:
+            stats = replayer.replay_to_buses(rec, args.speed, bus, None, mav, args.inputs_only, False, stop)
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        if mav is not None:
+            mav.close()
+    print(f"qhil replay: {sum(stats.sent.values())} messages in {stats.wall_s:.1f} s, send errors {stats.send_errors}",
+          file=sys.stderr)
+    for topic, n in sorted(stats.sent.items()):
+        print(f"  {n:9d}  {topic}", file=sys.stderr)
+    return 0
+
+
+def _cmd_export_can(args) -> int:
+    from services import recording, replayer
+    rec = recording.read(args.file)
+    topic = f"/can/{args.bus}" if args.bus else None
+    n = replayer.export_can(rec, args.out, args.clock, topic)
+    print(f"qhil export-can: {n} frames to {args.out}")
+    return 0
+
+
 def add_commands(sub) -> None:
     """Register the service subcommands on an argparse ``add_subparsers`` object."""
     from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
@@ -219,3 +332,61 @@ def add_commands(sub) -> None:
     n.add_argument("--out", default=None, help="directory to save the solutions and received inputs (navigator.npz)")
     n.set_defaults(func=_cmd_navigator)
 
+
+    rc = sub.add_parser("record", help="record every CAN frame, Zenoh sample (qhil/**) and MAVLink packet to MCAP")
+    _common(rc)
+    rc.add_argument("file", help="MCAP file to write")
+    rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
+    rc.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+    rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
+    rc.add_argument("--rate", type=float, default=10.0, help="the navigator's solution rate in Hz, for replay (default 10)")
+    rc.add_argument("--without", action="append", choices=("cold-atom-emulator", "altimeter-emulator"),
+                    help="an emulator the navigator runs without (for replay)")
+    rc.add_argument("--until-done", action="store_true",
+                    help="stop once every emulator reported done and the buses were quiet for 1 s")
+    rc.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
+    rc.add_argument("--flush-period", type=float, default=0.5,
+                    help="seconds between chunk flushes: the most a SIGKILL can lose (default 0.5)")
+    rc.set_defaults(func=_cmd_record)
+
+    rv = sub.add_parser("recover", help="salvage a recording whose recorder died (up to its last chunk)")
+    rv.add_argument("broken")
+    rv.add_argument("fixed")
+    rv.set_defaults(func=_cmd_recover)
+
+    rp = sub.add_parser("replay", help="put a recording back on the buses, or --check it against the navigator core")
+    rp.add_argument("file", help="MCAP recording")
+    rp.add_argument("--check", action="store_true",
+                    help="run the current navigator core over the recorded inputs and compare with the recorded "
+                         "solutions; exit 1 beyond tolerance")
+    rp.add_argument("--bless", action="store_true",
+                    help="with --check: rewrite the recording's solutions with the current core's output")
+    rp.add_argument("--out", default=None, help="with --bless: write here instead of in place")
+    from services.replayer import DEFAULT_TOL_ATTITUDE_RAD, DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS
+    rp.add_argument("--tol-position", type=float, default=DEFAULT_TOL_POSITION_M,
+                    help=f"position tolerance in m (default {DEFAULT_TOL_POSITION_M:g})")
+    rp.add_argument("--tol-velocity", type=float, default=DEFAULT_TOL_VELOCITY_MPS,
+                    help=f"velocity tolerance in m/s (default {DEFAULT_TOL_VELOCITY_MPS:g})")
+    rp.add_argument("--tol-attitude", type=float, default=DEFAULT_TOL_ATTITUDE_RAD,
+                    help=f"attitude tolerance in rad (default {DEFAULT_TOL_ATTITUDE_RAD:g})")
+    rp.add_argument("--nav-set", action="append", default=None, metavar="KEY=VALUE",
+                    help="override a navigator setting for the check, e.g. gyro_bias_walk=1e-7 (repeatable)")
+    rp.add_argument("--speed", type=float, default=1.0, help="replay pace, 1.0 = the scenario's own (default 1)")
+    rp.add_argument("--can", default=None, help="INTERFACE:CHANNEL to send the CAN frames on")
+    rp.add_argument("--zenoh", default=None, help="Zenoh endpoint to put the samples on, e.g. tcp/127.0.0.1:7447")
+    rp.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+    rp.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
+    rp.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
+    rp.add_argument("--mavlink", default=None, help="MAVLink link to send the recorded packets on")
+    rp.add_argument("--inputs-only", action="store_true", help="only the sensors' streams, not the navigator's output")
+    rp.add_argument("--as-emulators", action="store_true",
+                    help="stand in for the emulators before a live navigator (tokens, its start epoch, done)")
+    rp.set_defaults(func=_cmd_replay)
+
+    ex = sub.add_parser("export-can", help="write a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc")
+    ex.add_argument("file", help="MCAP recording")
+    ex.add_argument("out", help="output file; the suffix picks the format")
+    ex.add_argument("--clock", choices=("source", "log"), default="source",
+                    help="timestamps: scenario time (source, default) or receipt wall time (log)")
+    ex.add_argument("--bus", default=None, help="only this bus (the NAME of /can/NAME)")
+    ex.set_defaults(func=_cmd_export_can)
