@@ -130,12 +130,12 @@ class NavigatorService:
                 if msg.arbitration_id == fd_id:
                     sample = imu_can.decode_fd(bytes(msg.data))
                 elif msg.arbitration_id in classic:
-                    before = self.reassembler.counters
+                    before = self.reassembler.counters()
                     sample = self.reassembler.feed(msg.arbitration_id, bytes(msg.data))
-                    after = self.reassembler.counters
-                    for reason, n in after.items():
-                        if n > before.get(reason, 0):
-                            self.counters.reject("imu", reason, "classic multi-frame sample rejected")
+                    after = self.reassembler.counters()
+                    for name, n in after.items():
+                        if name.startswith("rejected.") and n > before.get(name, 0):
+                            self.counters.reject("imu", name.split(".", 1)[1], "classic multi-frame sample rejected")
                     if sample is None:
                         continue
                 else:
