@@ -1,0 +1,171 @@
+"""The recorder on real buses (python-can virtual bus, Zenoh sessions, MAVLink over UDP on 127.0.0.1):
+every frame and sample kept as it was, source times, and crash safety under SIGKILL."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from protocols import imu_can, mavlink_mapping as mm, mcap_schemas as ms, zenoh_messages as zm
+from services import recording
+from services.common import RunOptions
+from services.connections import open_can, open_zenoh
+from services.recorder import Recorder, recover
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(pred, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_records_every_bus_as_it_was(tmp_path) -> None:
+    path = tmp_path / "r.mcap"
+    channel = f"virtual:rec-{os.getpid()}-{id(path)}"
+    counts = imu_can.ImuCounts(7, 35_000_000, (1, -2, 3), (4, 5, -6), int(imu_can.NOMINAL_STATUS))
+    fd = imu_can.encode_fd_counts(counts)
+    classic = imu_can.encode_classic_counts(imu_can.ImuCounts(8, 40_000_000, (9, 9, 9), (1, 1, 1),
+                                                              int(imu_can.NOMINAL_STATUS)))
+    sent = [can.Message(arbitration_id=0x108, data=fd, is_fd=True, bitrate_switch=True, is_extended_id=False)]
+    sent += [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in classic]
+    sent += [can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True),
+             can.Message(arbitration_id=0x108, data=fd[:-1] + bytes([fd[-1] ^ 1]), is_fd=True, is_extended_id=False)]
+    alt = zm.AltimeterSample(3, 50_000_000, 3001.5, 0.5, True)
+    sol = zm.NavSolution(60_000_000, math.radians(51.0), math.radians(-0.2), 3000.0, (100.0, 1.0, 0.0),
+                         (1.0, 0.0, 0.0, 0.0), 5.0, 1.0, (0.0,) * 3, (0.0,) * 3, 1)
+    bad = bytearray(zm.encode(alt))
+    bad[10] ^= 0xFF
+    mav_port = _free_port(socket.SOCK_DGRAM)
+    with open_zenoh(None, True) as session, open_can(channel) as tx:
+        rec = Recorder(path, session, [("bus0", open_can(channel))], RunOptions(vehicle="t1"), None,
+                       mavlink=f"udpin:127.0.0.1:{mav_port}").start()
+        for m in sent:
+            tx.send(m)
+        session.put("qhil/t1/altimeter", zm.encode(alt))
+        session.put("qhil/t1/nav/solution", zm.encode(sol))
+        session.put("qhil/t1/altimeter", bytes(bad))
+        session.put("qhil/t1/clock/start", b'{"epoch_wall_ns": 1, "speed": 1.0}')
+        session.put("elsewhere/x", b"not recorded")
+        packet = mm.MavlinkPacker().pack(mm.global_position_int(sol))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+            assert _wait(lambda: (udp.sendto(packet, ("127.0.0.1", mav_port)), rec.counts.get("/mavlink"))[1], 5)
+        assert _wait(lambda: rec.received >= len(sent) + 6)
+        rec.stop()
+    r = recording.read(path)
+    frames = [(pt, ms.from_mcap_json("qhil.CanFrame", d)) for _, pt, d in r.of_topic("/can/bus0")]
+    assert [(f.arbitration_id, f.data, f.is_fd, f.is_extended) for _, f in frames] == \
+        [(m.arbitration_id, bytes(m.data), m.is_fd, m.is_extended_id) for m in sent]
+    assert frames[0][1].bitrate_switch and not frames[1][1].bitrate_switch
+    # source time: the FD frame's own tag; classic frames 0..4 the previous sample's, frame 5 its own
+    assert [pt for pt, _ in frames[:7]] == [35_000_000] * 6 + [40_000_000]
+    alts = r.of_topic("qhil/t1/altimeter")
+    assert len(alts) == 1 and alts[0][1] == 50_000_000
+    assert ms.from_mcap_json("qhil.AltimeterSample", alts[0][2]) == alt
+    raw = [ms.from_mcap_json("qhil.ZenohSample", d) for _, _, d in r.of_topic("/zenoh/raw/qhil/t1/altimeter")]
+    assert [x["payload"] for x in raw] == [bytes(bad)]
+    assert len(r.of_topic("/zenoh/raw/qhil/t1/clock/start")) == 1
+    assert not any("elsewhere" in c.topic for c in r.channels.values())
+    assert [pt for _, pt, _ in r.of_topic("/nav/location")] == [60_000_000]
+    pkts = [ms.from_mcap_json("qhil.MavlinkPacket", d) for _, _, d in r.of_topic("/mavlink")]
+    assert pkts[0].raw == packet
+    assert r.of_topic("/mavlink")[0][1] == mm.time_boot_ms(sol.t_ns) * 1_000_000
+    assert r.metadata["qhil"]["vehicle"] == "t1"
+
+
+def test_recover_a_truncated_file(tmp_path) -> None:
+    """Cutting a finished recording anywhere leaves a prefix that recover turns into a valid file."""
+    src = ROOT / "recordings" / "imu-faults.mcap"
+    full = recording.read(src)
+    data = src.read_bytes()
+    for frac in (0.3, 0.77):
+        cut = tmp_path / f"cut{frac}.mcap"
+        cut.write_bytes(data[:int(len(data) * frac)])
+        fixed = tmp_path / f"fixed{frac}.mcap"
+        got = recover(cut, fixed)
+        back = recording.read(fixed)
+        assert 0 < got["messages"] == len(back.messages) < len(full.messages)
+        assert [m[1:] for m in back.messages] == [m[1:] for m in full.messages[:len(back.messages)]]
+        assert back.metadata["qhil"] == full.metadata["qhil"]
+        from mcap.reader import make_reader
+        with open(fixed, "rb") as f:
+            assert make_reader(f).get_summary().statistics.message_count == got["messages"]
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
+    """A `qhil record` process fed over Zenoh (tcp/127.0.0.1) and SIGKILLed mid-run keeps every
+    message it received up to about one second before the kill."""
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "killed.mcap"
+    with open_zenoh(endpoint, True) as session:
+        up = threading.Event()
+        watch = session.liveliness().declare_subscriber(
+            "qhil/crash1/health/recorder", lambda s: up.set(), history=True)
+        proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "record", str(out), "--zenoh", endpoint,
+                                 "--vehicle", "crash1", "--flush-period", "0.5"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            assert up.wait(30), "recorder never came up"
+            pub = session.declare_publisher("qhil/crash1/altimeter")
+            put_wall: list[float] = []
+            rate_hz = 200.0
+            k = 0
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 3.0:
+                pub.put(zm.encode(zm.AltimeterSample(k, (k + 1) * 5_000_000, 3000.0, 0.1, True)))
+                put_wall.append(time.monotonic())
+                k += 1
+                time.sleep(1.0 / rate_hz)
+            kill_at = time.monotonic()
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+            pub.undeclare()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            watch.undeclare()
+    fixed = tmp_path / "fixed.mcap"
+    recover(out, fixed)
+    got = [ms.from_mcap_json("qhil.AltimeterSample", d).seq for _, _, d in
+           recording.read(fixed).of_topic("qhil/crash1/altimeter")]
+    assert got == list(range(len(got))), "the salvaged messages are not a gap-free prefix"
+    must_have = sum(1 for w in put_wall if w < kill_at - 1.0)
+    assert len(got) >= must_have > 0, (len(got), must_have, len(put_wall))
+    print(f"SIGKILL: {len(put_wall)} sent, {len(got)} salvaged, {must_have} sent more than 1 s before the kill")
+    assert recording.read(fixed).metadata["qhil"]["vehicle"] == "crash1"
+
+
+@pytest.mark.parametrize("framing", ["fd", "classic"])
+def test_embedded_run_records(tmp_path, framing) -> None:
+    from hil import scenario
+    from services.pipeline import run_embedded
+    from services import replayer
+    path = tmp_path / "run.mcap"
+    res = run_embedded(scenario.load(), RunOptions(speed=400.0, duration_s=10.0), "udpout:127.0.0.1:%d"
+                       % _free_port(socket.SOCK_DGRAM), framing, 10.0, str(path))
+    r = recording.read(path)
+    topics = r.topics()
+    assert topics["/can/virtual"] == 10 * 200 * (6 if framing == "classic" else 1)
+    assert topics["qhil/qhil1/nav/solution"] == len(res.calibrated.t_ns) == 100
+    assert topics["/mavlink"] >= 4 * 100
+    assert replayer.check(path, rec=r).passed
