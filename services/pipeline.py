@@ -122,7 +122,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             exe + ["cold-atom"] + common,
             exe + ["altimeter"] + common]
     if record:
-        cmds.append(exe + ["record", record, "--can", can] + common)
+        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done"] + common)
     procs = []
     try:
         for i, c in enumerate(cmds):
