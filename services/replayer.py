@@ -28,10 +28,11 @@ tokens, the navigator's start epoch, inputs only, then their done messages.
 """
 from __future__ import annotations
 
-import base64
+import binascii
 import dataclasses
 import json
 import math
+import re
 import threading
 import time
 import tomllib
@@ -104,6 +105,11 @@ def _count(c: dict, key: str, n: int = 1) -> None:
 
 _FD_DTYPE = np.dtype([("seq", "<u2"), ("status", "<u2"), ("tlo", "<u4"), ("thi", "<u2"), ("pad", "<u2"),
                       ("counts", "<i4", (6,)), ("reserved", "V24"), ("crc", "<u4")])
+_CAN_FAST = re.compile(rb'\{"timestamp":\{"sec":\d+,"nsec":\d+\},"arbitration_id":(\d+),"is_fd":(?:true|false),'
+                       rb'"is_extended":(?:true|false),"dlc":\d+,"data":"([A-Za-z0-9+/=]*)","channel":"[^"\\]*"'
+                       rb'(?:,"bitrate_switch":true)?\}')
+"""A qhil.CanFrame document of a data frame exactly as the recorder writes it (no error/remote flag): the
+two fields replay needs without building a dict; anything else goes through ``json.loads``."""
 _LSB = np.array([imu_can.LSB_DTHETA_RAD] * 3 + [imu_can.LSB_DV_MPS] * 3)
 
 
@@ -118,7 +124,8 @@ def _imu_samples(rec: Recording, base_id: int, counters: dict):
     fd_id, classic = ids.fd, set(ids.classic)
     reasm = imu_can.ClassicReassembler(base_id)
     can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
-    loads, b64 = json.loads, base64.b64decode
+    loads, b64 = json.loads, binascii.a2b_base64
+    fast = _CAN_FAST.fullmatch
     fd_order, fd_data = [], []
     cl = []
     order = 0
@@ -126,13 +133,18 @@ def _imu_samples(rec: Recording, base_id: int, counters: dict):
         if cid not in can_ids:
             continue
         order += 1
-        d = loads(data)
-        if d.get("is_error_frame"):
-            _count(counters, "imu.rejected.error_frame")
-            continue
-        arb = d["arbitration_id"]
+        m = fast(data)
+        if m is not None:
+            arb, b64data = m.groups()
+            arb = int(arb)
+        else:
+            d = loads(data)
+            if d.get("is_error_frame"):
+                _count(counters, "imu.rejected.error_frame")
+                continue
+            arb, b64data = d["arbitration_id"], d["data"]
         if arb == fd_id:
-            payload = b64(d["data"])
+            payload = b64(b64data)
             if len(payload) != imu_can.FD_LENGTH:
                 _count(counters, "imu.rejected.length")
                 continue
@@ -140,7 +152,7 @@ def _imu_samples(rec: Recording, base_id: int, counters: dict):
             fd_data.append(payload)
         elif arb in classic:
             before = reasm.rejected_total
-            smp = reasm.feed(arb, b64(d["data"]))
+            smp = reasm.feed(arb, b64(b64data))
             if reasm.rejected_total > before:
                 _count(counters, "imu.rejected.classic", reasm.rejected_total - before)
             if smp is not None:
