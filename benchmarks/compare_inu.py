@@ -21,8 +21,6 @@ Data and conventions (SI units: rad, m, s):
   200 Hz steps, through ``mech(hae_t=...)``, which overrides height and down
   velocity every step.  The "free" rows integrate the vertical channel with no
   aiding at all (both libraries).
-- The last row feeds inu its own inverse mechanisation (``inu.mech_inv``) of the
-  truth path sampled at 200 Hz, i.e. inu's ideal data for inu's integrator.
 - Horizontal drift uses qhil's ``earth.horizontal_error`` at the true height.
 - Wall time: qhil after a numba warm-up; inu as shipped (pure Python loop).
 
@@ -94,15 +92,6 @@ def main():
         vert_inu = "altimeter (interp. 200 Hz)" if hold else "free"
         rows.append(("inu", "mech (fwd Euler)", vert_inu, "qhil increments / T",
                      run_inu(fl, f_b, w_b, llh0, vne0, rpy0, hae_held if hold else None)))
-
-    # inu's own ideal sensors: inverse mechanisation of the truth sampled at 200 Hz.
-    tk = np.arange(len(fl.imu_truth) + 1) * T
-    tr = fl.trajectory.state(tk)
-    llh_t = np.column_stack([tr["lat"], tr["lon"], tr["h"]])
-    f_inv, w_inv = inu.mech_inv(llh_t, tr["euler"], T)
-    vne0_inv = inu.llh_to_vne(llh_t[:3], T)[0]  # mech_inv's finite-difference velocity at t = 0
-    rows.append(("inu", "mech (fwd Euler)", "altimeter (interp. 200 Hz)", "inu.mech_inv of truth",
-                 run_inu(fl, f_inv, w_inv, llh0, vne0_inv, rpy0, tr["h"])))
 
     t_end = min(r[4][0][-1] for r in rows)  # last 1 s epoch every run reached
     print(f"Brighton-Edinburgh, error-free sensors, {fl.duration_s:.0f} s ({fl.duration_s / 60:.1f} min) at "
