@@ -1,0 +1,78 @@
+"""A standalone MAVLink receiver: listens on a pymavlink connection and writes what it got as JSON lines.
+
+Used by the QEMU/vcan0 test and the benchmarks as the *consumer* process of
+the navigator's MAVLink stream (a separate process, as a ground station would be).
+
+    python tests/mavlink_receiver.py --url udpin:127.0.0.1:14561 --out rx.jsonl \
+        [--ready FILE] [--idle-exit SECONDS]
+
+Each line is one message: ``{"rx_mono_ns": <CLOCK_MONOTONIC ns at receipt>,
+"type": "GLOBAL_POSITION_INT", ...fields as pymavlink's to_dict()}`` (units as
+on the wire: lat/lon degE7, alt mm, vx/vy/vz cm/s, hdg cdeg).  Messages are kept
+in memory and written once at exit (SIGINT, SIGTERM, or ``--idle-exit`` seconds
+after the last message), so a slow filesystem never delays reception.
+``--ready`` is created once the socket is bound.  Exit code 0.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+KEEP = ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "ATTITUDE", "ESTIMATOR_STATUS", "HEARTBEAT", "SYS_STATUS")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--url", required=True, help="pymavlink connection, e.g. udpin:127.0.0.1:14561")
+    p.add_argument("--out", required=True, help="JSON-lines file written at exit")
+    p.add_argument("--ready", default=None, help="file created once listening")
+    p.add_argument("--idle-exit", type=float, default=0.0, help="exit this many s after the last message (0: never)")
+    a = p.parse_args(argv)
+    if not a.url.split(":")[1].startswith("127."):
+        p.error("--url must be on 127.0.0.1")
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    conn = mavutil.mavlink_connection(a.url, dialect="common")
+    if a.ready:
+        open(a.ready, "w").close()
+    got: list[tuple[int, object]] = []
+    last = None
+    while not stop.is_set():
+        msg = conn.recv_match(blocking=True, timeout=0.2)
+        if msg is None:
+            if a.idle_exit and last is not None and time.monotonic() - last > a.idle_exit:
+                break
+            continue
+        now = time.monotonic_ns()
+        last = now * 1e-9
+        if msg.get_type() in KEEP:
+            got.append((now, msg))
+    conn.close()
+    tmp = a.out + ".tmp"
+    with open(tmp, "w") as f:
+        for now, msg in got:
+            d = msg.to_dict()
+            d["rx_mono_ns"] = now
+            d["type"] = d.pop("mavpackettype")
+            f.write(json.dumps(d) + "\n")
+    os.replace(tmp, a.out)
+    print(f"mavlink-receiver: {len(got)} messages to {a.out}", file=sys.stderr)
+    return 0
+
+
+def read(path) -> list[dict]:
+    """The messages a receiver wrote, in receipt order."""
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Services as separate processes on a real vcan0 (stock Debian kernel in QEMU) equal the embedded run.
+
+Marker ``vm``; skipped with the reason when qemu, a /boot kernel, busybox or vng
+is missing.  About 4 minutes: guest boot ~20 s, staging ~25 s, 60 s of
+scenario time at 0.5x (the guest emulates the CPU ~20x slower), start-up and
+the run's summary.  Inside the guest: ``qhil run --can socketcan:vcan0 --zenoh
+tcp/127.0.0.1:7447 --mavlink udpout:127.0.0.1:14561`` starts the navigator and
+the three emulators as processes; a separate receiver process
+(``tests/mavlink_receiver.py``) records the MAVLink stream into the shared
+directory.  On the host: the same scenario, seed and duration, embedded.
+
+Equality.  The navigator's output depends on the data only (its horizon), so
+the two runs must agree message for message.  Arithmetic must also agree:
+the guest's emulated CPU runs numba kernels compiled for a *generic* x86-64
+(no FMA), which changes the height by ~1 mm after 20 s against native code,
+so the host's embedded run uses the same generic code (``NUMBA_CPU_NAME``);
+numpy's own SIMD paths then leave differences ~1e-14 relative, well below one
+wire LSB (1e-7 deg, 1 mm, 1 cm/s), which may flip a rounding at most once in a
+while: the test allows 1 LSB and requires almost every message bit-equal.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mavlink_expect
+import mavlink_receiver
+import vm_harness as vm
+
+REASON = vm.missing()
+pytestmark = [pytest.mark.vm, pytest.mark.skipif(REASON is not None, reason=f"no QEMU guest: {REASON}")]
+
+DURATION_S, SPEED, SEED = 60.0, 0.5, 3
+
+
+def test_processes_on_real_vcan0_stream_equals_embedded_run(tmp_path):
+    stage = tmp_path / "stage"
+    vm.prepare_host_caches(stage)
+    env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(stage / "numba"))
+    emb = tmp_path / "embedded"
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
+                        "--mavlink", "", "--out", str(emb)], cwd=vm.ROOT, env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+
+    guest_out = tmp_path / "guest"
+    guest_out.mkdir()
+    script = vm.write_script(guest_out, vm.pipeline_body(guest_out, SPEED, DURATION_S, SEED), stage)
+    boot = vm.boot(script, tmp_path, timeout_s=480)
+    log = (guest_out / "guest.log").read_text() if (guest_out / "guest.log").exists() else boot.stdout[-3000:]
+    assert boot.returncode == 0 and (guest_out / "guest.rc").exists(), f"guest failed:\n{log}\n{boot.stderr[-3000:]}"
+    run_log = (guest_out / "run.log").read_text()
+    assert (guest_out / "run.rc").read_text().strip() == "0", run_log
+    assert (guest_out / "receiver.rc").read_text().strip() == "0", (guest_out / "receiver.log").read_text()
+
+    nav = np.load(guest_out / "run" / "navigator.npz")
+    counters = __import__("json").loads(str(nav["counters"]))
+    assert counters["imu.received"] == int(DURATION_S * 200) and counters["imu.lost"] == 0, counters
+    assert counters["imu.rejected"] == 0, counters
+
+    ref = np.load(emb / "run_solutions.npz")
+    home = float(nav["initial"][2])
+    expected = mavlink_expect.global_position_ints(ref["t_ns"], ref["rows"], home)
+    got = [m for m in mavlink_receiver.read(guest_out / "mavlink.jsonl") if m["type"] == "GLOBAL_POSITION_INT"]
+    assert len(expected) == int(DURATION_S * 10)
+    # complete, in order, no duplicates: every solution of the embedded run arrived once
+    assert [m["time_boot_ms"] for m in got] == [m["time_boot_ms"] for m in expected]
+    cmp = mavlink_expect.compare(got, expected)
+    assert all(v <= 1 for v in cmp["worst"].values()), cmp
+    assert cmp["differing"] <= len(expected) // 100, cmp
+    # the navigator's float solutions agree to rounding
+    np.testing.assert_array_equal(nav["t_ns"], ref["t_ns"])
+    np.testing.assert_allclose(nav["rows"][:, :3], ref["rows"][:, :3], rtol=0, atol=1e-9)
+    for kind in ("ATTITUDE_QUATERNION", "ESTIMATOR_STATUS"):
+        assert sum(m["type"] == kind for m in mavlink_receiver.read(guest_out / "mavlink.jsonl")) == len(expected)
