@@ -1,0 +1,43 @@
+"""Bad connection strings fail at start-up with exit code 2 and one line saying what to fix.
+
+Each case is a command a user could type; the expected words in the message are what the user
+must change (the interface, the address, the port), so a test fails if the message says nothing useful.
+"""
+import subprocess
+import sys
+
+import pytest
+
+CASES = [
+    (["navigator", "--can", "vcan0"], "INTERFACE:CHANNEL"),
+    (["navigator", "--can", "udp_multicast:224.0.0.1"], "udp_multicast"),
+    (["navigator", "--can", "nosuchbus:x"], "unknown python-can interface"),
+    (["navigator", "--can", "virtual:x", "--mavlink", "udpout:10.1.2.3:14550"], "127.0.0.1"),
+    (["navigator", "--can", "virtual:x", "--mavlink", "udpbcast:127.0.0.1:14550"], "broadcast"),
+    (["navigator", "--can", "virtual:x", "--mavlink", "udpout:127.0.0.1:99999"], "port"),
+    (["navigator", "--can", "virtual:x", "--mavlink", "carrier-pigeon"], "expected udpout"),
+    (["navigator", "--can", "virtual:x", "--zenoh", "tcp/192.0.2.7:7447"], "loopback"),
+    (["navigator", "--can", "virtual:x", "--zenoh", "7447"], "tcp/127.0.0.1"),
+    (["navigator", "--can", "virtual:x", "--mavlink-signing-key", "/nonexistent/key"], "cannot read"),
+    (["run", "--speed", "0"], "--speed"),
+    (["run", "--scenario", "/nonexistent.toml"], "nonexistent"),
+]
+
+
+@pytest.mark.parametrize("argv,words", CASES, ids=[" ".join(c[0][:3]) for c in CASES])
+def test_bad_string_one_line(argv, words, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "hil.cli", *argv], capture_output=True, text=True, timeout=60,
+                       cwd=tmp_path)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2, p.stderr
+    assert len(lines) == 1, p.stderr
+    assert words in lines[0]
+
+
+def test_bad_signing_key_content(tmp_path):
+    key = tmp_path / "key"
+    key.write_text("not a key")
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "navigator", "--can", "virtual:x",
+                        "--mavlink-signing-key", str(key)], capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and str(key) in lines[0], p.stderr
