@@ -1,0 +1,100 @@
+"""A real ground station receives the navigator's MAVLink stream: MAVProxy, headless, writing a tlog.
+
+``qhil run --mavlink udpout:127.0.0.1:PORT`` (embedded) sends to MAVProxy
+listening on ``udpin:127.0.0.1:PORT``; the tlog is read back with pymavlink and
+every GLOBAL_POSITION_INT must equal the navigator's solution of the same time
+(``run_solutions.npz``) in wire units (lat/lon degE7, alt mm, cm/s, cdeg).
+Skipped when MAVProxy is not installed (``pip install MAVProxy``).
+"""
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mavlink_expect
+
+MAVPROXY = shutil.which("mavproxy.py", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy)")
+
+DURATION_S = 60.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def udp_port_taken(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
+
+
+def home_height(duration_s: float) -> float:
+    """The navigator's home (initial) ellipsoidal height, as NavigatorService computes it."""
+    from hil import scenario
+    from hil.trajectory import Trajectory
+    scn = scenario.load(None)
+    return float(Trajectory(scn.route, duration_s).state(0.0)["h"][0])
+
+
+def read_tlog(path: Path, kind: str) -> list[dict]:
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while (m := log.recv_match(type=kind)) is not None:
+        out.append(m.to_dict())
+    log.close()
+    return out
+
+
+def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
+    port = free_udp_port()
+    tlog = tmp_path / "run.tlog"
+    gcs = subprocess.Popen([MAVPROXY, "--master", f"udpin:127.0.0.1:{port}", "--daemon", "--logfile", str(tlog),
+                            "--state-basedir", str(tmp_path), "--default-modules", ""],
+                           cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not udp_port_taken(port):
+            assert gcs.poll() is None and time.monotonic() < deadline, "MAVProxy did not start listening"
+            time.sleep(0.2)
+        out = tmp_path / "run"
+        # 20x: 200 solutions/s (800 messages/s), which MAVProxy keeps up with on a loaded 2-core machine
+        r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", str(DURATION_S), "--speed", "20",
+                            "--mavlink", f"udpout:127.0.0.1:{port}", "--out", str(out)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        time.sleep(2.0)  # let MAVProxy drain and write
+    finally:
+        gcs.send_signal(signal.SIGTERM)
+        try:
+            gcs_out = gcs.communicate(timeout=20)[0]
+        except subprocess.TimeoutExpired:
+            gcs.kill()
+            gcs_out = gcs.communicate()[0]
+    assert tlog.exists() and tlog.stat().st_size > 0, gcs_out
+    sol = np.load(out / "run_solutions.npz")
+    expected = mavlink_expect.global_position_ints(sol["t_ns"], sol["rows"], home_height(DURATION_S))
+    got = read_tlog(tlog, "GLOBAL_POSITION_INT")
+    assert len(expected) == int(DURATION_S * 10)
+    assert [m["time_boot_ms"] for m in got] == [m["time_boot_ms"] for m in expected]
+    cmp = mavlink_expect.compare(got, expected)
+    assert cmp["differing"] == 0, cmp  # same process, same arithmetic: bit-equal
+    assert len(read_tlog(tlog, "HEARTBEAT")) >= DURATION_S - 1

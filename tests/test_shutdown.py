@@ -1,0 +1,89 @@
+"""SIGINT and SIGTERM stop the services cleanly: exit code 0, sessions closed, outputs written.
+
+Real processes, real signals: ``qhil run`` (embedded) mid-flight, and a
+``qhil navigator`` process that has started the clock with its emulators
+connected over Zenoh on a free loopback port.
+"""
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+QHIL = [sys.executable, "-m", "hil.cli"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float) -> list[str]:
+    """Read ``proc``'s stderr until a line contains ``needle``; the lines read."""
+    lines, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f"no {needle!r} within {timeout_s} s: {''.join(lines)}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
+    out = tmp_path / "run"
+    p = subprocess.Popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink", "", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_line(p, "embedded pipeline", 60)
+        time.sleep(4.0)  # the clock starts 0.3 s after every emulator is up; a few seconds of flight
+        t0 = time.monotonic()
+        p.send_signal(sig)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, stderr
+    assert time.monotonic() - t0 < 30
+    assert "qhil run:" in stdout and "IMU samples received" in stdout
+    sol = np.load(out / "run_solutions.npz")
+    assert 0 < len(sol["t_ns"]) < 600 * 10  # stopped mid-run, what it had is saved
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig):
+    zenoh = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--speed", "1", "--duration", "600", "--zenoh", zenoh]
+    nav = subprocess.Popen(QHIL + ["navigator", "--can", f"virtual:nav-{sig}", "--listen", "--out",
+                                   str(tmp_path)] + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    emus = []
+    try:
+        time.sleep(1.0)
+        emus = [subprocess.Popen(QHIL + cmd + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                for cmd in (["imu", "--can", f"virtual:imu-{sig}"], ["cold-atom"], ["altimeter"])]
+        time.sleep(8.0)  # imports, flight computation, start-up handshake, then a few seconds of the clock
+        assert nav.poll() is None and all(e.poll() is None for e in emus)
+        nav.send_signal(sig)
+        _, nav_err = nav.communicate(timeout=30)
+        assert nav.returncode == 0, nav_err
+        assert "navigator:" in nav_err
+        assert (tmp_path / "navigator.npz").exists()
+        counters = __import__("json").loads(str(np.load(tmp_path / "navigator.npz")["counters"]))
+        assert counters["altimeter.received"] > 0  # the clock had started: the emulators were streaming
+        for e in emus:
+            e.send_signal(sig)
+        for e in emus:
+            _, err = e.communicate(timeout=30)
+            assert e.returncode == 0, err
+    finally:
+        for p in [nav] + emus:
+            if p.poll() is None:
+                p.kill()
