@@ -36,6 +36,7 @@ from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
 from services.common import EMULATORS, KEY_START, PeerWatch, RunOptions, publish_json
+from services.trace import LatencyTrace
 
 log = logging.getLogger("qhil.navigator")
 STALE_NS = 3_000_000_000
@@ -109,6 +110,7 @@ class NavigatorService:
         self._status_prev: zm.NavStatus | None = None
         self._next_status_ns = 0
         self.flags = int(NavFlags.SOLUTION_VALID)
+        self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
 
     # -- inputs -----------------------------------------------------------
     def _can_reader(self, stop: threading.Event):
@@ -143,6 +145,8 @@ class NavigatorService:
             except ProtocolError as exc:
                 self.counters.reject("imu", exc.reason.value if hasattr(exc.reason, "value") else str(exc.reason), str(exc))
                 continue
+            if self.trace is not None:
+                self.trace.imu_received(sample.t_ns)
             self.queue.put(("imu", sample))
 
     def _on_zenoh(self, stream: str, kind):
@@ -253,6 +257,8 @@ class NavigatorService:
             if self.mav is not None:
                 for m in mm.solution_messages(ns, home_alt_m=self.initial.h):
                     self.mav.mav.send(m)
+            if self.trace is not None:
+                self.trace.solution_sent(t)
             if t >= self._next_status_ns:
                 self._next_status_ns = (t // 1_000_000_000 + 1) * 1_000_000_000
                 self._status(t, flags)
@@ -313,6 +319,8 @@ class NavigatorService:
             watch.close()
             for s in subs:
                 s.undeclare()
+            if self.trace is not None:
+                self.trace.save()
 
     def received_imu(self) -> tuple[np.ndarray, np.ndarray]:
         """Every accepted IMU sample: end times (int64 ns) and increments (n, 6)."""
