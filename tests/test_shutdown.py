@@ -6,6 +6,7 @@ connected over Zenoh on a free loopback port.
 """
 from __future__ import annotations
 
+import json
 import signal
 import socket
 import subprocess
@@ -76,7 +77,7 @@ def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig)
         assert nav.returncode == 0, nav_err
         assert "navigator:" in nav_err
         assert (tmp_path / "navigator.npz").exists()
-        counters = __import__("json").loads(str(np.load(tmp_path / "navigator.npz")["counters"]))
+        counters = json.loads(str(np.load(tmp_path / "navigator.npz")["counters"]))
         assert counters["altimeter.received"] > 0  # the clock had started: the emulators were streaming
         for e in emus:
             e.send_signal(sig)

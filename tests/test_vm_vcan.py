@@ -20,6 +20,7 @@ while: the test allows 1 LSB and requires almost every message bit-equal.
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -58,7 +59,7 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(tmp_path):
     assert (guest_out / "receiver.rc").read_text().strip() == "0", (guest_out / "receiver.log").read_text()
 
     nav = np.load(guest_out / "run" / "navigator.npz")
-    counters = __import__("json").loads(str(nav["counters"]))
+    counters = json.loads(str(nav["counters"]))
     assert counters["imu.received"] == int(DURATION_S * 200) and counters["imu.lost"] == 0, counters
     assert counters["imu.rejected"] == 0, counters
 

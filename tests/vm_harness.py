@@ -30,6 +30,7 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import sysconfig
@@ -189,7 +190,7 @@ echo $? > {out}/guest.rc
 """
 
 
-def boot(script: Path, rwdir: Path, timeout_s: float, memory: str = "3G", cpus: int | None = None
+def boot(script: Path, rwdir: Path, timeout_s: float, memory: str = "2G", cpus: int | None = None
          ) -> subprocess.CompletedProcess:
     """Boot the newest /boot kernel in QEMU (no KVM) and run ``script`` in it as root; returns vng's result."""
     cmd = [vng(), "--run", str(newest_kernel()), "--disable-kvm", "--user", "root", "--memory", memory,
@@ -198,8 +199,16 @@ def boot(script: Path, rwdir: Path, timeout_s: float, memory: str = "3G", cpus: 
         cmd += ["--cpus", str(cpus)]
     env = dict(os.environ, PATH=f"{BIN}:{os.environ.get('PATH', '')}")
     t0 = time.monotonic()
-    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s,
-                       stdin=subprocess.DEVNULL)
+    # own session, so that a timeout ends vng and the QEMU it started (their process group), nothing else
+    p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        out, err = p.communicate()
+        err += f"\nvm_harness: guest killed after {timeout_s:.0f} s"
+    r = subprocess.CompletedProcess(cmd, p.returncode, out, err)
     r.wall_s = time.monotonic() - t0
     return r
 
