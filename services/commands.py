@@ -12,6 +12,8 @@ Every command takes the same options where they apply:
     --zenoh-config FILE   Zenoh JSON5 config (TLS, credentials, access control)
     --can INTERFACE:CHANNEL   python-can bus, e.g. socketcan:vcan0
     --mavlink CONNECTION  pymavlink string, e.g. udpout:127.0.0.1:14550
+    --checkpoint FILE     navigator (and run): resume from FILE if present, rewrite it every
+                          --checkpoint-period s (services/checkpoint.py)
 
 A bad option fails at start-up with one line (exit code 2).  SIGINT and SIGTERM
 stop a service cleanly: sessions closed, files finished, exit code 0.
@@ -127,7 +129,8 @@ def _cmd_navigator(args) -> int:
         mav = open_mavlink(args.mavlink, args.system_id, args.component_id, args.mavlink_allow_remote) \
             if args.mavlink else None
         try:
-            nav = NavigatorService(scn, options, bus, session, mav, expect, args.rate, signing_key=key)
+            nav = NavigatorService(scn, options, bus, session, mav, expect, args.rate, signing_key=key,
+                                   checkpoint=args.checkpoint, checkpoint_period_s=args.checkpoint_period)
             nav.run(stop)
         finally:
             if mav is not None:
@@ -157,13 +160,13 @@ def _cmd_run(args) -> int:
         from services.emulators import ImuFaults
         faults = ImuFaults(args.imu_drop_every, args.imu_corrupt_every)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
-                                       faults)
+                                       faults, checkpoint=args.checkpoint)
     else:
         parse_can(args.can)
         zenoh = args.zenoh or DEFAULT_ZENOH
         print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh}", file=sys.stderr)
         rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
-                                    args.rate, out, args.record, stop)
+                                    args.rate, out, args.record, stop, checkpoint=args.checkpoint)
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
@@ -286,6 +289,15 @@ def _cmd_export_can(args) -> int:
     return 0
 
 
+def _checkpoint_options(p: argparse.ArgumentParser) -> None:
+    from services.checkpoint import DEFAULT_PERIOD_S
+    p.add_argument("--checkpoint", default=None, metavar="FILE",
+                   help="navigator state file: resume from it if it exists (same scenario and options), and "
+                        "rewrite it atomically every --checkpoint-period s; a corrupt or foreign file is an error")
+    p.add_argument("--checkpoint-period", type=float, default=DEFAULT_PERIOD_S, metavar="SECONDS",
+                   help=f"wall seconds between checkpoints (default {DEFAULT_PERIOD_S:g})")
+
+
 def add_commands(sub) -> None:
     """Register the service subcommands on an argparse ``add_subparsers`` object."""
     from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
@@ -301,6 +313,7 @@ def add_commands(sub) -> None:
     r.add_argument("--imu-corrupt-every", type=int, default=0, metavar="M",
                    help="embedded: flip one payload bit of every Mth IMU sample (a CRC failure; default 0 = off)")
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
+    _checkpoint_options(r)
     r.set_defaults(func=_cmd_run)
 
     i = sub.add_parser("imu", help="IMU emulator: 200 Hz increments on CAN")
@@ -330,6 +343,7 @@ def add_commands(sub) -> None:
     n.add_argument("--without", action="append", choices=("cold-atom-emulator", "altimeter-emulator"),
                    help="do not wait for this emulator (navigate without it)")
     n.add_argument("--out", default=None, help="directory to save the solutions and received inputs (navigator.npz)")
+    _checkpoint_options(n)
     n.set_defaults(func=_cmd_navigator)
 
 

@@ -9,6 +9,12 @@ Start-up (all over Zenoh, loopback only):
 3. Each emulator paces its data to that epoch: scenario time t goes out at wall
    time epoch + t / speed.  Data carry their own time tags; the epoch only sets
    the pace, never the numerics.
+   An emulator that (re)joins a running epoch skips the items already overdue
+   by more than ``JOIN_LATE_S`` (wall) and streams on from the current time; a
+   navigator resumed from a checkpoint re-publishes the epoch it saved, so the
+   pacing of the emulators that kept running is untouched.  Emulators never
+   wait on the navigator once they have the epoch: a vanished navigator costs
+   them nothing (Zenoh reconnects when it returns).
 4. At the end each emulator publishes ``qhil/<vehicle>/clock/done/<service>``
    (JSON: its last data time and message count), and the navigator finishes once
    all the emulators it expects are done or have gone (token removed).
@@ -28,6 +34,8 @@ KEY_START = "qhil/{vehicle}/clock/start"
 KEY_DONE = "qhil/{vehicle}/clock/done/{service}"
 KEY_DONE_ALL = "qhil/{vehicle}/clock/done/*"
 EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
+JOIN_LATE_S = 0.5
+"""Wall seconds: at start, an emulator skips every item already overdue by more than this (a late rejoin)."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +148,11 @@ class PeerWatch:
         self._tokens = session.liveliness().declare_subscriber(prefix + "*", on_token, history=True)
         self._done = session.declare_subscriber(KEY_DONE_ALL.format(vehicle=vehicle), on_done)
 
+    def assume_seen(self, names) -> None:
+        """Count ``names`` as seen before (a resumed navigator: they ran before it restarted)."""
+        with self._lock:
+            self.ever.update(names)
+
     def all_alive(self, names) -> bool:
         with self._lock:
             return set(names) <= self.alive
@@ -154,15 +167,23 @@ class PeerWatch:
         self._done.undeclare()
 
 
-def paced_stream(pacer: Pacer, times_ns, send_range, stop: threading.Event, max_batch: int = 256) -> int:
-    """Send items in time order as their scenario times fall due; returns how many were sent.
+def first_due(pacer: Pacer, times_ns, late_s: float = JOIN_LATE_S) -> int:
+    """Index of the first item not overdue by more than ``late_s`` wall seconds (0 on a normal start)."""
+    import numpy as np
+    cutoff = pacer.now_data_ns() - int(late_s * pacer.speed * 1e9)
+    return int(np.searchsorted(np.asarray(times_ns), cutoff, side="left"))
+
+
+def paced_stream(pacer: Pacer, times_ns, send_range, stop: threading.Event, max_batch: int = 256,
+                 start: int = 0) -> int:
+    """Send items ``start``.. in time order as their scenario times fall due; returns the index reached.
 
     ``send_range(i, j)`` sends items i..j-1.  Items already due go out in
     batches of at most ``max_batch``, so a slow start catches up without ever
     skipping an item; the reader sees a burst, and loss (if any) in sequence counters.
     """
     n = len(times_ns)
-    i = 0
+    i = start
     while i < n and not stop.is_set():
         if not pacer.wait_until(int(times_ns[i]), stop):
             break
@@ -192,10 +213,12 @@ class EmulatorRun:
         token = self.session.liveliness().declare_token(f"qhil/{self.options.vehicle}/health/{self.name}")
         try:
             pacer = start.wait(stop)
-            sent = 0 if pacer is None else paced_stream(pacer, times_ns, send_range, stop)
-            last = int(times_ns[sent - 1]) if sent else 0
+            skipped = 0 if pacer is None else first_due(pacer, times_ns)
+            end = skipped if pacer is None else paced_stream(pacer, times_ns, send_range, stop, start=skipped)
+            self.skipped = skipped
+            last = int(times_ns[end - 1]) if end else 0
             publish_json(self.session, KEY_DONE.format(vehicle=self.options.vehicle, service=self.name),
-                         {"t_end_ns": last, "count": sent})
-            return sent
+                         {"t_end_ns": last, "count": end - skipped, "skipped": skipped})
+            return end - skipped
         finally:
             token.undeclare()

@@ -24,6 +24,7 @@ import queue
 import threading
 import time
 from array import array
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +36,7 @@ from hil.trajectory import Trajectory
 from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
+from services import checkpoint as ckpt
 from services.common import EMULATORS, KEY_START, PeerWatch, RunOptions, publish_json
 from services.trace import LatencyTrace
 
@@ -42,6 +44,8 @@ log = logging.getLogger("qhil.navigator")
 STALE_NS = 3_000_000_000
 """A stream whose horizon lags the IMU by more than this (ns of data time), from a peer that has
 gone or finished, no longer holds the solution back: the navigator carries on without it, degraded."""
+RESUME_GRACE_S = 5.0
+"""Wall seconds a resumed navigator waits for its peers' tokens before counting an absent one as finished."""
 
 
 class _Counters:
@@ -73,7 +77,8 @@ class NavigatorService:
 
     def __init__(self, scenario: Scenario, options: RunOptions, bus, session, mavlink=None,
                  expect=EMULATORS, rate_hz: float = 10.0, base_id: int = imu_can.DEFAULT_BASE_ID,
-                 signing_key: bytes | None = None):
+                 signing_key: bytes | None = None, checkpoint: str | None = None,
+                 checkpoint_period_s: float = ckpt.DEFAULT_PERIOD_S):
         self.scenario, self.options, self.bus, self.session, self.mav = scenario, options, bus, session, mavlink
         self.expect = tuple(expect)
         cfg = scenario.navigator_config(output_rate_hz=rate_hz)
@@ -111,6 +116,70 @@ class NavigatorService:
         self._next_status_ns = 0
         self.flags = int(NavFlags.SOLUTION_VALID)
         self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
+        self._init_checkpoint(checkpoint, checkpoint_period_s)
+
+    # -- checkpoint and restart (services/checkpoint.py) -------------------
+    def _init_checkpoint(self, path: str | None, period_s: float) -> None:
+        """Resume from ``path`` if it holds a checkpoint of this run; else start fresh and write it there."""
+        self.checkpoint_path, self.checkpoint_period_s = path, period_s
+        self.resumed_epoch: dict | None = None
+        self.restarts = 0
+        self.checkpoints_written = 0
+        self._restored_row = np.zeros(6)
+        self._resync_from_ns: int | None = None  # IMU time before the restart's gap; None once re-synchronised
+        self._resync_until_ns = -1               # first live IMU time after a bridged gap: older windows are dropped
+        self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
+        self._status_text = ""
+        if path is None or not Path(path).exists():
+            return
+        arrays, meta = ckpt.read(path)
+        if meta.get("finished"):
+            log.warning("checkpoint %s is of a finished run; starting a new run", path)
+            return
+        ckpt.restore(self, arrays, meta, path)
+        self.restarts = int(meta["restarts"]) + 1
+        self.resumed_epoch = meta["epoch"]
+        self.flags |= NavFlags.RESTARTED_FROM_CHECKPOINT
+        self.counters.c["navigator.restarts"] = self.restarts
+        self._resync_from_ns = self._last_imu_t
+        self._status_text = (f"restarted from checkpoint at t={meta['t_ns'] * 1e-9:.3f} s "
+                             f"(restart {self.restarts}); re-synchronising")
+        log.warning("resumed from checkpoint %s at data time %.3f s (restart %d), epoch %d", path,
+                    meta["t_ns"] * 1e-9, self.restarts, self.resumed_epoch["epoch_wall_ns"])
+
+    def last_imu_row(self) -> np.ndarray:
+        """The last accepted IMU increment row (dtheta rad x3, dv m/s x3)."""
+        if len(self.imu_log) >= 6:
+            return np.asarray(self.imu_log[-6:], float)
+        return self._restored_row
+
+    def save_checkpoint(self, epoch: dict, finished: bool = False) -> None:
+        """Write the checkpoint now (atomically); a failed write is logged and counted, never fatal."""
+        if self.checkpoint_path is None:
+            return
+        try:
+            ckpt.write_atomic(self.checkpoint_path, ckpt.encode(*ckpt.capture(self, epoch, self.restarts, finished)))
+            self.checkpoints_written += 1
+        except OSError as exc:
+            self.counters.add("navigator.checkpoint_errors")
+            log.warning("checkpoint %s: write failed: %s", self.checkpoint_path, exc)
+
+    def _resync(self, t_ns: int) -> None:
+        """First live IMU sample after a restart at ``t_ns``: bridge the gap since the checkpoint's last one."""
+        t_prev, self._resync_from_ns = self._resync_from_ns, None
+        bt, rows = ckpt.bridge_rows(t_prev, self.last_imu_row(), t_ns, int(round(1e9 / self.nav.config.imu_rate_hz)))
+        for t, row in zip(bt.tolist(), rows):
+            self.nav.add_imu(t, row)
+        self.counters.add("imu.bridged", len(bt))
+        gap = (t_ns - t_prev) * 1e-9
+        if len(bt):  # what was published while we were down never comes: re-learn the streams' cycles
+            self._resync_until_ns = t_ns
+            self._last_windows, self._alt_last = [], []
+            self.flags |= NavFlags.IMU_GAP_BRIDGED | NavFlags.DEGRADED
+        self._status_text = (f"restarted from checkpoint (restart {self.restarts}); re-synchronised at "
+                             f"t={t_ns * 1e-9:.3f} s; IMU gap {gap:.3f} s bridged with {len(bt)} held increments")
+        log.warning("re-synchronised at data time %.3f s: IMU gap of %.3f s bridged (%d increments)",
+                    t_ns * 1e-9, gap, len(bt))
 
     # -- inputs -----------------------------------------------------------
     def _can_reader(self, stop: threading.Event):
@@ -167,7 +236,9 @@ class NavigatorService:
             if msg.t_ns <= self._last_imu_t:
                 self.counters.reject("imu", "order", f"time tag {msg.t_ns} not after {self._last_imu_t}")
                 return
-            if self._last_seq is not None:
+            if self._resync_from_ns is not None:
+                self._resync(msg.t_ns)
+            elif self._last_seq is not None:
                 gap = (msg.seq - self._last_seq - 1) & 0xFFFF
                 if gap:
                     self.counters.add(zm.counter_key("imu", "lost"), gap)
@@ -180,9 +251,13 @@ class NavigatorService:
             self.counters.add(zm.counter_key("imu", "received"))
         elif kind in ("cold_atom_gyro", "cold_atom_accel"):
             self.counters.add(zm.counter_key(kind, "received"))
+            if self.use_cold_atom and (self._resync_from_ns is not None or msg.t0_ns < self._resync_until_ns):
+                self.counters.reject(kind, "resync", f"window starting {msg.t0_ns} ns overlaps the restart's IMU gap")
+                return
             if not self.use_cold_atom or msg.t0_ns < self.nav.t_ns:
                 if self.use_cold_atom:
                     self.counters.reject(kind, "stale", f"window starting {msg.t0_ns} ns is behind the solution")
+                    self._rejoining("cold-atom-emulator")
                 return
             self.nav.add_cold_atom(msg.sensor, msg.t0_ns, msg.t1_ns, msg.integral, msg.sigma, msg.valid)
             w = (msg.t0_ns, msg.t1_ns)
@@ -192,19 +267,39 @@ class NavigatorService:
                 del self._windows[w]
                 self._last_windows = (self._last_windows + [w])[-2:]
                 self._ca_seen_t = max(self._ca_seen_t, msg.t1_ns)
+                self._stale.pop("cold-atom-emulator", None)
         elif kind == "altimeter":
             self.counters.add(zm.counter_key("altimeter", "received"))
             if msg.valid and msg.t_ns > self.nav.t_ns:
                 self.nav.add_altitude(msg.t_ns, msg.altitude_m)
                 self.alt_log.append((msg.t_ns, msg.altitude_m))
                 self._alt_last = (self._alt_last + [msg.t_ns])[-2:]
+                self._stale.pop("altimeter-emulator", None)
+            elif msg.valid:
+                self._rejoining("altimeter-emulator")
 
     # -- the horizon ------------------------------------------------------
+    def _rejoining(self, peer: str) -> None:
+        """A stale peer sends again (its input is behind the solution): hold the horizon here for its next one."""
+        if peer in self._stale and self._stale[peer] is None:
+            self._stale[peer] = self.nav.t_ns
+
     def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
         h = predicted_next if predicted_next is not None else known_t
         gone = watch.finished([peer]) or peer not in watch.alive
+        if peer in self._stale:  # carrying on without it; a hold lasts until its next input, at most STALE_NS
+            hold = self._stale[peer]
+            if hold is not None and not gone and self._last_imu_t - hold <= STALE_NS:
+                return hold
+            self._stale[peer] = None
+            return self._last_imu_t
         if self._last_imu_t - h > STALE_NS and gone:
             self.flags |= NavFlags.DEGRADED
+            self._stale[peer] = None
+            if peer == "cold-atom-emulator":  # its cycle is re-learnt when it returns
+                self._last_windows = []
+            else:
+                self._alt_last = []
             return self._last_imu_t
         return h
 
@@ -265,7 +360,7 @@ class NavigatorService:
 
     def _status(self, t: int, flags: int) -> None:
         counters = self.counters.snapshot()
-        st = zm.NavStatus(t, {k: v for k, v in counters.items() if v >= 0}, flags, "")
+        st = zm.NavStatus(t, {k: v for k, v in counters.items() if v >= 0}, flags, self._status_text)
         self.session.put(self.keys.nav_status, zm.encode(st))
         if self.mav is not None:
             self.mav.mav.send(mm.heartbeat(flags))
@@ -284,12 +379,17 @@ class NavigatorService:
         reader = threading.Thread(target=self._can_reader, args=(reader_stop,), name="can-reader", daemon=True)
         reader.start()
         try:
-            while not stop.is_set() and not watch.all_alive(self.expect):
-                stop.wait(0.02)
-            epoch = time.time_ns() + 300_000_000
-            start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
+            if self.resumed_epoch is not None:  # the emulators run on: keep their epoch, do not wait for them
+                start_doc = dict(self.resumed_epoch)
+            else:
+                while not stop.is_set() and not watch.all_alive(self.expect):
+                    stop.wait(0.02)
+                epoch = time.time_ns() + 300_000_000
+                start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
             publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
             last_start = time.monotonic()
+            self.save_checkpoint(start_doc)
+            last_ckpt = t_resume = time.monotonic()
             while not stop.is_set():
                 if not reader.is_alive():
                     break
@@ -304,14 +404,24 @@ class NavigatorService:
                 if time.monotonic() - last_start > 0.5:
                     publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
                     last_start = time.monotonic()
+                if time.monotonic() - last_ckpt >= self.checkpoint_period_s:
+                    self.save_checkpoint(start_doc)
+                    last_ckpt = time.monotonic()
+                if self.restarts and time.monotonic() - t_resume > RESUME_GRACE_S:
+                    watch.assume_seen(self.expect)  # a peer that finished while we were down has no token now
                 if watch.finished(self.expect) and self.queue.empty() and time.monotonic() - self._last_can_rx > 0.3:
                     break
             while not self.queue.empty():
                 self._handle(*self.queue.get_nowait())
+            done = watch.finished(self.expect)
+            if not done:  # stopped mid-run: resumable from before the final advance, as the stream left it
+                self.save_checkpoint(start_doc)
             self._emit(self.nav.advance(self.horizon(watch, final=True)))
             if self.solutions:
                 t_last = int(self.solutions[-1].t_ns[-1])
                 self._status(t_last, self._solution_flags())
+            if done:
+                self.save_checkpoint(start_doc, finished=True)
         finally:
             reader_stop.set()
             reader.join(1.0)

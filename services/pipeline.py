@@ -53,12 +53,13 @@ def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: f
 
 def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
                  rate_hz: float = 10.0, record: str | None = None, stop: threading.Event | None = None,
-                 flight: Flight | None = None, faults=None) -> RunResult:
+                 flight: Flight | None = None, faults=None, checkpoint: str | None = None) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
     the navigator's MAVLink is tapped from its own connection).  ``faults``: an
-    :class:`services.emulators.ImuFaults` for the IMU emulator.
+    :class:`services.emulators.ImuFaults` for the IMU emulator.  ``checkpoint``: the
+    navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
     """
     from services.connections import open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults
@@ -81,7 +82,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                 recorder.tap_mavlink(mav)
         emulators = [ImuEmulator(flight, options, bus_tx, session, framing, faults=faults),
                      ColdAtomEmulator(flight, options, session), AltimeterEmulator(flight, options, session)]
-        nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz)
+        nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint)
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
         for t in threads:
             t.start()
@@ -104,7 +105,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
 
 def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str, mavlink: str | None,
                   framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
-                  stop: threading.Event | None = None) -> int:
+                  stop: threading.Event | None = None, checkpoint: str | None = None) -> int:
     """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code."""
     exe = [sys.executable, "-m", "hil.cli"]
     common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed),
@@ -115,6 +116,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         common += ["--scenario", scenario_path]
     out_dir.mkdir(parents=True, exist_ok=True)
     nav_cmd = exe + ["navigator", "--can", can, "--listen", "--rate", str(rate_hz), "--out", str(out_dir)] + common
+    if checkpoint:
+        nav_cmd += ["--checkpoint", checkpoint]
     if mavlink:
         nav_cmd += ["--mavlink", mavlink]
     cmds = [nav_cmd,

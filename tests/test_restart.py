@@ -1,0 +1,243 @@
+"""Navigator checkpoint and restart; peers killed and restarted (issue 6).
+
+(a) a checkpoint taken mid-flight and restored into a fresh service gives, from
+    that point, the solutions of the uninterrupted run to the last bit (and both
+    equal the batch core over the same inputs);
+(b) checkpoint writes killed with SIGKILL at random moments never leave a file
+    that fails to load; a corrupt or foreign file is refused with one line;
+(c) a navigator stopped without a final checkpoint (as SIGKILL leaves it) and
+    replaced by a fresh service on the same file resumes: same epoch, restart
+    flag, counter and text in NavStatus, IMU gap bridged, calibration goes on;
+(d) the cold-atom emulator's session closed and reopened mid-run: the navigator
+    carries on degraded, the new emulator rejoins the running epoch skipping
+    past windows, and calibration resumes.
+
+Buses: python-can ``virtual`` (in-process) and Zenoh on 127.0.0.1 only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil import cold_atom, montecarlo, scenario
+from hil.navigator import Navigator, windows_array
+from protocols import imu_can, zenoh_messages as zm
+from protocols.nav_flags import NavFlags
+from services import checkpoint as ckpt
+from services.common import RunOptions
+from services.navigator import NavigatorService
+
+DURATION_S = 60.0
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def scn():
+    return scenario.load("brighton-edinburgh")
+
+
+@pytest.fixture(scope="module")
+def flight(scn):
+    return montecarlo.Flight(scn, DURATION_S)
+
+
+# -- (a) round trip, driven without buses ------------------------------------------------
+class _Session:
+    """Stands in for a Zenoh session: keeps what is put."""
+
+    def __init__(self):
+        self.puts = []
+
+    def put(self, key, payload, **kw):
+        self.puts.append((key, bytes(payload)))
+
+
+class _Watch:
+    alive = {"imu-emulator", "cold-atom-emulator", "altimeter-emulator"}
+
+    def finished(self, names):
+        return False
+
+
+def _events(scn, flight):
+    """Every input as the service gets it, in arrival order: (arrival ns, kind, message)."""
+    rngs = montecarlo.realisation_rngs(1, 0)
+    imu = flight.measured_imu(scn.imu.grade, scn.imu.noise_convention, rngs)
+    dth, dv, sat = imu_can.ImuEncoder().quantise_batch(imu[:, :3], imu[:, 3:])
+    ev = []
+    for k, t in enumerate(flight.imu_t.tolist()):
+        counts = imu_can.ImuCounts(k & 0xFFFF, t, tuple(map(int, dth[k])), tuple(map(int, dv[k])),
+                                   int(imu_can.NOMINAL_STATUS | int(sat[k])))
+        ev.append((t, 0, "imu", imu_can.decode_fd(imu_can.encode_fd(counts))))
+    cfg = scn.cold_atom
+    m = cold_atom.observe(cfg, flight.windows(cfg), cfg.draw_misalignment(rngs["misalignment"]), rngs["cold_atom_noise"])
+    for k in range(len(m.t0)):
+        for sensor, vals, ok in (("gyro", m.gyro, m.gyro_valid), ("accel", m.accel, m.accel_valid)):
+            ok = bool(ok[k])
+            nan3 = (float("nan"),) * 3
+            sig = m.gyro_sigma if sensor == "gyro" else m.accel_sigma
+            msg = zm.ColdAtomMeasurement(sensor, 0, k, int(m.t0[k]), int(m.t1[k]),
+                                         tuple(map(float, vals[k])) if ok else nan3, (float(sig),) * 3 if ok else nan3, ok)
+            ev.append((int(m.t1[k]), 1, f"cold_atom_{sensor}", msg))
+    h = flight.altitude(rngs["altimeter"])
+    for k, t in enumerate(flight.alt_t.tolist()):
+        ev.append((t, 2, "altimeter", zm.AltimeterSample(k, t, float(h[k]), 0.0, True)))
+    ev.sort(key=lambda e: (e[0], e[1]))
+    return [(kind, msg) for _, _, kind, msg in ev]
+
+
+def _service(scn, session, checkpoint=None):
+    return NavigatorService(scn, RunOptions(duration_s=DURATION_S), None, session, None, rate_hz=10.0,
+                            checkpoint=checkpoint)
+
+
+def _drive(svc, events, step=37, offset=0):
+    """Hand ``events`` to the service, advancing it after every ``step``-th event (counted from ``offset``)."""
+    watch = _Watch()
+    for i, (kind, msg) in enumerate(events, offset):
+        svc._handle(kind, msg)
+        if i % step == step - 1:
+            svc._emit(svc.nav.advance(svc.horizon(watch)))
+
+
+def _solutions(session):
+    return [zm.decode(zm.NavSolution, p) for k, p in session.puts if k.endswith("nav/solution")]
+
+
+def _bits(sol):
+    """Everything of a NavSolution but its flags: its encoding with flags 0 (exact bytes of every float)."""
+    return zm.encode(dataclasses.replace(sol, flags=0))
+
+
+def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight):
+    events = _events(scn, flight)
+    step = 37
+    split = len(events) * 11 // 20 // step * step + 20  # mid-flight, with inputs queued and not yet integrated
+    whole = _Session()
+    a = _service(scn, whole)
+    _drive(a, events, step)
+    a._emit(a.nav.advance(a.horizon(_Watch(), final=True)))
+
+    path = tmp_path / "nav.ckpt"
+    first = _Session()
+    b = _service(scn, first, str(path))
+    _drive(b, events[:split], step)
+    assert b.nav._pending.imu_t, "the split should leave queued IMU rows"
+    b.save_checkpoint({"epoch_wall_ns": 123, "speed": 1.0})
+    t_ck = b.nav.t_ns
+
+    rest = _Session()
+    c = _service(scn, rest, str(path))
+    assert c.restarts == 1 and c.resumed_epoch == {"epoch_wall_ns": 123, "speed": 1.0}
+    _drive(c, events[split:], step, split)  # the same blocks as the whole run
+    c._emit(c.nav.advance(c.horizon(_Watch(), final=True)))
+
+    sa = [s for s in _solutions(whole) if s.t_ns > t_ck]
+    sc = _solutions(rest)
+    assert len(sc) == len(sa) > 100
+    assert [_bits(s) for s in sc] == [_bits(s) for s in sa]
+    assert all(s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT for s in sc)
+    assert not any(s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT for s in sa)
+    assert c.nav.counters == a.nav.counters and c.counters.c["imu.bridged"] == 0
+    assert c.counters.c["navigator.restarts"] == 1
+
+    # the service streaming in blocks equals the core run over the whole flight at once
+    imu_t, imu = a.received_imu()
+    wins = {}
+    for kind, msg in events:
+        if kind.startswith("cold_atom"):
+            wins.setdefault((msg.t0_ns, msg.t1_ns), []).append(msg)
+    batch = Navigator(scn.navigator_config(output_rate_hz=10.0), a.initial)
+    for (t0, t1), msgs in wins.items():
+        for msg in msgs:
+            batch.add_cold_atom(msg.sensor, t0, t1, msg.integral, msg.sigma, msg.valid)
+    for t, row in zip(imu_t, imu):
+        batch.add_imu(int(t), row)
+    for t, h in a.alt_log:
+        batch.add_altitude(t, h)
+    ref = batch.advance(int(imu_t[-1]))
+    got = a.all_solutions()
+    assert np.array_equal(ref.t_ns, got.t_ns) and np.array_equal(ref.rows, got.rows)
+
+
+# -- (b) atomicity and bad files -------------------------------------------------------------
+WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    sys.path.insert(0, sys.argv[2])
+    from services import checkpoint as ckpt
+    rng = np.random.default_rng(int(sys.argv[3]))
+    i = 0
+    while True:
+        n = int(rng.integers(1, 200_000))
+        ckpt.write_atomic(sys.argv[1], ckpt.encode({"x": np.full(n, float(i))}, {"version": 1, "i": i, "n": n}))
+        i += 1
+""")
+
+
+def _check_file(path):
+    arrays, meta = ckpt.read(path)
+    assert arrays["x"].shape == (meta["n"],) and np.all(arrays["x"] == meta["i"])
+    return meta["i"]
+
+
+def test_checkpoint_writes_killed_midway_always_leave_a_loadable_file(tmp_path):
+    path = tmp_path / "c.ckpt"
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER)
+    rng = np.random.default_rng(7)
+    reads = 0
+    for trial in range(5):
+        p = subprocess.Popen([sys.executable, str(script), str(path), str(ROOT), str(trial)])
+        try:
+            deadline = time.monotonic() + 60
+            while not path.exists() and time.monotonic() < deadline:  # the first write (after imports)
+                time.sleep(0.01)
+            t_end = time.monotonic() + 0.3 + 0.5 * rng.random()
+            while time.monotonic() < t_end:  # a concurrent reader only ever sees whole checkpoints
+                if path.exists():
+                    _check_file(path)
+                    reads += 1
+        finally:
+            p.send_signal(signal.SIGKILL)
+            p.wait(10)
+        _check_file(path)
+    assert reads > 20
+
+
+def test_bad_checkpoint_files_are_refused_with_one_line(tmp_path, scn):
+    path = tmp_path / "nav.ckpt"
+    b = _service(scn, _Session(), str(path))
+    b.save_checkpoint({"epoch_wall_ns": 1, "speed": 1.0})
+    good = path.read_bytes()
+    for name, data, words in (("truncated", good[:len(good) // 2], "corrupt"), ("flipped", good[:-5] + b"x" + good[-4:],
+                              "corrupt"), ("alien", b"hello world" * 9, "not a qhil checkpoint")):
+        path.write_bytes(data)
+        with pytest.raises(ckpt.CheckpointError, match=words) as e:
+            _service(scn, _Session(), str(path))
+        assert "\n" not in str(e.value), name
+    path.write_bytes(good)
+    with pytest.raises(ckpt.CheckpointError, match="another run"):  # another vehicle's (or configuration's) state
+        NavigatorService(scn, RunOptions(duration_s=DURATION_S, vehicle="other"), None, _Session(), None,
+                         rate_hz=10.0, checkpoint=str(path))
+    path.write_bytes(good[:100])
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "navigator", "--can", "virtual:x", "--zenoh",
+                        f"tcp/127.0.0.1:{_free_port()}", "--listen", "--duration", str(DURATION_S),
+                        "--checkpoint", str(path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "corrupt" in r.stderr, r.stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
