@@ -34,7 +34,7 @@ KEY_START = "qhil/{vehicle}/clock/start"
 KEY_DONE = "qhil/{vehicle}/clock/done/{service}"
 KEY_DONE_ALL = "qhil/{vehicle}/clock/done/*"
 EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
-JOIN_LATE_S = 0.5
+JOIN_LATE_S = 0.1
 """Wall seconds: at start, an emulator skips every item already overdue by more than this (a late rejoin)."""
 
 
@@ -134,6 +134,7 @@ class PeerWatch:
                 if sample.kind == zenoh.SampleKind.PUT:
                     self.alive.add(name)
                     self.ever.add(name)
+                    self.done.pop(name, None)  # a restarted peer is no longer done
                 else:
                     self.alive.discard(name)
 

@@ -17,6 +17,7 @@ Buses: python-can ``virtual`` (in-process) and Zenoh on 127.0.0.1 only.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import signal
 import socket
@@ -30,12 +31,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import cold_atom, montecarlo, scenario
+from hil import cold_atom, kernel as kn, montecarlo, scenario
 from hil.navigator import Navigator, windows_array
 from protocols import imu_can, zenoh_messages as zm
 from protocols.nav_flags import NavFlags
 from services import checkpoint as ckpt
-from services.common import RunOptions
+from services.common import JOIN_LATE_S, RunOptions
 from services.navigator import NavigatorService
 
 DURATION_S = 60.0
@@ -241,3 +242,153 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+# -- (c), (d): live services on the in-process virtual CAN bus and Zenoh on 127.0.0.1 ------------
+SPEED = 20.0
+
+
+def _wait(cond, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+class _Collector:
+    def __init__(self, session, vehicle="qhil1"):
+        keys = zm.VehicleKeys(vehicle)
+        self.status, self.solutions, self.epochs, self.gyro = [], [], [], []
+        self._subs = [
+            session.declare_subscriber(keys.nav_status, lambda s: self.status.append(
+                zm.decode(zm.NavStatus, bytes(s.payload.to_bytes())))),
+            session.declare_subscriber(keys.nav_solution, lambda s: self.solutions.append(
+                zm.decode(zm.NavSolution, bytes(s.payload.to_bytes())))),
+            session.declare_subscriber(f"qhil/{vehicle}/clock/start", lambda s: self.epochs.append(
+                json.loads(bytes(s.payload.to_bytes()))["epoch_wall_ns"])),
+            session.declare_subscriber(keys.cold_atom_gyro, lambda s: self.gyro.append(
+                (time.monotonic(), zm.decode(zm.ColdAtomMeasurement, bytes(s.payload.to_bytes())).seq)))]
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+def _start(target, *args):
+    t = threading.Thread(target=target, args=args, daemon=True)
+    t.start()
+    return t
+
+
+def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, scn, flight):
+    from services.connections import open_can, open_zenoh
+    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    options = RunOptions(speed=SPEED, duration_s=DURATION_S)
+    path = tmp_path / "nav.ckpt"
+    channel = f"virtual:restart-{os.getpid()}"
+    stop_emu = threading.Event()
+    with open_zenoh(None, True) as session, open_can(channel) as bus_tx:
+        col = _Collector(session)
+        emus = [ImuEmulator(flight, options, bus_tx, session), ColdAtomEmulator(flight, options, session),
+                AltimeterEmulator(flight, options, session)]
+        bus1 = open_can(channel)
+        nav1 = NavigatorService(scn, options, bus1, session, None, rate_hz=10.0, checkpoint=str(path),
+                                checkpoint_period_s=0.1)
+        stop1 = threading.Event()
+        th1 = _start(nav1.run, stop1)
+        threads = [_start(e.run, stop_emu) for e in emus]
+        try:
+            _wait(lambda: nav1.nav.t_ns > 20e9, 60, "20 s of flight")
+            nav1.checkpoint_path = None  # what SIGKILL leaves: the last periodic checkpoint, nothing after it
+            stop1.set()
+            th1.join(10)
+            bus1.shutdown()
+            arrays, meta = ckpt.read(path)
+            time.sleep(0.5)  # the navigator is down; the emulators stream on (10 s of data)
+            assert all(t.is_alive() for t in threads)
+            bus2 = open_can(channel)
+            nav2 = NavigatorService(scn, options, bus2, session, None, rate_hz=10.0, checkpoint=str(path),
+                                    checkpoint_period_s=0.1)
+            th2 = _start(nav2.run, threading.Event())
+            th2.join(60)
+            assert not th2.is_alive()
+            bus2.shutdown()
+        finally:
+            stop_emu.set()
+            for t in threads:
+                t.join(10)
+            for e in emus[1:]:
+                e.close()
+            col.close()
+    assert len(set(col.epochs)) == 1  # the restarted navigator re-published the run's own epoch
+    assert nav2.restarts == 1 and nav2.counters.c["navigator.restarts"] == 1
+    t_gap0, t_gap1 = meta["last_imu_t"], nav2._resync_until_ns
+    assert (t_gap1 - t_gap0) > 5e9  # half a second of wall at 20x, less start-up
+    assert nav2.counters.c["imu.bridged"] == (t_gap1 - t_gap0) // 5_000_000 - 1
+    restarted = [s for s in col.status if s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT]
+    assert restarted and "restarted from checkpoint" in restarted[-1].text and "bridged" in restarted[-1].text
+    assert restarted[-1].counters["navigator.restarts"] == 1
+    sol = nav2.all_solutions()
+    assert sol.t_ns[0] - meta["t_ns"] <= 100_000_000 and np.all(np.diff(sol.t_ns) == 100_000_000)
+    assert sol.t_ns[-1] >= (DURATION_S - 0.1) * 1e9
+    applied = nav2.nav.counters["windows_applied_gyro"] - int(arrays["cal"][kn.N_APPLIED_G])
+    assert applied > 0.8 * 2.0 * (DURATION_S - t_gap1 * 1e-9 - 1)  # calibration goes on at 2 windows/s
+    from services.pipeline import horizontal_errors
+    err = horizontal_errors(flight, sol)
+    print(f"restart: gap {(t_gap1 - t_gap0) * 1e-9:.2f} s bridged, final horizontal error {err[-1]:.1f} m, "
+          f"max {err.max():.1f} m; windows applied {applied}")
+
+
+def test_cold_atom_emulator_closed_and_reopened_navigator_degrades_then_calibrates_again(scn, flight):
+    from services.connections import open_can, open_zenoh
+    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    options = RunOptions(speed=SPEED, duration_s=DURATION_S)
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    channel = f"virtual:ca-rejoin-{os.getpid()}"
+    stop_emu, stop_ca1, stop_ca2 = threading.Event(), threading.Event(), threading.Event()
+    with open_zenoh(ep, True) as session, open_can(channel) as bus_tx, open_can(channel) as bus_rx:
+        col = _Collector(session)
+        emus = [ImuEmulator(flight, options, bus_tx, session), AltimeterEmulator(flight, options, session)]
+        nav = NavigatorService(scn, options, bus_rx, session, None, rate_hz=10.0)
+        th = _start(nav.run, threading.Event())
+        threads = [_start(e.run, stop_emu) for e in emus]
+        try:
+            with open_zenoh(ep, False) as s1:
+                ca1 = ColdAtomEmulator(flight, options, s1)
+                t1 = _start(ca1.run, stop_ca1)
+                _wait(lambda: nav.nav.t_ns > 15e9, 60, "15 s of flight")
+                stop_ca1.set()
+                t1.join(10)
+                ca1.close()
+            applied_at_loss = nav.nav.counters["windows_applied_gyro"]
+            _wait(lambda: any(s.flags & NavFlags.DEGRADED for s in col.solutions), 30, "DEGRADED")
+            t_degraded = nav.nav.t_ns
+            t_ca2 = time.monotonic()
+            with open_zenoh(ep, False) as s2:
+                ca2 = ColdAtomEmulator(flight, options, s2)
+                t2 = _start(ca2.run, stop_ca2)
+                th.join(60)
+                assert not th.is_alive()
+                stop_ca2.set()
+                t2.join(10)
+                ca2.close()
+        finally:
+            stop_emu.set()
+            for t in threads:
+                t.join(10)
+            for e in emus[1:]:
+                e.close()
+            col.close()
+    c = nav.nav.counters
+    skipped = min(seq for t, seq in col.gyro if t > t_ca2)  # the new emulator's first window: the ones before it
+    skipped_s = skipped / 2.0  # were already past (windows at 2 Hz)
+    rejoin_s = max(t_degraded * 1e-9, skipped_s)
+    assert skipped_s > 15  # it joined the running epoch, skipping the windows already past
+    # and did not flood the navigator with them: at most the windows within JOIN_LATE_S of its join, plus the
+    # one (or two) in flight when the navigator's horizon caught it
+    assert nav.counters.c["cold_atom_gyro.rejected"] <= JOIN_LATE_S * SPEED * 2.0 + 2
+    assert c["windows_applied_gyro"] - applied_at_loss > 0.8 * 2.0 * (DURATION_S - rejoin_s - 1)
+    sol = nav.all_solutions()
+    assert sol.t_ns[-1] >= (DURATION_S - 0.1) * 1e9 and np.all(np.diff(sol.t_ns) == 100_000_000)
+    print(f"cold-atom rejoin: lost at {applied_at_loss} windows, degraded by {t_degraded * 1e-9:.1f} s, "
+          f"{skipped} windows skipped by the new emulator, {c['windows_applied_gyro']} applied in all")
