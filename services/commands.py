@@ -157,8 +157,7 @@ def _cmd_run(args) -> int:
     if args.can is None:
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
               f"{scn.name} at {options.speed:g}x", file=sys.stderr)
-        from services.emulators import ImuFaults
-        faults = ImuFaults(args.imu_drop_every, args.imu_corrupt_every)
+        faults = _faults(args)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
                                        faults, checkpoint=args.checkpoint)
     else:
@@ -298,6 +297,39 @@ def _checkpoint_options(p: argparse.ArgumentParser) -> None:
                    help=f"wall seconds between checkpoints (default {DEFAULT_PERIOD_S:g})")
 
 
+def _faults(args):
+    """The run's faults: ``--faults FILE`` ([faults] table), then ``--fault KEY=VALUE`` items, then
+    the legacy ``--imu-drop-every`` / ``--imu-corrupt-every`` (alone: the legacy ImuFaults)."""
+    from services.connections import ConfigError
+    from services.emulators import ImuFaults
+    from services.faults import FaultConfig
+    if not args.fault and not args.faults:
+        return ImuFaults(args.imu_drop_every, args.imu_corrupt_every)
+    try:
+        base = FaultConfig.from_toml(args.faults) if args.faults else FaultConfig()
+        items = list(args.fault or [])
+        items += [f"imu_drop_every={args.imu_drop_every}"] if args.imu_drop_every else []
+        items += [f"imu_corrupt_every={args.imu_corrupt_every}"] if args.imu_corrupt_every else []
+        return FaultConfig.from_items(items, base)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"faults: {exc}") from None
+
+
+def _cmd_faults(args) -> int:
+    from services import fault_matrix
+    names = args.only or None
+    rows = fault_matrix.run_matrix(args.duration, args.speed, args.seed, names, args.framing, args.scenario,
+                                   Path(args.out) if args.out else None,
+                                   log=lambda m: print(m, file=sys.stderr))
+    print(f"qhil faults: {args.duration:g} s of flight per run at {args.speed:g}x, seed {args.seed}, {args.framing}")
+    print(fault_matrix.table(rows))
+    bad = [r.name for r in rows if r.crash or (isinstance(r.wrong, int) and r.wrong)
+           or (isinstance(r.rec_lost, int) and r.rec_lost)]
+    if bad:
+        print(f"qhil faults: targets missed by {', '.join(bad)}")
+    return 1 if bad else 0
+
+
 def add_commands(sub) -> None:
     """Register the service subcommands on an argparse ``add_subparsers`` object."""
     from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
@@ -314,7 +346,20 @@ def add_commands(sub) -> None:
                    help="embedded: flip one payload bit of every Mth IMU sample (a CRC failure; default 0 = off)")
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
     _checkpoint_options(r)
+    r.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
+                   help="embedded: inject a fault (services/faults.py), e.g. imu_loss_rate=0.01 (repeatable)")
+    r.add_argument("--faults", default=None, metavar="FILE", help="embedded: a TOML file with a [faults] table")
     r.set_defaults(func=_cmd_run)
+
+    fm = sub.add_parser("faults", help="the fault matrix: each fault kind through the embedded pipeline, a table")
+    fm.add_argument("--duration", type=float, default=120.0, help="scenario seconds per run (default 120)")
+    fm.add_argument("--speed", type=float, default=100.0, help="speed factor (default 100)")
+    fm.add_argument("--seed", type=int, default=1, help="seed of the sensors' errors and of the faults (default 1)")
+    fm.add_argument("--scenario", default=None, help="scenario TOML file or shipped name")
+    fm.add_argument("--framing", choices=("fd", "classic"), default="fd")
+    fm.add_argument("--only", action="append", default=None, help="run only this fault (repeatable)")
+    fm.add_argument("--out", default=None, help="keep the runs' MCAP recordings in this directory")
+    fm.set_defaults(func=_cmd_faults)
 
     i = sub.add_parser("imu", help="IMU emulator: 200 Hz increments on CAN")
     _common(i)

@@ -5,11 +5,16 @@
   ``udp_multicast``, which would leave loopback).
 - Zenoh: an endpoint ``tcp/127.0.0.1:7447`` (or ``tls/...``); ``listen`` makes
   this process the one that listens there, otherwise it connects.  A Zenoh
-  JSON5 config file (TLS, credentials, access control) may be given instead
-  or in addition; qhil then only adds what the file leaves out, and refuses a
-  file that enables multicast scouting.
+  JSON5 config file (TLS, credentials, access control; examples in
+  ``services/zenoh-configs/``) may be given instead or in addition; qhil keeps
+  what the file sets, turns scouting off, and refuses at start-up a file that
+  enables multicast, names a non-loopback endpoint (unless allowed), or points
+  at a missing or unreadable certificate, key or password file.
 - MAVLink: any pymavlink connection string (``udpout:127.0.0.1:14550``,
-  ``udpin:127.0.0.1:14551``, ``/dev/ttyUSB0,57600``, ``tcp:127.0.0.1:5760``).
+  ``udpin:127.0.0.1:14551``, ``/dev/ttyUSB0,57600``, ``tcp:127.0.0.1:5760``);
+  a loopback ``udpout`` socket is bound to 127.0.0.1 so that it takes no
+  replies from other interfaces.  MAVLink 2 signing keys are read from a file
+  (:func:`load_signing_key`).
 
 Every bad string fails at start-up with one :class:`ConfigError` line saying what to fix.
 """
@@ -68,38 +73,63 @@ def check_zenoh_endpoint(endpoint: str, allow_remote: bool = False) -> str:
 
 
 def zenoh_config(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False):
-    """A ``zenoh.Config`` that stays on loopback: peer mode, no multicast scouting, no gossip.
+    """A ``zenoh.Config`` that stays on loopback: no multicast scouting, no gossip.
 
-    ``endpoint`` None: a session with no listener and no peers (the embedded,
-    in-process default).  ``listen`` True: listen on ``endpoint``, else connect to it.
+    Without ``config_file``: peer mode; ``endpoint`` None gives a session with no
+    listener and no peers (the embedded, in-process default); otherwise the
+    session listens on ``endpoint`` (``listen`` True) or connects to it.
+
+    With ``config_file`` (JSON5; TLS, credentials, access control; checked by
+    :func:`services.zenoh_security.check_loaded`): the file's ``mode`` is kept
+    (peer if it sets none); ``endpoint`` None keeps the file's listen and connect
+    endpoints (no listener if it sets none: Zenoh's default would listen on every
+    interface); an ``endpoint`` replaces them as above.  Every endpoint, from the
+    file or not, must be on loopback unless ``allow_remote``.
     """
     import zenoh
+    from services import zenoh_security
     if config_file:
-        path = Path(config_file)
+        where = f"--zenoh-config {config_file}"
+        if not Path(config_file).is_file():
+            raise ConfigError(f"{where}: no such file")
         try:
-            cfg = zenoh.Config.from_file(str(path))
+            cfg = zenoh.Config.from_file(str(config_file))
         except Exception as exc:  # zenoh raises its own error types
-            raise ConfigError(f"--zenoh-config {config_file}: cannot load: {exc}") from None
-        try:
-            multicast = json.loads(cfg.get_json("scouting/multicast/enabled"))
-        except Exception:
-            multicast = None
-        if multicast is True:
-            raise ConfigError(f"--zenoh-config {config_file}: scouting/multicast/enabled is true; "
-                              "it must be false on these machines")
+            raise ConfigError(f"{where}: cannot load: {_first_line(exc)}") from None
+        zenoh_security.check_loaded(cfg, where, allow_remote)
+        if not zenoh_security.set_by_file(cfg, "mode"):
+            cfg.insert_json5("mode", json.dumps("peer"))
+        if not zenoh_security.set_by_file(cfg, "listen/endpoints"):
+            cfg.insert_json5("listen/endpoints", "[]")
     else:
         cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("peer"))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    if endpoint is None:
+        cfg.insert_json5("mode", json.dumps("peer"))
         cfg.insert_json5("listen/endpoints", "[]")
         cfg.insert_json5("connect/endpoints", "[]")
-    else:
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    if endpoint is not None:
         check_zenoh_endpoint(endpoint, allow_remote)
         cfg.insert_json5("listen/endpoints", json.dumps([endpoint] if listen else []))
         cfg.insert_json5("connect/endpoints", json.dumps([] if listen else [endpoint]))
+    final = [zenoh_security.endpoints(zenoh_security.get(cfg, f"{k}/endpoints")) for k in ("listen", "connect")]
+    if config_file:
+        zenoh_security.check_tls_roles(zenoh_security.get(cfg, zenoh_security.TLS) or {}, *final, where)
+    elif any(e.startswith("tls/") for e in final[0] + final[1]):
+        raise ConfigError(f"--zenoh {endpoint}: a tls/ endpoint needs a --zenoh-config file with the "
+                          "certificates (transport/link/tls; see services/zenoh-configs/)")
     return cfg
+
+
+def _first_line(exc: BaseException) -> str:
+    """Zenoh's error as one short line (its invalid-configuration error dumps the whole config)."""
+    text = str(exc).strip().splitlines()
+    line = text[0] if text else type(exc).__name__
+    if line.startswith("Invalid configuration"):
+        return ("Zenoh rejected the configuration as invalid (e.g. transport/auth/usrpwd needs both user and "
+                "password)")
+    line = line.split(" at /root/.cargo/")[0].split(" at /")[0]
+    return line if len(line) <= 300 else line[:297] + "..."
 
 
 def open_zenoh(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False):
@@ -109,7 +139,8 @@ def open_zenoh(endpoint: str | None, listen: bool, config_file: str | None = Non
     try:
         return zenoh.open(cfg)
     except Exception as exc:
-        raise ConfigError(f"--zenoh {endpoint}: cannot open a session: {exc}") from None
+        where = f"--zenoh {endpoint}" if endpoint else f"--zenoh-config {config_file}" if config_file else "zenoh"
+        raise ConfigError(f"{where}: cannot open a session: {_first_line(exc)}") from None
 
 
 def check_mavlink(spec: str, allow_remote: bool = False) -> str:
@@ -140,7 +171,30 @@ def open_mavlink(spec: str, system_id: int, component_id: int, allow_remote: boo
     device = spec.split(",")[0]
     baud = int(spec.split(",")[1]) if "," in spec else 57600
     try:
-        return mavutil.mavlink_connection(device, baud=baud, source_system=system_id,
+        conn = mavutil.mavlink_connection(device, baud=baud, source_system=system_id,
                                           source_component=component_id, dialect="common")
     except Exception as exc:
         raise ConfigError(f"--mavlink {spec}: cannot open: {exc}") from None
+    host = device.split(":")[1] if device.startswith("udpout:") else ""
+    if host.startswith("127.") or host == "localhost":
+        # pymavlink leaves a udpout socket unbound, so the kernel binds it to 0.0.0.0 at the first
+        # send and replies would be accepted from any interface; bind it to loopback first.
+        try:
+            conn.port.bind(("127.0.0.1", 0))
+        except OSError as exc:
+            conn.close()
+            raise ConfigError(f"--mavlink {spec}: cannot bind to 127.0.0.1: {exc.strerror}") from None
+    return conn
+
+
+def load_signing_key(path: str | None) -> bytes | None:
+    """The 32-byte MAVLink 2 signing key in the file ``path`` (64 hex digits or 32 raw bytes); None for None."""
+    from protocols.mavlink_mapping import parse_signing_key
+    if path is None:
+        return None
+    try:
+        return parse_signing_key(Path(path).read_bytes())
+    except OSError as exc:
+        raise ConfigError(f"--mavlink-signing-key {path}: cannot read: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ConfigError(f"--mavlink-signing-key {path}: {exc}") from None

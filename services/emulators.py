@@ -23,6 +23,7 @@ import numpy as np
 from hil.montecarlo import Flight, realisation_rngs
 from protocols import imu_can, zenoh_messages as zm
 from services.common import EmulatorRun, RunOptions
+from services.faults import FaultConfig, cold_atom_plan, flip_bits, imu_plan, imu_sensor_faults
 
 
 def _publisher(session, key: str, msg_type):
@@ -35,14 +36,9 @@ def _publisher(session, key: str, msg_type):
 
 @dataclass(frozen=True)
 class ImuFaults:
-    """Deterministic bus faults for testing a receiver (0 = off).
-
-    drop_every N: sample k is not sent when (k + 1) % N == 0 (its sequence
-    number is skipped, so a receiver counts it lost).  corrupt_every M: one
-    bit of sample k's payload is flipped after encoding when (k + 1) % M == 0
-    (bit 0 of byte 12 of the FD frame, in the delta-angle x field; of byte 1
-    of classic frame 2), so its CRC fails and a receiver rejects it.
-    """
+    """The original periodic IMU faults (0 = off), kept for ``--imu-drop-every`` / ``--imu-corrupt-every``
+    and the recordings made with them; :meth:`to_config` gives the equivalent
+    :class:`services.faults.FaultConfig` (rules ``imu_drop_every`` / ``imu_corrupt_every``)."""
     drop_every: int = 0
     corrupt_every: int = 0
 
@@ -50,30 +46,30 @@ class ImuFaults:
         if self.drop_every < 0 or self.corrupt_every < 0:
             raise ValueError("IMU fault periods must be >= 0")
 
-    def drop(self, k: int) -> bool:
-        return self.drop_every > 0 and (k + 1) % self.drop_every == 0
-
-    def corrupt(self, k: int) -> bool:
-        return self.corrupt_every > 0 and (k + 1) % self.corrupt_every == 0
+    def to_config(self) -> FaultConfig:
+        return FaultConfig(imu_drop_every=self.drop_every, imu_corrupt_every=self.corrupt_every)
 
     def as_dict(self) -> dict:
         return {"drop_every": self.drop_every, "corrupt_every": self.corrupt_every}
 
 
-def _flip(data: bytes, byte: int) -> bytes:
-    b = bytearray(data)
-    b[byte] ^= 0x01
-    return bytes(b)
+def fault_config(faults) -> FaultConfig:
+    """A :class:`FaultConfig` from None, :class:`ImuFaults` or a FaultConfig."""
+    if faults is None:
+        return FaultConfig()
+    return faults.to_config() if isinstance(faults, ImuFaults) else faults
 
 
 class ImuEmulator:
     """Streams the classical IMU's increments on a CAN bus (``framing`` "fd" or "classic"),
-    optionally with deterministic :class:`ImuFaults`."""
+    optionally with deterministic faults (:class:`services.faults.FaultConfig`, or the legacy
+    :class:`ImuFaults`), drawn from the run's seed.  ``plan`` holds what was injected and
+    ``plan.reference`` the samples a healthy sensor would have sent."""
 
     name = "imu-emulator"
 
     def __init__(self, flight: Flight, options: RunOptions, bus, session, framing: str = "fd",
-                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: ImuFaults | None = None):
+                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | ImuFaults | None = None):
         if framing not in ("fd", "classic"):
             raise ValueError(f"--framing must be fd or classic, not {framing!r}")
         scn = flight.scenario
@@ -81,11 +77,17 @@ class ImuEmulator:
         self.base_id = base_id
         self.ids = imu_can.ImuCanIds.from_base(base_id)
         imu = flight.measured_imu(scn.imu.grade, scn.imu.noise_convention, realisation_rngs(options.seed, 0))
-        self.encoder = imu_can.ImuEncoder()
-        self.dtheta_counts, self.dv_counts, self.sat = self.encoder.quantise_batch(imu[:, :3], imu[:, 3:])
+        self.faults = fault_config(faults)
         self.t_ns = flight.imu_t
+        dtheta, dv, _, _ = imu_sensor_faults(self.faults, self.t_ns, imu[:, :3], imu[:, 3:])
+        self.encoder = imu_can.ImuEncoder()
+        dtheta_counts, dv_counts, sat = self.encoder.quantise_batch(dtheta, dv)
+        status = int(imu_can.NOMINAL_STATUS) | sat.astype(np.int64)
+        self.plan = imu_plan(self.faults, options.seed, self.t_ns, np.hstack([dtheta_counts, dv_counts]), status,
+                             framing)
+        self.dtheta_counts, self.dv_counts = self.plan.counts[:, :3], self.plan.counts[:, 3:]
+        self.status = self.plan.status
         self.send_errors = 0
-        self.faults = faults or ImuFaults()
 
     def _send(self, msg) -> None:
         import can
@@ -98,51 +100,62 @@ class ImuEmulator:
         self.send_errors += 1
 
     def send_range(self, i: int, j: int) -> None:
+        """Transmissions i..j-1 of the plan (one sample each: one FD frame or six classic frames)."""
         import can
-        faults = self.faults
-        for k in range(i, j):
-            if faults.drop(k):
-                continue
-            bad = faults.corrupt(k)
-            counts = imu_can.ImuCounts(k & 0xFFFF, int(self.t_ns[k]), tuple(int(x) for x in self.dtheta_counts[k]),
-                                       tuple(int(x) for x in self.dv_counts[k]),
-                                       int(imu_can.NOMINAL_STATUS | int(self.sat[k])))
+        plan = self.plan
+        for x in range(i, j):
+            k = int(plan.sample[x])
+            flips = plan.flips[x]
+            counts = imu_can.ImuCounts(k & 0xFFFF, int(self.t_ns[k]), tuple(int(v) for v in self.dtheta_counts[k]),
+                                       tuple(int(v) for v in self.dv_counts[k]), int(self.status[k]))
             if self.framing == "fd":
                 data = imu_can.encode_fd(counts)
-                self._send(can.Message(arbitration_id=self.ids.fd, data=_flip(data, 12) if bad else data, is_fd=True,
-                                       bitrate_switch=True, is_extended_id=False))
+                self._send(can.Message(arbitration_id=self.ids.fd, data=flip_bits(data, flips) if flips else data,
+                                       is_fd=True, bitrate_switch=True, is_extended_id=False))
             else:
                 for n, (can_id, data) in enumerate(imu_can.encode_classic_counts(counts, self.base_id)):
-                    self._send(can.Message(arbitration_id=can_id, data=_flip(data, 1) if bad and n == 2 else data,
+                    self._send(can.Message(arbitration_id=can_id,
+                                           data=flip_bits(data, flips) if flips and n == 2 else data,
                                            is_extended_id=False))
 
     def run(self, stop: threading.Event) -> int:
-        return EmulatorRun(self.name, self.session, self.options).run(self.t_ns, self.send_range, stop)
+        """Send the plan paced by each sample's time tag; returns the transmissions made."""
+        self.sent = EmulatorRun(self.name, self.session, self.options).run(self.t_ns[self.plan.sample],
+                                                                          self.send_range, stop)
+        return self.sent
 
 
 class ColdAtomEmulator:
-    """Publishes the cold-atom gyro and accelerometer windows on Zenoh at each window's end."""
+    """Publishes the cold-atom gyro and accelerometer windows on Zenoh at each window's end
+    (or as :class:`services.faults.FaultConfig`'s cold-atom faults say: late, stale repeats,
+    dropouts, a misreported sigma)."""
 
     name = "cold-atom-emulator"
 
-    def __init__(self, flight: Flight, options: RunOptions, session):
+    def __init__(self, flight: Flight, options: RunOptions, session, faults: FaultConfig | None = None):
         scn = flight.scenario
         cfg = scn.cold_atom
         rngs = realisation_rngs(options.seed, 0)
         misalignment = cfg.draw_misalignment(rngs["misalignment"])
         from hil.cold_atom import observe
         self.m = observe(cfg, flight.windows(cfg), misalignment, rngs["cold_atom_noise"])
+        self.faults = faults if isinstance(faults, FaultConfig) else FaultConfig()
+        self.plan = cold_atom_plan(self.faults, options.seed, self.m.t1)
         self.options, self.session = options, session
         keys = zm.VehicleKeys(options.vehicle)
         self.pub_gyro = _publisher(session, keys.cold_atom_gyro, zm.ColdAtomMeasurement)
         self.pub_accel = _publisher(session, keys.cold_atom_accel, zm.ColdAtomMeasurement)
 
     def send_range(self, i: int, j: int) -> None:
-        m = self.m
-        for k in range(i, j):
-            for sensor, pub, vals, valid, sig in (("gyro", self.pub_gyro, m.gyro, m.gyro_valid, m.gyro_sigma),
-                                                  ("accel", self.pub_accel, m.accel, m.accel_valid, m.accel_sigma)):
+        m, f, plan = self.m, self.faults, self.plan
+        for x in range(i, j):
+            k = int(plan.window[x])
+            for sensor, pub, vals, valid, sig, bad_sig in (
+                    ("gyro", self.pub_gyro, m.gyro, m.gyro_valid, m.gyro_sigma, f.ca_sigma_gyro),
+                    ("accel", self.pub_accel, m.accel, m.accel_valid, m.accel_sigma, f.ca_sigma_accel)):
                 ok = bool(valid[k])
+                if plan.sigma_faulted[k] and bad_sig >= 0:
+                    sig = bad_sig
                 nan3 = (float("nan"),) * 3
                 msg = zm.ColdAtomMeasurement(sensor, 0, k & 0xFFFFFFFF, int(m.t0[k]), int(m.t1[k]),
                                              tuple(float(x) for x in vals[k]) if ok else nan3,
@@ -150,7 +163,7 @@ class ColdAtomEmulator:
                 pub.put(zm.encode(msg))
 
     def run(self, stop: threading.Event) -> int:
-        return EmulatorRun(self.name, self.session, self.options).run(self.m.t1, self.send_range, stop)
+        return EmulatorRun(self.name, self.session, self.options).run(self.plan.send_t_ns, self.send_range, stop)
 
     def close(self):
         self.pub_gyro.undeclare()

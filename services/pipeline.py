@@ -41,6 +41,8 @@ class RunResult:
     counters: dict
     nav_counters: dict
     wall_s: float
+    services: dict | None = None
+    """Embedded runs: the service objects by name (``navigator``, ``imu-emulator``, ...), for inspection."""
 
 
 def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: float) -> Solutions:
@@ -58,12 +60,13 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
     the navigator's MAVLink is tapped from its own connection).  ``faults``: an
-    :class:`services.emulators.ImuFaults` for the IMU emulator.  ``checkpoint``: the
+    :class:`services.faults.FaultConfig` (or legacy ``ImuFaults``) for the emulators.  ``checkpoint``: the
     navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
     """
     from services.connections import open_can, open_mavlink, open_zenoh
-    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults
+    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults, fault_config
     faults = faults or ImuFaults()
+    fault_meta = faults.as_dict() if isinstance(faults, ImuFaults) else {**faults.as_dict(), "seed": options.seed}
     from services.navigator import NavigatorService
     stop = stop or threading.Event()
     flight = flight or Flight(scenario, options.duration_s)
@@ -76,12 +79,13 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
             from services.recorder import Recorder
             recorder = Recorder(record, session, [("virtual", open_can(channel))], options, scenario,
                                 metadata={"mode": "embedded", "framing": framing, "rate_hz": rate_hz,
-                                          "expect": list(EMULATORS), "faults": faults.as_dict()})
+                                          "expect": list(EMULATORS), "faults": fault_meta})
             recorder.start()
             if mav is not None:
                 recorder.tap_mavlink(mav)
         emulators = [ImuEmulator(flight, options, bus_tx, session, framing, faults=faults),
-                     ColdAtomEmulator(flight, options, session), AltimeterEmulator(flight, options, session)]
+                     ColdAtomEmulator(flight, options, session, fault_config(faults)),
+                     AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint)
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
         for t in threads:
@@ -100,7 +104,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                 mav.close()
     imu_t, imu = nav.received_imu()
     unc = uncalibrated_replay(scenario, nav.initial, imu_t, imu, nav.alt_log, rate_hz)
-    return RunResult(nav.all_solutions(), unc, nav.counters.snapshot(), nav.nav.counters, time.monotonic() - t_start)
+    return RunResult(nav.all_solutions(), unc, nav.counters.snapshot(), nav.nav.counters, time.monotonic() - t_start,
+                     {"navigator": nav, **{e.name: e for e in emulators}})
 
 
 def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str, mavlink: str | None,

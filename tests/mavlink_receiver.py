@@ -4,14 +4,17 @@ Used by the QEMU/vcan0 test and the benchmarks as the *consumer* process of
 the navigator's MAVLink stream (a separate process, as a ground station would be).
 
     python tests/mavlink_receiver.py --url udpin:127.0.0.1:14561 --out rx.jsonl \
-        [--ready FILE] [--idle-exit SECONDS]
+        [--ready FILE] [--idle-exit SECONDS] [--signing-key FILE]
 
 Each line is one message: ``{"rx_mono_ns": <CLOCK_MONOTONIC ns at receipt>,
 "type": "GLOBAL_POSITION_INT", ...fields as pymavlink's to_dict()}`` (units as
 on the wire: lat/lon degE7, alt mm, vx/vy/vz cm/s, hdg cdeg).  Messages are kept
 in memory and written once at exit (SIGINT, SIGTERM, or ``--idle-exit`` seconds
 after the last message), so a slow filesystem never delays reception.
-``--ready`` is created once the socket is bound.  Exit code 0.
+``--ready`` is created once the socket is bound.  With ``--signing-key`` the
+receiver checks MAVLink 2 signatures (unsigned and forged packets are dropped),
+each line gets ``"signed": true|false``, and ``OUT.signing.json`` holds
+pymavlink's signing counters.  Exit code 0.
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="JSON-lines file written at exit")
     p.add_argument("--ready", default=None, help="file created once listening")
     p.add_argument("--idle-exit", type=float, default=0.0, help="exit this many s after the last message (0: never)")
+    p.add_argument("--signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key to verify with")
     a = p.parse_args(argv)
     if not a.url.split(":")[1].startswith("127."):
         p.error("--url must be on 127.0.0.1")
@@ -41,6 +45,11 @@ def main(argv=None) -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     conn = mavutil.mavlink_connection(a.url, dialect="common")
+    if a.signing_key:
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+        from protocols.mavlink_mapping import configure_signing, parse_signing_key
+        with open(a.signing_key, "rb") as f:
+            configure_signing(conn, parse_signing_key(f.read()), sign_outgoing=False)
     if a.ready:
         open(a.ready, "w").close()
     got: list[tuple[int, object]] = []
@@ -62,8 +71,15 @@ def main(argv=None) -> int:
             d = msg.to_dict()
             d["rx_mono_ns"] = now
             d["type"] = d.pop("mavpackettype")
+            if a.signing_key:
+                d["signed"] = bool(msg.get_signed())
             f.write(json.dumps(d) + "\n")
     os.replace(tmp, a.out)
+    if a.signing_key:
+        sg = conn.mav.signing
+        with open(a.out + ".signing.json", "w") as f:
+            json.dump({k: getattr(sg, k) for k in ("sig_count", "goodsig_count", "badsig_count",
+                                                  "unsigned_count", "reject_count")}, f)
     print(f"mavlink-receiver: {len(got)} messages to {a.out}", file=sys.stderr)
     return 0
 
