@@ -37,6 +37,7 @@ from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
 from services import checkpoint as ckpt
+from services import imu_checks
 from services.common import EMULATORS, KEY_START, PeerWatch, RunOptions, publish_json
 from services.trace import LatencyTrace
 
@@ -44,6 +45,11 @@ log = logging.getLogger("qhil.navigator")
 STALE_NS = 3_000_000_000
 """A stream whose horizon lags the IMU by more than this (ns of data time), from a peer that has
 gone or finished, no longer holds the solution back: the navigator carries on without it, degraded."""
+DROPOUT_NS = 20_000_000_000
+"""A stream whose horizon lags the IMU by more than this (ns of data time) although its peer is alive is
+in a dropout: the navigator carries on without it, as for a peer that has gone, and takes it back when it returns."""
+CA_FRESH_NS = 3_000_000_000
+"""COLD_ATOM_*_OK is set while the last cold-atom window accepted ended less than this (ns) before the solution."""
 RESUME_GRACE_S = 5.0
 """Wall seconds a resumed navigator waits for its peers' tokens before counting an absent one as finished."""
 
@@ -115,6 +121,13 @@ class NavigatorService:
         self._status_prev: zm.NavStatus | None = None
         self._next_status_ns = 0
         self.flags = int(NavFlags.SOLUTION_VALID)
+        self._imu_period_ns = int(round(1e9 / cfg.imu_rate_hz))
+        self._last_row: tuple | None = None
+        self._imu_trouble_until = -1
+        self._bridged_gaps: list[tuple[int, int]] = []
+        self._ca_t1s: list[int] = []  # ends (ns) of the accepted cold-atom windows, increasing
+        self._ca_last_t1: dict[str, int] = {}
+        self._ca_sigma = {"gyro": scenario.cold_atom.gyro_noise, "accel": scenario.cold_atom.accel_noise}
         self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
         self._init_checkpoint(checkpoint, checkpoint_period_s)
 
@@ -233,8 +246,12 @@ class NavigatorService:
             if not msg.status & imu_can.ImuStatus.GYRO_VALID or not msg.status & imu_can.ImuStatus.ACCEL_VALID:
                 self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
                 return
-            if msg.t_ns <= self._last_imu_t:
-                self.counters.reject("imu", "order", f"time tag {msg.t_ns} not after {self._last_imu_t}")
+            why = imu_checks.check(msg.seq, msg.t_ns, msg.status, (*msg.dtheta, *msg.dv), self._last_seq,
+                                   self._last_imu_t, self._last_row)
+            if why is not None:  # see services/imu_checks.py
+                self.counters.reject("imu", why, f"sample seq={msg.seq} t={msg.t_ns} ns (last {self._last_imu_t})")
+                if why in ("saturated", "stuck"):
+                    self._imu_trouble_until = max(self._imu_trouble_until, msg.t_ns + imu_checks.TROUBLE_HOLD_NS)
                 return
             if self._resync_from_ns is not None:
                 self._resync(msg.t_ns)
@@ -242,9 +259,12 @@ class NavigatorService:
                 gap = (msg.seq - self._last_seq - 1) & 0xFFFF
                 if gap:
                     self.counters.add(zm.counter_key("imu", "lost"), gap)
+                if self._last_row is not None:
+                    self._bridge(msg.t_ns)
             self._last_seq = msg.seq
             self._last_imu_t = msg.t_ns
             row = (*msg.dtheta, *msg.dv)
+            self._last_row = row
             self.nav.add_imu(msg.t_ns, row)
             self.imu_log_t.append(msg.t_ns)
             self.imu_log.extend(row)
@@ -259,7 +279,17 @@ class NavigatorService:
                     self.counters.reject(kind, "stale", f"window starting {msg.t0_ns} ns is behind the solution")
                     self._rejoining("cold-atom-emulator")
                 return
+            if msg.t1_ns <= self._ca_last_t1.get(msg.sensor, -1):  # a repeat of an old window: data-time rule
+                self.counters.reject(kind, "stale", f"window ending {msg.t1_ns} ns is not after the last one")
+                return
+            ref = self._ca_sigma[msg.sensor]  # the sensor's datasheet sigma, which the filter is tuned to
+            if msg.valid and not all(abs(x - ref) <= 0.5 * ref + 1e-15 for x in msg.sigma):
+                self.counters.reject(kind, "sigma", f"reported sigma {msg.sigma} is not the sensor's {ref}")
+                return
             self.nav.add_cold_atom(msg.sensor, msg.t0_ns, msg.t1_ns, msg.integral, msg.sigma, msg.valid)
+            if not self._ca_t1s or msg.t1_ns > self._ca_t1s[-1]:
+                self._ca_t1s.append(msg.t1_ns)
+            self._ca_last_t1[msg.sensor] = msg.t1_ns
             w = (msg.t0_ns, msg.t1_ns)
             got = self._windows.setdefault(w, set())
             got.add(msg.sensor)
@@ -293,7 +323,7 @@ class NavigatorService:
                 return hold
             self._stale[peer] = None
             return self._last_imu_t
-        if self._last_imu_t - h > STALE_NS and gone:
+        if (self._last_imu_t - h > STALE_NS and gone) or self._last_imu_t - h > DROPOUT_NS:
             self.flags |= NavFlags.DEGRADED
             self._stale[peer] = None
             if peer == "cold-atom-emulator":  # its cycle is re-learnt when it returns
@@ -320,14 +350,45 @@ class NavigatorService:
         return h
 
     # -- outputs ----------------------------------------------------------
-    def _solution_flags(self) -> int:
+    def _bridge(self, t_ns: int) -> None:
+        """Fill the gap before the accepted sample at ``t_ns`` with held increments (services/imu_checks.py)."""
+        bt, rows = imu_checks.bridge(self._last_imu_t, self._last_row, t_ns, self._imu_period_ns)
+        if not len(bt):
+            return
+        for t, r in zip(bt.tolist(), rows):
+            self.nav.add_imu(t, r)
+        self.counters.add("imu.bridged", len(bt))
+        self._bridged_gaps.append((self._last_imu_t, t_ns))
+        if t_ns - self._last_imu_t > imu_checks.LONG_GAP_NS:
+            self._imu_trouble_until = max(self._imu_trouble_until, t_ns + imu_checks.TROUBLE_HOLD_NS)
+
+    def _solution_flags(self, t_ns: int | None = None) -> int:
+        """The flags of a solution at ``t_ns`` (default: the core's time).
+
+        IMU_OK clears (and DEGRADED sets) for a while after a long bridged gap or a stuck or
+        saturated sample; IMU_GAP_BRIDGED marks a solution whose interval held bridged rows;
+        COLD_ATOM_*_OK needs a window accepted within CA_FRESH_NS (else DEGRADED: a dropout)."""
+        t = self.nav.t_ns if t_ns is None else t_ns
         f = int(self.flags) | NavFlags.IMU_OK
+        if t < self._imu_trouble_until:
+            f = (f & ~NavFlags.IMU_OK) | NavFlags.DEGRADED
+        gaps = self._bridged_gaps
+        while gaps and gaps[0][1] <= t - self.nav.out_period_ns:
+            gaps.pop(0)
+        if gaps and gaps[0][0] < t:
+            f |= NavFlags.IMU_GAP_BRIDGED
         c = self.nav.counters
         if self.use_cold_atom:
+            t1s = self._ca_t1s
+            while len(t1s) > 1 and t1s[1] <= t:
+                t1s.pop(0)
+            fresh = bool(t1s) and t1s[0] <= t and t - t1s[0] < CA_FRESH_NS
             if c["windows_applied_gyro"]:
-                f |= NavFlags.COLD_ATOM_GYRO_OK | NavFlags.GYRO_CAL_ACTIVE
+                f |= NavFlags.GYRO_CAL_ACTIVE | (NavFlags.COLD_ATOM_GYRO_OK if fresh else 0)
             if c["windows_applied_accel"]:
-                f |= NavFlags.COLD_ATOM_ACCEL_OK | NavFlags.ACCEL_CAL_ACTIVE
+                f |= NavFlags.ACCEL_CAL_ACTIVE | (NavFlags.COLD_ATOM_ACCEL_OK if fresh else 0)
+            if c["windows_applied_gyro"] and t1s and t1s[0] <= t and not fresh:
+                f |= NavFlags.DEGRADED
             if np.sqrt(np.mean(self.nav.cal[6:9])) > 0.5 * self._gyro_bias_sigma:
                 f |= NavFlags.CALIBRATING
         if self.use_altimeter and c["altitude_fixes"]:
@@ -343,7 +404,7 @@ class NavigatorService:
             if self.use_cold_atom:
                 self.errors.set_bias_variances(float(np.mean(self.nav.cal[9:12])), float(np.mean(self.nav.cal[6:9])))
             acc = self.errors.advance(t * 1e-9)
-            flags = self._solution_flags()
+            flags = self._solution_flags(t)
             r = sol.rows[i]
             ns = zm.NavSolution(t, float(r[0]), float(r[1]), float(r[2]), tuple(map(float, r[3:6])),
                                 tuple(map(float, r[6:10])), acc, 1.0, tuple(map(float, r[10:13])),
@@ -396,7 +457,7 @@ class NavigatorService:
                 try:
                     item = self.queue.get(timeout=0.02)
                     self._handle(*item)
-                    while True:
+                    for _ in range(4096):  # bounded: the horizon (and a dropout's detection) keeps up at any speed
                         self._handle(*self.queue.get_nowait())
                 except queue.Empty:
                     pass

@@ -4,7 +4,8 @@ Check (:func:`check`): the inputs the navigator service accepted are rebuilt
 from the recording exactly as the service builds them
 (:meth:`services.navigator.NavigatorService._handle`): IMU samples decoded
 from the recorded CAN frames (FD frame or the classic reassembler; CRC
-failures, invalid status and out-of-order time tags rejected), cold-atom
+failures, invalid status, saturated, out-of-order and stuck samples rejected, gaps bridged
+with held increments: :mod:`services.imu_checks`), cold-atom
 windows and altimeter fixes from the recorded Zenoh samples.  They go through
 :class:`hil.navigator.Navigator` at full speed with the scenario's
 ``navigator_config(output_rate_hz=rate)`` (scenario and rate from the
@@ -49,6 +50,7 @@ from hil.scenario import Scenario, dumps, parse
 from hil.trajectory import Trajectory
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
+from services import imu_checks
 from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording, copy_records, json_field,
                                 qhil_metadata, read)
 
@@ -190,18 +192,31 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     ok = (status & valid_bits) == valid_bits
     if (~ok).any():
         _count(counters, "imu.rejected.invalid", int((~ok).sum()))
-    t, seq, inc = t[ok], seq[ok], inc[ok]
+    t, seq, status, inc = t[ok], seq[ok], status[ok], inc[ok]
+    sat = (status & imu_checks.SATURATED) != 0
+    if sat.any():
+        _count(counters, "imu.rejected.saturated", int(sat.sum()))
+    t, seq, inc = t[~sat], seq[~sat], inc[~sat]
     # accepted iff after every earlier sample (a rejected one never raises the running maximum)
     prev_max = np.maximum.accumulate(np.concatenate([[0], t[:-1]])) if len(t) else t
     keep = t > prev_max
     if (~keep).any():
         _count(counters, "imu.rejected.order", int((~keep).sum()))
     imu_t, seq, imu = t[keep], seq[keep], np.ascontiguousarray(inc[keep])
+    # stuck: all six increments equal to the last accepted sample's (a run of them repeats its first)
+    stuck = np.concatenate([[False], (imu[1:] == imu[:-1]).all(axis=1)]) if len(imu_t) else np.zeros(0, bool)
+    if stuck.any():
+        _count(counters, "imu.rejected.stuck", int(stuck.sum()))
+        imu_t, seq, imu = imu_t[~stuck], seq[~stuck], np.ascontiguousarray(imu[~stuck])
     lost = int(((np.diff(seq) - 1) & 0xFFFF).sum()) if len(seq) > 1 else 0
     if lost:
         counters["imu.lost"] = lost
+    counters["imu.received"] = len(imu_t)
+    period_ns = int(round(1e9 / info.scenario.navigator_config().imu_rate_hz))
+    imu_t, imu, bridged = imu_checks.bridge_all(imu_t, imu, period_ns)  # the gaps, as the service bridges them
+    if bridged:
+        counters["imu.bridged"] = bridged
     k = len(imu_t)
-    counters["imu.received"] = k
     cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
     use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
     use_alt = "altimeter-emulator" in info.expect
