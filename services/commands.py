@@ -8,12 +8,16 @@ Every command takes the same options where they apply:
     --speed FACTOR        1.0 = wall clock (default 1.0; ``qhil run`` embedded: 200)
     --duration SECONDS    scenario time to fly (default: the scenario's)
     --seed N              realisation-0 seed of the sensors' errors (default 1)
-    --zenoh ENDPOINT      tcp/127.0.0.1:PORT (loopback only unless --zenoh-allow-remote)
-    --zenoh-config FILE   Zenoh JSON5 config (TLS, credentials, access control)
+    --zenoh ENDPOINT      tcp/127.0.0.1:PORT or tls/127.0.0.1:PORT (loopback only unless
+                          --zenoh-allow-remote); default tcp/127.0.0.1:7447, or the
+                          --zenoh-config file's own endpoints when it has any
+    --zenoh-config FILE   Zenoh JSON5 config (TLS, credentials, access control; examples in
+                          services/zenoh-configs/), checked at start-up
     --can INTERFACE:CHANNEL   python-can bus, e.g. socketcan:vcan0
     --mavlink CONNECTION  pymavlink string, e.g. udpout:127.0.0.1:14550
     --checkpoint FILE     navigator (and run): resume from FILE if present, rewrite it every
                           --checkpoint-period s (services/checkpoint.py)
+    --mavlink-signing-key FILE   sign MAVLink 2 output with this 32-byte key (navigator, run)
 
 A bad option fails at start-up with one line (exit code 2).  SIGINT and SIGTERM
 stop a service cleanly: sessions closed, files finished, exit code 0.
@@ -35,7 +39,10 @@ def _common(p: argparse.ArgumentParser, zenoh_default: str | None = DEFAULT_ZENO
     p.add_argument("--speed", type=float, default=speed, help=f"speed factor, 1.0 = wall clock (default {speed:g})")
     p.add_argument("--duration", type=float, default=None, help="scenario seconds to fly (default: the scenario's)")
     p.add_argument("--seed", type=int, default=1, help="seed of the sensors' errors (default 1)")
-    p.add_argument("--zenoh", default=zenoh_default, help=f"Zenoh endpoint (default {zenoh_default})")
+    p.add_argument("--zenoh", default=None,
+                   help=f"Zenoh endpoint (default {zenoh_default}, or the --zenoh-config file's endpoints)"
+                   if zenoh_default else "Zenoh endpoint")
+    p.set_defaults(zenoh_default=zenoh_default)
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file (TLS, credentials, access control)")
     p.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
 
@@ -52,7 +59,14 @@ def _scenario(args):
 
 def _session(args, listen: bool):
     from services.connections import open_zenoh
-    return open_zenoh(args.zenoh, listen, args.zenoh_config, args.zenoh_allow_remote)
+    return open_zenoh(zenoh_endpoint(args), listen, args.zenoh_config, args.zenoh_allow_remote)
+
+
+def zenoh_endpoint(args) -> str | None:
+    """--zenoh if given; else None when a --zenoh-config file supplies the endpoints; else the default."""
+    if args.zenoh:
+        return args.zenoh
+    return None if args.zenoh_config else getattr(args, "zenoh_default", DEFAULT_ZENOH)
 
 
 def _stop_event() -> threading.Event:
@@ -102,16 +116,8 @@ def _cmd_altimeter(args) -> int:
 
 
 def _signing_key(path: str | None) -> bytes | None:
-    from protocols.mavlink_mapping import parse_signing_key
-    from services.connections import ConfigError
-    if path is None:
-        return None
-    try:
-        return parse_signing_key(Path(path).read_bytes())
-    except OSError as exc:
-        raise ConfigError(f"--mavlink-signing-key {path}: cannot read: {exc.strerror}") from None
-    except ValueError as exc:
-        raise ConfigError(f"--mavlink-signing-key {path}: {exc}") from None
+    from services.connections import load_signing_key
+    return load_signing_key(path)
 
 
 def _cmd_navigator(args) -> int:
@@ -150,6 +156,10 @@ def _cmd_run(args) -> int:
     options, scn = _options(args), _scenario(args)
     if args.mavlink:
         check_mavlink(args.mavlink)
+    key = _signing_key(args.mavlink_signing_key)
+    if key is not None and not args.mavlink:
+        from services.connections import ConfigError
+        raise ConfigError("--mavlink-signing-key needs a --mavlink output to sign")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stop = _stop_event()
@@ -159,13 +169,14 @@ def _cmd_run(args) -> int:
               f"{scn.name} at {options.speed:g}x", file=sys.stderr)
         faults = _faults(args)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
-                                       faults, checkpoint=args.checkpoint)
+                                       faults, checkpoint=args.checkpoint, signing_key=key)
     else:
         parse_can(args.can)
         zenoh = args.zenoh or DEFAULT_ZENOH
         print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh}", file=sys.stderr)
         rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
-                                    args.rate, out, args.record, stop, checkpoint=args.checkpoint)
+                                    args.rate, out, args.record, stop, checkpoint=args.checkpoint,
+                                    signing_key_file=args.mavlink_signing_key)
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
@@ -190,7 +201,7 @@ def _cmd_record(args) -> int:
     with _session(args, args.zenoh_listen) as session:
         rec = Recorder(args.file, session, buses, options, scn, args.mavlink,
                        metadata={"mode": "record", "rate_hz": args.rate, "expect": expect,
-                                 "can": args.can or [], "zenoh": args.zenoh},
+                                 "can": args.can or [], "zenoh": zenoh_endpoint(args)},
                        flush_period_s=args.flush_period)
         watch = PeerWatch(session, options.vehicle) if args.until_done else None
         rec.start()
@@ -261,7 +272,7 @@ def _cmd_replay(args) -> int:
     bus = open_can(args.can) if args.can else None
     mav = open_mavlink(args.mavlink, 1, 191) if args.mavlink else None
     try:
-        if args.zenoh:
+        if args.zenoh or args.zenoh_config:
             with _session(args, args.zenoh_listen) as session:
                 stats = replayer.replay_to_buses(rec, args.speed, bus, session, mav, args.inputs_only,
                                                  args.as_emulators, stop)
@@ -337,6 +348,7 @@ def add_commands(sub) -> None:
     _common(r, zenoh_default=None, speed=200.0)
     r.add_argument("--can", default=None, help="INTERFACE:CHANNEL; absent = embedded default (virtual bus, one process)")
     r.add_argument("--mavlink", default=DEFAULT_MAVLINK, help=f"MAVLink output (default {DEFAULT_MAVLINK})")
+    r.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
     r.add_argument("--rate", type=float, default=10.0, help="solution rate in Hz (default 10)")
     r.add_argument("--record", default=None, help="record every bus to this MCAP file")

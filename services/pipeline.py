@@ -55,13 +55,15 @@ def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: f
 
 def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
                  rate_hz: float = 10.0, record: str | None = None, stop: threading.Event | None = None,
-                 flight: Flight | None = None, faults=None, checkpoint: str | None = None) -> RunResult:
+                 flight: Flight | None = None, faults=None, checkpoint: str | None = None,
+                 signing_key: bytes | None = None) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
     the navigator's MAVLink is tapped from its own connection).  ``faults``: an
     :class:`services.faults.FaultConfig` (or legacy ``ImuFaults``) for the emulators.  ``checkpoint``: the
     navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
+    ``signing_key``: 32 bytes to sign the navigator's MAVLink 2 output with.
     """
     from services.connections import open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults, fault_config
@@ -86,7 +88,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
         emulators = [ImuEmulator(flight, options, bus_tx, session, framing, faults=faults),
                      ColdAtomEmulator(flight, options, session, fault_config(faults)),
                      AltimeterEmulator(flight, options, session)]
-        nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint)
+        nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
+                               signing_key=signing_key)
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
         for t in threads:
             t.start()
@@ -110,8 +113,11 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
 
 def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str, mavlink: str | None,
                   framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
-                  stop: threading.Event | None = None, checkpoint: str | None = None) -> int:
-    """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code."""
+                  stop: threading.Event | None = None, checkpoint: str | None = None,
+                  signing_key_file: str | None = None) -> int:
+    """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code.
+
+    ``signing_key_file``: passed to the navigator as ``--mavlink-signing-key``."""
     exe = [sys.executable, "-m", "hil.cli"]
     common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed),
               "--zenoh", zenoh]
@@ -125,6 +131,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         nav_cmd += ["--checkpoint", checkpoint]
     if mavlink:
         nav_cmd += ["--mavlink", mavlink]
+        if signing_key_file:
+            nav_cmd += ["--mavlink-signing-key", signing_key_file]
     cmds = [nav_cmd,
             exe + ["imu", "--can", can, "--framing", framing] + common,
             exe + ["cold-atom"] + common,
