@@ -48,6 +48,9 @@ gone or finished, no longer holds the solution back: the navigator carries on wi
 DROPOUT_NS = 20_000_000_000
 """A stream whose horizon lags the IMU by more than this (ns of data time) although its peer is alive is
 in a dropout: the navigator carries on without it, as for a peer that has gone, and takes it back when it returns."""
+DROPOUT_WALL_S = 2.0
+"""...and no input from that peer has arrived for this many wall seconds: at high speed factors on a busy
+machine an emulator thread can lag DROPOUT_NS of data time in a few ms, which is not a dropout."""
 CA_FRESH_NS = 3_000_000_000
 """COLD_ATOM_*_OK is set while the last cold-atom window accepted ended less than this (ns) before the solution."""
 RESUME_GRACE_S = 5.0
@@ -74,6 +77,10 @@ class _Counters:
     def snapshot(self) -> dict[str, int]:
         with self._lock:
             return dict(self.c)
+
+
+_PEER_OF_STREAM = {"cold_atom_gyro": "cold-atom-emulator", "cold_atom_accel": "cold-atom-emulator",
+                   "altimeter": "altimeter-emulator"}
 
 
 class NavigatorService:
@@ -141,6 +148,8 @@ class NavigatorService:
         self._restored_row = np.zeros(6)
         self._resync_from_ns: int | None = None  # IMU time before the restart's gap; None once re-synchronised
         self._resync_until_ns = -1               # first live IMU time after a bridged gap: older windows are dropped
+        self._started_wall = time.monotonic()
+        self._peer_rx_wall: dict[str, float] = {}  # peer -> monotonic time (s) of its last Zenoh input
         self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
         self._status_text = ""
         if path is None or not Path(path).exists():
@@ -238,6 +247,7 @@ class NavigatorService:
             except ProtocolError as exc:
                 self.counters.reject(stream, str(getattr(exc.reason, "value", exc.reason)), str(exc))
                 return
+            self._peer_rx_wall[_PEER_OF_STREAM[stream]] = time.monotonic()
             self.queue.put((stream, msg))
         return cb
 
@@ -323,7 +333,9 @@ class NavigatorService:
                 return hold
             self._stale[peer] = None
             return self._last_imu_t
-        if (self._last_imu_t - h > STALE_NS and gone) or self._last_imu_t - h > DROPOUT_NS:
+        silent_s = time.monotonic() - self._peer_rx_wall.get(peer, self._started_wall)
+        dropout = self._last_imu_t - h > DROPOUT_NS and silent_s > DROPOUT_WALL_S
+        if (self._last_imu_t - h > STALE_NS and gone) or dropout:
             self.flags |= NavFlags.DEGRADED
             self._stale[peer] = None
             if peer == "cold-atom-emulator":  # its cycle is re-learnt when it returns
