@@ -60,8 +60,11 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(tmp_path):
 
     nav = np.load(guest_out / "run" / "navigator.npz")
     counters = json.loads(str(nav["counters"]))
-    assert counters["imu.received"] == int(DURATION_S * 200) and counters["imu.lost"] == 0, counters
-    assert counters["imu.rejected"] == 0, counters
+    t = nav["imu_t"]
+    gaps = [(int(a), int(b)) for a, b in zip(t[:-1], t[1:]) if b - a != 5_000_000][:10]
+    why = f"{counters}\nIMU time-tag gaps (ns) among accepted samples: {gaps}\n{run_log}"
+    assert counters["imu.received"] == int(DURATION_S * 200) and counters["imu.lost"] == 0, why
+    assert counters["imu.rejected"] == 0, why
 
     ref = np.load(emb / "run_solutions.npz")
     home = float(nav["initial"][2])
