@@ -85,7 +85,9 @@ def _detected(name: str, c: dict, flags: np.ndarray, t_sol: np.ndarray, cfg: Fau
         return c.get("imu.lost", 0)
     if name.startswith("imu-flip"):
         return rej("crc")
-    table = {"imu-duplicate": "duplicate", "imu-reorder": "order", "imu-stuck": "stuck", "imu-saturate": "saturated"}
+    if name == "imu-reorder":  # put back in time-tag order by the reorder buffer (services/imu_checks.py)
+        return c.get("imu.reordered", 0)
+    table = {"imu-duplicate": "duplicate", "imu-stuck": "stuck", "imu-saturate": "saturated"}
     if name in table:
         return rej(table[name])
     if name == "ca-stale":

@@ -81,3 +81,76 @@ def bridge_all(t_ns: np.ndarray, rows: np.ndarray, period_ns: int) -> tuple[np.n
     parts_t.append(t[start:])
     parts_r.append(rows[start:])
     return np.concatenate(parts_t), np.vstack(parts_r), n
+
+
+REORDER_NS = 20_000_000
+"""How far (ns of data time, 4 samples at 200 Hz) a sample may be overtaken and still be put back in order."""
+
+
+class ReorderBuffer:
+    """Puts decoded IMU samples back in time-tag order before the checks above see them.
+
+    A bus may deliver a frame late: on Linux a vcan (or any netif_rx) frame is queued on the
+    backlog of the CPU that sent it, so a sender moving between CPUs can be overtaken by its own
+    next frame.  Each pushed sample joins a min-heap on (time tag, arrival); the earliest is
+    released when it is the next in sequence after the last released sample, or repeats it exactly
+    (a duplicate, for :func:`check` to reject), or when the newest sample seen is at least
+    :data:`REORDER_NS` later (the missing one is then lost, and bridged downstream).  The release
+    depends on time tags and sequence numbers alone, never on arrival times, so the navigator
+    service and the replayer (:func:`release_order`) release the same samples in the same order.
+    A stream in order passes straight through, with no added latency.
+    """
+
+    def __init__(self) -> None:
+        self._heap: list = []
+        self._n = 0
+        self._newest = None
+        self._last: tuple[int, int] | None = None  # (seq, t_ns) of the last released sample
+        self.reordered = 0
+        """Samples that arrived after a sample with a later time tag."""
+
+    def push(self, seq: int, t_ns: int, item) -> list:
+        """Add one decoded sample (``item`` is returned on release); returns the items now released."""
+        import heapq
+        if self._newest is not None and t_ns < self._newest:
+            self.reordered += 1
+        self._newest = t_ns if self._newest is None else max(self._newest, t_ns)
+        heapq.heappush(self._heap, (t_ns, self._n, seq, item))
+        self._n += 1
+        return self._release(False)
+
+    def flush(self) -> list:
+        """Every held sample, in order (end of stream)."""
+        return self._release(True)
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def _release(self, flush: bool) -> list:
+        import heapq
+        out = []
+        while self._heap:
+            t_ns, _, seq, item = self._heap[0]
+            last = self._last
+            ready = (flush or last is None or seq == (last[0] + 1) & 0xFFFF or (seq, t_ns) == last
+                     or self._newest - t_ns >= REORDER_NS)
+            if not ready:
+                break
+            heapq.heappop(self._heap)
+            self._last = (seq, t_ns)
+            out.append(item)
+        return out
+
+
+def release_order(t_ns: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray, int]:
+    """The order in which :class:`ReorderBuffer` releases samples that arrived as (t_ns, seq), and
+    how many were reordered: indices into the arrival order.  Identity, fast, for a time-ordered stream."""
+    t = np.asarray(t_ns, np.int64)
+    if len(t) < 2 or (np.diff(t) > 0).all():
+        return np.arange(len(t)), 0
+    buf = ReorderBuffer()
+    order = []
+    for i in range(len(t)):
+        order += buf.push(int(seq[i]), int(t[i]), i)
+    order += buf.flush()
+    return np.asarray(order, np.int64), buf.reordered

@@ -74,6 +74,10 @@ class _Counters:
             self._logged.add((stream, reason))
             log.warning("%s: rejected input (%s): %s; further ones are counted only", stream, reason, detail)
 
+    def set(self, key: str, n: int):
+        with self._lock:
+            self.c[key] = n
+
     def snapshot(self) -> dict[str, int]:
         with self._lock:
             return dict(self.c)
@@ -148,6 +152,7 @@ class NavigatorService:
         self._restored_row = np.zeros(6)
         self._resync_from_ns: int | None = None  # IMU time before the restart's gap; None once re-synchronised
         self._resync_until_ns = -1               # first live IMU time after a bridged gap: older windows are dropped
+        self._reorder = imu_checks.ReorderBuffer()  # IMU samples back in time-tag order (imu_checks)
         self._started_wall = time.monotonic()
         self._peer_rx_wall: dict[str, float] = {}  # peer -> monotonic time (s) of its last Zenoh input
         self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
@@ -251,34 +256,41 @@ class NavigatorService:
             self.queue.put((stream, msg))
         return cb
 
+    def _accept_imu(self, msg) -> None:
+        """One decoded IMU sample, in time-tag order (after the reorder buffer): check, bridge, feed the core."""
+        if not msg.status & imu_can.ImuStatus.GYRO_VALID or not msg.status & imu_can.ImuStatus.ACCEL_VALID:
+            self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
+            return
+        why = imu_checks.check(msg.seq, msg.t_ns, msg.status, (*msg.dtheta, *msg.dv), self._last_seq,
+                               self._last_imu_t, self._last_row)
+        if why is not None:  # see services/imu_checks.py
+            self.counters.reject("imu", why, f"sample seq={msg.seq} t={msg.t_ns} ns (last {self._last_imu_t})")
+            if why in ("saturated", "stuck"):
+                self._imu_trouble_until = max(self._imu_trouble_until, msg.t_ns + imu_checks.TROUBLE_HOLD_NS)
+            return
+        if self._resync_from_ns is not None:
+            self._resync(msg.t_ns)
+        elif self._last_seq is not None:
+            gap = (msg.seq - self._last_seq - 1) & 0xFFFF
+            if gap:
+                self.counters.add(zm.counter_key("imu", "lost"), gap)
+            if self._last_row is not None:
+                self._bridge(msg.t_ns)
+        self._last_seq = msg.seq
+        self._last_imu_t = msg.t_ns
+        row = (*msg.dtheta, *msg.dv)
+        self._last_row = row
+        self.nav.add_imu(msg.t_ns, row)
+        self.imu_log_t.append(msg.t_ns)
+        self.imu_log.extend(row)
+        self.counters.add(zm.counter_key("imu", "received"))
+
     def _handle(self, kind: str, msg) -> None:
         if kind == "imu":
-            if not msg.status & imu_can.ImuStatus.GYRO_VALID or not msg.status & imu_can.ImuStatus.ACCEL_VALID:
-                self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
-                return
-            why = imu_checks.check(msg.seq, msg.t_ns, msg.status, (*msg.dtheta, *msg.dv), self._last_seq,
-                                   self._last_imu_t, self._last_row)
-            if why is not None:  # see services/imu_checks.py
-                self.counters.reject("imu", why, f"sample seq={msg.seq} t={msg.t_ns} ns (last {self._last_imu_t})")
-                if why in ("saturated", "stuck"):
-                    self._imu_trouble_until = max(self._imu_trouble_until, msg.t_ns + imu_checks.TROUBLE_HOLD_NS)
-                return
-            if self._resync_from_ns is not None:
-                self._resync(msg.t_ns)
-            elif self._last_seq is not None:
-                gap = (msg.seq - self._last_seq - 1) & 0xFFFF
-                if gap:
-                    self.counters.add(zm.counter_key("imu", "lost"), gap)
-                if self._last_row is not None:
-                    self._bridge(msg.t_ns)
-            self._last_seq = msg.seq
-            self._last_imu_t = msg.t_ns
-            row = (*msg.dtheta, *msg.dv)
-            self._last_row = row
-            self.nav.add_imu(msg.t_ns, row)
-            self.imu_log_t.append(msg.t_ns)
-            self.imu_log.extend(row)
-            self.counters.add(zm.counter_key("imu", "received"))
+            for sample in self._reorder.push(msg.seq, msg.t_ns, msg):
+                self._accept_imu(sample)
+            if self._reorder.reordered:
+                self.counters.set("imu.reordered", self._reorder.reordered)
         elif kind in ("cold_atom_gyro", "cold_atom_accel"):
             self.counters.add(zm.counter_key(kind, "received"))
             if self.use_cold_atom and (self._resync_from_ns is not None or msg.t0_ns < self._resync_until_ns):
@@ -486,6 +498,8 @@ class NavigatorService:
                     break
             while not self.queue.empty():
                 self._handle(*self.queue.get_nowait())
+            for sample in self._reorder.flush():  # end of stream: nothing later can fill a gap
+                self._accept_imu(sample)
             done = watch.finished(self.expect)
             if not done:  # stopped mid-run: resumable from before the final advance, as the stream left it
                 self.save_checkpoint(start_doc)

@@ -188,6 +188,10 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     """
     counters: dict[str, int] = {}
     t, seq, status, inc = _imu_samples(rec, base_id, counters)
+    order, reordered = imu_checks.release_order(t, seq)  # the service's reorder buffer, replayed
+    if reordered:
+        t, seq, status, inc = t[order], seq[order], status[order], inc[order]
+        counters["imu.reordered"] = reordered
     valid_bits = int(imu_can.ImuStatus.GYRO_VALID | imu_can.ImuStatus.ACCEL_VALID)
     ok = (status & valid_bits) == valid_bits
     if (~ok).any():

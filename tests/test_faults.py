@@ -115,15 +115,14 @@ def test_imu_sensor_faults_and_bus_down(flight, baseline, tmp_path):
     in_sat = (t >= 30e9) & (t < 31e9)
     clipped = in_sat & (np.abs(emu.plan.reference[:, 3:]) > lim).any(axis=1)
     assert c["imu.rejected.saturated"] == clipped.sum() > 0
-    # reordering: each swapped pair's older sample arrives second and is rejected
+    # reordering: each swapped pair's older sample arrives second; the reorder buffer
+    # (services/imu_checks.ReorderBuffer) puts it back, so it is counted once and none is rejected
     want = u(5, len(t)) < 0.005
     down = (t >= 40e9) & (t < 40.5e9)
-    # (unless the sample that overtook it, or it itself, was rejected as clipped or stuck)
-    stuck = (t >= 20e9) & (t < 20.5e9)
     k = np.flatnonzero(emu.plan.reordered)
-    assert want[k].all() and not down[k].any()
-    expected = (~clipped[k] & ~clipped[k + 1] & ~stuck[k + 1]).sum()
-    assert c["imu.rejected.order"] == expected > 0
+    assert want[k].all() and not down[k].any() and len(k) > 0
+    assert c["imu.reordered"] == len(k)
+    assert c.get("imu.rejected.order", 0) == 0
     t_acc, acc = nav.received_imu()
     assert wrongly_accepted(t_acc, acc, emu.t_ns, emu.plan.reference) == 0
     assert not np.isin(t[down], t_acc).any()

@@ -1,0 +1,82 @@
+"""The navigator's IMU reorder buffer (services/imu_checks.ReorderBuffer).
+
+Expected orders follow from the buffer's rule alone: samples are 5 ms apart with consecutive
+sequence numbers; a sample overtaken by fewer than REORDER_NS / 5 ms = 4 samples must come out
+in time order; a lost sample must not stall the stream longer than REORDER_NS of data time.
+"""
+import numpy as np
+import pytest
+
+from services.imu_checks import REORDER_NS, ReorderBuffer, release_order
+
+P = 5_000_000
+
+
+def _feed(arrival):
+    buf, out, held_max = ReorderBuffer(), [], 0
+    for k in arrival:
+        out += buf.push(k & 0xFFFF, k * P, k)
+        held_max = max(held_max, len(buf))
+    return out, buf.flush(), buf.reordered, held_max
+
+
+def test_in_order_stream_passes_straight_through():
+    out, rest, reordered, held = _feed(range(1000))
+    assert out == list(range(1000)) and rest == [] and reordered == 0 and held == 0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_adjacent_swaps_are_put_back(seed):
+    rng = np.random.default_rng(seed)
+    arrival = list(range(2000))
+    swaps = 0
+    k = 0
+    while k < len(arrival) - 1:
+        if rng.random() < 0.05:
+            arrival[k], arrival[k + 1] = arrival[k + 1], arrival[k]
+            swaps += 1
+            k += 2
+        else:
+            k += 1
+    out, rest, reordered, _ = _feed(arrival)
+    assert out + rest == list(range(2000))
+    assert reordered == swaps
+
+
+def test_a_lost_sample_holds_the_stream_at_most_reorder_ns():
+    arrival = [k for k in range(100) if k != 50]
+    buf, released_at = ReorderBuffer(), {}
+    for k in arrival:
+        for item in buf.push(k, k * P, k):
+            released_at[item] = k
+    # sample 51 waits until a sample REORDER_NS newer has arrived, then everything flows again
+    assert released_at[51] == 51 + REORDER_NS // P
+    assert all(released_at[k] == k for k in range(52 + REORDER_NS // P, 100))
+    assert sorted(released_at) == arrival[:len(released_at)]
+
+
+def test_duplicate_is_released_at_once_for_the_checks_to_reject():
+    buf = ReorderBuffer()
+    assert buf.push(7, 7 * P, "a") == ["a"]
+    assert buf.push(7, 7 * P, "dup") == ["dup"]
+
+
+def test_sequence_wraps():
+    arrival = [65534, 65535, 65537, 65536, 65538]  # seq wraps 65535 -> 0
+    buf, out = ReorderBuffer(), []
+    for k in arrival:
+        out += buf.push(k & 0xFFFF, k * P, k)
+    assert out == sorted(arrival)
+
+
+def test_release_order_matches_the_buffer_and_is_identity_when_ordered():
+    rng = np.random.default_rng(3)
+    t = np.arange(500, dtype=np.int64) * P
+    order, n = release_order(t, np.arange(500))
+    assert (order == np.arange(500)).all() and n == 0
+    perm = np.arange(500)
+    for i in rng.choice(498, 30, replace=False):
+        perm[i], perm[i + 1] = perm[i + 1], perm[i]
+    out, rest, reordered, _ = _feed(list(perm))
+    order, n = release_order(t[perm], perm & 0xFFFF)
+    assert list(perm[order]) == out + rest and n == reordered
