@@ -51,6 +51,8 @@ in a dropout: the navigator carries on without it, as for a peer that has gone, 
 DROPOUT_WALL_S = 2.0
 """...and no input from that peer has arrived for this many wall seconds: at high speed factors on a busy
 machine an emulator thread can lag DROPOUT_NS of data time in a few ms, which is not a dropout."""
+DONE_WAIT_S = 2.0
+"""Wall seconds a navigator waits for the last data of a peer that reported done before it stops waiting."""
 CA_FRESH_NS = 3_000_000_000
 """COLD_ATOM_*_OK is set while the last cold-atom window accepted ended less than this (ns) before the solution."""
 RESUME_GRACE_S = 5.0
@@ -154,7 +156,8 @@ class NavigatorService:
         self._resync_until_ns = -1               # first live IMU time after a bridged gap: older windows are dropped
         self._reorder = imu_checks.ReorderBuffer()  # IMU samples back in time-tag order (imu_checks)
         self._started_wall = time.monotonic()
-        self._peer_rx_wall: dict[str, float] = {}  # peer -> monotonic time (s) of its last Zenoh input
+        self._peer_rx_wall: dict[str, float] = {}
+        self._done_wait: dict[str, float] = {}  # peer -> monotonic time (s) it was first seen done, data pending  # peer -> monotonic time (s) of its last Zenoh input
         self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
         self._status_text = ""
         if path is None or not Path(path).exists():
@@ -336,9 +339,23 @@ class NavigatorService:
         if peer in self._stale and self._stale[peer] is None:
             self._stale[peer] = self.nav.t_ns
 
+    def _peer_gone(self, known_t: int, peer: str, watch: PeerWatch) -> bool:
+        """True when nothing more can come from ``peer``: it has gone (token removed without a done
+        message), or it reported done and its data up to the done message's ``t_end_ns`` has arrived.
+        A done peer whose last data is still on its way (queued, or in Zenoh) is not gone, unless
+        that data has not come within DONE_WAIT_S wall seconds (lost in transit)."""
+        doc = watch.done.get(peer)
+        if doc is None:
+            return watch.finished([peer]) or peer not in watch.alive
+        end = doc.get("t_end_ns")
+        if not isinstance(end, int) or known_t >= end:
+            return True
+        first = self._done_wait.setdefault(peer, time.monotonic())
+        return time.monotonic() - first > DONE_WAIT_S
+
     def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
         h = predicted_next if predicted_next is not None else known_t
-        gone = watch.finished([peer]) or peer not in watch.alive
+        gone = self._peer_gone(known_t, peer, watch)
         if peer in self._stale:  # carrying on without it; a hold lasts until its next input, at most STALE_NS
             hold = self._stale[peer]
             if hold is not None and not gone and self._last_imu_t - hold <= STALE_NS:

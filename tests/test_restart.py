@@ -66,6 +66,7 @@ class _Session:
 
 class _Watch:
     alive = {"imu-emulator", "cold-atom-emulator", "altimeter-emulator"}
+    done: dict = {}
 
     def finished(self, names):
         return False

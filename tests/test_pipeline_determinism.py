@@ -1,0 +1,30 @@
+"""Same input, same output: repeated embedded runs of one scenario and seed are bit-identical.
+
+The navigator's output depends on the data alone (its horizon waits for every stream that can
+still change the solution), so wall-clock timing, thread scheduling and how far the navigator
+lags its emulators must not show.  The runs go at 400x, where the emulators finish long before
+the navigator has drained their data: a navigator that took a finished peer for an exhausted one
+skipped the last windows and altimeter fixes still queued.
+"""
+import numpy as np
+
+from hil import scenario
+from hil.montecarlo import Flight
+from services.common import RunOptions
+from services.pipeline import run_embedded
+
+
+def test_repeated_embedded_runs_are_identical():
+    scn = scenario.load()
+    opts = RunOptions(speed=400.0, duration_s=300.0)
+    flight = Flight(scn, 300.0)
+    runs = [run_embedded(scn, opts, None, flight=flight) for _ in range(3)]
+    ref = runs[0]
+    n_alt = int(300.0 * scn.altimeter.rate_hz)
+    n_win = int(300.0 * scn.cold_atom.frequency_hz)
+    for r in runs:
+        assert r.nav_counters["altitude_fixes"] == n_alt
+        assert r.nav_counters["windows_applied_gyro"] == r.nav_counters["windows_applied_accel"] == n_win
+        assert np.array_equal(r.calibrated.t_ns, ref.calibrated.t_ns)
+        assert np.array_equal(r.calibrated.rows, ref.calibrated.rows)
+        assert np.array_equal(r.uncalibrated.rows, ref.uncalibrated.rows)
