@@ -52,7 +52,8 @@ DROPOUT_WALL_S = 2.0
 """...and no input from that peer has arrived for this many wall seconds: at high speed factors on a busy
 machine an emulator thread can lag DROPOUT_NS of data time in a few ms, which is not a dropout."""
 DONE_WAIT_S = 2.0
-"""Wall seconds a navigator waits for the last data of a peer that reported done before it stops waiting."""
+"""Wall seconds of silence, with its own queue empty, after which a navigator stops waiting for the last
+data of a peer that reported done."""
 CA_FRESH_NS = 3_000_000_000
 """COLD_ATOM_*_OK is set while the last cold-atom window accepted ended less than this (ns) before the solution."""
 RESUME_GRACE_S = 5.0
@@ -156,8 +157,7 @@ class NavigatorService:
         self._resync_until_ns = -1               # first live IMU time after a bridged gap: older windows are dropped
         self._reorder = imu_checks.ReorderBuffer()  # IMU samples back in time-tag order (imu_checks)
         self._started_wall = time.monotonic()
-        self._peer_rx_wall: dict[str, float] = {}
-        self._done_wait: dict[str, float] = {}  # peer -> monotonic time (s) it was first seen done, data pending  # peer -> monotonic time (s) of its last Zenoh input
+        self._peer_rx_wall: dict[str, float] = {}  # peer -> monotonic time (s) of its last Zenoh input
         self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
         self._status_text = ""
         if path is None or not Path(path).exists():
@@ -343,15 +343,16 @@ class NavigatorService:
         """True when nothing more can come from ``peer``: it has gone (token removed without a done
         message), or it reported done and its data up to the done message's ``t_end_ns`` has arrived.
         A done peer whose last data is still on its way (queued, or in Zenoh) is not gone, unless
-        that data has not come within DONE_WAIT_S wall seconds (lost in transit)."""
+        nothing is left in the input queue and nothing has come from it for DONE_WAIT_S wall seconds
+        (its last data was lost in transit)."""
         doc = watch.done.get(peer)
         if doc is None:
             return watch.finished([peer]) or peer not in watch.alive
         end = doc.get("t_end_ns")
         if not isinstance(end, int) or known_t >= end:
             return True
-        first = self._done_wait.setdefault(peer, time.monotonic())
-        return time.monotonic() - first > DONE_WAIT_S
+        # lost in transit: nothing of it is pending here and nothing has come for DONE_WAIT_S
+        return self.queue.empty() and time.monotonic() - self._peer_rx_wall.get(peer, 0.0) > DONE_WAIT_S
 
     def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
         h = predicted_next if predicted_next is not None else known_t
@@ -363,7 +364,10 @@ class NavigatorService:
             self._stale[peer] = None
             return self._last_imu_t
         silent_s = time.monotonic() - self._peer_rx_wall.get(peer, self._started_wall)
-        dropout = self._last_imu_t - h > DROPOUT_NS and silent_s > DROPOUT_WALL_S
+        # a dropout: far behind in data time, silent in wall time, nothing of it waiting in our own
+        # queue (a navigator lagging its emulators is not a dropout), and not a peer that reported done
+        dropout = (self._last_imu_t - h > DROPOUT_NS and silent_s > DROPOUT_WALL_S and self.queue.empty()
+                   and peer not in watch.done)
         if (self._last_imu_t - h > STALE_NS and gone) or dropout:
             self.flags |= NavFlags.DEGRADED
             self._stale[peer] = None

@@ -4,7 +4,8 @@ The navigator's output depends on the data alone (its horizon waits for every st
 still change the solution), so wall-clock timing, thread scheduling and how far the navigator
 lags its emulators must not show.  The runs go at 400x, where the emulators finish long before
 the navigator has drained their data: a navigator that took a finished peer for an exhausted one
-skipped the last windows and altimeter fixes still queued.
+skipped the last windows and altimeter fixes still queued, and one that took its own backlog for
+a peer's dropout skipped minutes of altimeter fixes.
 """
 import numpy as np
 
@@ -14,11 +15,12 @@ from services.common import RunOptions
 from services.pipeline import run_embedded
 
 
-def test_repeated_embedded_runs_are_identical():
+def test_repeated_embedded_runs_are_identical(tmp_path):
     scn = scenario.load()
     opts = RunOptions(speed=400.0, duration_s=300.0)
     flight = Flight(scn, 300.0)
-    runs = [run_embedded(scn, opts, None, flight=flight) for _ in range(3)]
+    # recording every bus loads the machine further, so the navigator lags its emulators by seconds
+    runs = [run_embedded(scn, opts, None, flight=flight, record=str(tmp_path / f"run{i}.mcap")) for i in range(3)]
     ref = runs[0]
     n_alt = int(300.0 * scn.altimeter.rate_hz)
     n_win = int(300.0 * scn.cold_atom.frequency_hz)
