@@ -187,22 +187,3 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
     for k, v in meta["counters"].items():
         service.counters.c[k] = int(v)
 
-
-def bridge_rows(t_last_ns: int, row_last, t_next_ns: int, period_ns: int) -> tuple[np.ndarray, np.ndarray]:
-    """Synthetic increments over an IMU gap: (times int64 ns, rows (n, 6)).
-
-    One row per nominal ``period_ns`` strictly between ``t_last_ns`` and the
-    first real sample after the gap at ``t_next_ns``, each the last real
-    increment ``row_last`` (dtheta rad x3, dv m/s x3) scaled to its interval:
-    the rates held constant over the gap (dead reckoning on the last known
-    specific force and turn rate).  Empty when the gap is under 1.5 periods.
-    """
-    gap = t_next_ns - t_last_ns
-    if gap < 1.5 * period_ns:
-        return np.zeros(0, np.int64), np.zeros((0, 6))
-    n = int(gap // period_ns)
-    if t_last_ns + n * period_ns >= t_next_ns:
-        n -= 1
-    t = t_last_ns + period_ns * np.arange(1, n + 1, dtype=np.int64)
-    rows = np.tile(np.asarray(row_last, float), (n, 1))
-    return t, rows

@@ -115,19 +115,14 @@ def _cmd_altimeter(args) -> int:
     return _cmd_zenoh_emulator(args, AltimeterEmulator)
 
 
-def _signing_key(path: str | None) -> bytes | None:
-    from services.connections import load_signing_key
-    return load_signing_key(path)
-
-
 def _cmd_navigator(args) -> int:
     from services.common import EMULATORS
-    from services.connections import check_mavlink, open_can, open_mavlink
+    from services.connections import check_mavlink, load_signing_key, open_can, open_mavlink
     from services.navigator import NavigatorService
     from services.pipeline import save_navigator_run
     options, scn = _options(args), _scenario(args)
     expect = tuple(e for e in EMULATORS if e not in (args.without or []))
-    key = _signing_key(args.mavlink_signing_key)
+    key = load_signing_key(args.mavlink_signing_key)
     if args.mavlink:
         check_mavlink(args.mavlink, args.mavlink_allow_remote)
     stop = _stop_event()
@@ -152,11 +147,11 @@ def _cmd_navigator(args) -> int:
 def _cmd_run(args) -> int:
     from hil.montecarlo import Flight
     from services import pipeline
-    from services.connections import check_mavlink, parse_can
+    from services.connections import check_mavlink, load_signing_key, parse_can
     options, scn = _options(args), _scenario(args)
     if args.mavlink:
         check_mavlink(args.mavlink)
-    key = _signing_key(args.mavlink_signing_key)
+    key = load_signing_key(args.mavlink_signing_key)
     if key is not None and not args.mavlink:
         from services.connections import ConfigError
         raise ConfigError("--mavlink-signing-key needs a --mavlink output to sign")
@@ -251,6 +246,7 @@ def _nav_changes(items) -> dict:
 
 
 def _cmd_replay(args) -> int:
+    from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
     from services import recording, replayer
     from services.connections import check_mavlink, open_can, open_mavlink
     changes = _nav_changes(args.nav_set)
@@ -270,7 +266,7 @@ def _cmd_replay(args) -> int:
     if args.mavlink:
         check_mavlink(args.mavlink)
     bus = open_can(args.can) if args.can else None
-    mav = open_mavlink(args.mavlink, 1, 191) if args.mavlink else None
+    mav = open_mavlink(args.mavlink, DEFAULT_SYSTEM_ID, DEFAULT_COMPONENT_ID) if args.mavlink else None
     try:
         if args.zenoh or args.zenoh_config:
             with _session(args, args.zenoh_listen) as session:

@@ -197,7 +197,7 @@ class NavigatorService:
     def _resync(self, t_ns: int) -> None:
         """First live IMU sample after a restart at ``t_ns``: bridge the gap since the checkpoint's last one."""
         t_prev, self._resync_from_ns = self._resync_from_ns, None
-        bt, rows = ckpt.bridge_rows(t_prev, self.last_imu_row(), t_ns, int(round(1e9 / self.nav.config.imu_rate_hz)))
+        bt, rows = imu_checks.bridge(t_prev, self.last_imu_row(), t_ns, self._imu_period_ns)  # as a live gap
         for t, row in zip(bt.tolist(), rows):
             self.nav.add_imu(t, row)
         self.counters.add("imu.bridged", len(bt))
