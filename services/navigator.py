@@ -48,12 +48,11 @@ gone or finished, no longer holds the solution back: the navigator carries on wi
 DROPOUT_NS = 20_000_000_000
 """A stream whose horizon lags the IMU by more than this (ns of data time) although its peer is alive is
 in a dropout: the navigator carries on without it, as for a peer that has gone, and takes it back when it returns."""
-DROPOUT_WALL_S = 2.0
-"""...and no input from that peer has arrived for this many wall seconds: at high speed factors on a busy
-machine an emulator thread can lag DROPOUT_NS of data time in a few ms, which is not a dropout."""
-DONE_WAIT_S = 2.0
-"""Wall seconds of silence, with its own queue empty, after which a navigator stops waiting for the last
-data of a peer that reported done."""
+PEER_QUIET_S = 2.0
+"""A peer is quiet when nothing of it waits in the navigator's input queue and nothing has come from it
+for this many wall seconds.  Only a quiet peer can be in a dropout, or have lost the last data it said it
+sent: at high speed on a busy machine an emulator can run DROPOUT_NS of data time ahead in a few ms, and
+a navigator lagging its emulators has their data in its own queue."""
 CA_FRESH_NS = 3_000_000_000
 """COLD_ATOM_*_OK is set while the last cold-atom window accepted ended less than this (ns) before the solution."""
 RESUME_GRACE_S = 5.0
@@ -343,16 +342,19 @@ class NavigatorService:
         """True when nothing more can come from ``peer``: it has gone (token removed without a done
         message), or it reported done and its data up to the done message's ``t_end_ns`` has arrived.
         A done peer whose last data is still on its way (queued, or in Zenoh) is not gone, unless
-        nothing is left in the input queue and nothing has come from it for DONE_WAIT_S wall seconds
-        (its last data was lost in transit)."""
+        it is quiet (:data:`PEER_QUIET_S`): its last data was lost in transit."""
         doc = watch.done.get(peer)
         if doc is None:
             return watch.finished([peer]) or peer not in watch.alive
         end = doc.get("t_end_ns")
         if not isinstance(end, int) or known_t >= end:
             return True
-        # lost in transit: nothing of it is pending here and nothing has come for DONE_WAIT_S
-        return self.queue.empty() and time.monotonic() - self._peer_rx_wall.get(peer, 0.0) > DONE_WAIT_S
+        return self._quiet(peer)
+
+    def _quiet(self, peer: str) -> bool:
+        """Nothing of ``peer`` is queued here and nothing has come from it for PEER_QUIET_S wall seconds."""
+        silent_s = time.monotonic() - self._peer_rx_wall.get(peer, self._started_wall)
+        return self.queue.empty() and silent_s > PEER_QUIET_S
 
     def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
         h = predicted_next if predicted_next is not None else known_t
@@ -363,11 +365,8 @@ class NavigatorService:
                 return hold
             self._stale[peer] = None
             return self._last_imu_t
-        silent_s = time.monotonic() - self._peer_rx_wall.get(peer, self._started_wall)
-        # a dropout: far behind in data time, silent in wall time, nothing of it waiting in our own
-        # queue (a navigator lagging its emulators is not a dropout), and not a peer that reported done
-        dropout = (self._last_imu_t - h > DROPOUT_NS and silent_s > DROPOUT_WALL_S and self.queue.empty()
-                   and peer not in watch.done)
+        # a dropout: far behind in data time, quiet, and not a peer that reported done
+        dropout = self._last_imu_t - h > DROPOUT_NS and peer not in watch.done and self._quiet(peer)
         if (self._last_imu_t - h > STALE_NS and gone) or dropout:
             self.flags |= NavFlags.DEGRADED
             self._stale[peer] = None
