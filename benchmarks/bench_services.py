@@ -17,11 +17,13 @@ Figures, not assertions.  Three modes (``.venv/bin/python benchmarks/bench_servi
     - *per-sample latency*: per IMU sample, to the first position that includes
       it (adds the wait for the next 10 Hz output epoch, up to 100 ms x 1/speed);
     - *navigator latency*: bus arrival to MAVLink handed to the socket;
-    - each also for the solutions outside the cold-atom windows alone: a
-      solution inside a window (t0, t1] is held by the navigator's horizon
-      until that window's measurement arrives at t1 (by design: the output
-      depends on the data only), so at 1x those wait up to the window length
-      (250 ms in the default 2 Hz, 50 % duty scenario);
+    - each also after start-up alone (solutions at t >= 1 s): until the navigator
+      has seen two cold-atom windows it does not know the sensor's cycle, and its
+      horizon holds each solution until the next window's measurement (at 1x up
+      to 450 ms in the default 2 Hz, 50 % duty scenario); from then on, in the
+      default RUNNING calibration, the horizon is just before the next window's
+      end, and a solution waits only for IMU data (in the WINDOW modes a solution
+      inside a window still waits for that window's measurement, by design);
     - IMU samples sent / received / lost, positions sent / received;
     - CPU per service: seconds of CPU per thread group (from
       ``/proc/self/task/*/stat``) and % of one core over the paced run.
@@ -84,24 +86,21 @@ def load_trace(directory: Path) -> dict:
     return dict(np.load(files[-1]))
 
 
-def in_window(t_ns: np.ndarray, frequency_hz: float = 2.0, duty: float = 0.5, offset_s: float = 0.0) -> np.ndarray:
-    """True where a solution time falls strictly inside a cold-atom window (t0, t1]: the navigator's horizon
-    holds such a solution until the window's measurement arrives at t1 (the default scenario's 2 Hz, 50 %)."""
-    phase = ((t_ns * 1e-9 - offset_s) * frequency_hz) % 1.0
-    return (phase > 1e-9) & (phase <= duty + 1e-9)
+STARTUP_NS = 1_000_000_000
+"""Solutions before this data time (ns) are start-up: the navigator is still learning the cold-atom cycle."""
 
 
 def latencies(trace: dict, received: list[dict] | None) -> dict:
-    """Latency arrays in ms (see the module docstring); ``*_free``: solutions outside cold-atom windows."""
+    """Latency arrays in ms (see the module docstring); ``*_steady``: solutions after start-up."""
     imu_t, imu_rx, sol_t, sol_tx = trace["imu_t_ns"], trace["imu_rx_ns"], trace["sol_t_ns"], trace["sol_tx_ns"]
     order = np.argsort(imu_t)
     imu_t, imu_rx = imu_t[order], imu_rx[order]
     out = {}
     k = np.searchsorted(imu_t, sol_t)
     ok = (k < len(imu_t)) & (imu_t[np.minimum(k, len(imu_t) - 1)] == sol_t)
-    free = ~in_window(sol_t)
+    steady = sol_t >= STARTUP_NS
     out["navigator"] = (sol_tx[ok] - imu_rx[k[ok]]) * 1e-6
-    out["navigator_free"] = (sol_tx[ok & free] - imu_rx[k[ok & free]]) * 1e-6
+    out["navigator_steady"] = (sol_tx[ok & steady] - imu_rx[k[ok & steady]]) * 1e-6
     if received is not None:
         gpi = [m for m in received if m["type"] == "GLOBAL_POSITION_INT"]
         rx_by_ms = {}
@@ -112,7 +111,7 @@ def latencies(trace: dict, received: list[dict] | None) -> dict:
         sol_rx = np.array([rx_by_ms.get(int(ms), 0) for ms in sol_ms], np.int64)
         sel = ok & have
         out["pipeline"] = (sol_rx[sel] - imu_rx[k[sel]]) * 1e-6
-        out["pipeline_free"] = (sol_rx[sel & free] - imu_rx[k[sel & free]]) * 1e-6
+        out["pipeline_steady"] = (sol_rx[sel & steady] - imu_rx[k[sel & steady]]) * 1e-6
         # per IMU sample: the first received solution at or after its time tag
         j = np.searchsorted(sol_t[have], imu_t)
         inside = j < have.sum()
@@ -124,10 +123,10 @@ def latencies(trace: dict, received: list[dict] | None) -> dict:
 
 def print_latencies(lat: dict) -> None:
     print(f"  navigator latency  (IMU frame read -> MAVLink sent)     ms: {_pct(lat['navigator'])}")
-    print(f"    outside cold-atom windows                            ms: {_pct(lat['navigator_free'])}")
+    print(f"    after start-up (t >= 1 s)                            ms: {_pct(lat['navigator_steady'])}")
     if "pipeline" in lat:
         print(f"  pipeline latency   (newest IMU frame -> position recv)  ms: {_pct(lat['pipeline'])}")
-        print(f"    outside cold-atom windows                            ms: {_pct(lat['pipeline_free'])}")
+        print(f"    after start-up (t >= 1 s)                            ms: {_pct(lat['pipeline_steady'])}")
         print(f"  per-sample latency (any IMU frame -> first position)    ms: {_pct(lat['per_sample'])}")
         print(f"  positions sent {lat['positions_sent']}, received {lat['positions_received']}")
 

@@ -119,14 +119,83 @@ def _correction(mode, sensors, j, bias, dt):
     return 0.0
 
 
+@njit(cache=True, inline="always")
+def _accumulate(zk, var_cls, calp, t0, t1, ts, imu_t, imu, lo, hi):
+    """Add the overlap with [t0, t1] of increments ``lo..hi-1`` (the first starting at ``ts`` ns) to
+    the classical integral ``zk`` (rad, m/s) and its noise variance ``var_cls``; returns the end (ns)
+    of the last increment.  An increment partly inside the window counts pro rata of its duration."""
+    for q in range(lo, hi):
+        te = imu_t[q]
+        if te <= ts:
+            continue
+        ov = min(te, t1) - max(ts, t0)
+        if ov > 0:
+            w = ov / (te - ts)
+            for j in range(6):
+                zk[j] += w * imu[q, j]
+                var_cls[j] += w * w * calp[P_VAR_INC + j]
+        ts = te
+    return ts
+
+
+@njit(cache=True, inline="always")
+def _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
+    """The window [t0, t1] (row ``k`` of ``win``) is complete and ``zk`` holds the classical integral:
+    one bias sample per calibrated sensor with a valid measurement (left in ``zk``, rad/s or m/s^2,
+    ``use`` = 1 on its axes) and the bias filter's update.  Returns whether any sensor was used."""
+    tw = (t1 - t0) * 1e-9
+    any_used = False
+    for s in range(2):
+        if not sensors & (GYRO if s == 0 else ACCEL):
+            continue
+        if win[k, W_VALID_G + s] < 0.5:
+            cal[N_NULL_G + s] += 1.0
+            continue
+        cal[N_APPLIED_G + s] += 1.0
+        any_used = True
+        elapsed = max(t1 * 1e-9 - cal[T_LAST], 0.0)
+        for a in range(3):
+            j = 3 * s + a
+            z = (zk[j] - win[k, W_GYRO + j]) / tw
+            zk[j] = z
+            use[j] = 1.0
+            sig = win[k, W_SIG_G + j]
+            r = var_cls[j] / (tw * tw) + sig * sig
+            p = cal[PVAR + j] + calp[P_Q + j] * elapsed
+            gain = p / (p + r) if p + r > 0.0 else 0.0
+            cal[BIAS + j] += gain * (z - cal[BIAS + j])
+            cal[PVAR + j] = (1.0 - gain) * p
+    if any_used:
+        cal[T_LAST] = t1 * 1e-9
+    return any_used
+
+
+@njit(cache=True, inline="always")
+def late_window_ok(mode, t0, t1, hist_t):
+    """Whether a window [t0, t1] that starts before the state's time can still be applied exactly.
+
+    Only in RUNNING mode (no re-integration), and only while ``hist_t`` (the start time, then the
+    end times, ns, of the raw increments already integrated: see :func:`run_block`) still holds
+    the window's start and the increment that crosses its end is the last one integrated or not yet
+    integrated: the bias update then falls where it would have had the window been known in time.
+    """
+    n = len(hist_t) - 1
+    if mode != RUNNING or n < 1 or hist_t[0] > t0:
+        return False
+    return t1 > hist_t[n - 1]
+
+
 @njit(cache=True, nogil=True)
 def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h,
-              out_period_ns, out_t, out):
+              out_period_ns, out_t, out, hist_t, hist):
     """Advance over all increments of the block; returns (windows consumed, fixes consumed, rows written).
 
     A window whose end the block does not reach is not consumed (the caller passes
-    it again with the next block).  A window that starts before the state's time
-    when first seen can no longer be applied and is counted in ``cal[N_MISSED]``.
+    it again with the next block).  ``hist_t`` (int64, n + 1: the start time of the first,
+    then the end time of each) and ``hist`` (n, 6) are the raw increments already integrated
+    up to ``clock[T_NS]`` (empty, n = 0, in a batch run): a window that starts before the state's
+    time is applied from them if :func:`late_window_ok`, exactly as if it had been passed in
+    time; otherwise it can no longer be applied and is counted in ``cal[N_MISSED]``.
     """
     mode = int(calp[P_MODE])
     sensors = int(calp[P_SENSORS])
@@ -146,6 +215,23 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     var_cls = np.zeros(6)
     use = np.zeros(6)
     bias_used = np.zeros(6)
+    # Windows that started before this block, applied from the history where it holds them.
+    while k < len(win_t0) and win_t0[k] < clock[T_NS]:
+        if not late_window_ok(mode, win_t0[k], win_t1[k], hist_t):
+            cal[N_MISSED] += 1.0
+            k += 1
+            continue
+        zk[:] = 0.0
+        var_cls[:] = 0.0
+        snap_clock[:] = clock
+        _accumulate(zk, var_cls, calp, win_t0[k], win_t1[k], hist_t[0], hist_t[1:], hist, 0, len(hist))
+        if win_t1[k] > clock[T_NS]:
+            in_window = True  # completed in the loop below, from the block's first increment
+            first = 0
+            break
+        use[:] = 0.0
+        _update_filter(cal, calp, sensors, win, k, win_t0[k], win_t1[k], zk, var_cls, use)
+        k += 1
     for i in range(len(imu_t)):
         t_start = clock[T_NS]
         t_end = imu_t[i]
@@ -163,6 +249,8 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
             snap_alt[0], snap_alt[1] = cal[LAST_ALT_H], cal[N_ALT]
             snap_ja = ja
             snap_o = o
+            zk[:] = 0.0
+            var_cls[:] = 0.0
         for j in range(3):
             dth[j] = imu[i, j] - _correction(mode, sensors, j, cal[BIAS + j], dt)
             dvv[j] = imu[i, 3 + j] - _correction(mode, sensors, 3 + j, cal[BIAS + 3 + j], dt)
@@ -170,50 +258,13 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
                          out_period_ns, out_t, out, o)
         if not (in_window and t_end >= win_t1[k]):
             continue
-        # The window [t0, t1] is complete: classical integral and its noise variance.
+        # The window [t0, t1] is complete: classical integral, bias sample, filter update.
         t0, t1 = win_t0[k], win_t1[k]
-        tw = (t1 - t0) * 1e-9
         for j in range(6):
-            zk[j] = 0.0
-            var_cls[j] = 0.0
             use[j] = 0.0
             bias_used[j] = cal[BIAS + j]
-        ts = snap_clock[T_NS]
-        for q in range(first, i + 1):
-            te = imu_t[q]
-            if te <= ts:
-                continue
-            ov = min(te, t1) - max(ts, t0)
-            if ov > 0:
-                w = ov / (te - ts)
-                for j in range(6):
-                    zk[j] += w * imu[q, j]
-                    var_cls[j] += w * w * calp[P_VAR_INC + j]
-            ts = te
-        # One bias sample per calibrated axis with a valid measurement; filter update.
-        any_used = False
-        for s in range(2):
-            if not sensors & (GYRO if s == 0 else ACCEL):
-                continue
-            if win[k, W_VALID_G + s] < 0.5:
-                cal[N_NULL_G + s] += 1.0
-                continue
-            cal[N_APPLIED_G + s] += 1.0
-            any_used = True
-            elapsed = max(t1 * 1e-9 - cal[T_LAST], 0.0)
-            for a in range(3):
-                j = 3 * s + a
-                z = (zk[j] - win[k, W_GYRO + j]) / tw
-                zk[j] = z
-                use[j] = 1.0
-                sig = win[k, W_SIG_G + j]
-                r = var_cls[j] / (tw * tw) + sig * sig
-                p = cal[PVAR + j] + calp[P_Q + j] * elapsed
-                gain = p / (p + r) if p + r > 0.0 else 0.0
-                cal[BIAS + j] += gain * (z - cal[BIAS + j])
-                cal[PVAR + j] = (1.0 - gain) * p
-        if any_used:
-            cal[T_LAST] = t1 * 1e-9
+        _accumulate(zk, var_cls, calp, t0, t1, snap_clock[T_NS], imu_t, imu, first, i + 1)
+        any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
         if any_used and mode & WINDOW:
             # Re-integrate the window from its start with its own bias sample removed.
             nav[:] = snap_nav

@@ -21,6 +21,11 @@ from hil import strapdown as sd
 from hil.imu_model import NOISE_CONVENTIONS, grade, increment_sigma
 
 
+HISTORY_NS = 10_000_000_000
+"""Data time (ns) of integrated increments kept for windows that arrive late (RUNNING mode): a
+window is applied exactly if its start is at most this old when it arrives, else counted missed."""
+
+
 @dataclass(frozen=True)
 class NavigatorConfig:
     """How the navigator integrates and calibrates.
@@ -142,6 +147,9 @@ class Navigator:
         self.out_period_ns = int(round(1e9 / config.output_rate_hz))
         self.clock[kn.NEXT_OUT_NS] = (initial.t_ns // self.out_period_ns + 1) * self.out_period_ns
         self._pending = _Pending()
+        self._history: list[tuple[np.ndarray, np.ndarray]] = []  # blocks of integrated raw increments
+        self._history_start = initial.t_ns  # state time (ns) before the history's first increment
+        self._history_cut = initial.t_ns  # end (ns) of the last consumed window
 
     # -- state ------------------------------------------------------------
     @property
@@ -171,12 +179,15 @@ class Navigator:
         alt_h = np.zeros(0) if alt_h is None else np.asarray(alt_h, float)
         return self._run(np.asarray(imu_t, np.int64), np.asarray(imu, float), win_t0, win_t1, win, alt_t, alt_h)
 
-    def _run(self, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h):
+    def _run(self, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h, hist_t=None, hist=None):
         n_out = int(np.count_nonzero(np.diff(np.concatenate([[self.t_ns], imu_t]) // self.out_period_ns) > 0))
         out_t = np.zeros(n_out, np.int64)
         out = np.zeros((n_out, kn.OUT_SIZE))
+        if hist_t is None:
+            hist_t, hist = np.array([self.t_ns], np.int64), np.zeros((0, 6))
         k, ja, o = kn.run_block(self.mech, self.nav, self.clock, self.cal, self.calp, imu_t, imu,
-                                win_t0, win_t1, win, alt_t, alt_h, self.out_period_ns, out_t, out)
+                                win_t0, win_t1, win, alt_t, alt_h, self.out_period_ns, out_t, out,
+                                hist_t, hist)
         self._consumed = (k, ja)
         return Solutions(out_t[:o], out[:o])
 
@@ -199,16 +210,35 @@ class Navigator:
         """Queue one altimeter fix: ellipsoidal height ``h`` (m) at ``t_ns``."""
         self._pending.alt.append((int(t_ns), float(h)))
 
+    @property
+    def late_windows(self) -> bool:
+        """Whether a window may arrive after the navigator has integrated into it (RUNNING mode:
+        the running estimate changes only at the window's end, so integrating the window's
+        increments needs nothing from its measurement; see :func:`hil.kernel.late_window_ok`)."""
+        return int(self.calp[kn.P_MODE]) == kn.RUNNING
+
+    def accepts_window(self, t0_ns: int, t1_ns: int) -> bool:
+        """Whether a window [t0_ns, t1_ns] queued now will be applied (not counted missed):
+        it starts at or after the state's time, or it can be applied late from the history."""
+        if t0_ns >= self.t_ns:
+            return True
+        hist_t, _ = self._history_arrays()
+        return bool(kn.late_window_ok(int(self.calp[kn.P_MODE]), t0_ns, t1_ns, hist_t))
+
     def advance(self, until_ns: int) -> Solutions:
         """Integrate every queued datum up to data time ``until_ns``; return the new solutions.
 
-        The block stops short of any queued window that has not ended by ``until_ns``,
-        so a window is always integrated whole.
+        Without late windows (WINDOW modes), the block stops short of any queued window that has
+        not ended by ``until_ns``, so a window is always integrated whole.  In RUNNING mode a
+        window may be queued after the state has passed its start (the service's horizon is the
+        next window's end), and is applied from the history of raw increments kept here
+        (:data:`HISTORY_NS`), which gives the same result as a batch run to the last bit.
         """
         p = self._pending
-        for (t0, t1) in p.windows:
-            if t0 < until_ns < t1:
-                until_ns = t0
+        if not self.late_windows:
+            for (t0, t1) in p.windows:
+                if t0 < until_ns < t1:
+                    until_ns = t0
         imu_t = np.asarray(p.imu_t, np.int64)
         take = imu_t <= until_ns
         if not take.any():
@@ -219,14 +249,71 @@ class Navigator:
         win_t1 = np.array([w[1] for w in keys], np.int64)
         win = np.array([p.windows[w] for w in keys]).reshape(-1, kn.WIN_SIZE)
         alts = sorted(a for a in p.alt if a[0] <= until_ns)
+        hist_t = hist = None
+        if len(keys) and keys[0][0] < self.t_ns:
+            hist_t, hist = self._history_arrays()
+        t_before = self.t_ns
         sol = self._run(imu_t[take], imu, win_t0, win_t1, win,
-                        np.array([a[0] for a in alts], np.int64), np.array([a[1] for a in alts], float))
-        p.imu_t = [t for t, k in zip(p.imu_t, take) if not k]
-        p.imu = [x for x, k in zip(p.imu, take) if not k]
-        for w in keys:
+                        np.array([a[0] for a in alts], np.int64), np.array([a[1] for a in alts], float),
+                        hist_t, hist)
+        k = self._consumed[0]
+        self._remember(t_before, imu_t[take], imu, keys[k - 1][1] if k else None)
+        p.imu_t = [t for t, keep in zip(p.imu_t, take) if not keep]
+        p.imu = [x for x, keep in zip(p.imu, take) if not keep]
+        for w in keys[:k]:
             del p.windows[w]
         p.alt = [a for a in p.alt if a[0] > until_ns]
         return sol
+
+    # -- the history of integrated increments (late windows) ---------------
+    def _remember(self, t_before: int, imu_t, imu, last_window_t1: int | None) -> None:
+        """Keep the raw increments just integrated (from ``t_before``) for late windows, and drop
+        what no window can need: blocks ending at or before the last consumed window's end
+        (windows do not overlap) or more than HISTORY_NS before the state's time."""
+        if not self.late_windows or not len(imu_t):
+            return
+        h = self._history
+        if not h:
+            self._history_start = t_before
+        # the increments the kernel integrated: time tags strictly after the state's time, increasing
+        keep = imu_t > np.maximum.accumulate(np.concatenate([[t_before], imu_t[:-1]]))
+        h.append((imu_t[keep], imu[keep]))
+        cut = self.t_ns - HISTORY_NS
+        if last_window_t1 is not None:
+            self._history_cut = max(self._history_cut, last_window_t1)
+        cut = max(cut, self._history_cut)
+        while h and (not len(h[0][0]) or h[0][0][-1] <= cut):
+            if len(h[0][0]):
+                self._history_start = int(h[0][0][-1])
+            h.pop(0)
+
+    @property
+    def history_cut_ns(self) -> int:
+        """End (ns) of the last consumed window: no later window needs increments before it."""
+        return self._history_cut
+
+    def history(self) -> tuple[np.ndarray, np.ndarray]:
+        """The integrated raw increments kept for late windows: start time then end times
+        (int64 ns, n + 1) and rows (n, 6: dtheta rad, dv m/s), as a checkpoint saves them."""
+        return self._history_arrays()
+
+    def restore_history(self, hist_t, hist, cut_ns: int) -> None:
+        """Put back what :meth:`history` and :attr:`history_cut_ns` returned (checkpoint restore)."""
+        hist_t = np.asarray(hist_t, np.int64)
+        hist = np.asarray(hist, float).reshape(-1, 6)
+        if len(hist_t) != len(hist) + 1:
+            raise ValueError(f"history: {len(hist_t)} times for {len(hist)} rows (expected one more)")
+        self._history = [(hist_t[1:].copy(), hist.copy())] if len(hist) else []
+        self._history_start = int(hist_t[0])
+        self._history_cut = int(cut_ns)
+
+    def _history_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(hist_t, hist) for :func:`hil.kernel.run_block`: start time then end times (ns), rows."""
+        h = self._history
+        if not h:
+            return np.array([self.t_ns], np.int64), np.zeros((0, 6))
+        return (np.concatenate([[self._history_start]] + [b[0] for b in h]).astype(np.int64),
+                np.vstack([b[1] for b in h]))
 
 
 def windows_array(cold_atom):

@@ -5,8 +5,10 @@ What is saved (everything the solution depends on, nothing it can recompute):
 - the core (:class:`hil.navigator.Navigator`): ``nav`` (strapdown state, see
   :mod:`hil.strapdown`), ``clock`` (int64 ns), ``cal`` (bias estimates rad/s,
   m/s^2, their variances, counters), ``calp`` (checked against the
-  configuration), and the inputs queued but not yet integrated (IMU rows
-  ns + dtheta rad / dv m/s, cold-atom window rows, altimeter fixes ns, m);
+  configuration), the inputs queued but not yet integrated (IMU rows
+  ns + dtheta rad / dv m/s, cold-atom window rows, altimeter fixes ns, m), and
+  the raw increments integrated since the last window (for a window that
+  arrives late, :meth:`hil.navigator.Navigator.history`);
 - the service's bookkeeping (:class:`services.navigator.NavigatorService`):
   last IMU sequence number and time (ns) and increment row, windows half
   received, the last two windows and fixes (horizon prediction), the next
@@ -46,7 +48,7 @@ import numpy as np
 from hil import kernel as kn
 
 MAGIC = b"QHCKPT01"
-VERSION = 1
+VERSION = 2
 DEFAULT_PERIOD_S = 1.0
 """Seconds of wall time between checkpoints (``--checkpoint-period``): the most a SIGKILL loses."""
 
@@ -68,6 +70,7 @@ def capture(service, epoch: dict, restarts: int, finished: bool = False) -> tupl
     nav = service.nav
     p = nav._pending
     keys = sorted(p.windows)
+    hist_t, hist = nav.history()
     arrays = {
         "nav": nav.nav, "clock": nav.clock, "cal": nav.cal, "calp": nav.calp,
         "imu_t": np.asarray(p.imu_t, np.int64),
@@ -76,6 +79,7 @@ def capture(service, epoch: dict, restarts: int, finished: bool = False) -> tupl
         "win": np.array([p.windows[k] for k in keys], float).reshape(-1, kn.WIN_SIZE),
         "alt": np.asarray(p.alt, float).reshape(-1, 2),
         "alt_t": np.asarray([a[0] for a in p.alt], np.int64),
+        "hist_t": hist_t, "hist": hist,
         "err_p": service.errors.p,
         "last_row": np.asarray(service.last_imu_row(), float),
     }
@@ -87,6 +91,7 @@ def capture(service, epoch: dict, restarts: int, finished: bool = False) -> tupl
         "last_windows": [list(w) for w in service._last_windows], "ca_seen_t": service._ca_seen_t,
         "alt_last": list(service._alt_last), "next_status_ns": service._next_status_ns,
         "flags": int(service.flags), "counters": service.counters.snapshot(), "err_t_s": service.errors.t_s,
+        "history_cut_ns": nav.history_cut_ns,
     }
     return arrays, meta
 
@@ -171,10 +176,15 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
         p.imu = [row.copy() for row in arrays["imu"]]
         p.windows = {(int(t0), int(t1)): row.copy() for (t0, t1), row in zip(arrays["win_t"], arrays["win"])}
         p.alt = [(int(t), float(h)) for t, h in zip(arrays["alt_t"], arrays["alt"][:, 1])]
+        nav.restore_history(arrays["hist_t"], arrays["hist"], int(meta["history_cut_ns"]))
         service.errors.p[:] = arrays["err_p"]
         service.errors.t_s = float(meta["err_t_s"])
+    except CheckpointError:
+        raise
     except KeyError as exc:
         raise CheckpointError(f"--checkpoint {path}: missing {exc}") from None
+    except ValueError as exc:
+        raise CheckpointError(f"--checkpoint {path}: {exc}") from None
     service._last_seq = meta["last_seq"]
     service._last_imu_t = int(meta["last_imu_t"])
     service._restored_row = arrays["last_row"].copy()

@@ -9,8 +9,10 @@ A thin loop around :class:`hil.navigator.Navigator`:
   Bad input is counted by stream and reason, logged once per reason, and skipped.
 - The main loop feeds the core in data time and advances it to the *horizon*:
   the latest time up to which no input can still arrive that would change the
-  result (the last IMU sample; the start of the next cold-atom window, from
-  the sensor's observed cycle; the next altimeter epoch).  So the output
+  result (the last IMU sample; just before the end of the next cold-atom window,
+  from the sensor's observed cycle, in RUNNING calibration, whose estimate changes
+  only at a window's end, or the window's start in the WINDOW modes, which
+  re-integrate it; the next altimeter epoch).  So the output
   depends on the data alone, not on arrival order or latency, and is the same
   in one process, across processes on vcan0, and in replay.
 - Each solution goes out as MAVLink (GLOBAL_POSITION_INT, ATTITUDE_QUATERNION,
@@ -298,9 +300,9 @@ class NavigatorService:
             if self.use_cold_atom and (self._resync_from_ns is not None or msg.t0_ns < self._resync_until_ns):
                 self.counters.reject(kind, "resync", f"window starting {msg.t0_ns} ns overlaps the restart's IMU gap")
                 return
-            if not self.use_cold_atom or msg.t0_ns < self.nav.t_ns:
+            if not self.use_cold_atom or not self.nav.accepts_window(msg.t0_ns, msg.t1_ns):
                 if self.use_cold_atom:
-                    self.counters.reject(kind, "stale", f"window starting {msg.t0_ns} ns is behind the solution")
+                    self.counters.reject(kind, "stale", f"window [{msg.t0_ns}, {msg.t1_ns}] ns is behind the solution")
                     self._rejoining("cold-atom-emulator")
                 return
             if msg.t1_ns <= self._ca_last_t1.get(msg.sensor, -1):  # a repeat of an old window: data-time rule
@@ -385,8 +387,10 @@ class NavigatorService:
         if self.use_cold_atom:
             nxt = None
             if len(self._last_windows) == 2:
-                (a0, _), (b0, _) = self._last_windows
-                nxt = b0 + (b0 - a0)
+                (a0, _), (b0, b1) = self._last_windows
+                # RUNNING: up to just before the next window's end (its increments need nothing of its
+                # measurement); WINDOW modes re-integrate a window, so up to its start
+                nxt = b1 + (b0 - a0) - 1 if self.nav.late_windows else b0 + (b0 - a0)
             h = min(h, self._stream_horizon(max(self._ca_seen_t, 0), nxt, "cold-atom-emulator", watch))
         if self.use_altimeter:
             nxt = self._alt_last[-1] + (self._alt_last[-1] - self._alt_last[-2]) - 1 if len(self._alt_last) == 2 else None

@@ -54,3 +54,62 @@ def test_bad_navigator_config_names_the_key():
         NavigatorConfig(calibration="sometimes")
     with pytest.raises(ValueError, match="navigator.mechanisation"):
         NavigatorConfig(mechanisation="rk4")
+
+
+def test_running_mode_applies_windows_that_arrive_after_their_start_exactly_as_batch(short_flight):
+    """The service's horizon in RUNNING mode is just before the next window's end, so each
+    window's measurement is queued after its increments were integrated.  Expected: the same
+    rows as batch to the last bit (the running estimate only changes at a window's end, and the
+    classical integral is summed over the same increments in the same order from the history),
+    every window applied, none missed."""
+    rng = np.random.default_rng(5)
+    g = grade("aviation")
+    imu = measure(short_flight.imu_truth, 0.005, ImuErrors.draw(g, rng), ImuNoise(*increment_sigma(g, "density", 0.005), rng))
+    n = 12_000
+    cfg = dataclasses.replace(cold_atom.ColdAtomConfig(), gyro_noise=1e-7)
+    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 60.0, np.eye(3), rng)
+    conf = NavigatorConfig(calibration="running", output_rate_hz=50.0)
+    batch_nav = Navigator(conf, short_flight.initial)
+    batch = batch_nav.run(short_flight.imu_t[:n], imu[:n], cam)
+
+    nav = Navigator(conf, short_flight.initial)
+    parts, i, k = [], 0, 0
+    while i < n:
+        step = int(rng.integers(1, 60))
+        for j in range(i, min(n, i + step)):
+            nav.add_imu(short_flight.imu_t[j], imu[j])
+        i = min(n, i + step)
+        t_now = short_flight.imu_t[i - 1]
+        # a window's measurement comes once the IMU stream has reached its end
+        while k < len(cam.t0) and cam.t1[k] <= t_now:
+            assert nav.accepts_window(cam.t0[k], cam.t1[k])
+            nav.add_cold_atom("gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
+            nav.add_cold_atom("accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
+            k += 1
+        nxt_end = cam.t1[k] - 1 if k < len(cam.t0) else t_now
+        parts.append(nav.advance(min(t_now, nxt_end)))
+    parts.append(nav.advance(short_flight.imu_t[n - 1]))
+    stream = Solutions.concat(parts)
+    np.testing.assert_array_equal(stream.t_ns, batch.t_ns)
+    np.testing.assert_array_equal(stream.rows, batch.rows)
+    assert nav.counters == batch_nav.counters
+    assert nav.counters["windows_missed"] == 0 and nav.counters["windows_applied_gyro"] == k > 100
+
+
+def test_a_window_older_than_the_history_is_missed_not_applied(short_flight):
+    """A window whose start has left the history (or in WINDOW mode, any window already entered)
+    cannot be applied exactly: accepts_window says so and the kernel counts it missed."""
+    for mode, expect_ok in (("running", True), ("both", False)):
+        nav = Navigator(NavigatorConfig(calibration=mode), short_flight.initial)
+        for j in range(400):  # 2 s
+            nav.add_imu(short_flight.imu_t[j], short_flight.imu_truth[j])
+        nav.advance(short_flight.imu_t[399])
+        t0, t1 = short_flight.imu_t[300], short_flight.imu_t[450]
+        assert nav.accepts_window(t0, t1) is expect_ok
+        assert not nav.accepts_window(short_flight.imu_t[100], short_flight.imu_t[150])  # ended: too late
+        nav.add_cold_atom("gyro", short_flight.imu_t[100], short_flight.imu_t[150], [0.0] * 3, [1e-7] * 3, True)
+        nav.add_cold_atom("accel", short_flight.imu_t[100], short_flight.imu_t[150], [0.0] * 3, [1e-7] * 3, True)
+        for j in range(400, 500):
+            nav.add_imu(short_flight.imu_t[j], short_flight.imu_truth[j])
+        nav.advance(short_flight.imu_t[499])
+        assert nav.counters["windows_missed"] == 1 and nav.counters["windows_applied_gyro"] == 0

@@ -182,7 +182,7 @@ WRITER = textwrap.dedent("""
     i = 0
     while True:
         n = int(rng.integers(1, 200_000))
-        ckpt.write_atomic(sys.argv[1], ckpt.encode({"x": np.full(n, float(i))}, {"version": 1, "i": i, "n": n}))
+        ckpt.write_atomic(sys.argv[1], ckpt.encode({"x": np.full(n, float(i))}, {"version": ckpt.VERSION, "i": i, "n": n}))
         i += 1
 """)
 
