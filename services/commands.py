@@ -1,5 +1,5 @@
-"""The service subcommands of ``qhil``: run, imu, cold-atom, altimeter, navigator, record, recover,
-replay, export-can.
+"""The service subcommands of ``qhil``: run, imu, cold-atom, altimeter, navigator, router, record,
+recover, replay, export-can, faults.
 
 Every command takes the same options where they apply:
 
@@ -18,6 +18,7 @@ Every command takes the same options where they apply:
     --checkpoint FILE     navigator (and run): resume from FILE if present, rewrite it every
                           --checkpoint-period s (services/checkpoint.py)
     --mavlink-signing-key FILE   sign MAVLink 2 output with this 32-byte key (navigator, run)
+    --fault KEY=VALUE, --faults FILE   inject faults (services/faults.py): run, imu, cold-atom
 
 A bad option fails at start-up with one line (exit code 2).  SIGINT and SIGTERM
 stop a service cleanly: sessions closed, files finished, exit code 0.
@@ -78,25 +79,28 @@ def _stop_event() -> threading.Event:
 
 def _cmd_imu(args) -> int:
     from hil.montecarlo import Flight
-    from services.connections import open_can
-    from services.emulators import ImuEmulator
+    from services.connections import CanLink, parse_can
+    from services.emulators import ImuEmulator, fault_config
     options, scn = _options(args), _scenario(args)
+    faults = fault_config(_faults(args))
+    parse_can(args.can)
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
-    with _session(args, args.zenoh_listen) as session, open_can(args.can, fd=args.framing == "fd") as bus:
-        emu = ImuEmulator(flight, options, bus, session, args.framing)
+    with _session(args, args.zenoh_listen) as session, CanLink(args.can, fd=args.framing == "fd") as link:
+        emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link)
         sent = emu.run(stop)
-    print(f"imu-emulator: sent {sent} samples ({args.framing}), send errors {emu.send_errors}", file=sys.stderr)
+    print(f"imu-emulator: sent {sent} samples ({args.framing}), send errors {emu.send_errors}, "
+          f"link cycles {link.cycles}", file=sys.stderr)
     return 0
 
 
-def _cmd_zenoh_emulator(args, cls) -> int:
+def _cmd_zenoh_emulator(args, make) -> int:
     from hil.montecarlo import Flight
     options, scn = _options(args), _scenario(args)
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
     with _session(args, args.zenoh_listen) as session:
-        emu = cls(flight, options, session)
+        emu = make(flight, options, session)
         try:
             sent = emu.run(stop)
         finally:
@@ -106,8 +110,9 @@ def _cmd_zenoh_emulator(args, cls) -> int:
 
 
 def _cmd_cold_atom(args) -> int:
-    from services.emulators import ColdAtomEmulator
-    return _cmd_zenoh_emulator(args, ColdAtomEmulator)
+    from services.emulators import ColdAtomEmulator, fault_config
+    faults = fault_config(_faults(args))
+    return _cmd_zenoh_emulator(args, lambda flight, options, session: ColdAtomEmulator(flight, options, session, faults))
 
 
 def _cmd_altimeter(args) -> int:
@@ -115,9 +120,26 @@ def _cmd_altimeter(args) -> int:
     return _cmd_zenoh_emulator(args, AltimeterEmulator)
 
 
+def _cmd_router(args) -> int:
+    import time
+    from services.common import install_signal_handlers
+    from services.connections import open_zenoh
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    with open_zenoh(zenoh_endpoint(args), args.zenoh_listen, args.zenoh_config, args.zenoh_allow_remote,
+                    mode="router") as session:
+        print(f"qhil router: Zenoh router {session.zid()} listening on "
+              f"{zenoh_endpoint(args) or 'the --zenoh-config endpoints'} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        while not stop.wait(0.2):
+            if args.max_wall and time.monotonic() - t0 >= args.max_wall:
+                break
+    return 0
+
+
 def _cmd_navigator(args) -> int:
     from services.common import EMULATORS
-    from services.connections import check_mavlink, load_signing_key, open_can, open_mavlink
+    from services.connections import check_mavlink, load_signing_key, open_can, open_mavlink, parse_can
     from services.navigator import NavigatorService
     from services.pipeline import save_navigator_run
     options, scn = _options(args), _scenario(args)
@@ -125,6 +147,7 @@ def _cmd_navigator(args) -> int:
     key = load_signing_key(args.mavlink_signing_key)
     if args.mavlink:
         check_mavlink(args.mavlink, args.mavlink_allow_remote)
+    parse_can(args.can)  # every connection string is checked before anything is opened
     stop = _stop_event()
     with _session(args, args.zenoh_listen) as session, open_can(args.can) as bus:
         mav = open_mavlink(args.mavlink, args.system_id, args.component_id, args.mavlink_allow_remote) \
@@ -169,9 +192,16 @@ def _cmd_run(args) -> int:
         parse_can(args.can)
         zenoh = args.zenoh or DEFAULT_ZENOH
         print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh}", file=sys.stderr)
+        fault_args = [x for item in args.fault or [] for x in ("--fault", item)]
+        fault_args += ["--faults", args.faults] if args.faults else []
+        fault_args += [f"--fault=imu_drop_every={args.imu_drop_every}"] if args.imu_drop_every else []
+        fault_args += [f"--fault=imu_corrupt_every={args.imu_corrupt_every}"] if args.imu_corrupt_every else []
+        if fault_args:
+            _faults(args)  # a bad fault option fails here, once, not in each child
         rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
                                     args.rate, out, args.record, stop, checkpoint=args.checkpoint,
-                                    signing_key_file=args.mavlink_signing_key)
+                                    signing_key_file=args.mavlink_signing_key, zenoh_config=args.zenoh_config,
+                                    fault_args=fault_args)
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
@@ -193,10 +223,12 @@ def _cmd_record(args) -> int:
     stop = _stop_event()
     expect = [e for e in EMULATORS if e not in (args.without or [])]
     buses = [(spec.split(":", 1)[1].replace("/", "_"), open_can(spec)) for spec in (args.can or [])]
+    meta = {"mode": "record", "rate_hz": args.rate, "expect": expect, "can": args.can or [],
+            "zenoh": zenoh_endpoint(args)}
+    if args.fault or args.faults:  # the emulators' fault configuration, as they were given it
+        meta["faults"] = {**_faults(args).as_dict(), "seed": options.seed}
     with _session(args, args.zenoh_listen) as session:
-        rec = Recorder(args.file, session, buses, options, scn, args.mavlink,
-                       metadata={"mode": "record", "rate_hz": args.rate, "expect": expect,
-                                 "can": args.can or [], "zenoh": zenoh_endpoint(args)},
+        rec = Recorder(args.file, session, buses, options, scn, args.mavlink, metadata=meta,
                        flush_period_s=args.flush_period)
         watch = PeerWatch(session, options.vehicle) if args.until_done else None
         rec.start()
@@ -304,19 +336,26 @@ def _checkpoint_options(p: argparse.ArgumentParser) -> None:
                    help=f"wall seconds between checkpoints (default {DEFAULT_PERIOD_S:g})")
 
 
+def _fault_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
+                   help="inject a fault (services/faults.py), e.g. imu_loss_rate=0.01 (repeatable)")
+    p.add_argument("--faults", default=None, metavar="FILE", help="a TOML file with a [faults] table")
+
+
 def _faults(args):
     """The run's faults: ``--faults FILE`` ([faults] table), then ``--fault KEY=VALUE`` items, then
     the legacy ``--imu-drop-every`` / ``--imu-corrupt-every`` (alone: the legacy ImuFaults)."""
     from services.connections import ConfigError
     from services.emulators import ImuFaults
     from services.faults import FaultConfig
+    drop, corrupt = getattr(args, "imu_drop_every", 0), getattr(args, "imu_corrupt_every", 0)
     if not args.fault and not args.faults:
-        return ImuFaults(args.imu_drop_every, args.imu_corrupt_every)
+        return ImuFaults(drop, corrupt)
     try:
         base = FaultConfig.from_toml(args.faults) if args.faults else FaultConfig()
         items = list(args.fault or [])
-        items += [f"imu_drop_every={args.imu_drop_every}"] if args.imu_drop_every else []
-        items += [f"imu_corrupt_every={args.imu_corrupt_every}"] if args.imu_corrupt_every else []
+        items += [f"imu_drop_every={drop}"] if drop else []
+        items += [f"imu_corrupt_every={corrupt}"] if corrupt else []
         return FaultConfig.from_items(items, base)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"faults: {exc}") from None
@@ -354,9 +393,7 @@ def add_commands(sub) -> None:
                    help="embedded: flip one payload bit of every Mth IMU sample (a CRC failure; default 0 = off)")
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
     _checkpoint_options(r)
-    r.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
-                   help="embedded: inject a fault (services/faults.py), e.g. imu_loss_rate=0.01 (repeatable)")
-    r.add_argument("--faults", default=None, metavar="FILE", help="embedded: a TOML file with a [faults] table")
+    _fault_options(r)
     r.set_defaults(func=_cmd_run)
 
     fm = sub.add_parser("faults", help="the fault matrix: each fault kind through the embedded pipeline, a table")
@@ -374,13 +411,22 @@ def add_commands(sub) -> None:
     i.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     i.add_argument("--framing", choices=("fd", "classic"), default="fd")
     i.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+    _fault_options(i)
     i.set_defaults(func=_cmd_imu)
     for name, func, text in (("cold-atom", _cmd_cold_atom, "cold-atom sensor emulator: window measurements on Zenoh"),
                              ("altimeter", _cmd_altimeter, "altimeter emulator: altitude on Zenoh")):
         e = sub.add_parser(name, help=text)
         _common(e)
         e.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+        if name == "cold-atom":
+            _fault_options(e)
         e.set_defaults(func=func)
+
+    ro = sub.add_parser("router", help="a Zenoh router on 127.0.0.1 that the services connect to "
+                                       "(any of them may then die and come back without cutting the others off)")
+    _common(ro)
+    ro.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
+    ro.set_defaults(func=_cmd_router, zenoh_listen=True)
 
     n = sub.add_parser("navigator", help="navigator: CAN + Zenoh in, MAVLink + Zenoh out")
     _common(n)
@@ -414,6 +460,7 @@ def add_commands(sub) -> None:
     rc.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
     rc.add_argument("--flush-period", type=float, default=0.5,
                     help="seconds between chunk flushes: the most a SIGKILL can lose (default 0.5)")
+    _fault_options(rc)  # the emulators' fault configuration, for the recording's metadata
     rc.set_defaults(func=_cmd_record)
 
     rv = sub.add_parser("recover", help="salvage a recording whose recorder died (up to its last chunk)")

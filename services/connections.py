@@ -30,6 +30,9 @@ class ConfigError(ValueError):
     """A connection string or config file that cannot be used; the message says what to fix."""
 
 
+CLIENT_CONNECT_TIMEOUT_MS = 30_000
+"""How long a connecting session started before its router or listening peer keeps trying (ms)."""
+
 _LOOPBACK = re.compile(r"^(tcp|tls|udp|quic)/(127\.\d+\.\d+\.\d+|localhost|\[::1\]):(\d+)$")
 
 
@@ -62,6 +65,93 @@ def open_can(spec: str, fd: bool = True, receive_own_messages: bool = False):
         raise ConfigError(f"--can {spec}: cannot open: {exc}") from None
 
 
+CAP_NET_ADMIN = 12
+
+
+def _has_net_admin() -> bool:
+    """Whether this process holds CAP_NET_ADMIN (needed to set a network interface down and up)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) >> CAP_NET_ADMIN & 1)
+    except OSError:
+        pass
+    return os.geteuid() == 0
+
+
+class CanLink:
+    """A CAN bus that can be taken down and brought up again: the IMU emulator's fault
+    "the CAN interface goes down and up" (``services/faults.py``, ``imu_bus_down_*``).
+
+    ``down()`` closes this process's bus and, on ``socketcan``, sets the interface itself
+    down (``ip link set dev CHANNEL down``: every socket on it, the navigator's and the
+    recorder's too, gets ENETDOWN and no frame passes); ``up()`` sets it up again and
+    opens a new bus.  Other interfaces (``virtual``, real adapters through python-can)
+    are closed and reopened on this side only.  ``bus`` is the current bus (None while down).
+    """
+
+    def __init__(self, spec: str, fd: bool = True):
+        self.spec, self.fd = spec, fd
+        self.interface, self.channel = parse_can(spec)
+        self.bus = open_can(spec, fd)
+        self.cycles = 0
+        self.is_down = False
+
+    @property
+    def sets_interface(self) -> bool:
+        """True when down/up acts on the kernel interface (socketcan), not only on this process's bus."""
+        return self.interface == "socketcan"
+
+    def check_can_cycle(self, what: str) -> None:
+        """Fail at start-up, with one line, if ``down``/``up`` could not act on the interface."""
+        import shutil
+        if not self.sets_interface:
+            return
+        if shutil.which("ip") is None:
+            raise ConfigError(f"{what} on --can {self.spec}: needs the 'ip' command (iproute2) to set "
+                              f"{self.channel} down and up")
+        if not _has_net_admin():
+            raise ConfigError(f"{what} on --can {self.spec}: needs CAP_NET_ADMIN to set {self.channel} down "
+                              "and up (run the IMU emulator as root, or give it the capability)")
+
+    def _ip_link(self, state: str) -> None:
+        import subprocess
+        r = subprocess.run(["ip", "link", "set", "dev", self.channel, state], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise OSError(f"ip link set dev {self.channel} {state}: {r.stderr.strip()}")
+
+    def down(self) -> None:
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+        if self.sets_interface:
+            self._ip_link("down")
+        self.is_down = True
+
+    def up(self) -> None:
+        if self.sets_interface:
+            self._ip_link("up")
+        self.is_down = False
+        if self.bus is None:
+            self.bus = open_can(self.spec, self.fd)
+        self.cycles += 1
+
+    def close(self) -> None:
+        """Close the bus; an interface this link set down is set up again (a run stopped mid-fault)."""
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+        if self.is_down and self.sets_interface:
+            self._ip_link("up")
+            self.is_down = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def check_zenoh_endpoint(endpoint: str, allow_remote: bool = False) -> str:
     """Validate a Zenoh endpoint; only loopback unless ``allow_remote``."""
     if not isinstance(endpoint, str) or "/" not in endpoint:
@@ -72,19 +162,21 @@ def check_zenoh_endpoint(endpoint: str, allow_remote: bool = False) -> str:
     return endpoint
 
 
-def zenoh_config(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False):
+def zenoh_config(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False,
+                 mode: str | None = None):
     """A ``zenoh.Config`` that stays on loopback: no multicast scouting, no gossip.
 
-    Without ``config_file``: peer mode; ``endpoint`` None gives a session with no
-    listener and no peers (the embedded, in-process default); otherwise the
-    session listens on ``endpoint`` (``listen`` True) or connects to it.
+    Without ``config_file``: ``endpoint`` None gives a peer with no listener and no
+    peers (the embedded, in-process default); otherwise a peer that listens on
+    ``endpoint`` (``listen`` True) or a client that connects to it.
 
     With ``config_file`` (JSON5; TLS, credentials, access control; checked by
     :func:`services.zenoh_security.check_loaded`): the file's ``mode`` is kept
     (peer if it sets none); ``endpoint`` None keeps the file's listen and connect
     endpoints (no listener if it sets none: Zenoh's default would listen on every
     interface); an ``endpoint`` replaces them as above.  Every endpoint, from the
-    file or not, must be on loopback unless ``allow_remote``.
+    file or not, must be on loopback unless ``allow_remote``.  ``mode`` ("peer",
+    "client", "router") overrides both (``qhil router``).
     """
     import zenoh
     from services import zenoh_security
@@ -103,9 +195,16 @@ def zenoh_config(endpoint: str | None, listen: bool, config_file: str | None = N
             cfg.insert_json5("listen/endpoints", "[]")
     else:
         cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps("peer"))
+        # a session that only connects is a client of the one it connects to (a listening peer, or
+        # ``qhil router``): peers behind a router would need gossip, which stays off, to find each other
+        client = endpoint is not None and not listen
+        cfg.insert_json5("mode", json.dumps("client" if client else "peer"))
+        if client:  # started before what it connects to: keep trying for a while, then one line
+            cfg.insert_json5("connect/timeout_ms", str(CLIENT_CONNECT_TIMEOUT_MS))
         cfg.insert_json5("listen/endpoints", "[]")
         cfg.insert_json5("connect/endpoints", "[]")
+    if mode is not None:
+        cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     if endpoint is not None:
@@ -132,10 +231,11 @@ def _first_line(exc: BaseException) -> str:
     return line if len(line) <= 300 else line[:297] + "..."
 
 
-def open_zenoh(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False):
+def open_zenoh(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False,
+               mode: str | None = None):
     """An open Zenoh session (use it as a context manager so its threads end)."""
     import zenoh
-    cfg = zenoh_config(endpoint, listen, config_file, allow_remote)
+    cfg = zenoh_config(endpoint, listen, config_file, allow_remote, mode)
     try:
         return zenoh.open(cfg)
     except Exception as exc:

@@ -15,6 +15,7 @@ Monte Carlo study with that seed.  Each is a thin paced loop: encode with
 """
 from __future__ import annotations
 
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -24,6 +25,10 @@ from hil.montecarlo import Flight, realisation_rngs
 from protocols import imu_can, zenoh_messages as zm
 from services.common import EmulatorRun, RunOptions
 from services.faults import FaultConfig, cold_atom_plan, flip_bits, imu_plan, imu_sensor_faults
+
+
+LINK_DOWN, LINK_UP = -1, -2
+"""Timeline entries of :class:`ImuEmulator` that are not transmissions: the CAN link goes down, comes up."""
 
 
 def _publisher(session, key: str, msg_type):
@@ -69,7 +74,8 @@ class ImuEmulator:
     name = "imu-emulator"
 
     def __init__(self, flight: Flight, options: RunOptions, bus, session, framing: str = "fd",
-                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | ImuFaults | None = None):
+                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | ImuFaults | None = None,
+                 link=None):
         if framing not in ("fd", "classic"):
             raise ValueError(f"--framing must be fd or classic, not {framing!r}")
         scn = flight.scenario
@@ -88,6 +94,22 @@ class ImuEmulator:
         self.dtheta_counts, self.dv_counts = self.plan.counts[:, :3], self.plan.counts[:, 3:]
         self.status = self.plan.status
         self.send_errors = 0
+        # The timeline: transmissions x >= 0 of the plan, and the bus-down fault's LINK_DOWN / LINK_UP
+        # events (with a services.connections.CanLink; without one the fault is only the send gap).
+        tx_t = self.t_ns[self.plan.sample]
+        self.link = link
+        f = self.faults
+        if link is not None and f.imu_bus_down_s > 0:
+            link.check_can_cycle("imu_bus_down")
+            ev_t = np.array([f.imu_bus_down_at_s * 1e9, (f.imu_bus_down_at_s + f.imu_bus_down_s) * 1e9]).astype(np.int64)
+            # each event goes before the first transmission at or after its time (transmissions keep
+            # their plan order, reordered ones included)
+            at = np.searchsorted(np.maximum.accumulate(tx_t), ev_t, side="left")
+            self._times = np.insert(tx_t, at, ev_t)
+            self._items = np.insert(np.arange(len(tx_t)), at, [LINK_DOWN, LINK_UP])
+        else:
+            self._times, self._items = tx_t, np.arange(len(tx_t))
+        self.link_errors: list[str] = []
 
     def _send(self, msg) -> None:
         import can
@@ -99,11 +121,27 @@ class ImuEmulator:
                 threading.Event().wait(0.0005)
         self.send_errors += 1
 
+    def _link_event(self, item: int) -> None:
+        """Take the CAN link down or bring it up (a failure is reported, never fatal: the run goes on)."""
+        try:
+            if item == LINK_DOWN:
+                self.link.down()
+            else:
+                self.link.up()
+                self.bus = self.link.bus
+        except Exception as exc:
+            self.link_errors.append(str(exc))
+            print(f"{self.name}: CAN link {'down' if item == LINK_DOWN else 'up'} failed: {exc}", file=sys.stderr)
+
     def send_range(self, i: int, j: int) -> None:
-        """Transmissions i..j-1 of the plan (one sample each: one FD frame or six classic frames)."""
+        """Timeline entries i..j-1: transmissions of the plan (one sample each: one FD frame or six
+        classic frames) and the bus-down fault's link events."""
         import can
         plan = self.plan
-        for x in range(i, j):
+        for x in self._items[i:j].tolist():
+            if x < 0:
+                self._link_event(x)
+                continue
             k = int(plan.sample[x])
             flips = plan.flips[x]
             counts = imu_can.ImuCounts(k & 0xFFFF, int(self.t_ns[k]), tuple(int(v) for v in self.dtheta_counts[k]),
@@ -120,8 +158,9 @@ class ImuEmulator:
 
     def run(self, stop: threading.Event) -> int:
         """Send the plan paced by each sample's time tag; returns the transmissions made."""
-        self.sent = EmulatorRun(self.name, self.session, self.options).run(self.t_ns[self.plan.sample],
-                                                                          self.send_range, stop)
+        runner = EmulatorRun(self.name, self.session, self.options)
+        n = runner.run(self._times, self.send_range, stop)
+        self.sent = int(np.count_nonzero(self._items[runner.skipped:runner.skipped + n] >= 0))
         return self.sent
 
 

@@ -36,7 +36,11 @@ IMU on CAN (sample k, time tag t_k, n samples; ``u_s`` is ``rng(stream s).random
   clipped to +-limit x dt (0 = that sensor not clipped); a clipped sample
   carries GYRO_SATURATED / ACCEL_SATURATED, as the real sensor reports it.
 - ``imu_bus_down_at_s``, ``imu_bus_down_s``: the CAN interface is down: nothing
-  is sent in the interval (the emulator's send gap; the bus comes back after it).
+  is sent in the interval.  With a :class:`services.connections.CanLink` (every
+  ``qhil`` command) the emulator closes its bus at the start and opens a new one at
+  the end; on ``socketcan`` it also sets the interface itself down and up (``ip
+  link``, needs CAP_NET_ADMIN: checked at start-up), so every reader on it sees the
+  kernel's ENETDOWN and the silence.
 
 Cold-atom (window k):
 

@@ -78,6 +78,13 @@ class _Counters:
             self._logged.add((stream, reason))
             log.warning("%s: rejected input (%s): %s; further ones are counted only", stream, reason, detail)
 
+    def bus_error(self, detail: str):
+        """The CAN bus itself failed (not a frame): ``can.errors``, logged once."""
+        self.add("can.errors")
+        if ("can", "error") not in self._logged:
+            self._logged.add(("can", "error"))
+            log.warning("CAN bus error: %s; further ones are counted only (can.errors)", detail)
+
     def set(self, key: str, n: int):
         with self._lock:
             self.c[key] = n
@@ -219,7 +226,9 @@ class NavigatorService:
             try:
                 msg = self.bus.recv(0.05)
             except Exception as exc:  # a bus going down must not kill the navigator
-                self.counters.reject("imu", "bus", str(exc))
+                # e.g. ENETDOWN when the interface is set down: the socket stays bound and receives
+                # again once it is up; the samples missed meanwhile show as lost and are bridged
+                self.counters.bus_error(str(exc))
                 stop.wait(0.1)
                 continue
             if msg is None:

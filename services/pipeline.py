@@ -65,7 +65,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
     ``signing_key``: 32 bytes to sign the navigator's MAVLink 2 output with.
     """
-    from services.connections import open_can, open_mavlink, open_zenoh
+    from services.connections import CanLink, open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults, fault_config
     faults = faults or ImuFaults()
     fault_meta = faults.as_dict() if isinstance(faults, ImuFaults) else {**faults.as_dict(), "seed": options.seed}
@@ -74,7 +74,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     flight = flight or Flight(scenario, options.duration_s)
     channel = f"virtual:qhil-{os.getpid()}-{id(stop)}"
     t_start = time.monotonic()
-    with open_zenoh(None, True) as session, open_can(channel) as bus_tx, open_can(channel) as bus_rx:
+    with open_zenoh(None, True) as session, CanLink(channel) as link_tx, open_can(channel) as bus_rx:
         mav = open_mavlink(mavlink, DEFAULT_SYSTEM_ID, DEFAULT_COMPONENT_ID) if mavlink else None
         recorder = None
         if record:
@@ -85,7 +85,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
             recorder.start()
             if mav is not None:
                 recorder.tap_mavlink(mav)
-        emulators = [ImuEmulator(flight, options, bus_tx, session, framing, faults=faults),
+        emulators = [ImuEmulator(flight, options, link_tx.bus, session, framing, faults=faults, link=link_tx),
                      ColdAtomEmulator(flight, options, session, fault_config(faults)),
                      AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
@@ -111,55 +111,72 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                      {"navigator": nav, **{e.name: e for e in emulators}})
 
 
-def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str, mavlink: str | None,
+def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str | None, mavlink: str | None,
                   framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
                   stop: threading.Event | None = None, checkpoint: str | None = None,
-                  signing_key_file: str | None = None) -> int:
+                  signing_key_file: str | None = None, zenoh_config: str | None = None,
+                  fault_args: list[str] | None = None) -> int:
     """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code.
 
-    ``signing_key_file``: passed to the navigator as ``--mavlink-signing-key``."""
+    Without ``zenoh_config`` a ``qhil router`` process listens on ``zenoh`` first and every
+    service connects to it, so any one of them can die and come back without cutting the
+    others off.  With ``zenoh_config`` (TLS, credentials: a client's file) the services connect
+    as the file says, to a router started beforehand (``qhil router --zenoh-config ...``).
+    ``signing_key_file``: passed to the navigator as ``--mavlink-signing-key``; ``fault_args``
+    (``--fault``/``--faults`` options) to the IMU and cold-atom emulators."""
     exe = [sys.executable, "-m", "hil.cli"]
-    common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed),
-              "--zenoh", zenoh]
+    common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed)]
+    common += ["--zenoh", zenoh] if zenoh else []
+    common += ["--zenoh-config", zenoh_config] if zenoh_config else []
     if options.duration_s:
         common += ["--duration", str(options.duration_s)]
     if scenario_path:
         common += ["--scenario", scenario_path]
+    faults = list(fault_args or [])
     out_dir.mkdir(parents=True, exist_ok=True)
-    nav_cmd = exe + ["navigator", "--can", can, "--listen", "--rate", str(rate_hz), "--out", str(out_dir)] + common
+    nav_cmd = exe + ["navigator", "--can", can, "--rate", str(rate_hz), "--out", str(out_dir)] + common
     if checkpoint:
         nav_cmd += ["--checkpoint", checkpoint]
     if mavlink:
         nav_cmd += ["--mavlink", mavlink]
         if signing_key_file:
             nav_cmd += ["--mavlink-signing-key", signing_key_file]
+    router = None if zenoh_config else exe + ["router", "--zenoh", zenoh or "tcp/127.0.0.1:7447"]
     cmds = [nav_cmd,
-            exe + ["imu", "--can", can, "--framing", framing] + common,
-            exe + ["cold-atom"] + common,
+            exe + ["imu", "--can", can, "--framing", framing] + common + faults,
+            exe + ["cold-atom"] + common + faults,
             exe + ["altimeter"] + common]
     if record:
-        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done"] + common)
-    procs = []
+        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done"] + common + faults)
+    procs, services = [], []
     try:
-        for i, c in enumerate(cmds):
-            procs.append(subprocess.Popen(c))
-            if i == 0:
-                time.sleep(0.5)
-        while any(p.poll() is None for p in procs[:4]):
+        if router is not None:
+            procs.append(subprocess.Popen(router, stderr=subprocess.PIPE, text=True))
+            line = procs[0].stderr.readline()  # "qhil router: ... listening" once it listens
+            if procs[0].poll() is not None or "listening" not in line:
+                print(line.rstrip() + procs[0].stderr.read(), file=sys.stderr)
+                return procs[0].wait() or 1
+        for c in cmds:
+            services.append(subprocess.Popen(c))
+            procs.append(services[-1])
+        while any(p.poll() is None for p in services[:4]):
             if stop is not None and stop.is_set():
-                for p in procs:
+                for p in services:
                     if p.poll() is None:
                         p.send_signal(signal.SIGINT)
             time.sleep(0.1)
-        return max(p.returncode for p in procs[:4])
+        for p in services[4:]:  # the recorder stops by itself once every emulator is done
+            p.wait(30)
+        return max(p.returncode for p in services[:4])
     finally:
-        for p in procs:
+        for p in reversed(procs):  # the router last: the others close their sessions first
             if p.poll() is None:
-                p.terminate()
+                p.send_signal(signal.SIGINT)
                 try:
                     p.wait(10)
                 except subprocess.TimeoutExpired:
                     p.kill()
+                    p.wait()
 
 
 def save_navigator_run(nav, path: Path) -> None:

@@ -126,6 +126,10 @@ def test_imu_sensor_faults_and_bus_down(flight, baseline, tmp_path):
     t_acc, acc = nav.received_imu()
     assert wrongly_accepted(t_acc, acc, emu.t_ns, emu.plan.reference) == 0
     assert not np.isin(t[down], t_acc).any()
+    # the bus was really closed and a new one opened (virtual bus: this side only; socketcan in the
+    # QEMU guest, tests/test_vm_faults.py, sets vcan0 itself down and up)
+    assert emu.link.cycles == 1 and not emu.link.is_down and emu.link_errors == []
+    assert emu.sent == len(emu.plan.sample)
     rec, t_sol, flags = solution_flags(tmp_path / "b.mcap")
     after_gap = (t_sol > 40.5e9) & (t_sol < 41.4e9)
     assert not (flags[after_gap] & NavFlags.IMU_OK).any() and (flags[after_gap] & NavFlags.DEGRADED).all()

@@ -7,7 +7,7 @@
 - A config file whose listen or connect endpoints are not on loopback is
   refused without --zenoh-allow-remote, in list and by-mode form.
 - Real processes: ``qhil run`` (embedded, sending MAVLink) and a ``qhil
-  navigator`` listening on Zenoh with its emulators and a recorder
+  router`` listening on Zenoh with a navigator, its emulators and a recorder
   connected; every inet socket each one owns (from /proc/PID/fd and
   /proc/net/{tcp,tcp6,udp,udp6}) is bound to 127.0.0.1 or not bound at all.
 """
@@ -48,7 +48,7 @@ COMMANDS = [["navigator", "--can", "virtual:x"], ["navigator", "--can", "virtual
             ["imu", "--can", "virtual:x"], ["imu", "--can", "virtual:x", "--zenoh-listen"],
             ["cold-atom"], ["cold-atom", "--zenoh-listen"], ["altimeter"], ["altimeter", "--zenoh-listen"],
             ["record", "x.mcap"], ["record", "x.mcap", "--zenoh-listen"],
-            ["replay", "x.mcap", "--zenoh", "tcp/127.0.0.1:7447", "--zenoh-listen"]]
+            ["replay", "x.mcap", "--zenoh", "tcp/127.0.0.1:7447", "--zenoh-listen"], ["router"]]
 
 
 @pytest.mark.parametrize("argv", COMMANDS, ids=[" ".join(a) for a in COMMANDS])
@@ -164,17 +164,17 @@ def test_running_services_bind_only_loopback(tmp_path):
     run = subprocess.Popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink",
                                    f"udpout:127.0.0.1:{mport}", "--out", str(tmp_path / "run")],
                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
-    nav = subprocess.Popen(QHIL + ["navigator", "--can", "virtual:x", "--listen", "--mavlink",
-                                   f"udpout:127.0.0.1:{mport}", *z],
-                           stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
-    procs = [run, nav]
+    router = subprocess.Popen(QHIL + ["router", *z], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                              text=True, cwd=ROOT)
+    procs = [run, router]
     try:
-        wait_sockets(nav, lambda s: ("tcp", "127.0.0.1", zport) in s)
-        for argv in (["cold-atom"], ["altimeter"], ["imu", "--can", "virtual:x"],
+        wait_sockets(router, lambda s: ("tcp", "127.0.0.1", zport) in s)
+        for argv in (["navigator", "--can", "virtual:x", "--mavlink", f"udpout:127.0.0.1:{mport}"],
+                     ["cold-atom"], ["altimeter"], ["imu", "--can", "virtual:x"],
                      ["record", str(tmp_path / "rec.mcap"), "--mavlink", f"udpin:127.0.0.1:{rport}"]):
             procs.append(subprocess.Popen(QHIL + argv + z, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                           text=True, cwd=ROOT))
-        # each client has its connection to the navigator; the recorder its MAVLink socket too
+        # each client has its connection to the router; the recorder its MAVLink socket too
         for p in procs[2:]:
             wait_sockets(p, lambda s: any(proto.startswith("tcp") for proto, _, port in s))
         wait_sockets(procs[-1], lambda s: ("udp", "127.0.0.1", rport) in s)

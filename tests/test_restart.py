@@ -8,9 +8,10 @@
 (c) a navigator stopped without a final checkpoint (as SIGKILL leaves it) and
     replaced by a fresh service on the same file resumes: same epoch, restart
     flag, counter and text in NavStatus, IMU gap bridged, calibration goes on;
-(d) the cold-atom emulator's session closed and reopened mid-run: the navigator
-    carries on degraded, the new emulator rejoins the running epoch skipping
-    past windows, and calibration resumes.
+(d) the cold-atom emulator, a real process on Zenoh tcp/127.0.0.1, killed with
+    SIGKILL mid-run and started again: the navigator carries on degraded, the
+    new emulator rejoins the running epoch skipping past windows, and
+    calibration resumes.
 
 Buses: python-can ``virtual`` (in-process) and Zenoh on 127.0.0.1 only.
 """
@@ -340,46 +341,56 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
           f"max {err.max():.1f} m; windows applied {applied}")
 
 
-def test_cold_atom_emulator_closed_and_reopened_navigator_degrades_then_calibrates_again(scn, flight):
+CA_SPEED = 4.0
+"""Slower than SPEED: a restarted emulator process takes a few wall seconds to start (imports, the flight)."""
+
+
+def _cold_atom_process(ep: str, log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "hil.cli", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
+                             "--duration", str(DURATION_S)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=log.open("w"))
+
+
+def test_cold_atom_emulator_process_killed_and_restarted_navigator_degrades_then_calibrates_again(scn, flight, tmp_path):
+    """(d) The cold-atom emulator is a real ``qhil cold-atom`` process on Zenoh tcp/127.0.0.1, killed
+    with SIGKILL (no goodbye: its session's link just drops) and started again."""
     from services.connections import open_can, open_zenoh
-    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
-    options = RunOptions(speed=SPEED, duration_s=DURATION_S)
+    from services.emulators import AltimeterEmulator, ImuEmulator
+    options = RunOptions(speed=CA_SPEED, duration_s=DURATION_S)
     ep = f"tcp/127.0.0.1:{_free_port()}"
     channel = f"virtual:ca-rejoin-{os.getpid()}"
-    stop_emu, stop_ca1, stop_ca2 = threading.Event(), threading.Event(), threading.Event()
+    stop_emu = threading.Event()
+    procs = []
     with open_zenoh(ep, True) as session, open_can(channel) as bus_tx, open_can(channel) as bus_rx:
         col = _Collector(session)
         emus = [ImuEmulator(flight, options, bus_tx, session), AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scn, options, bus_rx, session, None, rate_hz=10.0)
-        th = _start(nav.run, threading.Event())
+        procs.append(_cold_atom_process(ep, tmp_path / "ca1.log"))
+        th = _start(nav.run, threading.Event())  # waits for the emulators' tokens, the process's included
         threads = [_start(e.run, stop_emu) for e in emus]
         try:
-            with open_zenoh(ep, False) as s1:
-                ca1 = ColdAtomEmulator(flight, options, s1)
-                t1 = _start(ca1.run, stop_ca1)
-                _wait(lambda: nav.nav.t_ns > 15e9, 60, "15 s of flight")
-                stop_ca1.set()
-                t1.join(10)
-                ca1.close()
+            _wait(lambda: nav.nav.t_ns > 15e9, 120, "15 s of flight")
+            procs[0].send_signal(signal.SIGKILL)
+            procs[0].wait(10)
             applied_at_loss = nav.nav.counters["windows_applied_gyro"]
             _wait(lambda: any(s.flags & NavFlags.DEGRADED for s in col.solutions), 30, "DEGRADED")
             t_degraded = nav.nav.t_ns
             t_ca2 = time.monotonic()
-            with open_zenoh(ep, False) as s2:
-                ca2 = ColdAtomEmulator(flight, options, s2)
-                t2 = _start(ca2.run, stop_ca2)
-                th.join(60)
-                assert not th.is_alive()
-                stop_ca2.set()
-                t2.join(10)
-                ca2.close()
+            procs.append(_cold_atom_process(ep, tmp_path / "ca2.log"))
+            th.join(120)
+            assert not th.is_alive()
+            assert procs[1].wait(30) == 0, (tmp_path / "ca2.log").read_text()
         finally:
             stop_emu.set()
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
             for t in threads:
                 t.join(10)
-            for e in emus[1:]:
-                e.close()
+            emus[1].close()
             col.close()
+    assert procs[0].returncode == -signal.SIGKILL
     c = nav.nav.counters
     skipped = min(seq for t, seq in col.gyro if t > t_ca2)  # the new emulator's first window: the ones before it
     skipped_s = skipped / 2.0  # were already past (windows at 2 Hz)
@@ -387,9 +398,9 @@ def test_cold_atom_emulator_closed_and_reopened_navigator_degrades_then_calibrat
     assert skipped_s > 15  # it joined the running epoch, skipping the windows already past
     # and did not flood the navigator with them: at most the windows within JOIN_LATE_S of its join, plus the
     # one (or two) in flight when the navigator's horizon caught it
-    assert nav.counters.c["cold_atom_gyro.rejected"] <= JOIN_LATE_S * SPEED * 2.0 + 2
+    assert nav.counters.c["cold_atom_gyro.rejected"] <= JOIN_LATE_S * CA_SPEED * 2.0 + 2
     assert c["windows_applied_gyro"] - applied_at_loss > 0.8 * 2.0 * (DURATION_S - rejoin_s - 1)
     sol = nav.all_solutions()
     assert sol.t_ns[-1] >= (DURATION_S - 0.1) * 1e9 and np.all(np.diff(sol.t_ns) == 100_000_000)
-    print(f"cold-atom rejoin: lost at {applied_at_loss} windows, degraded by {t_degraded * 1e-9:.1f} s, "
-          f"{skipped} windows skipped by the new emulator, {c['windows_applied_gyro']} applied in all")
+    print(f"cold-atom rejoin: killed at {applied_at_loss} windows, degraded by {t_degraded * 1e-9:.1f} s, "
+          f"{skipped} windows skipped by the new process, {c['windows_applied_gyro']} applied in all")

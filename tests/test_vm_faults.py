@@ -1,0 +1,141 @@
+"""Faults on real buses in a real kernel: vcan0 set down and up, the navigator and a Zenoh peer SIGKILLed.
+
+Marker ``vm`` (stock Debian kernel in QEMU, ``tests/vm_harness.py``); skipped with
+the reason when qemu, a /boot kernel, busybox or vng is missing.  About 7 minutes.
+
+In the guest, every service is its own process: ``qhil router`` on
+tcp/127.0.0.1:7447 (so that killing one peer cuts no other off), the
+navigator with a checkpoint, the three emulators and a MAVLink receiver.  The
+run is 120 s of scenario time at 0.5x, counted from the instant the navigator
+writes its first checkpoint (it does so when it publishes the run's epoch).
+
+- Data time 15-16 s: the IMU emulator's fault ``imu_bus_down`` sets vcan0 itself
+  down and up (``ip link``); the navigator's socket sees ENETDOWN and the
+  silence, and carries on with the same socket once the interface is up.
+- Data time 20 s: the cold-atom emulator is killed with SIGKILL and started again
+  at once; the new one joins the running epoch (after its start-up, tens of
+  seconds in the guest).
+- Data time 50 s: the navigator is killed with SIGKILL and started again with the
+  same command; it resumes from its checkpoint, bridges the IMU gap and says so.
+
+Expected, from the design, not from a previous run's output: every service not
+killed exits 0; the receiver holds a GLOBAL_POSITION_INT for every 100 ms epoch
+of the flight (the restarted navigator resumes at its checkpoint, before the
+kill, and bridges the gap, so no epoch is missing); the IMU samples missing in
+the bus-down second (200 at 200 Hz) show as lost; the navigator counted the bus
+error, one restart, and applied cold-atom windows after the new emulator joined
+at 2 per second of the time it was there.
+"""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+import mavlink_receiver
+import vm_harness as vm
+
+REASON = vm.missing()
+pytestmark = [pytest.mark.vm, pytest.mark.skipif(REASON is not None, reason=f"no QEMU guest: {REASON}")]
+
+DURATION_S, SPEED, SEED = 120.0, 0.5, 4
+BUS_DOWN_AT_S, BUS_DOWN_S = 15.0, 1.0
+KILL_CA_AT_S, KILL_NAV_AT_S = 20.0, 50.0
+EP = "tcp/127.0.0.1:7447"
+
+
+def body(out) -> str:
+    q = f"{vm.PYTHON} -m hil.cli"
+    common = f"--zenoh {EP} --speed {SPEED} --duration {DURATION_S} --seed {SEED}"
+    nav = (f"{q} navigator --can socketcan:vcan0 {common} --mavlink udpout:127.0.0.1:14562 --rate 10 "
+           f"--checkpoint /tmp/nav.ckpt --checkpoint-period 0.5 --out {out}/nav")
+    wall = lambda t: int(t / SPEED)  # noqa: E731  data seconds -> wall seconds after the start
+    return f"""
+{vm.PYTHON} {vm.ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:14562 --out {out}/mavlink.jsonl \\
+    --ready /tmp/receiver.ready > {out}/receiver.log 2>&1 &
+RX=$!
+{q} router --zenoh {EP} > {out}/router.log 2>&1 &
+ROUTER=$!
+i=0; while ! grep -q listening {out}/router.log && [ $i -lt 900 ]; do sleep 0.2; i=$((i+1)); done
+echo "router up after $((i/5)) s"
+{nav} > {out}/nav1.log 2>&1 &
+NAV=$!
+{q} imu --can socketcan:vcan0 {common} --fault imu_bus_down_at_s={BUS_DOWN_AT_S} \\
+    --fault imu_bus_down_s={BUS_DOWN_S} > {out}/imu.log 2>&1 &
+IMU=$!
+{q} cold-atom {common} > {out}/ca1.log 2>&1 &
+CA=$!
+{q} altimeter {common} > {out}/alt.log 2>&1 &
+ALT=$!
+i=0; while [ ! -e /tmp/nav.ckpt ] && [ $i -lt 1500 ]; do sleep 0.2; i=$((i+1)); done
+T0=$(date +%s)
+echo "run started after $((i/5)) s"
+until_wall() {{ while [ $(( $(date +%s) - T0 )) -lt $1 ]; do sleep 0.2; done; }}
+until_wall {wall(KILL_CA_AT_S)}
+kill -KILL $CA; wait $CA; echo "cold-atom killed at $(( $(date +%s) - T0 )) s"
+{q} cold-atom {common} > {out}/ca2.log 2>&1 &
+CA=$!
+until_wall {wall(KILL_NAV_AT_S)}
+kill -KILL $NAV; wait $NAV; echo "navigator killed at $(( $(date +%s) - T0 )) s"
+{nav} > {out}/nav2.log 2>&1
+echo $? > {out}/nav2.rc
+wait $IMU; echo $? > {out}/imu.rc
+wait $CA; echo $? > {out}/ca2.rc
+wait $ALT; echo $? > {out}/alt.rc
+kill -INT $ROUTER; wait $ROUTER; echo $? > {out}/router.rc
+sleep 1
+kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc
+ip -s link show vcan0
+"""
+
+
+def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(tmp_path):
+    stage = tmp_path / "stage"
+    vm.prepare_host_caches(stage)
+    out = tmp_path / "guest"
+    out.mkdir()
+    script = vm.write_script(out, body(out), stage)
+    boot = vm.boot(script, tmp_path, timeout_s=900)
+    logs = {p.name: p.read_text() for p in out.glob("*.log")}
+    why = "\n".join(f"--- {k}\n{v[-2500:]}" for k, v in sorted(logs.items())) + boot.stderr[-2000:]
+    assert boot.returncode == 0 and (out / "guest.rc").exists(), why
+    for name in ("nav2", "imu", "ca2", "alt", "router", "receiver"):
+        assert (out / f"{name}.rc").read_text().strip() == "0", f"{name} failed\n{why}"
+
+    # vcan0 was really set down and up by the emulator, and the navigator's socket saw it
+    assert "link cycles 1" in logs["imu.log"], why
+    nav = np.load(out / "nav" / "navigator.npz")
+    counters = json.loads(str(nav["counters"]))
+    nav_counters = json.loads(str(nav["nav_counters"]))
+    assert counters.get("can.errors", 0) >= 1, counters
+    # the restart: resumed from the checkpoint, said so, bridged the gap
+    assert counters["navigator.restarts"] == 1, counters
+    assert "resumed from checkpoint" in logs["nav2.log"] and "re-synchronised" in logs["nav2.log"], why
+    assert counters["imu.bridged"] > 0
+    # the 200 samples of the bus-down second were never sent: a sequence gap (the counters
+    # travel in the checkpoint; a restart's own gap is bridged, not counted lost)
+    assert counters["imu.lost"] >= BUS_DOWN_S * 200, counters
+
+    # MAVLink: a position for every 100 ms epoch of the flight, despite the navigator's death
+    got = [m for m in mavlink_receiver.read(out / "mavlink.jsonl") if m["type"] == "GLOBAL_POSITION_INT"]
+    epochs = {m["time_boot_ms"] for m in got}
+    want = set(range(100, int(DURATION_S * 1000) + 1, 100))
+    assert want <= epochs, f"missing epochs {sorted(want - epochs)[:20]}"
+
+    # cold-atom: 2 windows applied per second of data time while both the sensor and the navigator
+    # were there: before the kill, from the new emulator's join to the navigator's kill, and from
+    # the later of the join and the restarted navigator's re-synchronisation to the end
+    n2 = int(re.search(r"cold-atom-emulator: sent (\d+) messages", logs["ca2.log"]).group(1))
+    joined_s = DURATION_S - n2 / 2 / 2.0  # two messages (gyro, accel) per window, 2 windows/s
+    resync_s = float(re.search(r"re-synchronised at data time ([0-9.]+) s", logs["nav2.log"]).group(1))
+    assert KILL_CA_AT_S < joined_s < DURATION_S - 10, logs["ca2.log"]
+    assert KILL_NAV_AT_S < resync_s < DURATION_S - 10, logs["nav2.log"]
+    spans = [KILL_CA_AT_S, max(KILL_NAV_AT_S - joined_s, 0.0), DURATION_S - max(joined_s, resync_s)]
+    expect = sum(2.0 * max(x - 2.0, 0.0) for x in spans)  # less a second or so at each edge
+    assert nav_counters["windows_applied_gyro"] >= 0.9 * expect, (nav_counters, joined_s, resync_s)
+    print(f"vm faults: can.errors {counters['can.errors']}, IMU lost {counters['imu.lost']}, bridged "
+          f"{counters['imu.bridged']}, cold-atom rejoined at {joined_s:.1f} s, navigator re-synchronised at "
+          f"{resync_s:.1f} s, windows applied {nav_counters['windows_applied_gyro']} (>= 0.9 x {expect:.0f}); "
+          f"guest {boot.wall_s:.0f} s")
