@@ -105,7 +105,7 @@ def _cmd_zenoh_emulator(args, make) -> int:
             sent = emu.run(stop)
         finally:
             emu.close()
-    print(f"{emu.name}: sent {sent} messages", file=sys.stderr)
+    print(f"{emu.name}: sent {sent} {emu.unit}", file=sys.stderr)
     return 0
 
 

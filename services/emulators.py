@@ -170,6 +170,7 @@ class ColdAtomEmulator:
     dropouts, a misreported sigma)."""
 
     name = "cold-atom-emulator"
+    unit = "windows (a gyro and an accel message each)"
 
     def __init__(self, flight: Flight, options: RunOptions, session, faults: FaultConfig | None = None):
         scn = flight.scenario
@@ -213,6 +214,7 @@ class AltimeterEmulator:
     """Publishes altimeter heights on Zenoh at the scenario's altimeter rate."""
 
     name = "altimeter-emulator"
+    unit = "samples"
 
     def __init__(self, flight: Flight, options: RunOptions, session):
         self.t_ns = flight.alt_t

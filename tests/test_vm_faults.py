@@ -127,8 +127,8 @@ def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(tmp_path):
     # cold-atom: 2 windows applied per second of data time while both the sensor and the navigator
     # were there: before the kill, from the new emulator's join to the navigator's kill, and from
     # the later of the join and the restarted navigator's re-synchronisation to the end
-    n2 = int(re.search(r"cold-atom-emulator: sent (\d+) messages", logs["ca2.log"]).group(1))
-    joined_s = DURATION_S - n2 / 2 / 2.0  # two messages (gyro, accel) per window, 2 windows/s
+    n2 = int(re.search(r"cold-atom-emulator: sent (\d+) windows", logs["ca2.log"]).group(1))
+    joined_s = DURATION_S - n2 / 2.0  # the windows from its join to the end, 2 per second
     resync_s = float(re.search(r"re-synchronised at data time ([0-9.]+) s", logs["nav2.log"]).group(1))
     assert KILL_CA_AT_S < joined_s < DURATION_S - 10, logs["ca2.log"]
     assert KILL_NAV_AT_S < resync_s < DURATION_S - 10, logs["nav2.log"]
