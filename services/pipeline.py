@@ -159,14 +159,19 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         for c in cmds:
             services.append(subprocess.Popen(c))
             procs.append(services[-1])
+        signalled = False
         while any(p.poll() is None for p in services[:4]):
-            if stop is not None and stop.is_set():
+            if stop is not None and stop.is_set() and not signalled:  # once: each stops cleanly on it
+                signalled = True
                 for p in services:
                     if p.poll() is None:
                         p.send_signal(signal.SIGINT)
             time.sleep(0.1)
         for p in services[4:]:  # the recorder stops by itself once every emulator is done
             p.wait(30)
+        for p, name in zip(services, ("navigator", "imu", "cold-atom", "altimeter", "record")):
+            if p.returncode:
+                print(f"qhil run: qhil {name} exited with code {p.returncode}", file=sys.stderr)
         return max(p.returncode for p in services[:4])
     finally:
         for p in reversed(procs):  # the router last: the others close their sessions first
@@ -213,6 +218,10 @@ def horizontal_errors(flight: Flight, sol: Solutions) -> np.ndarray:
 
 def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
     """The result a person reads, and a plot of both errors against time in ``out_dir``."""
+    if not len(result.calibrated.t_ns):
+        c = result.counters
+        return (f"qhil run: stopped before the first solution (IMU samples received {c.get('imu.received', 0)}); "
+                "nothing to plot")
     e_cal = horizontal_errors(flight, result.calibrated)
     e_unc = horizontal_errors(flight, result.uncalibrated)
     c = result.counters

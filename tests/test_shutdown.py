@@ -1,8 +1,9 @@
 """SIGINT and SIGTERM stop the services cleanly: exit code 0, sessions closed, outputs written.
 
-Real processes, real signals: ``qhil run`` (embedded) mid-flight, and a
+Real processes, real signals: ``qhil run`` (embedded) mid-flight, a
 ``qhil navigator`` process that has started the clock with its emulators
-connected over Zenoh on a free loopback port.
+connected over Zenoh on a free loopback port, and ``qhil run --can`` (process
+mode: a router and four service processes) stopped with one signal.
 """
 from __future__ import annotations
 
@@ -88,3 +89,49 @@ def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig)
         for p in [nav] + emus:
             if p.poll() is None:
                 p.kill()
+
+
+def _processes_with(token: str) -> list[str]:
+    """Command lines of the live processes whose arguments contain ``token``."""
+    out = []
+    for pid in filter(str.isdigit, __import__("os").listdir("/proc")):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                args = f.read().decode(errors="replace").split("\0")
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    continue
+        except OSError:
+            continue
+        if token in args:
+            out.append(" ".join(args))
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
+    """``qhil run --can`` starts a router and four service processes; one signal to it stops them all,
+    each with exit code 0 (a second signal to a child would kill it mid-cleanup), and leaves none behind.
+    The CAN channel is python-can ``virtual`` (per process: the navigator gets no IMU data), which is
+    enough for the processes, their Zenoh sessions through the router and the shutdown path."""
+    zenoh = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen(QHIL + ["run", "--can", f"virtual:pm-{sig}", "--speed", "1", "--duration", "600",
+                                 "--mavlink", "", "--zenoh", zenoh, "--out", str(tmp_path / "run")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_processes_with(zenoh)) < 6:  # run, router, navigator, imu, cold-atom, altimeter
+            assert time.monotonic() < deadline and p.poll() is None, _processes_with(zenoh)
+            time.sleep(0.2)
+        time.sleep(6.0)  # imports and the start-up handshake: the emulators are streaming
+        p.send_signal(sig)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, stderr
+    assert "exited with code" not in stderr, stderr
+    for name in ("imu-emulator: sent", "cold-atom-emulator: sent", "altimeter-emulator: sent", "navigator:"):
+        assert name in stderr, stderr
+    assert "qhil run:" in stdout
+    assert _processes_with(zenoh) == []
