@@ -178,6 +178,9 @@ def _cmd_run(args) -> int:
     if key is not None and not args.mavlink:
         from services.connections import ConfigError
         raise ConfigError("--mavlink-signing-key needs a --mavlink output to sign")
+    faults = _faults(args)  # checked here, once, before anything starts
+    if args.can is not None:
+        parse_can(args.can)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stop = _stop_event()
@@ -185,19 +188,15 @@ def _cmd_run(args) -> int:
     if args.can is None:
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
               f"{scn.name} at {options.speed:g}x", file=sys.stderr)
-        faults = _faults(args)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
                                        faults, checkpoint=args.checkpoint, signing_key=key)
     else:
-        parse_can(args.can)
-        zenoh = args.zenoh or DEFAULT_ZENOH
-        print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh}", file=sys.stderr)
+        zenoh = args.zenoh or (None if args.zenoh_config else DEFAULT_ZENOH)
+        print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh or args.zenoh_config}", file=sys.stderr)
         fault_args = [x for item in args.fault or [] for x in ("--fault", item)]
         fault_args += ["--faults", args.faults] if args.faults else []
         fault_args += [f"--fault=imu_drop_every={args.imu_drop_every}"] if args.imu_drop_every else []
         fault_args += [f"--fault=imu_corrupt_every={args.imu_corrupt_every}"] if args.imu_corrupt_every else []
-        if fault_args:
-            _faults(args)  # a bad fault option fails here, once, not in each child
         rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
                                     args.rate, out, args.record, stop, checkpoint=args.checkpoint,
                                     signing_key_file=args.mavlink_signing_key, zenoh_config=args.zenoh_config,

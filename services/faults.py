@@ -135,7 +135,10 @@ class FaultConfig:
         kw = {}
         for k, v in table.items():
             typ = int if fields[k].type in ("int", int) else float
-            kw[k] = typ(v)
+            try:
+                kw[k] = typ(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{k}={v!r}: expected {'an integer' if typ is int else 'a number'}") from None
         return cls(**kw)
 
     @classmethod

@@ -21,6 +21,11 @@ CASES = [
     (["navigator", "--can", "virtual:x", "--mavlink-signing-key", "/nonexistent/key"], "cannot read"),
     (["run", "--speed", "0"], "--speed"),
     (["run", "--scenario", "/nonexistent.toml"], "nonexistent"),
+    (["imu", "--can", "vcan0"], "INTERFACE:CHANNEL"),
+    (["imu", "--can", "virtual:x", "--fault", "imu_bus_down_s=soon"], "imu_bus_down_s"),
+    (["cold-atom", "--fault", "ca_lat_s=2"], "unknown fault"),
+    (["router", "--zenoh", "tcp/0.0.0.0:7447"], "loopback"),
+    (["run", "--can", "virtual:x", "--fault", "nope=1"], "unknown fault"),
 ]
 
 

@@ -57,6 +57,8 @@ def test_config_from_items_and_toml(tmp_path):
     assert cfg.as_dict(changed_only=True) == {"imu_loss_rate": 0.02, "imu_burst_len": 5, "imu_flip_bits": 2}
     with pytest.raises(ValueError, match="unknown fault"):
         FaultConfig.from_items(["imu_los_rate=0.1"])
+    with pytest.raises(ValueError, match="ca_late_s='soon': expected a number"):
+        FaultConfig.from_items(["ca_late_s=soon"])
     with pytest.raises(ValueError):
         FaultConfig(imu_loss_rate=1.5)
 

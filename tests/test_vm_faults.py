@@ -5,7 +5,9 @@ the reason when qemu, a /boot kernel, busybox or vng is missing.  About 7 minute
 
 In the guest, every service is its own process: ``qhil router`` on
 tcp/127.0.0.1:7447 (so that killing one peer cuts no other off), the
-navigator with a checkpoint, the three emulators and a MAVLink receiver.  The
+navigator with a checkpoint, the three emulators (the IMU in classic CAN
+framing, six 8-byte frames per sample: the equality test
+``tests/test_vm_vcan.py`` runs CAN FD) and a MAVLink receiver.  The
 run is 120 s of scenario time at 0.5x, counted from the instant the navigator
 writes its first checkpoint (it does so when it publishes the run's epoch).
 
@@ -17,6 +19,8 @@ writes its first checkpoint (it does so when it publishes the run's epoch).
   seconds in the guest).
 - Data time 50 s: the navigator is killed with SIGKILL and started again with the
   same command; it resumes from its checkpoint, bridges the IMU gap and says so.
+- After the run: the IMU emulator with the same fault but without CAP_NET_ADMIN
+  (``setpriv --bounding-set=-net_admin``) fails at start-up with one line.
 
 Expected, from the design, not from a previous run's output: every service not
 killed exits 0; the receiver holds a GLOBAL_POSITION_INT for every 100 ms epoch
@@ -62,7 +66,7 @@ i=0; while ! grep -q listening {out}/router.log && [ $i -lt 900 ]; do sleep 0.2;
 echo "router up after $((i/5)) s"
 {nav} > {out}/nav1.log 2>&1 &
 NAV=$!
-{q} imu --can socketcan:vcan0 {common} --fault imu_bus_down_at_s={BUS_DOWN_AT_S} \\
+{q} imu --can socketcan:vcan0 --framing classic {common} --fault imu_bus_down_at_s={BUS_DOWN_AT_S} \\
     --fault imu_bus_down_s={BUS_DOWN_S} > {out}/imu.log 2>&1 &
 IMU=$!
 {q} cold-atom {common} > {out}/ca1.log 2>&1 &
@@ -88,6 +92,9 @@ kill -INT $ROUTER; wait $ROUTER; echo $? > {out}/router.rc
 sleep 1
 kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc
 ip -s link show vcan0
+setpriv --bounding-set=-net_admin {q} imu --can socketcan:vcan0 --duration 5 --fault imu_bus_down_s=1 \
+    > {out}/nocap.log 2>&1
+echo $? > {out}/nocap.rc
 """
 
 
@@ -106,6 +113,9 @@ def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(tmp_path):
 
     # vcan0 was really set down and up by the emulator, and the navigator's socket saw it
     assert "link cycles 1" in logs["imu.log"], why
+    # without CAP_NET_ADMIN the same fault is refused at start-up, in one line
+    nocap = [ln for ln in logs["nocap.log"].splitlines() if ln.strip()]
+    assert (out / "nocap.rc").read_text().strip() == "2" and len(nocap) == 1 and "CAP_NET_ADMIN" in nocap[0], nocap
     nav = np.load(out / "nav" / "navigator.npz")
     counters = json.loads(str(nav["counters"]))
     nav_counters = json.loads(str(nav["nav_counters"]))
