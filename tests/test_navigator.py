@@ -9,14 +9,19 @@ from hil.imu_model import ImuErrors, ImuNoise, grade, increment_sigma, measure
 from hil.navigator import Navigator, NavigatorConfig, Solutions
 
 
+def _sensors(short_flight, rng):
+    """An aviation-grade IMU's increments and the cold-atom windows of the first 60 s."""
+    g = grade("aviation")
+    imu = measure(short_flight.imu_truth, 0.005, ImuErrors.draw(g, rng), ImuNoise(*increment_sigma(g, "density", 0.005), rng))
+    cfg = dataclasses.replace(cold_atom.ColdAtomConfig(), gyro_noise=1e-7)
+    return imu, cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 60.0, np.eye(3), rng)
+
+
 @pytest.mark.parametrize("mode", ["running", "window", "both"])
 def test_streaming_in_random_blocks_equals_batch(short_flight, mode):
     rng = np.random.default_rng(21)
-    g = grade("aviation")
-    imu = measure(short_flight.imu_truth, 0.005, ImuErrors.draw(g, rng), ImuNoise(*increment_sigma(g, "density", 0.005), rng))
+    imu, cam = _sensors(short_flight, rng)
     n = 12_000  # the first 60 s
-    cfg = dataclasses.replace(cold_atom.ColdAtomConfig(), gyro_noise=1e-7)
-    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 60.0, np.eye(3), rng)
     conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0)
     alt_t, alt_h = short_flight.alt_t[:600], short_flight.alt_h[:600]
     batch = Navigator(conf, short_flight.initial).run(short_flight.imu_t[:n], imu[:n], cam, alt_t, alt_h)
@@ -63,11 +68,8 @@ def test_running_mode_applies_windows_that_arrive_after_their_start_exactly_as_b
     classical integral is summed over the same increments in the same order from the history),
     every window applied, none missed."""
     rng = np.random.default_rng(5)
-    g = grade("aviation")
-    imu = measure(short_flight.imu_truth, 0.005, ImuErrors.draw(g, rng), ImuNoise(*increment_sigma(g, "density", 0.005), rng))
+    imu, cam = _sensors(short_flight, rng)
     n = 12_000
-    cfg = dataclasses.replace(cold_atom.ColdAtomConfig(), gyro_noise=1e-7)
-    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 60.0, np.eye(3), rng)
     conf = NavigatorConfig(calibration="running", output_rate_hz=50.0)
     batch_nav = Navigator(conf, short_flight.initial)
     batch = batch_nav.run(short_flight.imu_t[:n], imu[:n], cam)

@@ -39,6 +39,14 @@ def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float) -> list
     raise AssertionError(f"no {needle!r} within {timeout_s} s: {''.join(lines)}")
 
 
+def _signal_and_wait(p: subprocess.Popen, sig) -> tuple[str, str]:
+    """Send ``sig`` to ``p``; its (stdout, stderr) once it has exited, with exit code 0."""
+    p.send_signal(sig)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 0, stderr
+    return stdout, stderr
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
     out = tmp_path / "run"
@@ -48,12 +56,10 @@ def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
         wait_for_line(p, "embedded pipeline", 60)
         time.sleep(4.0)  # the clock starts 0.3 s after every emulator is up; a few seconds of flight
         t0 = time.monotonic()
-        p.send_signal(sig)
-        stdout, stderr = p.communicate(timeout=60)
+        stdout, stderr = _signal_and_wait(p, sig)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 0, stderr
     assert time.monotonic() - t0 < 30
     assert "qhil run:" in stdout and "IMU samples received" in stdout
     sol = np.load(out / "run_solutions.npz")
@@ -124,12 +130,10 @@ def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
             assert time.monotonic() < deadline and p.poll() is None, _processes_with(zenoh)
             time.sleep(0.2)
         time.sleep(6.0)  # imports and the start-up handshake: the emulators are streaming
-        p.send_signal(sig)
-        stdout, stderr = p.communicate(timeout=60)
+        stdout, stderr = _signal_and_wait(p, sig)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 0, stderr
     assert "exited with code" not in stderr, stderr
     for name in ("imu-emulator: sent", "cold-atom-emulator: sent", "altimeter-emulator: sent", "navigator:"):
         assert name in stderr, stderr
