@@ -69,7 +69,9 @@ class ImuEmulator:
     """Streams the classical IMU's increments on a CAN bus (``framing`` "fd" or "classic"),
     optionally with deterministic faults (:class:`services.faults.FaultConfig`, or the legacy
     :class:`ImuFaults`), drawn from the run's seed.  ``plan`` holds what was injected and
-    ``plan.reference`` the samples a healthy sensor would have sent."""
+    ``plan.reference`` the samples a healthy sensor would have sent.  ``link``: the
+    :class:`services.connections.CanLink` that ``bus`` belongs to, which the bus-down fault
+    takes down and brings up (without one that fault is only a gap in the transmissions)."""
 
     name = "imu-emulator"
 

@@ -111,6 +111,12 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                      {"navigator": nav, **{e.name: e for e in emulators}})
 
 
+def _forward(stream) -> None:
+    """Copy a child's piped stderr to ours, line by line, until it closes."""
+    for line in stream:
+        sys.stderr.write(line)
+
+
 def run_processes(scenario_path: str | None, options: RunOptions, can: str, zenoh: str | None, mavlink: str | None,
                   framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
                   stop: threading.Event | None = None, checkpoint: str | None = None,
@@ -156,6 +162,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             if procs[0].poll() is not None or "listening" not in line:
                 print(line.rstrip() + procs[0].stderr.read(), file=sys.stderr)
                 return procs[0].wait() or 1
+            threading.Thread(target=_forward, args=(procs[0].stderr,), daemon=True).start()  # never let it block
         for c in cmds:
             services.append(subprocess.Popen(c))
             procs.append(services[-1])
@@ -168,7 +175,11 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                         p.send_signal(signal.SIGINT)
             time.sleep(0.1)
         for p in services[4:]:  # the recorder stops by itself once every emulator is done
-            p.wait(30)
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGINT)
+                p.wait(30)
         for p, name in zip(services, ("navigator", "imu", "cold-atom", "altimeter", "record")):
             if p.returncode:
                 print(f"qhil run: qhil {name} exited with code {p.returncode}", file=sys.stderr)
