@@ -86,9 +86,12 @@ def _cmd_imu(args) -> int:
     parse_can(args.can)
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
-    with _session(args, args.zenoh_listen) as session, CanLink(args.can, fd=args.framing == "fd") as link:
-        emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link)
-        sent = emu.run(stop)
+    with CanLink(args.can, fd=args.framing == "fd") as link:
+        if faults.imu_bus_down_s > 0:  # before Zenoh: a local problem is said first
+            link.check_can_cycle("imu_bus_down")
+        with _session(args, args.zenoh_listen) as session:
+            emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link)
+            sent = emu.run(stop)
     print(f"imu-emulator: sent {sent} samples ({args.framing}), send errors {emu.send_errors}, "
           f"link cycles {link.cycles}", file=sys.stderr)
     return 0

@@ -213,7 +213,7 @@ class NavigatorService:
         if len(bt):  # what was published while we were down never comes: re-learn the streams' cycles
             self._resync_until_ns = t_ns
             self._last_windows, self._alt_last = [], []
-            self.flags |= NavFlags.IMU_GAP_BRIDGED | NavFlags.DEGRADED
+            self._note_gap(t_prev, t_ns)
         self._status_text = (f"restarted from checkpoint (restart {self.restarts}); re-synchronised at "
                              f"t={t_ns * 1e-9:.3f} s; IMU gap {gap:.3f} s bridged with {len(bt)} held increments")
         log.warning("re-synchronised at data time %.3f s: IMU gap of %.3f s bridged (%d increments)",
@@ -379,8 +379,7 @@ class NavigatorService:
         # a dropout: far behind in data time, quiet, and not a peer that reported done
         dropout = self._last_imu_t - h > DROPOUT_NS and peer not in watch.done and self._quiet(peer)
         if (self._last_imu_t - h > STALE_NS and gone) or dropout:
-            self.flags |= NavFlags.DEGRADED
-            self._stale[peer] = None
+            self._stale[peer] = None  # DEGRADED while it lasts (_solution_flags)
             if peer == "cold-atom-emulator":  # its cycle is re-learnt when it returns
                 self._last_windows = []
             else:
@@ -415,16 +414,23 @@ class NavigatorService:
         for t, r in zip(bt.tolist(), rows):
             self.nav.add_imu(t, r)
         self.counters.add("imu.bridged", len(bt))
-        self._bridged_gaps.append((self._last_imu_t, t_ns))
-        if t_ns - self._last_imu_t > imu_checks.LONG_GAP_NS:
-            self._imu_trouble_until = max(self._imu_trouble_until, t_ns + imu_checks.TROUBLE_HOLD_NS)
+        self._note_gap(self._last_imu_t, t_ns)
+
+    def _note_gap(self, t0_ns: int, t1_ns: int) -> None:
+        """Bridged increments fill (t0_ns, t1_ns): IMU_GAP_BRIDGED on the solutions over it, and
+        after a long one IMU_OK off and DEGRADED for TROUBLE_HOLD_NS (services/imu_checks.py)."""
+        self._bridged_gaps.append((t0_ns, t1_ns))
+        if t1_ns - t0_ns > imu_checks.LONG_GAP_NS:
+            self._imu_trouble_until = max(self._imu_trouble_until, t1_ns + imu_checks.TROUBLE_HOLD_NS)
 
     def _solution_flags(self, t_ns: int | None = None) -> int:
         """The flags of a solution at ``t_ns`` (default: the core's time).
 
         IMU_OK clears (and DEGRADED sets) for a while after a long bridged gap or a stuck or
         saturated sample; IMU_GAP_BRIDGED marks a solution whose interval held bridged rows;
-        COLD_ATOM_*_OK needs a window accepted within CA_FRESH_NS (else DEGRADED: a dropout)."""
+        COLD_ATOM_*_OK needs a window accepted within CA_FRESH_NS (else DEGRADED: a dropout);
+        DEGRADED also while the navigator carries on without a peer (``_stale``).  Every one of
+        them clears when its cause has passed: DEGRADED says "now", not "once"."""
         t = self.nav.t_ns if t_ns is None else t_ns
         f = int(self.flags) | NavFlags.IMU_OK
         if t < self._imu_trouble_until:
@@ -448,7 +454,9 @@ class NavigatorService:
                 f |= NavFlags.DEGRADED
             if np.sqrt(np.mean(self.nav.cal[6:9])) > 0.5 * self._gyro_bias_sigma:
                 f |= NavFlags.CALIBRATING
-        if self.use_altimeter and c["altitude_fixes"]:
+        if self._stale:  # carrying on without a peer that went away or is in a dropout
+            f |= NavFlags.DEGRADED
+        if self.use_altimeter and c["altitude_fixes"] and "altimeter-emulator" not in self._stale:
             f |= NavFlags.ALTIMETER_OK
         return f
 

@@ -166,4 +166,5 @@ def test_cold_atom_dropout_stale_sigma_and_resume(flight, tmp_path):
     assert not ok[(t_sol > 14e9) & (t_sol < 35e9)].any()
     assert ok[(t_sol > 38e9) & (t_sol < 50e9)].all()       # back after the dropout
     assert (flags[(t_sol > 14e9) & (t_sol < 35e9)] & NavFlags.DEGRADED).all()
+    assert not (flags[(t_sol > 38e9) & (t_sol < 50e9)] & NavFlags.DEGRADED).any()  # and it clears
     assert len(res.calibrated.t_ns) == DUR * 10

@@ -402,5 +402,8 @@ def test_cold_atom_emulator_process_killed_and_restarted_navigator_degrades_then
     assert c["windows_applied_gyro"] - applied_at_loss > 0.8 * 2.0 * (DURATION_S - rejoin_s - 1)
     sol = nav.all_solutions()
     assert sol.t_ns[-1] >= (DURATION_S - 0.1) * 1e9 and np.all(np.diff(sol.t_ns) == 100_000_000)
+    # DEGRADED says "now": once the sensor is back and calibrating, the solutions are healthy again
+    last = [s.flags for s in col.solutions if s.t_ns > (DURATION_S - 5) * 1e9]
+    assert last and all(f & NavFlags.COLD_ATOM_GYRO_OK and not f & NavFlags.DEGRADED for f in last)
     print(f"cold-atom rejoin: killed at {applied_at_loss} windows, degraded by {t_degraded * 1e-9:.1f} s, "
           f"{skipped} windows skipped by the new process, {c['windows_applied_gyro']} applied in all")
