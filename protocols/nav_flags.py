@@ -25,7 +25,7 @@ class NavFlags(IntFlag):
     GYRO_CAL_ACTIVE = 1 << 5            #: gyro bias estimate being applied
     ACCEL_CAL_ACTIVE = 1 << 6           #: accelerometer bias estimate being applied
     IMU_GAP_BRIDGED = 1 << 7            #: missing IMU samples were bridged since the last solution
-    DEGRADED = 1 << 8                   #: solution usable but below specification (inputs lost or rejected)
+    DEGRADED = 1 << 8                   #: solution usable but below specification now (clears when the cause passes)
     RESTARTED_FROM_CHECKPOINT = 1 << 9  #: the navigator resumed from a saved state
     SOLUTION_VALID = 1 << 10            #: initialised and aligned: position, velocity, attitude are meaningful
 
