@@ -24,8 +24,8 @@ writes its first checkpoint (it does so when it publishes the run's epoch).
 
 Expected, from the design, not from a previous run's output: every service not
 killed exits 0; the receiver holds a GLOBAL_POSITION_INT for every 100 ms epoch
-of the flight (the restarted navigator resumes at its checkpoint, before the
-kill, and bridges the gap, so no epoch is missing); the IMU samples missing in
+of the flight up to the last IMU sample accepted (the restarted navigator resumes
+at its checkpoint, before the kill, and bridges the gap, so no epoch is missing); the IMU samples missing in
 the bus-down second (200 at 200 Hz) show as lost; the navigator counted the bus
 error, one restart, and applied cold-atom windows after the new emulator joined
 at 2 per second of the time it was there.
@@ -128,10 +128,14 @@ def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(tmp_path):
     # travel in the checkpoint; a restart's own gap is bridged, not counted lost)
     assert counters["imu.lost"] >= BUS_DOWN_S * 200, counters
 
-    # MAVLink: a position for every 100 ms epoch of the flight, despite the navigator's death
+    # MAVLink: a position for every 100 ms epoch of the flight, despite the navigator's death, up to
+    # the last sample it accepted (a gap is bridged when the next sample comes: the stream's very
+    # last samples, when lost under the guest's load, have none after them)
     got = [m for m in mavlink_receiver.read(out / "mavlink.jsonl") if m["type"] == "GLOBAL_POSITION_INT"]
     epochs = {m["time_boot_ms"] for m in got}
-    want = set(range(100, int(DURATION_S * 1000) + 1, 100))
+    t_last_ms = int(nav["imu_t"][-1]) // 1_000_000
+    assert t_last_ms >= (DURATION_S - 1.0) * 1000, t_last_ms
+    want = set(range(100, t_last_ms // 100 * 100 + 1, 100))
     assert want <= epochs, f"missing epochs {sorted(want - epochs)[:20]}"
 
     # cold-atom: 2 windows applied per second of data time while both the sensor and the navigator
