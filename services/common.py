@@ -9,8 +9,10 @@ Start-up (all over Zenoh, loopback only):
 3. Each emulator paces its data to that epoch: scenario time t goes out at wall
    time epoch + t / speed.  Data carry their own time tags; the epoch only sets
    the pace, never the numerics.
-   An emulator that (re)joins a running epoch skips the items already overdue
-   by more than ``JOIN_LATE_S`` (wall) and streams on from the current time; a
+   An emulator that (re)joins a running epoch (it first hears the epoch after
+   the epoch's own time) skips the items already overdue by more than
+   ``JOIN_LATE_S`` (wall) and streams on from the current time; one that heard
+   it before sends every item, catching up in batches if it was slow to start; a
    navigator resumed from a checkpoint re-publishes the epoch it saved, so the
    pacing of the emulators that kept running is untouched.  Emulators never
    wait on the navigator once they have the epoch: a vanished navigator costs
@@ -35,7 +37,7 @@ KEY_DONE = "qhil/{vehicle}/clock/done/{service}"
 KEY_DONE_ALL = "qhil/{vehicle}/clock/done/*"
 EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
 JOIN_LATE_S = 0.1
-"""Wall seconds: at start, an emulator skips every item already overdue by more than this (a late rejoin)."""
+"""Wall seconds: an emulator joining a run under way skips every item already overdue by more than this."""
 
 
 @dataclass(frozen=True)
@@ -96,11 +98,15 @@ class StartSignal:
         self._event = threading.Event()
         self.epoch_wall_ns = 0
         self.speed = 1.0
+        self.heard_wall_ns = 0
+        """Wall-clock ns at which the epoch was first heard: after the epoch itself, this emulator joins
+        a run already under way (a restart); before it, it is at the run's start and sends everything."""
 
         def on_start(sample):
             try:
                 doc = json.loads(bytes(sample.payload.to_bytes()))
                 self.epoch_wall_ns, self.speed = int(doc["epoch_wall_ns"]), float(doc["speed"])
+                self.heard_wall_ns = self.heard_wall_ns or time.time_ns()
                 self._event.set()
             except (ValueError, KeyError, TypeError):
                 pass
@@ -214,7 +220,10 @@ class EmulatorRun:
         token = self.session.liveliness().declare_token(f"qhil/{self.options.vehicle}/health/{self.name}")
         try:
             pacer = start.wait(stop)
-            skipped = 0 if pacer is None else first_due(pacer, times_ns)
+            # only a late joiner skips what is overdue; at the start, a thread or process that is slow
+            # to get going (a loaded machine at high speed) catches up in batches and skips nothing
+            late = pacer is not None and start.heard_wall_ns > pacer.epoch_wall_ns
+            skipped = first_due(pacer, times_ns) if late else 0
             end = skipped if pacer is None else paced_stream(pacer, times_ns, send_range, stop, start=skipped)
             self.skipped = skipped
             last = int(times_ns[end - 1]) if end else 0
