@@ -163,6 +163,11 @@ class Navigator:
         return self.cal[kn.BIAS:kn.BIAS + 6].copy()
 
     @property
+    def bias_variance(self) -> np.ndarray:
+        """Variances of the bias estimates: gyro ((rad/s)^2) x3, accel ((m/s^2)^2) x3."""
+        return self.cal[kn.PVAR:kn.PVAR + 6].copy()
+
+    @property
     def counters(self) -> dict[str, int]:
         """Calibration counters: windows applied / null per sensor, windows missed, altimeter fixes."""
         c = self.cal
@@ -172,9 +177,10 @@ class Navigator:
 
     # -- batch ------------------------------------------------------------
     def run(self, imu_t, imu, cold_atom=None, alt_t=None, alt_h=None) -> Solutions:
-        """Integrate a whole recording at once: increments (int64 ns, (n, 6)), optional
-        :class:`hil.cold_atom.ColdAtomMeasurements` and altimeter fixes (ns, m)."""
-        win_t0, win_t1, win = windows_array(cold_atom)
+        """Integrate a whole recording at once: increments (int64 ns, (n, 6)), optional cold-atom
+        windows (:class:`hil.cold_atom.ColdAtomMeasurements`, or window rows keyed (t0, t1) as
+        :func:`set_window_row` builds them) and altimeter fixes (ns, m)."""
+        win_t0, win_t1, win = windows_from_rows(cold_atom) if isinstance(cold_atom, dict) else windows_array(cold_atom)
         alt_t = np.zeros(0, np.int64) if alt_t is None else np.asarray(alt_t, np.int64)
         alt_h = np.zeros(0) if alt_h is None else np.asarray(alt_h, float)
         return self._run(np.asarray(imu_t, np.int64), np.asarray(imu, float), win_t0, win_t1, win, alt_t, alt_h)
@@ -200,11 +206,7 @@ class Navigator:
     def add_cold_atom(self, sensor: str, t0_ns: int, t1_ns: int, integral, sigma, valid: bool) -> None:
         """Queue one cold-atom measurement: ``sensor`` "gyro" (integral rad, sigma rad/s) or
         "accel" (m/s, m/s^2) over the window [t0_ns, t1_ns]."""
-        row = self._pending.windows.setdefault((int(t0_ns), int(t1_ns)), np.zeros(kn.WIN_SIZE))
-        s = 0 if sensor == "gyro" else 1
-        row[kn.W_VALID_G + s] = 1.0 if valid else 0.0
-        row[kn.W_GYRO + 3 * s:kn.W_GYRO + 3 * s + 3] = integral if valid else 0.0
-        row[kn.W_SIG_G + 3 * s:kn.W_SIG_G + 3 * s + 3] = sigma
+        set_window_row(self._pending.windows, sensor, t0_ns, t1_ns, integral, sigma, valid)
 
     def add_altitude(self, t_ns: int, h: float) -> None:
         """Queue one altimeter fix: ellipsoidal height ``h`` (m) at ``t_ns``."""
@@ -307,6 +309,45 @@ class Navigator:
         self._history_start = int(hist_t[0])
         self._history_cut = int(cut_ns)
 
+    def state(self) -> dict:
+        """Everything later solutions depend on, as arrays (a checkpoint's core part): the
+        strapdown state ``nav`` (:mod:`hil.strapdown`), ``clock`` (int64 ns), ``cal`` (bias estimates
+        rad/s, m/s^2, variances, counters), ``calp`` (the configuration's parameters, to check
+        against), the queued inputs (IMU ns + rows, window rows, altimeter fixes ns, m) and the
+        history of raw increments kept for late windows."""
+        p = self._pending
+        keys = sorted(p.windows)
+        hist_t, hist = self.history()
+        return {"nav": self.nav.copy(), "clock": self.clock.copy(), "cal": self.cal.copy(), "calp": self.calp.copy(),
+                "imu_t": np.asarray(p.imu_t, np.int64), "imu": np.asarray(p.imu, float).reshape(-1, 6),
+                "win_t": np.asarray(keys, np.int64).reshape(-1, 2),
+                "win": np.array([p.windows[k] for k in keys], float).reshape(-1, kn.WIN_SIZE),
+                "alt_t": np.asarray([a[0] for a in p.alt], np.int64), "alt_h": np.asarray([a[1] for a in p.alt], float),
+                "hist_t": hist_t, "hist": hist, "history_cut_ns": np.int64(self._history_cut)}
+
+    def restore(self, state: dict) -> None:
+        """Put back what :meth:`state` returned.  Raises ValueError if it does not fit this navigator
+        (another shape, or calibration parameters from another configuration)."""
+        for name in ("nav", "clock", "cal"):
+            a = getattr(self, name)
+            if state[name].shape != a.shape:
+                raise ValueError(f"{name} has shape {state[name].shape}, expected {a.shape}")
+        if not np.array_equal(state["calp"], self.calp):
+            raise ValueError("calibration parameters differ from this configuration")
+        for name in ("nav", "clock", "cal"):
+            getattr(self, name)[:] = state[name]
+        p = self._pending
+        p.imu_t = [int(t) for t in state["imu_t"]]
+        p.imu = [row.copy() for row in np.asarray(state["imu"], float).reshape(-1, 6)]
+        p.windows = {(int(t0), int(t1)): row.copy() for (t0, t1), row in zip(state["win_t"], state["win"])}
+        p.alt = [(int(t), float(h)) for t, h in zip(state["alt_t"], state["alt_h"])]
+        self.restore_history(state["hist_t"], state["hist"], int(state["history_cut_ns"]))
+
+    @property
+    def queued_imu(self) -> int:
+        """IMU rows queued but not yet integrated."""
+        return len(self._pending.imu_t)
+
     def _history_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(hist_t, hist) for :func:`hil.kernel.run_block`: start time then end times (ns), rows."""
         h = self._history
@@ -314,6 +355,24 @@ class Navigator:
             return np.array([self.t_ns], np.int64), np.zeros((0, 6))
         return (np.concatenate([[self._history_start]] + [b[0] for b in h]).astype(np.int64),
                 np.vstack([b[1] for b in h]))
+
+
+def set_window_row(rows: dict, sensor: str, t0_ns: int, t1_ns: int, integral, sigma, valid: bool) -> None:
+    """Put one cold-atom measurement into ``rows`` ((t0_ns, t1_ns) -> kernel window row, created on
+    first use): ``sensor`` "gyro" (integral rad, sigma rad/s) or "accel" (integral m/s, sigma m/s^2);
+    an invalid (null) measurement keeps its sigma and a zero integral, flagged not valid."""
+    row = rows.setdefault((int(t0_ns), int(t1_ns)), np.zeros(kn.WIN_SIZE))
+    s = 0 if sensor == "gyro" else 1
+    row[kn.W_VALID_G + s] = 1.0 if valid else 0.0
+    row[kn.W_GYRO + 3 * s:kn.W_GYRO + 3 * s + 3] = integral if valid else 0.0
+    row[kn.W_SIG_G + 3 * s:kn.W_SIG_G + 3 * s + 3] = sigma
+
+
+def windows_from_rows(rows: dict):
+    """Kernel arrays (t0 int64, t1 int64, rows (m, WIN_SIZE)) from rows keyed (t0, t1), in time order."""
+    keys = sorted(rows)
+    return (np.array([k[0] for k in keys], np.int64), np.array([k[1] for k in keys], np.int64),
+            np.array([rows[k] for k in keys], float).reshape(-1, kn.WIN_SIZE))
 
 
 def windows_array(cold_atom):

@@ -2,17 +2,17 @@
 
 What is saved (everything the solution depends on, nothing it can recompute):
 
-- the core (:class:`hil.navigator.Navigator`): ``nav`` (strapdown state, see
-  :mod:`hil.strapdown`), ``clock`` (int64 ns), ``cal`` (bias estimates rad/s,
-  m/s^2, their variances, counters), ``calp`` (checked against the
-  configuration), the inputs queued but not yet integrated (IMU rows
-  ns + dtheta rad / dv m/s, cold-atom window rows, altimeter fixes ns, m), and
-  the raw increments integrated since the last window (for a window that
-  arrives late, :meth:`hil.navigator.Navigator.history`);
-- the service's bookkeeping (:class:`services.navigator.NavigatorService`):
-  last IMU sequence number and time (ns) and increment row, windows half
-  received, the last two windows and fixes (horizon prediction), the next
-  status time (ns), flags, counters, the error model's covariance and time (s);
+- the core (:meth:`hil.navigator.Navigator.state`, arrays ``core.*``):
+  strapdown state, clock (int64 ns), bias estimates (rad/s, m/s^2) and their
+  variances, the calibration parameters (checked against the configuration),
+  the inputs queued but not yet integrated, and the raw increments kept for a
+  window that arrives late;
+- the input gate (:meth:`services.input_gate.InputGate.state`, JSON ``gate``):
+  the last accepted IMU sample (sequence, time ns, increments), samples held
+  for reordering, bridged gaps and IMU health, windows half received, the
+  streams' last windows and fixes (horizon prediction), counters by reason;
+- the service's outputs: the next status time (ns), flags, the error model's
+  covariance and time (s);
 - the run: the epoch (wall-clock ns of scenario time 0) and speed factor, so a
   restarted navigator re-publishes the same epoch and the emulators' pacing is
   untouched; how many restarts so far; the wall time (ns) it was written.
@@ -45,10 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil import kernel as kn
 
 MAGIC = b"QHCKPT01"
-VERSION = 2
+VERSION = 3
 DEFAULT_PERIOD_S = 1.0
 """Seconds of wall time between checkpoints (``--checkpoint-period``): the most a SIGKILL loses."""
 
@@ -67,31 +66,13 @@ def fingerprint(service) -> dict:
 
 def capture(service, epoch: dict, restarts: int, finished: bool = False) -> tuple[dict, dict]:
     """(arrays, meta) describing ``service`` now; ``epoch``: the published start document."""
-    nav = service.nav
-    p = nav._pending
-    keys = sorted(p.windows)
-    hist_t, hist = nav.history()
-    arrays = {
-        "nav": nav.nav, "clock": nav.clock, "cal": nav.cal, "calp": nav.calp,
-        "imu_t": np.asarray(p.imu_t, np.int64),
-        "imu": np.asarray(p.imu, float).reshape(-1, 6),
-        "win_t": np.asarray(keys, np.int64).reshape(-1, 2),
-        "win": np.array([p.windows[k] for k in keys], float).reshape(-1, kn.WIN_SIZE),
-        "alt": np.asarray(p.alt, float).reshape(-1, 2),
-        "alt_t": np.asarray([a[0] for a in p.alt], np.int64),
-        "hist_t": hist_t, "hist": hist,
-        "err_p": service.errors.p,
-        "last_row": np.asarray(service.last_imu_row(), float),
-    }
+    arrays = {f"core.{k}": v for k, v in service.nav.state().items()}
+    arrays["err_p"] = service.errors.p
     meta = {
         "version": VERSION, "fingerprint": fingerprint(service), "written_wall_ns": time.time_ns(),
-        "t_ns": nav.t_ns, "epoch": epoch, "restarts": restarts, "finished": finished,
-        "last_seq": service._last_seq, "last_imu_t": service._last_imu_t,
-        "half_windows": [[w[0], w[1], sorted(s)] for w, s in service._windows.items()],
-        "last_windows": [list(w) for w in service._last_windows], "ca_seen_t": service._ca_seen_t,
-        "alt_last": list(service._alt_last), "next_status_ns": service._next_status_ns,
-        "flags": int(service.flags), "counters": service.counters.snapshot(), "err_t_s": service.errors.t_s,
-        "history_cut_ns": nav.history_cut_ns,
+        "t_ns": service.nav.t_ns, "epoch": epoch, "restarts": restarts, "finished": finished,
+        "gate": service.gate.state(), "next_status_ns": service._next_status_ns, "flags": int(service.flags),
+        "err_t_s": service.errors.t_s,
     }
     return arrays, meta
 
@@ -162,38 +143,14 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
         diff = sorted(k for k in want if json.loads(json.dumps(want[k])) != got.get(k))
         raise CheckpointError(f"--checkpoint {path}: written by another run (differs in {', '.join(diff)}); "
                               "delete it or give another file")
-    nav = service.nav
     try:
-        for name in ("nav", "clock", "cal"):
-            a = getattr(nav, name)
-            if arrays[name].shape != a.shape:
-                raise CheckpointError(f"--checkpoint {path}: {name} has shape {arrays[name].shape}, expected {a.shape}")
-            a[:] = arrays[name]
-        if not np.array_equal(arrays["calp"], nav.calp):
-            raise CheckpointError(f"--checkpoint {path}: calibration parameters differ from this configuration")
-        p = nav._pending
-        p.imu_t = [int(t) for t in arrays["imu_t"]]
-        p.imu = [row.copy() for row in arrays["imu"]]
-        p.windows = {(int(t0), int(t1)): row.copy() for (t0, t1), row in zip(arrays["win_t"], arrays["win"])}
-        p.alt = [(int(t), float(h)) for t, h in zip(arrays["alt_t"], arrays["alt"][:, 1])]
-        nav.restore_history(arrays["hist_t"], arrays["hist"], int(meta["history_cut_ns"]))
+        service.nav.restore({k[len("core."):]: v for k, v in arrays.items() if k.startswith("core.")})
+        service.gate.restore(meta["gate"])
         service.errors.p[:] = arrays["err_p"]
         service.errors.t_s = float(meta["err_t_s"])
-    except CheckpointError:
-        raise
+        service._next_status_ns = int(meta["next_status_ns"])
+        service.flags = int(meta["flags"])
     except KeyError as exc:
         raise CheckpointError(f"--checkpoint {path}: missing {exc}") from None
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise CheckpointError(f"--checkpoint {path}: {exc}") from None
-    service._last_seq = meta["last_seq"]
-    service._last_imu_t = int(meta["last_imu_t"])
-    service._restored_row = arrays["last_row"].copy()
-    service._windows = {(int(a), int(b)): set(s) for a, b, s in meta["half_windows"]}
-    service._last_windows = [(int(a), int(b)) for a, b in meta["last_windows"]]
-    service._ca_seen_t = int(meta["ca_seen_t"])
-    service._alt_last = [int(t) for t in meta["alt_last"]]
-    service._next_status_ns = int(meta["next_status_ns"])
-    service.flags = int(meta["flags"])
-    for k, v in meta["counters"].items():
-        service.counters.c[k] = int(v)
-

@@ -6,7 +6,10 @@ A thin loop around :class:`hil.navigator.Navigator`:
   loses frames on vcan), decodes each frame with :mod:`protocols.imu_can`
   (FD frame, or classic frames through the reassembler) and queues the sample.
   Zenoh callbacks decode cold-atom and altimeter messages and queue them too.
-  Bad input is counted by stream and reason, logged once per reason, and skipped.
+  What is believed is decided by :class:`services.input_gate.InputGate` alone
+  (reordering, the IMU checks, gap bridging, re-synchronisation after a
+  restart, window pairing, the stale and sigma rules, counters by reason);
+  this module keeps the threads, the horizon and the outputs.
 - The main loop feeds the core in data time and advances it to the *horizon*:
   the latest time up to which no input can still arrive that would change the
   result (the last IMU sample; just before the end of the next cold-atom window,
@@ -38,8 +41,9 @@ from hil.trajectory import Trajectory
 from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
+from hil import kernel as kn
 from services import checkpoint as ckpt
-from services import imu_checks
+from services.input_gate import CanImuDecoder, InputGate
 from services.common import EMULATORS, KEY_START, PeerWatch, RunOptions, publish_json
 from services.trace import LatencyTrace
 
@@ -55,43 +59,20 @@ PEER_QUIET_S = 2.0
 for this many wall seconds.  Only a quiet peer can be in a dropout, or have lost the last data it said it
 sent: at high speed on a busy machine an emulator can run DROPOUT_NS of data time ahead in a few ms, and
 a navigator lagging its emulators has their data in its own queue."""
-CA_FRESH_NS = 3_000_000_000
-"""COLD_ATOM_*_OK is set while the last cold-atom window accepted ended less than this (ns) before the solution."""
+EPOCH_LEAD_NS = 300_000_000
+"""The start epoch (wall-clock ns of scenario time 0) is set this far after every peer is seen, so each has it in time."""
+START_REPUBLISH_S = 0.5
+"""Wall seconds between re-publications of the start document (for a peer that joins or restarts)."""
+CAN_QUIET_S = 0.3
+"""Once every emulator is done, the run ends when nothing has come over CAN for this many wall seconds."""
+VERTICAL_ACCURACY_M = 1.0
+"""The 1-sigma vertical accuracy (m) reported with each solution: the altimeter-aided channel's (hil/kernel.py)."""
+CALIBRATING_FRACTION = 0.5
+"""CALIBRATING is set while the gyro bias estimate's sigma is above this fraction of the datasheet bias."""
+QUEUE_BATCH = 4096
+"""Inputs handled between two horizon checks: bounded, so the horizon (and a dropout's detection) keeps up at any speed."""
 RESUME_GRACE_S = 5.0
 """Wall seconds a resumed navigator waits for its peers' tokens before counting an absent one as finished."""
-
-
-class _Counters:
-    def __init__(self):
-        self.c: dict[str, int] = {zm.counter_key(s, w): 0 for s in zm.STREAMS for w in ("received", "rejected", "lost")}
-        self._logged: set = set()
-        self._lock = threading.Lock()
-
-    def add(self, key: str, n: int = 1):
-        with self._lock:
-            self.c[key] = self.c.get(key, 0) + n
-
-    def reject(self, stream: str, reason: str, detail: str):
-        self.add(zm.counter_key(stream, "rejected"))
-        self.add(f"{stream}.rejected.{reason}")
-        if (stream, reason) not in self._logged:
-            self._logged.add((stream, reason))
-            log.warning("%s: rejected input (%s): %s; further ones are counted only", stream, reason, detail)
-
-    def bus_error(self, detail: str):
-        """The CAN bus itself failed (not a frame): ``can.errors``, logged once."""
-        self.add("can.errors")
-        if ("can", "error") not in self._logged:
-            self._logged.add(("can", "error"))
-            log.warning("CAN bus error: %s; further ones are counted only (can.errors)", detail)
-
-    def set(self, key: str, n: int):
-        with self._lock:
-            self.c[key] = n
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self.c)
 
 
 _PEER_OF_STREAM = {"cold_atom_gyro": "cold-atom-emulator", "cold_atom_accel": "cold-atom-emulator",
@@ -122,34 +103,21 @@ class NavigatorService:
         self._gyro_bias_sigma = g.gyro_bias
         self.errors = HorizontalErrorModel(self.initial.lat, self.initial.h, s_dv * rate, s_th * rate,
                                            g.accel_bias, g.gyro_bias)
-        self.ids = imu_can.ImuCanIds.from_base(base_id)
-        self.reassembler = imu_can.ClassicReassembler(base_id)
-        self.counters = _Counters()
+        self.gate = InputGate(self.nav, int(round(1e9 / cfg.imu_rate_hz)), self.use_cold_atom,
+                              {"gyro": scenario.cold_atom.gyro_noise, "accel": scenario.cold_atom.accel_noise},
+                              keep_log=True)
+        self.gate.on_resync = self._resynced
+        self.decoder = CanImuDecoder(self.gate, base_id)
+        self.counters = self.gate.counters
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.keys = zm.VehicleKeys(options.vehicle)
         if mavlink is not None and signing_key is not None:
             mm.configure_signing(mavlink, signing_key)
         self.solutions: list[Solutions] = []
-        self.imu_log_t = array("q")
-        self.imu_log = array("d")
-        self.alt_log: list[tuple[int, float]] = []
-        self._last_seq: int | None = None
-        self._last_imu_t = 0
-        self._windows: dict[tuple[int, int], set] = {}
-        self._last_windows: list[tuple[int, int]] = []
-        self._ca_seen_t = -1
-        self._alt_last: list[int] = []
         self._last_can_rx = time.monotonic()
         self._status_prev: zm.NavStatus | None = None
         self._next_status_ns = 0
         self.flags = int(NavFlags.SOLUTION_VALID)
-        self._imu_period_ns = int(round(1e9 / cfg.imu_rate_hz))
-        self._last_row: tuple | None = None
-        self._imu_trouble_until = -1
-        self._bridged_gaps: list[tuple[int, int]] = []
-        self._ca_t1s: list[int] = []  # ends (ns) of the accepted cold-atom windows, increasing
-        self._ca_last_t1: dict[str, int] = {}
-        self._ca_sigma = {"gyro": scenario.cold_atom.gyro_noise, "accel": scenario.cold_atom.accel_noise}
         self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
         self._init_checkpoint(checkpoint, checkpoint_period_s)
 
@@ -160,10 +128,6 @@ class NavigatorService:
         self.resumed_epoch: dict | None = None
         self.restarts = 0
         self.checkpoints_written = 0
-        self._restored_row = np.zeros(6)
-        self._resync_from_ns: int | None = None  # IMU time before the restart's gap; None once re-synchronised
-        self._resync_until_ns = -1               # first live IMU time after a bridged gap: older windows are dropped
-        self._reorder = imu_checks.ReorderBuffer()  # IMU samples back in time-tag order (imu_checks)
         self._started_wall = time.monotonic()
         self._peer_rx_wall: dict[str, float] = {}  # peer -> monotonic time (s) of its last Zenoh input
         self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
@@ -178,18 +142,12 @@ class NavigatorService:
         self.restarts = int(meta["restarts"]) + 1
         self.resumed_epoch = meta["epoch"]
         self.flags |= NavFlags.RESTARTED_FROM_CHECKPOINT
-        self.counters.c["navigator.restarts"] = self.restarts
-        self._resync_from_ns = self._last_imu_t
+        self.counters.set("navigator.restarts", self.restarts)
+        self.gate.restart()
         self._status_text = (f"restarted from checkpoint at t={meta['t_ns'] * 1e-9:.3f} s "
                              f"(restart {self.restarts}); re-synchronising")
         log.warning("resumed from checkpoint %s at data time %.3f s (restart %d), epoch %d", path,
                     meta["t_ns"] * 1e-9, self.restarts, self.resumed_epoch["epoch_wall_ns"])
-
-    def last_imu_row(self) -> np.ndarray:
-        """The last accepted IMU increment row (dtheta rad x3, dv m/s x3)."""
-        if len(self.imu_log) >= 6:
-            return np.asarray(self.imu_log[-6:], float)
-        return self._restored_row
 
     def save_checkpoint(self, epoch: dict, finished: bool = False) -> None:
         """Write the checkpoint now (atomically); a failed write is logged and counted, never fatal."""
@@ -202,57 +160,31 @@ class NavigatorService:
             self.counters.add("navigator.checkpoint_errors")
             log.warning("checkpoint %s: write failed: %s", self.checkpoint_path, exc)
 
-    def _resync(self, t_ns: int) -> None:
-        """First live IMU sample after a restart at ``t_ns``: bridge the gap since the checkpoint's last one."""
-        t_prev, self._resync_from_ns = self._resync_from_ns, None
-        bt, rows = imu_checks.bridge(t_prev, self.last_imu_row(), t_ns, self._imu_period_ns)  # as a live gap
-        for t, row in zip(bt.tolist(), rows):
-            self.nav.add_imu(t, row)
-        self.counters.add("imu.bridged", len(bt))
+    def _resynced(self, t_prev: int, t_ns: int, n_bridged: int) -> None:
+        """The gate's first live IMU sample after a restart, at ``t_ns``: say how the gap was bridged."""
         gap = (t_ns - t_prev) * 1e-9
-        if len(bt):  # what was published while we were down never comes: re-learn the streams' cycles
-            self._resync_until_ns = t_ns
-            self._last_windows, self._alt_last = [], []
-            self._note_gap(t_prev, t_ns)
         self._status_text = (f"restarted from checkpoint (restart {self.restarts}); re-synchronised at "
-                             f"t={t_ns * 1e-9:.3f} s; IMU gap {gap:.3f} s bridged with {len(bt)} held increments")
+                             f"t={t_ns * 1e-9:.3f} s; IMU gap {gap:.3f} s bridged with {n_bridged} held increments")
         log.warning("re-synchronised at data time %.3f s: IMU gap of %.3f s bridged (%d increments)",
-                    t_ns * 1e-9, gap, len(bt))
+                    t_ns * 1e-9, gap, n_bridged)
 
     # -- inputs -----------------------------------------------------------
     def _can_reader(self, stop: threading.Event):
-        fd_id, classic = self.ids.fd, set(self.ids.classic)
+        decode = self.decoder.frame
         while not stop.is_set():
             try:
                 msg = self.bus.recv(0.05)
             except Exception as exc:  # a bus going down must not kill the navigator
                 # e.g. ENETDOWN when the interface is set down: the socket stays bound and receives
                 # again once it is up; the samples missed meanwhile show as lost and are bridged
-                self.counters.bus_error(str(exc))
+                self._bus_error(str(exc))
                 stop.wait(0.1)
                 continue
             if msg is None:
                 continue
             self._last_can_rx = time.monotonic()
-            if msg.is_error_frame:
-                self.counters.reject("imu", "error_frame", "CAN error frame")
-                continue
-            try:
-                if msg.arbitration_id == fd_id:
-                    sample = imu_can.decode_fd(bytes(msg.data))
-                elif msg.arbitration_id in classic:
-                    before = self.reassembler.counters()
-                    sample = self.reassembler.feed(msg.arbitration_id, bytes(msg.data))
-                    after = self.reassembler.counters()
-                    for name, n in after.items():
-                        if name.startswith("rejected.") and n > before.get(name, 0):
-                            self.counters.reject("imu", name.split(".", 1)[1], "classic multi-frame sample rejected")
-                    if sample is None:
-                        continue
-                else:
-                    continue
-            except ProtocolError as exc:
-                self.counters.reject("imu", exc.reason.value if hasattr(exc.reason, "value") else str(exc.reason), str(exc))
+            sample = decode(msg.arbitration_id, bytes(msg.data), msg.is_error_frame)
+            if sample is None:
                 continue
             if self.trace is not None:
                 self.trace.imu_received(sample.t_ns)
@@ -263,85 +195,29 @@ class NavigatorService:
             try:
                 msg = zm.decode(kind, bytes(sample.payload.to_bytes()))
             except ProtocolError as exc:
-                self.counters.reject(stream, str(getattr(exc.reason, "value", exc.reason)), str(exc))
+                self.gate.reject(stream, str(getattr(exc.reason, "value", exc.reason)), str(exc))
                 return
             self._peer_rx_wall[_PEER_OF_STREAM[stream]] = time.monotonic()
             self.queue.put((stream, msg))
         return cb
 
-    def _accept_imu(self, msg) -> None:
-        """One decoded IMU sample, in time-tag order (after the reorder buffer): check, bridge, feed the core."""
-        if not msg.status & imu_can.ImuStatus.GYRO_VALID or not msg.status & imu_can.ImuStatus.ACCEL_VALID:
-            self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
-            return
-        why = imu_checks.check(msg.seq, msg.t_ns, msg.status, (*msg.dtheta, *msg.dv), self._last_seq,
-                               self._last_imu_t, self._last_row)
-        if why is not None:  # see services/imu_checks.py
-            self.counters.reject("imu", why, f"sample seq={msg.seq} t={msg.t_ns} ns (last {self._last_imu_t})")
-            if why in ("saturated", "stuck"):
-                self._imu_trouble_until = max(self._imu_trouble_until, msg.t_ns + imu_checks.TROUBLE_HOLD_NS)
-            return
-        if self._resync_from_ns is not None:
-            self._resync(msg.t_ns)
-        elif self._last_seq is not None:
-            gap = (msg.seq - self._last_seq - 1) & 0xFFFF
-            if gap:
-                self.counters.add(zm.counter_key("imu", "lost"), gap)
-            if self._last_row is not None:
-                self._bridge(msg.t_ns)
-        self._last_seq = msg.seq
-        self._last_imu_t = msg.t_ns
-        row = (*msg.dtheta, *msg.dv)
-        self._last_row = row
-        self.nav.add_imu(msg.t_ns, row)
-        self.imu_log_t.append(msg.t_ns)
-        self.imu_log.extend(row)
-        self.counters.add(zm.counter_key("imu", "received"))
+    def _bus_error(self, detail: str) -> None:
+        """The CAN bus itself failed (not a frame): ``can.errors``, logged once."""
+        if not self.counters.snapshot().get("can.errors"):
+            log.warning("CAN bus error: %s; further ones are counted only (can.errors)", detail)
+        self.counters.add("can.errors")
 
     def _handle(self, kind: str, msg) -> None:
+        """One queued input through the gate; the horizon learns from what it accepted."""
         if kind == "imu":
-            for sample in self._reorder.push(msg.seq, msg.t_ns, msg):
-                self._accept_imu(sample)
-            if self._reorder.reordered:
-                self.counters.set("imu.reordered", self._reorder.reordered)
-        elif kind in ("cold_atom_gyro", "cold_atom_accel"):
-            self.counters.add(zm.counter_key(kind, "received"))
-            if self.use_cold_atom and (self._resync_from_ns is not None or msg.t0_ns < self._resync_until_ns):
-                self.counters.reject(kind, "resync", f"window starting {msg.t0_ns} ns overlaps the restart's IMU gap")
-                return
-            if not self.use_cold_atom or not self.nav.accepts_window(msg.t0_ns, msg.t1_ns):
-                if self.use_cold_atom:
-                    self.counters.reject(kind, "stale", f"window [{msg.t0_ns}, {msg.t1_ns}] ns is behind the solution")
-                    self._rejoining("cold-atom-emulator")
-                return
-            if msg.t1_ns <= self._ca_last_t1.get(msg.sensor, -1):  # a repeat of an old window: data-time rule
-                self.counters.reject(kind, "stale", f"window ending {msg.t1_ns} ns is not after the last one")
-                return
-            ref = self._ca_sigma[msg.sensor]  # the sensor's datasheet sigma, which the filter is tuned to
-            if msg.valid and not all(abs(x - ref) <= 0.5 * ref + 1e-15 for x in msg.sigma):
-                self.counters.reject(kind, "sigma", f"reported sigma {msg.sigma} is not the sensor's {ref}")
-                return
-            self.nav.add_cold_atom(msg.sensor, msg.t0_ns, msg.t1_ns, msg.integral, msg.sigma, msg.valid)
-            if not self._ca_t1s or msg.t1_ns > self._ca_t1s[-1]:
-                self._ca_t1s.append(msg.t1_ns)
-            self._ca_last_t1[msg.sensor] = msg.t1_ns
-            w = (msg.t0_ns, msg.t1_ns)
-            got = self._windows.setdefault(w, set())
-            got.add(msg.sensor)
-            if got == {"gyro", "accel"}:
-                del self._windows[w]
-                self._last_windows = (self._last_windows + [w])[-2:]
-                self._ca_seen_t = max(self._ca_seen_t, msg.t1_ns)
-                self._stale.pop("cold-atom-emulator", None)
-        elif kind == "altimeter":
-            self.counters.add(zm.counter_key("altimeter", "received"))
-            if msg.valid and msg.t_ns > self.nav.t_ns:
-                self.nav.add_altitude(msg.t_ns, msg.altitude_m)
-                self.alt_log.append((msg.t_ns, msg.altitude_m))
-                self._alt_last = (self._alt_last + [msg.t_ns])[-2:]
-                self._stale.pop("altimeter-emulator", None)
-            elif msg.valid:
-                self._rejoining("altimeter-emulator")
+            self.gate.imu(msg.seq, msg.t_ns, msg.status, (*msg.dtheta, *msg.dv))
+            return
+        outcome = self.gate.cold_atom(msg) if kind != "altimeter" else self.gate.altimeter(msg)
+        peer = _PEER_OF_STREAM[kind]
+        if outcome == "behind":
+            self._rejoining(peer)
+        elif outcome == "complete" or (kind == "altimeter" and outcome == "accepted"):  # a full input: rejoined
+            self._stale.pop(peer, None)
 
     # -- the horizon ------------------------------------------------------
     def _rejoining(self, peer: str) -> None:
@@ -369,60 +245,43 @@ class NavigatorService:
 
     def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
         h = predicted_next if predicted_next is not None else known_t
+        last_imu = self.gate.last_imu_t
         gone = self._peer_gone(known_t, peer, watch)
         if peer in self._stale:  # carrying on without it; a hold lasts until its next input, at most STALE_NS
             hold = self._stale[peer]
-            if hold is not None and not gone and self._last_imu_t - hold <= STALE_NS:
+            if hold is not None and not gone and last_imu - hold <= STALE_NS:
                 return hold
             self._stale[peer] = None
-            return self._last_imu_t
+            return last_imu
         # a dropout: far behind in data time, quiet, and not a peer that reported done
-        dropout = self._last_imu_t - h > DROPOUT_NS and peer not in watch.done and self._quiet(peer)
-        if (self._last_imu_t - h > STALE_NS and gone) or dropout:
+        dropout = last_imu - h > DROPOUT_NS and peer not in watch.done and self._quiet(peer)
+        if (last_imu - h > STALE_NS and gone) or dropout:
             self._stale[peer] = None  # DEGRADED while it lasts (_solution_flags)
-            if peer == "cold-atom-emulator":  # its cycle is re-learnt when it returns
-                self._last_windows = []
-            else:
-                self._alt_last = []
-            return self._last_imu_t
+            self.gate.forget_cycle("cold_atom" if peer == "cold-atom-emulator" else "altimeter")
+            return last_imu
         return h
 
     def horizon(self, watch: PeerWatch, final: bool = False) -> int:
         """The data time (ns) up to which every input that can change the solution is known."""
-        h = self._last_imu_t
+        g = self.gate
+        h = g.last_imu_t
         if final:
             return h
         if self.use_cold_atom:
             nxt = None
-            if len(self._last_windows) == 2:
-                (a0, _), (b0, b1) = self._last_windows
+            if len(g.last_windows) == 2:
+                (a0, _), (b0, b1) = g.last_windows
                 # RUNNING: up to just before the next window's end (its increments need nothing of its
                 # measurement); WINDOW modes re-integrate a window, so up to its start
                 nxt = b1 + (b0 - a0) - 1 if self.nav.late_windows else b0 + (b0 - a0)
-            h = min(h, self._stream_horizon(max(self._ca_seen_t, 0), nxt, "cold-atom-emulator", watch))
+            h = min(h, self._stream_horizon(max(g.ca_seen_t, 0), nxt, "cold-atom-emulator", watch))
         if self.use_altimeter:
-            nxt = self._alt_last[-1] + (self._alt_last[-1] - self._alt_last[-2]) - 1 if len(self._alt_last) == 2 else None
-            h = min(h, self._stream_horizon(self._alt_last[-1] if self._alt_last else 0, nxt, "altimeter-emulator", watch))
+            last = g.alt_last
+            nxt = last[-1] + (last[-1] - last[-2]) - 1 if len(last) == 2 else None
+            h = min(h, self._stream_horizon(last[-1] if last else 0, nxt, "altimeter-emulator", watch))
         return h
 
     # -- outputs ----------------------------------------------------------
-    def _bridge(self, t_ns: int) -> None:
-        """Fill the gap before the accepted sample at ``t_ns`` with held increments (services/imu_checks.py)."""
-        bt, rows = imu_checks.bridge(self._last_imu_t, self._last_row, t_ns, self._imu_period_ns)
-        if not len(bt):
-            return
-        for t, r in zip(bt.tolist(), rows):
-            self.nav.add_imu(t, r)
-        self.counters.add("imu.bridged", len(bt))
-        self._note_gap(self._last_imu_t, t_ns)
-
-    def _note_gap(self, t0_ns: int, t1_ns: int) -> None:
-        """Bridged increments fill (t0_ns, t1_ns): IMU_GAP_BRIDGED on the solutions over it, and
-        after a long one IMU_OK off and DEGRADED for TROUBLE_HOLD_NS (services/imu_checks.py)."""
-        self._bridged_gaps.append((t0_ns, t1_ns))
-        if t1_ns - t0_ns > imu_checks.LONG_GAP_NS:
-            self._imu_trouble_until = max(self._imu_trouble_until, t1_ns + imu_checks.TROUBLE_HOLD_NS)
-
     def _solution_flags(self, t_ns: int | None = None) -> int:
         """The flags of a solution at ``t_ns`` (default: the core's time).
 
@@ -432,27 +291,22 @@ class NavigatorService:
         DEGRADED also while the navigator carries on without a peer (``_stale``).  Every one of
         them clears when its cause has passed: DEGRADED says "now", not "once"."""
         t = self.nav.t_ns if t_ns is None else t_ns
+        g = self.gate
         f = int(self.flags) | NavFlags.IMU_OK
-        if t < self._imu_trouble_until:
+        if g.imu_trouble(t):
             f = (f & ~NavFlags.IMU_OK) | NavFlags.DEGRADED
-        gaps = self._bridged_gaps
-        while gaps and gaps[0][1] <= t - self.nav.out_period_ns:
-            gaps.pop(0)
-        if gaps and gaps[0][0] < t:
+        if g.gap_bridged(t, self.nav.out_period_ns):
             f |= NavFlags.IMU_GAP_BRIDGED
         c = self.nav.counters
         if self.use_cold_atom:
-            t1s = self._ca_t1s
-            while len(t1s) > 1 and t1s[1] <= t:
-                t1s.pop(0)
-            fresh = bool(t1s) and t1s[0] <= t and t - t1s[0] < CA_FRESH_NS
+            fresh, seen = g.cold_atom_fresh(t)
             if c["windows_applied_gyro"]:
                 f |= NavFlags.GYRO_CAL_ACTIVE | (NavFlags.COLD_ATOM_GYRO_OK if fresh else 0)
             if c["windows_applied_accel"]:
                 f |= NavFlags.ACCEL_CAL_ACTIVE | (NavFlags.COLD_ATOM_ACCEL_OK if fresh else 0)
-            if c["windows_applied_gyro"] and t1s and t1s[0] <= t and not fresh:
+            if c["windows_applied_gyro"] and seen and not fresh:
                 f |= NavFlags.DEGRADED
-            if np.sqrt(np.mean(self.nav.cal[6:9])) > 0.5 * self._gyro_bias_sigma:
+            if np.sqrt(np.mean(self.nav.bias_variance[:3])) > CALIBRATING_FRACTION * self._gyro_bias_sigma:
                 f |= NavFlags.CALIBRATING
         if self._stale:  # carrying on without a peer that went away or is in a dropout
             f |= NavFlags.DEGRADED
@@ -467,13 +321,16 @@ class NavigatorService:
         for i in range(len(sol.t_ns)):
             t = int(sol.t_ns[i])
             if self.use_cold_atom:
-                self.errors.set_bias_variances(float(np.mean(self.nav.cal[9:12])), float(np.mean(self.nav.cal[6:9])))
+                var = self.nav.bias_variance
+                self.errors.set_bias_variances(float(np.mean(var[3:])), float(np.mean(var[:3])))
             acc = self.errors.advance(t * 1e-9)
             flags = self._solution_flags(t)
             r = sol.rows[i]
-            ns = zm.NavSolution(t, float(r[0]), float(r[1]), float(r[2]), tuple(map(float, r[3:6])),
-                                tuple(map(float, r[6:10])), acc, 1.0, tuple(map(float, r[10:13])),
-                                tuple(map(float, r[13:16])), flags)
+            ns = zm.NavSolution(t, float(r[kn.O_LAT]), float(r[kn.O_LON]), float(r[kn.O_H]),
+                                tuple(map(float, r[kn.O_VEL:kn.O_VEL + 3])),
+                                tuple(map(float, r[kn.O_QUAT:kn.O_QUAT + 4])), acc, VERTICAL_ACCURACY_M,
+                                tuple(map(float, r[kn.O_BIAS:kn.O_BIAS + 3])), tuple(map(float, r[kn.O_BIAS + 3:kn.O_BIAS + 6])),
+                                flags)
             self.session.put(self.keys.nav_solution, zm.encode(ns))
             if self.mav is not None:
                 for m in mm.solution_messages(ns, home_alt_m=self.initial.h):
@@ -510,7 +367,7 @@ class NavigatorService:
             else:
                 while not stop.is_set() and not watch.all_alive(self.expect):
                     stop.wait(0.02)
-                epoch = time.time_ns() + 300_000_000
+                epoch = time.time_ns() + EPOCH_LEAD_NS
                 start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
             publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
             last_start = time.monotonic()
@@ -522,12 +379,12 @@ class NavigatorService:
                 try:
                     item = self.queue.get(timeout=0.02)
                     self._handle(*item)
-                    for _ in range(4096):  # bounded: the horizon (and a dropout's detection) keeps up at any speed
+                    for _ in range(QUEUE_BATCH):
                         self._handle(*self.queue.get_nowait())
                 except queue.Empty:
                     pass
                 self._emit(self.nav.advance(self.horizon(watch)))
-                if time.monotonic() - last_start > 0.5:
+                if time.monotonic() - last_start > START_REPUBLISH_S:
                     publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
                     last_start = time.monotonic()
                 if time.monotonic() - last_ckpt >= self.checkpoint_period_s:
@@ -535,12 +392,11 @@ class NavigatorService:
                     last_ckpt = time.monotonic()
                 if self.restarts and time.monotonic() - t_resume > RESUME_GRACE_S:
                     watch.assume_seen(self.expect)  # a peer that finished while we were down has no token now
-                if watch.finished(self.expect) and self.queue.empty() and time.monotonic() - self._last_can_rx > 0.3:
+                if watch.finished(self.expect) and self.queue.empty() and time.monotonic() - self._last_can_rx > CAN_QUIET_S:
                     break
             while not self.queue.empty():
                 self._handle(*self.queue.get_nowait())
-            for sample in self._reorder.flush():  # end of stream: nothing later can fill a gap
-                self._accept_imu(sample)
+            self.gate.flush()  # end of stream: nothing later can fill a gap
             done = watch.finished(self.expect)
             if not done:  # stopped mid-run: resumable from before the final advance, as the stream left it
                 self.save_checkpoint(start_doc)
@@ -561,8 +417,13 @@ class NavigatorService:
                 self.trace.save()
 
     def received_imu(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every accepted IMU sample: end times (int64 ns) and increments (n, 6)."""
-        return np.frombuffer(self.imu_log_t, dtype=np.int64).copy(), np.frombuffer(self.imu_log).reshape(-1, 6).copy()
+        """Every accepted IMU sample: end times (int64 ns) and increments (n, 6: rad, m/s)."""
+        return self.gate.accepted_imu()
+
+    @property
+    def alt_log(self) -> list[tuple[int, float]]:
+        """Every accepted altimeter fix: (ns, m)."""
+        return self.gate.alt_log
 
     def all_solutions(self) -> Solutions:
         return Solutions.concat(self.solutions)

@@ -1,12 +1,12 @@
 """The replayer: a recording back onto the buses, or through the navigator core as a regression check.
 
 Check (:func:`check`): the inputs the navigator service accepted are rebuilt
-from the recording exactly as the service builds them
-(:meth:`services.navigator.NavigatorService._handle`): IMU samples decoded
-from the recorded CAN frames (FD frame or the classic reassembler; CRC
-failures, invalid status, saturated, out-of-order and stuck samples rejected, gaps bridged
-with held increments: :mod:`services.imu_checks`), cold-atom
-windows and altimeter fixes from the recorded Zenoh samples.  They go through
+from the recording by the service's own rules: every recorded CAN frame is
+decoded as the service decodes it and every decoded message goes through
+:class:`services.input_gate.InputGate` (reordering, CRC, invalid, saturated,
+duplicate, out-of-order and stuck samples rejected, gaps bridged, cold-atom
+repeats and misreported sigma rejected), with the same counters by reason.
+The accepted data go through
 :class:`hil.navigator.Navigator` at full speed with the scenario's
 ``navigator_config(output_rate_hz=rate)`` (scenario and rate from the
 recording's metadata, optionally changed), and the result is compared with the
@@ -40,7 +40,6 @@ import tomllib
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -50,7 +49,7 @@ from hil.scenario import Scenario, dumps, parse
 from hil.trajectory import Trajectory
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
-from services import imu_checks
+from services.input_gate import CanImuDecoder, Collector, InputGate
 from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording, copy_records, json_field,
                                 qhil_metadata, read)
 
@@ -90,19 +89,20 @@ def run_info(rec: Recording) -> RunInfo:
 
 @dataclass
 class NavInputs:
-    """Accepted inputs: IMU end times (int64 ns) and increments (n, 6: rad x3, m/s x3); cold-atom
-    window rows keyed (t0, t1) as :meth:`hil.navigator.Navigator.add_cold_atom` builds them;
-    altimeter fixes (ns, m); counters of what was rejected and why."""
+    """What the navigator core gets: IMU end times (int64 ns) and increments (n, 6: rad x3, m/s x3),
+    accepted and bridged, in the core's order; cold-atom window rows keyed (t0, t1) as
+    :func:`hil.navigator.set_window_row` builds them; altimeter fixes (ns, m); the gate's counters by
+    stream and reason; the accepted IMU samples alone (ns, (n, 6)); the bridged gaps (ns before,
+    ns after, rows)."""
     imu_t: np.ndarray
     imu: np.ndarray
     windows: dict
     alt_t: np.ndarray
     alt_h: np.ndarray
     counters: dict = field(default_factory=dict)
-
-
-def _count(c: dict, key: str, n: int = 1) -> None:
-    c[key] = c.get(key, 0) + n
+    accepted_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    accepted: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    gaps: list = field(default_factory=list)
 
 
 _FD_DTYPE = np.dtype([("seq", "<u2"), ("status", "<u2"), ("tlo", "<u4"), ("thi", "<u2"), ("pad", "<u2"),
@@ -115,16 +115,14 @@ two fields replay needs without building a dict; anything else goes through ``js
 _LSB = np.array([imu_can.LSB_DTHETA_RAD] * 3 + [imu_can.LSB_DV_MPS] * 3)
 
 
-def _imu_samples(rec: Recording, base_id: int, counters: dict):
-    """Every IMU sample the recorded CAN frames carry, in bus order: frame index, t_ns, seq, status,
-    increments (n, 6); frames that fail to decode are counted by reason and skipped.
+def _imu_samples(rec: Recording, decoder: CanImuDecoder):
+    """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
+    (n, 6); frames that fail to decode are counted by reason through ``decoder`` and skipped.
 
     FD frames are decoded in one vectorised pass (the layout and CRC-32 of
-    :func:`protocols.imu_can.decode_fd`); classic frames go through
-    :class:`protocols.imu_can.ClassicReassembler` one by one."""
-    ids = imu_can.ImuCanIds.from_base(base_id)
-    fd_id, classic = ids.fd, set(ids.classic)
-    reasm = imu_can.ClassicReassembler(base_id)
+    :func:`protocols.imu_can.decode_fd`: the fast path of
+    :meth:`services.input_gate.CanImuDecoder.frame`, which every other frame goes through)."""
+    fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
     can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
     loads, b64 = json.loads, binascii.a2b_base64
     fast = _CAN_FAST.fullmatch
@@ -142,29 +140,26 @@ def _imu_samples(rec: Recording, base_id: int, counters: dict):
         else:
             d = loads(data)
             if d.get("is_error_frame"):
-                _count(counters, "imu.rejected.error_frame")
+                decoder.frame(d["arbitration_id"], b"", True)
                 continue
             arb, b64data = d["arbitration_id"], d["data"]
         if arb == fd_id:
             payload = b64(b64data)
             if len(payload) != imu_can.FD_LENGTH:
-                _count(counters, "imu.rejected.length")
+                decoder.frame(arb, payload)  # counted as the service counts it
                 continue
             fd_order.append(order)
             fd_data.append(payload)
         elif arb in classic:
-            before = reasm.rejected_total
-            smp = reasm.feed(arb, b64(b64data))
-            if reasm.rejected_total > before:
-                _count(counters, "imu.rejected.classic", reasm.rejected_total - before)
+            smp = decoder.frame(arb, b64(b64data))
             if smp is not None:
                 cl.append((order, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
     blob = b"".join(fd_data)
     arr = np.frombuffer(blob, _FD_DTYPE)
     crc = zlib.crc32
     crc_ok = np.fromiter((crc(blob[i:i + 60]) for i in range(0, len(blob), 64)), np.uint32, len(arr)) == arr["crc"]
-    if not crc_ok.all():
-        _count(counters, "imu.rejected.crc", int((~crc_ok).sum()))
+    for _ in range(int((~crc_ok).sum())):
+        reject("imu", "crc", "FD frame CRC-32 mismatch")
     arr = arr[crc_ok]
     c = np.array(cl, float).reshape(-1, 10)
     idx = np.concatenate([np.asarray(fd_order, np.int64)[crc_ok], c[:, 0].astype(np.int64)])
@@ -182,70 +177,34 @@ def _imu_samples(rec: Recording, base_id: int, counters: dict):
 def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID) -> NavInputs:
     """The inputs the navigator service accepted, from the recorded CAN frames and Zenoh samples.
 
-    The IMU rules are the service's: a sample flagged invalid in its status
-    word is rejected; so is one whose time tag is not after the last accepted
-    one; gaps in the sequence counter of accepted samples count as lost.
+    Every decoded message goes through :class:`services.input_gate.InputGate`, the service's own
+    rules, into a :class:`services.input_gate.Collector`: IMU samples in bus order, then the
+    cold-atom windows and the altimeter fixes in recorded order.  The streams do not interact
+    in the gate except through the sink's time, which a batch run holds at the start, so the
+    order across streams cannot change what is accepted.  (What depends on the live timing,
+    windows that arrived behind the solution, is reported by :func:`_live_notes`.)
     """
-    counters: dict[str, int] = {}
-    t, seq, status, inc = _imu_samples(rec, base_id, counters)
-    order, reordered = imu_checks.release_order(t, seq)  # the service's reorder buffer, replayed
-    if reordered:
-        t, seq, status, inc = t[order], seq[order], status[order], inc[order]
-        counters["imu.reordered"] = reordered
-    valid_bits = int(imu_can.ImuStatus.GYRO_VALID | imu_can.ImuStatus.ACCEL_VALID)
-    ok = (status & valid_bits) == valid_bits
-    if (~ok).any():
-        _count(counters, "imu.rejected.invalid", int((~ok).sum()))
-    t, seq, status, inc = t[ok], seq[ok], status[ok], inc[ok]
-    sat = (status & imu_checks.SATURATED) != 0
-    if sat.any():
-        _count(counters, "imu.rejected.saturated", int(sat.sum()))
-    t, seq, inc = t[~sat], seq[~sat], inc[~sat]
-    # accepted iff after every earlier sample (a rejected one never raises the running maximum)
-    prev_max = np.maximum.accumulate(np.concatenate([[0], t[:-1]])) if len(t) else t
-    keep = t > prev_max
-    if (~keep).any():
-        _count(counters, "imu.rejected.order", int((~keep).sum()))
-    imu_t, seq, imu = t[keep], seq[keep], np.ascontiguousarray(inc[keep])
-    # stuck: all six increments equal to the last accepted sample's (a run of them repeats its first)
-    stuck = np.concatenate([[False], (imu[1:] == imu[:-1]).all(axis=1)]) if len(imu_t) else np.zeros(0, bool)
-    if stuck.any():
-        _count(counters, "imu.rejected.stuck", int(stuck.sum()))
-        imu_t, seq, imu = imu_t[~stuck], seq[~stuck], np.ascontiguousarray(imu[~stuck])
-    lost = int(((np.diff(seq) - 1) & 0xFFFF).sum()) if len(seq) > 1 else 0
-    if lost:
-        counters["imu.lost"] = lost
-    counters["imu.received"] = len(imu_t)
-    period_ns = int(round(1e9 / info.scenario.navigator_config().imu_rate_hz))
-    imu_t, imu, bridged = imu_checks.bridge_all(imu_t, imu, period_ns)  # the gaps, as the service bridges them
-    if bridged:
-        counters["imu.bridged"] = bridged
-    k = len(imu_t)
     cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
     use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
-    use_alt = "altimeter-emulator" in info.expect
-    windows: dict = {}
-    alts: list[tuple[int, float]] = []
-    for ch, _, _, data in rec.of_schema("qhil.ColdAtomMeasurement"):
-        if not use_cold_atom:
-            break
-        m = ms.from_mcap_json("qhil.ColdAtomMeasurement", data)
-        row = windows.setdefault((m.t0_ns, m.t1_ns), np.zeros(kn.WIN_SIZE))
-        s = 0 if m.sensor == "gyro" else 1
-        row[kn.W_VALID_G + s] = 1.0 if m.valid else 0.0
-        row[kn.W_GYRO + 3 * s:kn.W_GYRO + 3 * s + 3] = m.integral if m.valid else 0.0
-        row[kn.W_SIG_G + 3 * s:kn.W_SIG_G + 3 * s + 3] = m.sigma
-        _count(counters, f"cold_atom_{m.sensor}.received")
-    for ch, _, _, data in rec.of_schema("qhil.AltimeterSample"):
-        if not use_alt:
-            break
-        a = ms.from_mcap_json("qhil.AltimeterSample", data)
-        _count(counters, "altimeter.received")
-        if a.valid:
-            alts.append((a.t_ns, a.altitude_m))
-    alts.sort()
-    return NavInputs(imu_t[:k], imu[:k], windows, np.array([a[0] for a in alts], np.int64),
-                     np.array([a[1] for a in alts], float), counters)
+    initial = initial_state(info)
+    sink = Collector(initial.t_ns)
+    gate = InputGate(sink, round(1e9 / cfg.imu_rate_hz), use_cold_atom,
+                     {"gyro": info.scenario.cold_atom.gyro_noise, "accel": info.scenario.cold_atom.accel_noise},
+                     keep_log=True)
+    t, seq, status, inc = _imu_samples(rec, CanImuDecoder(gate, base_id))
+    feed = gate.imu
+    for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
+        feed(k, tk, sk, tuple(row))
+    gate.flush()
+    for _, _, _, data in rec.of_schema("qhil.ColdAtomMeasurement"):
+        gate.cold_atom(ms.from_mcap_json("qhil.ColdAtomMeasurement", data))
+    for _, _, _, data in rec.of_schema("qhil.AltimeterSample"):
+        gate.altimeter(ms.from_mcap_json("qhil.AltimeterSample", data))
+    alts = sorted(sink.alt)  # the core integrates fixes in time order
+    acc_t, acc = gate.accepted_imu()
+    return NavInputs(sink.imu_t, sink.imu, sink.windows, np.array([a[0] for a in alts], np.int64),
+                     np.array([a[1] for a in alts], float), gate.counters.stream_counters(), acc_t, acc,
+                     list(gate.gap_log))
 
 
 def initial_state(info: RunInfo) -> InitialState:
@@ -259,15 +218,8 @@ def navigate(inputs: NavInputs, info: RunInfo, **config_changes) -> Solutions:
     """Run the navigator core over the inputs at full speed (one batch)."""
     cfg = info.scenario.navigator_config(**{"output_rate_hz": info.rate_hz, **config_changes})
     nav = Navigator(cfg, initial_state(info))
-    keys = sorted(inputs.windows)
-    rows = np.array([inputs.windows[w] for w in keys]).reshape(-1, kn.WIN_SIZE)
-    cold = SimpleNamespace(t0=np.array([w[0] for w in keys], np.int64), t1=np.array([w[1] for w in keys], np.int64),
-                           gyro_valid=rows[:, kn.W_VALID_G], accel_valid=rows[:, kn.W_VALID_A],
-                           gyro=rows[:, kn.W_GYRO:kn.W_GYRO + 3], accel=rows[:, kn.W_ACCEL:kn.W_ACCEL + 3],
-                           gyro_sigma=rows[:, kn.W_SIG_G:kn.W_SIG_G + 3], accel_sigma=rows[:, kn.W_SIG_A:kn.W_SIG_A + 3])
-    if cfg.calibration == "none":
-        cold = None
-    return nav.run(inputs.imu_t, inputs.imu, cold, inputs.alt_t, inputs.alt_h)
+    return nav.run(inputs.imu_t, inputs.imu, inputs.windows if cfg.calibration != "none" else None,
+                   inputs.alt_t, inputs.alt_h)
 
 
 # ---------------------------------------------------------------------------
@@ -473,25 +425,25 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
     the sensors' streams (CAN, cold-atom, altimeter, truth), not the
     navigator's outputs or clock messages.
     """
+    from contextlib import ExitStack
+
     import can
-    from services.common import KEY_DONE, Pacer, StartSignal, publish_json
+    from services.common import EmulatorStartup, Pacer, send_with_retry
     stop = stop or threading.Event()
     info = run_info(rec)
     stats = ReplayStats()
     if not speed > 0:
         raise ValueError(f"--speed must be > 0, got {speed}")
     inputs_only = inputs_only or as_emulators
-    tokens = []
+    tokens = ExitStack()
     t_wall = time.monotonic()
     if as_emulators:
         if session is None:
             raise ValueError("replay as emulators needs a Zenoh session")
-        start = StartSignal(session, info.vehicle)
-        tokens = [session.liveliness().declare_token(zm.key_health(info.vehicle, e)) for e in info.expect]
-        pacer = start.wait(stop)
+        startup = tokens.enter_context(EmulatorStartup(session, info.vehicle, info.expect))
+        pacer = startup.wait(stop)
         if pacer is None:
-            for t in tokens:
-                t.undeclare()
+            tokens.close()
             return stats
         pacer = Pacer(pacer.epoch_wall_ns, speed)
     else:
@@ -517,13 +469,7 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
                                   is_extended_id=f.is_extended, bitrate_switch=f.bitrate_switch,
                                   error_state_indicator=f.error_state_indicator, is_error_frame=f.is_error_frame,
                                   is_remote_frame=f.is_remote_frame)
-                for _ in range(100):
-                    try:
-                        bus.send(msg)
-                        break
-                    except can.CanOperationError:
-                        time.sleep(0.0005)
-                else:
+                if not send_with_retry(bus, msg):
                     stats.send_errors += 1
                     continue
             elif ch.schema == "qhil.MavlinkPacket":
@@ -549,11 +495,9 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
                     session.put(ch.metadata["zenoh_key"], zm.encode(ms.from_mcap_json(ch.schema, data)), encoding=enc)
             stats.sent[ch.topic] = stats.sent.get(ch.topic, 0) + 1
         if as_emulators:
-            for e in info.expect:
-                publish_json(session, KEY_DONE.format(vehicle=info.vehicle, service=e), {"t_end_ns": due, "count": 0})
+            startup.done({"t_end_ns": due, "count": 0})
     finally:
-        for t in tokens:
-            t.undeclare()
+        tokens.close()
     stats.wall_s = time.monotonic() - t_wall
     return stats
 

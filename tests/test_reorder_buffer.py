@@ -1,4 +1,4 @@
-"""The navigator's IMU reorder buffer (services/imu_checks.ReorderBuffer).
+"""The navigator's IMU reorder buffer (services/input_gate.ReorderBuffer).
 
 Expected orders follow from the buffer's rule alone: samples are 5 ms apart with consecutive
 sequence numbers; a sample overtaken by fewer than REORDER_NS / 5 ms = 4 samples must come out
@@ -7,7 +7,7 @@ in time order; a lost sample must not stall the stream longer than REORDER_NS of
 import numpy as np
 import pytest
 
-from services.imu_checks import REORDER_NS, ReorderBuffer, release_order
+from services.input_gate import REORDER_NS, ReorderBuffer
 
 P = 5_000_000
 
@@ -67,16 +67,3 @@ def test_sequence_wraps():
     for k in arrival:
         out += buf.push(k & 0xFFFF, k * P, k)
     assert out == sorted(arrival)
-
-
-def test_release_order_matches_the_buffer_and_is_identity_when_ordered():
-    rng = np.random.default_rng(3)
-    t = np.arange(500, dtype=np.int64) * P
-    order, n = release_order(t, np.arange(500))
-    assert (order == np.arange(500)).all() and n == 0
-    perm = np.arange(500)
-    for i in rng.choice(498, 30, replace=False):
-        perm[i], perm[i + 1] = perm[i + 1], perm[i]
-    out, rest, reordered, _ = _feed(list(perm))
-    order, n = release_order(t[perm], perm & 0xFFFF)
-    assert list(perm[order]) == out + rest and n == reordered

@@ -136,7 +136,7 @@ def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight):
     first = _Session()
     b = _service(scn, first, str(path))
     _drive(b, events[:split], step)
-    assert b.nav._pending.imu_t, "the split should leave queued IMU rows"
+    assert b.nav.queued_imu, "the split should leave queued IMU rows"
     b.save_checkpoint({"epoch_wall_ns": 123, "speed": 1.0})
     t_ck = b.nav.t_ns
 
@@ -152,7 +152,7 @@ def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight):
     assert [_bits(s) for s in sc] == [_bits(s) for s in sa]
     assert all(s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT for s in sc)
     assert not any(s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT for s in sa)
-    assert c.nav.counters == a.nav.counters and c.counters.c["imu.bridged"] == 0
+    assert c.nav.counters == a.nav.counters and c.counters.c.get("imu.bridged", 0) == 0
     assert c.counters.c["navigator.restarts"] == 1
 
     # the service streaming in blocks equals the core run over the whole flight at once
@@ -234,7 +234,7 @@ def test_bad_checkpoint_files_are_refused_with_one_line(tmp_path, scn):
         NavigatorService(scn, RunOptions(duration_s=DURATION_S, vehicle="other"), None, _Session(), None,
                          rate_hz=10.0, checkpoint=str(path))
     path.write_bytes(good[:100])
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "navigator", "--can", "virtual:x", "--zenoh",
+    r = subprocess.run([sys.executable, "-m", "services.cli", "navigator", "--can", "virtual:x", "--zenoh",
                         f"tcp/127.0.0.1:{_free_port()}", "--listen", "--duration", str(DURATION_S),
                         "--checkpoint", str(path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "corrupt" in r.stderr, r.stderr
@@ -324,7 +324,7 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
             col.close()
     assert len(set(col.epochs)) == 1  # the restarted navigator re-published the run's own epoch
     assert nav2.restarts == 1 and nav2.counters.c["navigator.restarts"] == 1
-    t_gap0, t_gap1 = meta["last_imu_t"], nav2._resync_until_ns
+    t_gap0, t_gap1 = meta["gate"]["last_imu_t"], nav2.gate.resync_until_ns
     assert (t_gap1 - t_gap0) > 5e9  # half a second of wall at 20x, less start-up
     assert nav2.counters.c["imu.bridged"] == (t_gap1 - t_gap0) // 5_000_000 - 1
     restarted = [s for s in col.status if s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT]
@@ -333,7 +333,7 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
     sol = nav2.all_solutions()
     assert sol.t_ns[0] - meta["t_ns"] <= 100_000_000 and np.all(np.diff(sol.t_ns) == 100_000_000)
     assert sol.t_ns[-1] >= (DURATION_S - 0.1) * 1e9
-    applied = nav2.nav.counters["windows_applied_gyro"] - int(arrays["cal"][kn.N_APPLIED_G])
+    applied = nav2.nav.counters["windows_applied_gyro"] - int(arrays["core.cal"][kn.N_APPLIED_G])
     assert applied > 0.8 * 2.0 * (DURATION_S - t_gap1 * 1e-9 - 1)  # calibration goes on at 2 windows/s
     from services.pipeline import horizontal_errors
     err = horizontal_errors(flight, sol)
@@ -346,7 +346,7 @@ CA_SPEED = 4.0
 
 
 def _cold_atom_process(ep: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "hil.cli", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
                              "--duration", str(DURATION_S)], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=log.open("w"))
 

@@ -1,0 +1,529 @@
+"""The input gate: the one place that decides what the navigator believes (no bus, no threads).
+
+Decoded messages go in, in receive order: IMU samples (after their CAN frames
+decoded, :mod:`protocols.imu_can`), cold-atom windows and altimeter fixes
+(:mod:`protocols.zenoh_messages`), and the decoding failures themselves
+(:meth:`InputGate.reject`).  Out go, into a *sink* (the navigator core,
+:class:`hil.navigator.Navigator`, or :class:`Collector` for replay):
+
+- accepted IMU increments (dtheta rad x3, dv m/s x3, body axes, ending at
+  their time tag in ns) and the synthetic rows that bridge gaps between them;
+- accepted cold-atom windows (integral rad or m/s over [t0, t1] ns, sigma
+  rad/s or m/s^2 of the window mean) and altimeter fixes (ellipsoidal m);
+- counters by stream and reason (``imu.rejected.crc``, ``imu.lost``, ...).
+
+The live navigator service (:mod:`services.navigator`), replay
+(:mod:`services.replayer`) and the checkpoint (:mod:`services.checkpoint`,
+through :meth:`InputGate.state` / :meth:`InputGate.restore`) use this class
+and nothing else, so a recording replayed gives the accepted data and
+counters the live navigator had.
+
+IMU rules, in this order (the first that fails names the reason):
+
+1. ``invalid``: GYRO_VALID or ACCEL_VALID clear in the status word.
+2. Reordering: a sample is held in :class:`ReorderBuffer` until it is the next
+   in sequence (or :data:`REORDER_NS` of newer data has arrived), so a frame
+   overtaken on the bus is put back, not rejected.
+3. :func:`imu_rejection`: ``saturated``, ``duplicate``, ``order``, ``stuck``.
+4. Gaps: sequence numbers skipped among accepted samples count as ``imu.lost``;
+   the missing periods are bridged (:func:`bridge`), counted ``imu.bridged`` and
+   remembered for the IMU_GAP_BRIDGED flag; a gap over :data:`LONG_GAP_NS`, a
+   saturated or a stuck sample marks the IMU unhealthy for :data:`TROUBLE_HOLD_NS`.
+5. Re-synchronisation after a restart (:meth:`InputGate.restart`): the first
+   accepted sample bridges the gap since the checkpoint's last one; windows that
+   overlap that gap are rejected ``resync`` (their increments were never seen).
+
+Cold-atom rules (stream ``cold_atom_gyro`` / ``cold_atom_accel``), in order:
+``resync`` (above); ``stale`` when the sink cannot apply the window any more
+(it lies behind the solution: ``sink.accepts_window``) or when it does not end
+after the last window of that sensor (a repeat); ``sigma`` when a valid window
+reports a sigma more than :data:`SIGMA_TOLERANCE` away from the sensor's
+datasheet sigma, which the filter is tuned to.  A gyro and an accel window with
+the same (t0, t1) make a complete window: the last two give the stream's cycle
+(:attr:`InputGate.last_windows`) for the service's horizon.
+
+Altimeter rules: ``invalid`` for a sample flagged invalid or not finite;
+``stale`` for one at or before the sink's time (it can no longer be applied).
+"""
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import threading
+
+import numpy as np
+
+from protocols import imu_can, zenoh_messages as zm
+from protocols.errors import ProtocolError
+
+log = logging.getLogger("qhil.input_gate")
+
+VALID = int(imu_can.ImuStatus.GYRO_VALID | imu_can.ImuStatus.ACCEL_VALID)
+SATURATED = int(imu_can.ImuStatus.GYRO_SATURATED | imu_can.ImuStatus.ACCEL_SATURATED)
+LONG_GAP_NS = 50_000_000
+"""A bridged gap longer than this (10 samples at 200 Hz) is a degradation, not just a flag."""
+TROUBLE_HOLD_NS = 1_000_000_000
+"""After a long gap, a saturated or a stuck sample the IMU stays reported unhealthy this long (data time)."""
+REORDER_NS = 20_000_000
+"""How far (ns of data time, 4 samples at 200 Hz) a sample may be overtaken and still be put back in order."""
+SIGMA_TOLERANCE = 0.5
+"""A valid cold-atom window whose reported sigma differs from the datasheet's by more than this fraction is rejected."""
+CA_FRESH_NS = 3_000_000_000
+"""The cold-atom sensor counts as fresh while its last accepted window ended less than this (ns) before."""
+SEQ_MASK = 0xFFFF
+"""The IMU sequence counter is 16 bits and wraps (protocols/IMU_CAN_ICD.md)."""
+
+
+def imu_rejection(seq: int, t_ns: int, status: int, row: tuple, last_seq: int | None, last_t_ns: int,
+                  last_row: tuple | None) -> str | None:
+    """The rejection reason of a valid-status sample, or None to accept it.
+
+    - ``saturated``: GYRO_SATURATED or ACCEL_SATURATED set: a clipped increment is wrong by an
+      unknown amount, so the sample is rejected and bridged like a lost one.
+    - ``duplicate``: same sequence number and time tag (ns) as the last accepted sample.
+    - ``order``: time tag not after the last accepted sample's.
+    - ``stuck``: its six increments are bit-identical to the last accepted sample's.  A real
+      sensor's increments carry noise of many LSB (2^-33 rad, 2^-29 m/s) on every axis, so a
+      healthy stream never repeats all six; a frozen one that still reports valid status does.
+    """
+    if status & SATURATED:
+        return "saturated"
+    if last_seq is not None and seq == last_seq and t_ns == last_t_ns:
+        return "duplicate"
+    if t_ns <= last_t_ns:
+        return "order"
+    if last_row is not None and row == last_row:
+        return "stuck"
+    return None
+
+
+def bridge(t_last_ns: int, row_last, t_next_ns: int, period_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Synthetic rows strictly between ``t_last_ns`` and ``t_next_ns``: (times int64 ns, rows (n, 6)).
+
+    ``round(gap / period) - 1`` rows, evenly spaced, each ``row_last`` (dtheta rad, dv m/s) times its
+    interval / ``period_ns``: dead reckoning on the last turn rate and specific force.  Empty for a
+    gap under 1.5 periods.
+    """
+    gap = int(t_next_ns) - int(t_last_ns)
+    if gap < 1.5 * period_ns:
+        return np.zeros(0, np.int64), np.zeros((0, 6))
+    n = int(round(gap / period_ns)) - 1
+    t = int(t_last_ns) + (np.arange(1, n + 1, dtype=np.int64) * gap) // (n + 1)
+    dt = np.diff(np.concatenate([[int(t_last_ns)], t]))
+    rows = np.asarray(row_last, float)[None, :] * (dt / period_ns)[:, None]
+    return t, rows
+
+
+class ReorderBuffer:
+    """Puts decoded IMU samples back in time-tag order before the checks see them.
+
+    A bus may deliver a frame late: on Linux a vcan (or any netif_rx) frame is queued on the
+    backlog of the CPU that sent it, so a sender moving between CPUs can be overtaken by its own
+    next frame.  Each pushed sample joins a min-heap on (time tag, arrival); the earliest is
+    released when it is the next in sequence after the last released sample, or repeats it exactly
+    (a duplicate, for :func:`imu_rejection` to reject), or when the newest sample seen is at least
+    :data:`REORDER_NS` later (the missing one is then lost, and bridged).  The release depends on
+    time tags and sequence numbers alone, never on arrival times.  A stream in order passes
+    straight through, with no added latency.
+    """
+
+    def __init__(self) -> None:
+        self._heap: list = []
+        self._n = 0
+        self._newest: int | None = None
+        self._last: tuple[int, int] | None = None  # (seq, t_ns) of the last released sample
+        self.reordered = 0
+        """Samples that arrived after a sample with a later time tag."""
+
+    def push(self, seq: int, t_ns: int, item) -> list:
+        """Add one decoded sample (``item`` is returned on release); returns the items now released."""
+        if self._newest is not None and t_ns < self._newest:
+            self.reordered += 1
+        self._newest = t_ns if self._newest is None else max(self._newest, t_ns)
+        heapq.heappush(self._heap, (t_ns, self._n, seq, item))
+        self._n += 1
+        return self._release(False)
+
+    def flush(self) -> list:
+        """Every held sample, in order (end of stream)."""
+        return self._release(True)
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def _release(self, flush: bool) -> list:
+        out = []
+        heap = self._heap
+        while heap:
+            t_ns, _, seq, item = heap[0]
+            last = self._last
+            ready = (flush or last is None or seq == (last[0] + 1) & SEQ_MASK or (seq, t_ns) == last
+                     or self._newest - t_ns >= REORDER_NS)
+            if not ready:
+                break
+            heapq.heappop(heap)
+            self._last = (seq, t_ns)
+            out.append(item)
+        return out
+
+    def state(self) -> dict:
+        """JSON-able state: the held samples (arrival order kept), the newest time tag, the last released."""
+        held = sorted(heap_item[1:] for heap_item in self._heap)
+        return {"held": [[n, seq, list(item)] for n, seq, item in held], "n": self._n, "newest": self._newest,
+                "last": list(self._last) if self._last else None, "reordered": self.reordered}
+
+    def restore(self, doc: dict) -> None:
+        """Put back what :meth:`state` returned (items are (seq, t_ns, status, row) lists)."""
+        self._heap = []
+        for n, seq, item in doc["held"]:
+            sample = (int(item[0]), int(item[1]), int(item[2]), tuple(float(x) for x in item[3]))
+            heapq.heappush(self._heap, (sample[1], int(n), int(seq), sample))
+        self._n, self._newest = int(doc["n"]), doc["newest"]
+        self._last = tuple(doc["last"]) if doc["last"] else None
+        self.reordered = int(doc["reordered"])
+
+
+class Counters:
+    """Counters by stream and reason (``imu.received``, ``imu.rejected.crc``, ...), thread-safe.
+
+    Every stream of :data:`protocols.zenoh_messages.STREAMS` starts with ``received``, ``rejected``
+    and ``lost`` at 0.  The first rejection of each (stream, reason) is logged; later ones are counted only.
+    """
+
+    def __init__(self) -> None:
+        self.c: dict[str, int] = {zm.counter_key(s, w): 0 for s in zm.STREAMS for w in ("received", "rejected", "lost")}
+        self._logged: set = set()
+        self._lock = threading.Lock()
+
+    def add(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self.c[key] = self.c.get(key, 0) + n
+
+    def set(self, key: str, n: int) -> None:
+        with self._lock:
+            self.c[key] = n
+
+    def reject(self, stream: str, reason: str, detail: str) -> None:
+        with self._lock:
+            self.c[zm.counter_key(stream, "rejected")] += 1
+            key = f"{stream}.rejected.{reason}"
+            self.c[key] = self.c.get(key, 0) + 1
+            first = (stream, reason) not in self._logged
+            self._logged.add((stream, reason))
+        if first:
+            log.warning("%s: rejected input (%s): %s; further ones are counted only", stream, reason, detail)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.c)
+
+    def stream_counters(self) -> dict[str, int]:
+        """The counters of the input streams alone (what replay can rebuild), without zeros."""
+        streams = tuple(f"{s}." for s in zm.STREAMS)
+        return {k: v for k, v in self.snapshot().items() if v and k.startswith(streams)}
+
+
+class Collector:
+    """A sink that keeps what the gate accepts, for a batch run of the core (replay).
+
+    It stands for a navigator that has integrated nothing yet: its time is ``t0_ns`` and it
+    can apply every window.  ``imu_t`` (int64 ns) / ``imu`` (n, 6: rad, m/s) hold the accepted and
+    bridged rows in the order the core gets them; ``windows`` the window rows keyed (t0, t1) as
+    :func:`hil.navigator.set_window_row` builds them; ``alt`` the fixes (ns, m).
+    """
+
+    def __init__(self, t0_ns: int = 0) -> None:
+        from array import array
+        self.t_ns = int(t0_ns)
+        self._t, self._rows = array("q"), array("d")
+        self.windows: dict = {}
+        self.alt: list[tuple[int, float]] = []
+
+    def add_imu(self, t_ns: int, increments) -> None:
+        self._t.append(int(t_ns))
+        self._rows.extend(increments)
+
+    def add_cold_atom(self, sensor: str, t0_ns: int, t1_ns: int, integral, sigma, valid: bool) -> None:
+        from hil.navigator import set_window_row
+        set_window_row(self.windows, sensor, t0_ns, t1_ns, integral, sigma, valid)
+
+    def add_altitude(self, t_ns: int, h: float) -> None:
+        self.alt.append((int(t_ns), float(h)))
+
+    def accepts_window(self, t0_ns: int, t1_ns: int) -> bool:
+        return True
+
+    @property
+    def imu_t(self) -> np.ndarray:
+        return np.frombuffer(self._t, np.int64).copy()
+
+    @property
+    def imu(self) -> np.ndarray:
+        return np.frombuffer(self._rows).reshape(-1, 6).copy()
+
+
+class CanImuDecoder:
+    """IMU samples from received CAN frames (FD frame or the six classic frames), every failure
+    counted through ``gate.reject`` by its :class:`protocols.errors.Reason` (``imu.rejected.crc``,
+    ``.length``, ``.incomplete``, ...); frames of other identifiers are ignored.  Used by the live
+    service's CAN reader and by replay, so both count a bad frame the same way."""
+
+    def __init__(self, gate: "InputGate", base_id: int = imu_can.DEFAULT_BASE_ID) -> None:
+        ids = imu_can.ImuCanIds.from_base(base_id)
+        self.gate, self.fd_id, self.classic_ids = gate, ids.fd, frozenset(ids.classic)
+        self.reassembler = imu_can.ClassicReassembler(base_id)
+
+    def frame(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
+        """One received frame: the :class:`protocols.imu_can.ImuSample` it completes, else None."""
+        if is_error_frame:
+            self.gate.reject("imu", "error_frame", "CAN error frame")
+            return None
+        if arbitration_id == self.fd_id:
+            try:
+                return imu_can.decode_fd(data)
+            except ProtocolError as exc:
+                self.gate.reject("imu", str(getattr(exc.reason, "value", exc.reason)), str(exc))
+                return None
+        if arbitration_id not in self.classic_ids:
+            return None
+        r = self.reassembler
+        before = dict(r.rejected)
+        sample = r.feed(arbitration_id, data)
+        for reason, n in r.rejected.items():
+            for _ in range(n - before[reason]):
+                self.gate.reject("imu", reason.value, str(r.last_error))
+        return sample
+
+
+class InputGate:
+    """The navigator's input rules (see the module docstring); feeds ``sink``, counts in ``counters``.
+
+    Args:
+        sink: receives ``add_imu(t_ns, row)``, ``add_cold_atom(sensor, t0_ns, t1_ns, integral, sigma,
+            valid)``, ``add_altitude(t_ns, h_m)``; is asked ``accepts_window(t0_ns, t1_ns)`` and ``t_ns``.
+        imu_period_ns: the IMU's nominal sample period (ns), for bridging.
+        use_cold_atom: whether cold-atom windows are used (calibration on and the sensor expected);
+            when not, they are counted received and otherwise ignored.
+        ca_sigma: the cold-atom sensors' datasheet sigma: {"gyro": rad/s, "accel": m/s^2}.
+        keep_log: keep every accepted IMU sample (time ns, row) and fix, for the service's output.
+    """
+
+    def __init__(self, sink, imu_period_ns: int, use_cold_atom: bool, ca_sigma: dict[str, float],
+                 keep_log: bool = False) -> None:
+        from array import array
+        self.sink = sink
+        self.imu_period_ns = int(imu_period_ns)
+        self.use_cold_atom = bool(use_cold_atom)
+        self.ca_sigma = dict(ca_sigma)
+        self.counters = Counters()
+        self.keep_log = keep_log
+        self.imu_log_t, self.imu_log = array("q"), array("d")
+        self.alt_log: list[tuple[int, float]] = []
+        self.gap_log: list[tuple[int, int, int]] = []
+        """Every bridged gap (``keep_log``): last sample before (ns), first after (ns), rows bridged."""
+        self.on_resync = None
+        """Optional callback ``(t_prev_ns, t_ns, n_bridged)`` on the first sample after a restart."""
+        self._reorder = ReorderBuffer()
+        self.last_seq: int | None = None
+        self.last_imu_t = 0
+        self.last_row: tuple | None = None
+        self.trouble_until_ns = -1
+        self.bridged_gaps: list[tuple[int, int]] = []
+        self.resync_from_ns: int | None = None  # IMU time before a restart's gap; None once re-synchronised
+        self.resync_until_ns = -1  # first live IMU time after a restart's bridged gap: older windows are dropped
+        self.half_windows: dict[tuple[int, int], set] = {}
+        self.last_windows: list[tuple[int, int]] = []
+        """The last two complete (gyro and accel) windows (t0, t1) ns: the stream's cycle."""
+        self.ca_seen_t = -1
+        self.ca_t1s: list[int] = []  # ends (ns) of the accepted cold-atom windows, increasing
+        self.ca_last_t1: dict[str, int] = {}
+        self.alt_last: list[int] = []
+        """The last two accepted altimeter times (ns): the stream's cycle."""
+
+    # -- IMU ----------------------------------------------------------------
+    def reject(self, stream: str, reason: str, detail: str) -> None:
+        """Count a message that failed before the gate's rules (decoding: CRC, length, ...)."""
+        self.counters.reject(stream, reason, detail)
+
+    def imu(self, seq: int, t_ns: int, status: int, row: tuple) -> None:
+        """One decoded IMU sample: sequence number, time tag (ns), status word, increments
+        (dtheta rad x3, dv m/s x3, a tuple of floats), in receive order."""
+        if status & VALID != VALID:
+            self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
+            return
+        buf = self._reorder
+        before = buf.reordered
+        for sample in buf.push(seq, t_ns, (seq, t_ns, status, row)):
+            self._accept_imu(*sample)
+        if buf.reordered != before:
+            self.counters.set("imu.reordered", buf.reordered)
+
+    def flush(self) -> None:
+        """End of stream: release every sample the reorder buffer holds (nothing later can fill a gap)."""
+        for sample in self._reorder.flush():
+            self._accept_imu(*sample)
+
+    def _accept_imu(self, seq: int, t_ns: int, status: int, row: tuple) -> None:
+        why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row)
+        if why is not None:
+            self.counters.reject("imu", why, f"sample seq={seq} t={t_ns} ns (last {self.last_imu_t})")
+            if why in ("saturated", "stuck"):
+                self.trouble_until_ns = max(self.trouble_until_ns, t_ns + TROUBLE_HOLD_NS)
+            return
+        if self.resync_from_ns is not None:
+            self._resync(t_ns)
+        elif self.last_seq is not None:
+            lost = (seq - self.last_seq - 1) & SEQ_MASK
+            if lost:
+                self.counters.add(zm.counter_key("imu", "lost"), lost)
+            if self.last_row is not None:
+                self._bridge(t_ns)
+        self.last_seq, self.last_imu_t, self.last_row = seq, t_ns, row
+        self.sink.add_imu(t_ns, row)
+        if self.keep_log:
+            self.imu_log_t.append(t_ns)
+            self.imu_log.extend(row)
+        self.counters.add(zm.counter_key("imu", "received"))
+
+    def _bridge(self, t_ns: int) -> int:
+        """Fill the gap before the accepted sample at ``t_ns`` with held increments; returns their number."""
+        bt, rows = bridge(self.last_imu_t, self.last_row, t_ns, self.imu_period_ns)
+        if not len(bt):
+            return 0
+        for t, r in zip(bt.tolist(), rows):
+            self.sink.add_imu(t, r)
+        self.counters.add("imu.bridged", len(bt))
+        self.bridged_gaps.append((self.last_imu_t, t_ns))
+        if self.keep_log:
+            self.gap_log.append((self.last_imu_t, t_ns, len(bt)))
+        if t_ns - self.last_imu_t > LONG_GAP_NS:
+            self.trouble_until_ns = max(self.trouble_until_ns, t_ns + TROUBLE_HOLD_NS)
+        return len(bt)
+
+    # -- restart ------------------------------------------------------------
+    def restart(self) -> None:
+        """The navigator resumed from a checkpoint: the next accepted IMU sample re-synchronises."""
+        self.resync_from_ns = self.last_imu_t
+
+    def _resync(self, t_ns: int) -> None:
+        t_prev, self.resync_from_ns = self.resync_from_ns, None
+        n = self._bridge(t_ns) if self.last_row is not None else 0
+        if n:  # what was published while we were down never comes: re-learn the streams' cycles
+            self.resync_until_ns = t_ns
+            self.last_windows, self.alt_last = [], []
+        if self.on_resync is not None:
+            self.on_resync(t_prev, t_ns, n)
+
+    # -- cold-atom and altimeter --------------------------------------------
+    def cold_atom(self, msg: zm.ColdAtomMeasurement) -> str:
+        """One decoded cold-atom window; returns "ignored", "accepted", "complete" (its pair is in),
+        "behind" (rejected stale: behind the solution) or the rejection reason."""
+        stream = f"cold_atom_{msg.sensor}"
+        self.counters.add(zm.counter_key(stream, "received"))
+        if not self.use_cold_atom:
+            return "ignored"
+        if self.resync_from_ns is not None or msg.t0_ns < self.resync_until_ns:
+            self.counters.reject(stream, "resync", f"window starting {msg.t0_ns} ns overlaps the restart's IMU gap")
+            return "resync"
+        if not self.sink.accepts_window(msg.t0_ns, msg.t1_ns):
+            self.counters.reject(stream, "stale", f"window [{msg.t0_ns}, {msg.t1_ns}] ns is behind the solution")
+            return "behind"
+        if msg.t1_ns <= self.ca_last_t1.get(msg.sensor, -1):  # a repeat of an old window: data-time rule
+            self.counters.reject(stream, "stale", f"window ending {msg.t1_ns} ns is not after the last one")
+            return "stale"
+        ref = self.ca_sigma[msg.sensor]
+        if msg.valid and not all(abs(x - ref) <= SIGMA_TOLERANCE * ref + 1e-15 for x in msg.sigma):
+            self.counters.reject(stream, "sigma", f"reported sigma {msg.sigma} is not the sensor's {ref}")
+            return "sigma"
+        self.sink.add_cold_atom(msg.sensor, msg.t0_ns, msg.t1_ns, msg.integral, msg.sigma, msg.valid)
+        if not self.ca_t1s or msg.t1_ns > self.ca_t1s[-1]:
+            self.ca_t1s.append(msg.t1_ns)
+        self.ca_last_t1[msg.sensor] = msg.t1_ns
+        w = (msg.t0_ns, msg.t1_ns)
+        got = self.half_windows.setdefault(w, set())
+        got.add(msg.sensor)
+        if got != {"gyro", "accel"}:
+            return "accepted"
+        del self.half_windows[w]
+        self.last_windows = (self.last_windows + [w])[-2:]
+        self.ca_seen_t = max(self.ca_seen_t, msg.t1_ns)
+        return "complete"
+
+    def altimeter(self, msg: zm.AltimeterSample) -> str:
+        """One decoded altimeter sample; returns "accepted", "behind" (rejected stale) or "invalid"."""
+        self.counters.add(zm.counter_key("altimeter", "received"))
+        if not msg.valid or not math.isfinite(msg.altitude_m):
+            self.counters.reject("altimeter", "invalid", f"sample at {msg.t_ns} ns flagged invalid or not finite")
+            return "invalid"
+        if msg.t_ns <= self.sink.t_ns:
+            self.counters.reject("altimeter", "stale", f"fix at {msg.t_ns} ns is not after the solution")
+            return "behind"
+        self.sink.add_altitude(msg.t_ns, msg.altitude_m)
+        if self.keep_log:
+            self.alt_log.append((msg.t_ns, msg.altitude_m))
+        self.alt_last = (self.alt_last + [msg.t_ns])[-2:]
+        return "accepted"
+
+    # -- health, for the solution's flags -----------------------------------
+    def imu_trouble(self, t_ns: int) -> bool:
+        """Whether the IMU counts as unhealthy at ``t_ns`` (after a long gap, a stuck or saturated sample)."""
+        return t_ns < self.trouble_until_ns
+
+    def gap_bridged(self, t_ns: int, out_period_ns: int) -> bool:
+        """Whether the solution interval (t_ns - out_period_ns, t_ns] held bridged rows; forgets older gaps."""
+        gaps = self.bridged_gaps
+        while gaps and gaps[0][1] <= t_ns - out_period_ns:
+            gaps.pop(0)
+        return bool(gaps) and gaps[0][0] < t_ns
+
+    def cold_atom_fresh(self, t_ns: int) -> tuple[bool, bool]:
+        """(fresh, seen): a window accepted ended within CA_FRESH_NS before ``t_ns``; one ended by ``t_ns``."""
+        t1s = self.ca_t1s
+        while len(t1s) > 1 and t1s[1] <= t_ns:
+            t1s.pop(0)
+        seen = bool(t1s) and t1s[0] <= t_ns
+        return seen and t_ns - t1s[0] < CA_FRESH_NS, seen
+
+    def forget_cycle(self, stream: str) -> None:
+        """A peer went away or into a dropout: its cycle is re-learnt when it returns."""
+        if stream == "cold_atom":
+            self.last_windows = []
+        else:
+            self.alt_last = []
+
+    # -- the accepted log ----------------------------------------------------
+    def accepted_imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every accepted IMU sample (``keep_log``): end times (int64 ns) and increments (n, 6: rad, m/s)."""
+        return np.frombuffer(self.imu_log_t, np.int64).copy(), np.frombuffer(self.imu_log).reshape(-1, 6).copy()
+
+    # -- state ----------------------------------------------------------------
+    def state(self) -> dict:
+        """Everything the gate's future decisions depend on, as JSON-able data (for a checkpoint)."""
+        return {"reorder": self._reorder.state(), "last_seq": self.last_seq, "last_imu_t": self.last_imu_t,
+                "last_row": list(self.last_row) if self.last_row is not None else None,
+                "trouble_until_ns": self.trouble_until_ns, "bridged_gaps": [list(g) for g in self.bridged_gaps],
+                "resync_from_ns": self.resync_from_ns, "resync_until_ns": self.resync_until_ns,
+                "half_windows": [[w[0], w[1], sorted(s)] for w, s in self.half_windows.items()],
+                "last_windows": [list(w) for w in self.last_windows], "ca_seen_t": self.ca_seen_t,
+                "ca_t1s": list(self.ca_t1s), "ca_last_t1": dict(self.ca_last_t1), "alt_last": list(self.alt_last),
+                "counters": self.counters.snapshot()}
+
+    def restore(self, doc: dict) -> None:
+        """Put back what :meth:`state` returned; raises KeyError/ValueError/TypeError on a bad document."""
+        self._reorder.restore(doc["reorder"])
+        self.last_seq = None if doc["last_seq"] is None else int(doc["last_seq"])
+        self.last_imu_t = int(doc["last_imu_t"])
+        self.last_row = None if doc["last_row"] is None else tuple(float(x) for x in doc["last_row"])
+        self.trouble_until_ns = int(doc["trouble_until_ns"])
+        self.bridged_gaps = [(int(a), int(b)) for a, b in doc["bridged_gaps"]]
+        self.resync_from_ns = None if doc["resync_from_ns"] is None else int(doc["resync_from_ns"])
+        self.resync_until_ns = int(doc["resync_until_ns"])
+        self.half_windows = {(int(a), int(b)): set(s) for a, b, s in doc["half_windows"]}
+        self.last_windows = [(int(a), int(b)) for a, b in doc["last_windows"]]
+        self.ca_seen_t = int(doc["ca_seen_t"])
+        self.ca_t1s = [int(t) for t in doc["ca_t1s"]]
+        self.ca_last_t1 = {str(k): int(v) for k, v in doc["ca_last_t1"].items()}
+        self.alt_last = [int(t) for t in doc["alt_last"]]
+        for k, v in doc["counters"].items():
+            self.counters.set(k, int(v))
