@@ -20,10 +20,10 @@ counters the live navigator had.
 
 IMU rules, in this order (the first that fails names the reason):
 
-1. ``invalid``: GYRO_VALID or ACCEL_VALID clear in the status word.
-2. Reordering: a sample is held in :class:`ReorderBuffer` until it is the next
+1. Reordering: a sample is held in :class:`ReorderBuffer` until it is the next
    in sequence (or :data:`REORDER_NS` of newer data has arrived), so a frame
    overtaken on the bus is put back, not rejected.
+2. ``invalid``: GYRO_VALID or ACCEL_VALID clear in the status word.
 3. :func:`imu_rejection`: ``saturated``, ``duplicate``, ``order``, ``stuck``.
 4. Gaps: sequence numbers skipped among accepted samples count as ``imu.lost``;
    the missing periods are bridged (:func:`bridge`), counted ``imu.bridged`` and
@@ -349,9 +349,6 @@ class InputGate:
     def imu(self, seq: int, t_ns: int, status: int, row: tuple) -> None:
         """One decoded IMU sample: sequence number, time tag (ns), status word, increments
         (dtheta rad x3, dv m/s x3, a tuple of floats), in receive order."""
-        if status & VALID != VALID:
-            self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
-            return
         buf = self._reorder
         before = buf.reordered
         for sample in buf.push(seq, t_ns, (seq, t_ns, status, row)):
@@ -365,6 +362,9 @@ class InputGate:
             self._accept_imu(*sample)
 
     def _accept_imu(self, seq: int, t_ns: int, status: int, row: tuple) -> None:
+        if status & VALID != VALID:
+            self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
+            return
         why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row)
         if why is not None:
             self.counters.reject("imu", why, f"sample seq={seq} t={t_ns} ns (last {self.last_imu_t})")

@@ -123,10 +123,45 @@ def _bits(sol):
     return zm.encode(dataclasses.replace(sol, flags=0))
 
 
-def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight):
+def _with_faults(events, seed=5):
+    """The same inputs as a faulty bus delivers them: IMU samples lost (1 %), duplicated (0.5 %), swapped
+    with the next (0.5 %), a stretch of 15 frozen samples, a saturated one; cold-atom windows repeated."""
+    rng = np.random.default_rng(seed)
+    imu_k = [i for i, (kind, _) in enumerate(events) if kind == "imu"]
+    frozen = events[imu_k[3000]][1]
+    for i in imu_k[3001:3016]:
+        m = events[i][1]
+        events[i] = ("imu", dataclasses.replace(m, dtheta=frozen.dtheta, dv=frozen.dv))
+    i = imu_k[4000]
+    events[i] = ("imu", dataclasses.replace(events[i][1], status=events[i][1].status | imu_can.ImuStatus.GYRO_SATURATED))
+    out, skip = [], False
+    for i, ev in enumerate(events):
+        if skip:
+            skip = False
+            continue
+        u = rng.random()
+        if ev[0] == "imu" and u < 0.01:
+            continue
+        if ev[0] == "imu" and u < 0.015 and i + 1 < len(events) and events[i + 1][0] == "imu":
+            out += [events[i + 1], ev]
+            skip = True
+            continue
+        out.append(ev)
+        if (ev[0] == "imu" and u < 0.02) or (ev[0].startswith("cold_atom") and u < 0.1):
+            out.append(ev)
+    return out
+
+
+@pytest.mark.parametrize("faults", [False, True], ids=["clean", "faults"])
+def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight, faults):
     events = _events(scn, flight)
     step = 37
     split = len(events) * 11 // 20 // step * step + 20  # mid-flight, with inputs queued and not yet integrated
+    if faults:
+        events = _with_faults(events)
+        # where the reorder buffer holds a sample: just after the first of a swapped pair arrived
+        split = next(i + 1 for i in range(split, len(events)) if events[i][0] == events[i + 1][0] == "imu"
+                     and events[i][1].t_ns > events[i + 1][1].t_ns)
     whole = _Session()
     a = _service(scn, whole)
     _drive(a, events, step)
@@ -137,6 +172,10 @@ def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight):
     b = _service(scn, first, str(path))
     _drive(b, events[:split], step)
     assert b.nav.queued_imu, "the split should leave queued IMU rows"
+    if faults:
+        assert len(b.gate._reorder) == 1, "the split should leave a sample held for reordering"
+        c = b.counters.snapshot()
+        assert all(c.get(f"imu.rejected.{r}") for r in ("duplicate", "stuck", "saturated")) and c["imu.bridged"]
     b.save_checkpoint({"epoch_wall_ns": 123, "speed": 1.0})
     t_ck = b.nav.t_ns
 
@@ -152,10 +191,15 @@ def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight):
     assert [_bits(s) for s in sc] == [_bits(s) for s in sa]
     assert all(s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT for s in sc)
     assert not any(s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT for s in sa)
-    assert c.nav.counters == a.nav.counters and c.counters.c.get("imu.bridged", 0) == 0
+    assert c.nav.counters == a.nav.counters
+    # the restored counters carry on: by reason, the uninterrupted run's, plus the restart itself
+    assert {k: v for k, v in c.counters.snapshot().items() if k != "navigator.restarts"} == a.counters.snapshot()
     assert c.counters.c["navigator.restarts"] == 1
 
-    # the service streaming in blocks equals the core run over the whole flight at once
+    # the service streaming in blocks equals the core run over the whole flight at once (with faults,
+    # the gate's bridged rows and rejected repeats sit between the two: tests/test_input_gate.py)
+    if faults:
+        return
     imu_t, imu = a.received_imu()
     wins = {}
     for kind, msg in events:

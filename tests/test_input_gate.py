@@ -1,0 +1,263 @@
+"""The input gate (services/input_gate.py): its rules one by one, its state round trip, and the
+live service and replay agreeing on a stream that carries every fault kind.
+
+Expected values come from the rules as the module docstring states them (a 200 Hz stream, 5 ms
+apart, consecutive 16-bit sequence numbers; REORDER_NS = 4 periods; a bridged row is the last
+accepted row scaled to its interval), worked out by hand here, never from the gate's own output.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from protocols import imu_can, zenoh_messages as zm
+from services.input_gate import (LONG_GAP_NS, REORDER_NS, TROUBLE_HOLD_NS, Collector, InputGate)
+
+P = 5_000_000
+OK = int(imu_can.NOMINAL_STATUS)
+SIGMA = {"gyro": 1e-7, "accel": 1e-5}
+
+
+def row(k: int) -> tuple:
+    """A distinct, noisy-looking increment row for sample k (rad x3, m/s x3)."""
+    return (1e-6 * k + 1e-9, 2e-6, -3e-6 + 1e-12 * k, 0.01 + 1e-9 * k, -0.02, 0.049 + 1e-9 * k)
+
+
+def gate(use_cold_atom: bool = True) -> tuple[InputGate, Collector]:
+    sink = Collector(0)
+    return InputGate(sink, P, use_cold_atom, SIGMA, keep_log=True), sink
+
+
+def feed(g: InputGate, ks, status=OK, rows=None) -> None:
+    for k in ks:
+        g.imu(k & 0xFFFF, k * P, status, rows[k] if rows else row(k))
+
+
+def window(sensor: str, t0_s: float, t1_s: float, sigma=None, valid=True) -> zm.ColdAtomMeasurement:
+    s = SIGMA[sensor] if sigma is None else sigma
+    return zm.ColdAtomMeasurement(sensor, 0, 0, int(t0_s * 1e9), int(t1_s * 1e9), (1e-8, 2e-8, 3e-8), (s, s, s), valid)
+
+
+def rejected(g: InputGate, stream: str = "imu") -> dict:
+    pre = f"{stream}.rejected."
+    return {k[len(pre):]: v for k, v in g.counters.snapshot().items() if k.startswith(pre) and v}
+
+
+# -- IMU rules --------------------------------------------------------------------------
+def test_clean_stream_passes_unchanged():
+    g, sink = gate()
+    feed(g, range(1, 101))
+    assert list(sink.imu_t) == [k * P for k in range(1, 101)]
+    assert [tuple(r) for r in sink.imu] == [row(k) for k in range(1, 101)]
+    assert g.counters.stream_counters() == {"imu.received": 100}
+
+
+def test_a_sample_older_than_the_reorder_window_is_rejected_as_out_of_order():
+    g, sink = gate()
+    feed(g, range(1, 11))
+    # sample 3 again, but with another sequence number: 7 periods (35 ms > REORDER_NS) old, so it is
+    # released at once and must fail the order rule (t <= last accepted), not the duplicate rule
+    assert 7 * P > REORDER_NS
+    g.imu(500, 3 * P, OK, row(3))
+    # same time tag as the last accepted sample, another sequence number: "order" too (t == last is not after)
+    g.imu(501, 10 * P, OK, row(77))
+    assert rejected(g) == {"order": 2}
+    assert len(sink.imu_t) == 10
+
+
+def test_repeat_of_the_last_sample_is_a_duplicate():
+    g, _ = gate()
+    feed(g, range(1, 6))
+    g.imu(5, 5 * P, OK, row(5))
+    assert rejected(g) == {"duplicate": 1}
+
+
+def test_frozen_increments_are_stuck_and_mark_the_imu_unhealthy():
+    g, sink = gate()
+    rows = {k: row(k) for k in range(1, 40)}
+    for k in range(20, 30):
+        rows[k] = row(19)  # the sensor froze after sample 19 but still counts and stamps its samples
+    feed(g, range(1, 40), rows=rows)
+    assert rejected(g) == {"stuck": 10}
+    # 20..29 rejected; sample 30 accepted after a 55 ms gap: 10 bridged rows, each row 19 (one period each)
+    assert g.counters.snapshot()["imu.bridged"] == 10
+    bridged = sink.imu[19:29]
+    assert np.array_equal(bridged, np.array([row(19)] * 10))
+    assert list(sink.imu_t[19:29]) == [k * P for k in range(20, 30)]
+    # unhealthy for TROUBLE_HOLD_NS after the last stuck sample (29) and after the 55 ms gap that ends at 30
+    assert 11 * P > LONG_GAP_NS
+    assert g.imu_trouble(30 * P + TROUBLE_HOLD_NS - 1) and not g.imu_trouble(30 * P + TROUBLE_HOLD_NS)
+
+
+def test_saturated_and_invalid_samples_are_rejected_by_their_reason():
+    g, _ = gate()
+    feed(g, range(1, 4))
+    feed(g, [4], status=OK | int(imu_can.ImuStatus.ACCEL_SATURATED))
+    feed(g, [5], status=int(imu_can.ImuStatus.GYRO_VALID))
+    feed(g, range(6, 9))
+    assert rejected(g) == {"saturated": 1, "invalid": 1}
+    assert g.counters.snapshot()["imu.lost"] == 2  # sequence 4 and 5 never accepted
+    assert g.imu_trouble(4 * P + TROUBLE_HOLD_NS - 1) and not g.imu_trouble(4 * P + TROUBLE_HOLD_NS)
+
+
+def test_a_gap_is_counted_lost_and_bridged_with_the_last_increment_scaled():
+    g, sink = gate()
+    feed(g, [1, 2, 3, 7, 8])  # 4, 5, 6 lost: 7 waits for them until REORDER_NS of newer data has come
+    assert len(sink.imu_t) == 3
+    feed(g, [9, 10, 11])
+    assert 11 * P - 7 * P >= REORDER_NS
+    c = g.counters.snapshot()
+    assert c["imu.lost"] == 3 and c["imu.bridged"] == 3
+    assert list(sink.imu_t) == [k * P for k in range(1, 12)]
+    assert np.array_equal(sink.imu[3:6], np.array([row(3)] * 3))
+    assert g.gap_log == [(3 * P, 7 * P, 3)]
+    assert g.gap_bridged(7 * P, 100_000_000)
+    assert not g.imu_trouble(7 * P)  # 20 ms is not a long gap
+    # an interval of 1.4 periods (under 1.5) is not a gap; 12 periods is a long one
+    g2, s2 = gate()
+    g2.imu(1, P, OK, row(1))
+    g2.imu(2, P + 7 * P // 5, OK, row(2))
+    assert len(s2.imu_t) == 2
+    g2.imu(3, P + 7 * P // 5 + 12 * P, OK, row(3))
+    assert 12 * P > LONG_GAP_NS and g2.imu_trouble(P + 7 * P // 5 + 12 * P)
+
+
+def test_a_restart_bridges_its_gap_without_counting_loss_and_drops_windows_over_it():
+    g, sink = gate()
+    feed(g, range(1, 101))
+    g.cold_atom(window("gyro", 0.1, 0.35))
+    g.cold_atom(window("accel", 0.1, 0.35))
+    g.restart()
+    seen = []
+    g.on_resync = lambda *a: seen.append(a)
+    assert g.cold_atom(window("gyro", 0.6, 0.85)) == "resync"  # no IMU yet since the restart
+    feed(g, range(301, 306))  # 200 samples missed while down; 301 released once 305 (REORDER_NS newer) is in
+    assert seen == [(100 * P, 301 * P, 200)]
+    assert g.counters.snapshot()["imu.bridged"] == 200 and g.counters.snapshot()["imu.lost"] == 0
+    assert g.cold_atom(window("gyro", 1.0, 1.25)) == "resync"  # starts inside the gap (before 1.505 s)
+    assert g.cold_atom(window("gyro", 1.6, 1.85)) == "accepted"
+    assert rejected(g, "cold_atom_gyro") == {"resync": 2}
+
+
+# -- cold-atom and altimeter rules ------------------------------------------------------
+def test_windows_pair_repeat_and_sigma_rules():
+    g, sink = gate()
+    assert g.cold_atom(window("gyro", 0.1, 0.35)) == "accepted"
+    assert g.cold_atom(window("accel", 0.1, 0.35)) == "complete"
+    assert g.last_windows == [(100_000_000, 350_000_000)]
+    assert g.cold_atom(window("gyro", 0.1, 0.35)) == "stale"          # repeated
+    assert g.cold_atom(window("gyro", 0.6, 0.85, sigma=1.6e-7)) == "sigma"   # 60 % off: beyond 50 %
+    assert g.cold_atom(window("gyro", 0.6, 0.85, sigma=1.4e-7)) == "accepted"  # 40 % off: within
+    assert g.cold_atom(window("accel", 0.6, 0.85, sigma=float("nan"), valid=False)) == "complete"  # a null window
+    assert rejected(g, "cold_atom_gyro") == {"stale": 1, "sigma": 1}
+    assert sorted(sink.windows) == [(100_000_000, 350_000_000), (600_000_000, 850_000_000)]
+    assert g.counters.snapshot()["cold_atom_gyro.received"] == 4
+    off, _ = gate(use_cold_atom=False)
+    assert off.cold_atom(window("gyro", 0.1, 0.35)) == "ignored" and not rejected(off, "cold_atom_gyro")
+
+
+def test_invalid_and_stale_altimeter_samples_are_rejected():
+    g, sink = gate()
+    nan = float("nan")
+    assert g.altimeter(zm.AltimeterSample(0, 1_000_000_000, 100.0, 1.0, True)) == "accepted"
+    assert g.altimeter(zm.AltimeterSample(1, 2_000_000_000, nan, nan, False)) == "invalid"
+    assert g.altimeter(zm.AltimeterSample(2, 3_000_000_000, nan, 1.0, True)) == "invalid"
+    sink.t_ns = 5_000_000_000
+    assert g.altimeter(zm.AltimeterSample(3, 4_000_000_000, 101.0, 1.0, True)) == "behind"
+    assert sink.alt == [(1_000_000_000, 100.0)]
+    assert rejected(g, "altimeter") == {"invalid": 2, "stale": 1}
+
+
+# -- state round trip -------------------------------------------------------------------
+def _faulty_arrivals(n: int, seed: int) -> list[tuple[int, int, int, tuple]]:
+    """(seq, t_ns, status, row) in arrival order with losses, duplicates, swaps, a stuck stretch and
+    a saturated sample."""
+    rng = np.random.default_rng(seed)
+    rows = {k: row(k) for k in range(1, n)}
+    for k in range(200, 215):
+        rows[k] = rows[199]
+    out = []
+    k = 1
+    while k < n:
+        u = rng.random()
+        status = OK | (int(imu_can.ImuStatus.GYRO_SATURATED) if k == 333 else 0)
+        if u < 0.02:
+            k += 1
+            continue  # lost
+        if u < 0.04 and k + 1 < n:
+            out += [(k + 1, (k + 1) * P, OK, rows[k + 1]), (k, k * P, status, rows[k])]  # swapped
+            k += 2
+            continue
+        out.append((k & 0xFFFF, k * P, status, rows[k]))
+        if u < 0.06:
+            out.append(out[-1])  # duplicated
+        k += 1
+    return out
+
+
+def test_state_restored_into_a_fresh_gate_continues_identically():
+    arrivals = _faulty_arrivals(600, 4)
+    whole, ws = gate()
+    for a in arrivals:
+        whole.imu(*a)
+    whole.flush()
+    # split where the reorder buffer holds a sample (just after the first of a swapped pair arrived)
+    split = next(i + 1 for i in range(len(arrivals) // 2, len(arrivals)) if arrivals[i][1] > arrivals[i + 1][1])
+    first, fs = gate()
+    for a in arrivals[:split]:
+        first.imu(*a)
+    assert len(first._reorder) == 1
+    doc = json.loads(json.dumps(first.state()))  # what a checkpoint stores
+    rest, rs = gate()
+    rest.restore(doc)
+    for a in arrivals[split:]:
+        rest.imu(*a)
+    rest.flush()
+    assert np.array_equal(np.concatenate([fs.imu_t, rs.imu_t]), ws.imu_t)
+    assert np.array_equal(np.vstack([fs.imu, rs.imu]), ws.imu)
+    assert rest.counters.snapshot() == whole.counters.snapshot()
+    c = whole.counters.snapshot()
+    assert c["imu.rejected.duplicate"] and c["imu.rejected.stuck"] and c["imu.rejected.saturated"] \
+        and c["imu.reordered"] and c["imu.bridged"]
+
+
+# -- live service and replay on one stream with every fault kind -------------------------
+EVERY_FAULT = {"imu_loss_rate": 0.01, "imu_burst_rate": 0.1, "imu_burst_len": 20, "imu_flip_rate": 0.01,
+               "imu_flip_bits": 3, "imu_duplicate_rate": 0.01, "imu_reorder_rate": 0.01,
+               "imu_stuck_at_s": 20.0, "imu_stuck_s": 2.0, "imu_bias_step_at_s": 15.0,
+               "imu_bias_step_gyro": 5e-7, "imu_bias_step_accel": 5e-4, "imu_saturate_at_s": 30.0,
+               "imu_saturate_s": 2.0, "imu_saturate_accel": 9.0, "imu_bus_down_at_s": 40.0,
+               "imu_bus_down_s": 0.5, "ca_stale_rate": 0.1, "ca_sigma_at_s": 50.0, "ca_sigma_gyro": 1e-7,
+               "ca_sigma_accel": 1e-5}
+"""Every fault kind of `qhil faults` whose effect on the gate depends on the data alone.  Left out:
+``ca_late_s`` and ``ca_dropout_*``, whose windows the live navigator may find behind its solution
+(a matter of timing, which replay reports as a note instead)."""
+
+
+@pytest.mark.parametrize("framing", ["fd", "classic"])
+def test_live_service_and_replay_accept_the_same_inputs_with_every_fault(framing, tmp_path):
+    from hil import scenario
+    from services import replayer
+    from services.common import RunOptions
+    from services.faults import FaultConfig
+    from services.pipeline import run_embedded
+    path = tmp_path / "faults.mcap"
+    res = run_embedded(scenario.load(), RunOptions(speed=100.0, duration_s=60.0, seed=3), None, framing=framing,
+                       record=str(path), faults=FaultConfig(**EVERY_FAULT))
+    nav = res.services["navigator"]
+    live = nav.gate.counters.stream_counters()
+    for key in ("imu.rejected.crc", "imu.rejected.duplicate", "imu.rejected.stuck", "imu.rejected.saturated",
+                "imu.reordered", "imu.bridged", "imu.lost", "cold_atom_gyro.rejected.stale",
+                "cold_atom_gyro.rejected.sigma", "cold_atom_accel.rejected.sigma"):
+        assert live.get(key, 0) > 0, f"{key}: the fault did not reach the gate, so the test shows nothing"
+    rec = replayer.read(path)
+    info = replayer.run_info(rec)
+    inputs = replayer.decode_inputs(rec, info)
+    assert inputs.counters == live
+    t_live, rows_live = nav.received_imu()
+    assert np.array_equal(inputs.accepted_t, t_live) and np.array_equal(inputs.accepted, rows_live)
+    assert inputs.gaps == nav.gate.gap_log
+    result = replayer.check(path, tolerances=(0.0, 0.0, 0.0), rec=rec)
+    assert result.passed, result.text()
