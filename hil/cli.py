@@ -83,6 +83,9 @@ def main(argv=None) -> int:
     b.add_argument("--realisations", type=int, default=50)
     b.add_argument("--full-study", action="store_true", help="also time the whole reproduce with 50 realisations")
     b.set_defaults(func=_benchmark)
+    from hil.sweep_cli import add_arguments  # qhil sweep: hil/sweep_cli.py
+    add_arguments(sub.add_parser("sweep", help="run a sweep file of cases x realisations on every core or a Dask "
+                                               "scheduler; Parquet results"))
     from services.commands import add_commands
     add_commands(sub)
     args = parser.parse_args(argv)

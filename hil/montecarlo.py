@@ -4,88 +4,34 @@ Wright et al. 2022, Section 5: 50 realisations of the aviation-grade errors over
 the Brighton-Edinburgh flight, the mean horizontal position error against time,
 for the cases of Sections 5.1-5.4 (:func:`paper_cases`).
 
-The truth (trajectory, true increments, true window integrals) is computed once
-per flight and shared.  Each realisation r draws its errors from
-``SeedSequence([seed, r])`` through independent child streams (IMU errors, IMU
-noise, cold-atom noise, misalignment, altimeter), so every case sees the same
-classical IMU in realisation r (common random numbers: case differences are
-not masked by sampling noise) and a run is reproducible from the seed alone.
+The truth (:class:`hil.flight.Flight`: trajectory, true increments, true window
+integrals) is computed once per flight and shared.  Each realisation r draws its
+errors from ``SeedSequence([seed, r])`` through independent child streams (IMU
+errors, IMU noise, cold-atom noise, misalignment, altimeter:
+:func:`hil.flight.realisation_rngs`), so every case sees the same classical IMU
+in realisation r (common random numbers: case differences are not masked by
+sampling noise) and a run is reproducible from the seed alone.
+:func:`realisation` is the unit of work: one realisation of a list of cases,
+the IMU drawn once per grade and noise reading and every distinct run
+(:func:`run_key`) navigated once; :func:`run_study` and the sweep runner
+(:mod:`hil.sweep_run`) both call it, so where or in what order it ran cannot
+change a result.
 Every navigation run goes through :class:`hil.navigator.Navigator`, the same
 object the navigator service drives on the bus.
 """
 from __future__ import annotations
 
 import dataclasses
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from hil import earth
-from hil.cold_atom import ColdAtomConfig, observe, true_windows
-from hil.imu_model import ImuErrors, ImuNoise, grade, increment_sigma, measure
-from hil.navigator import InitialState, Navigator, NavigatorConfig
+from hil.cold_atom import ColdAtomConfig, observe
+from hil.flight import STREAMS, Flight, altitude, initial_state, realisation_rngs  # noqa: F401 (re-exported)
+from hil.navigator import Navigator, NavigatorConfig
 from hil.scenario import Scenario
-from hil.trajectory import Trajectory
-
-STREAMS = ("imu_errors", "imu_noise", "cold_atom_noise", "misalignment", "altimeter")
-
-
-def realisation_rngs(seed: int, realisation: int) -> dict[str, np.random.Generator]:
-    """Independent generators, one per error source, for realisation ``realisation`` of ``seed``."""
-    children = np.random.SeedSequence([seed, realisation]).spawn(len(STREAMS))
-    return {name: np.random.default_rng(c) for name, c in zip(STREAMS, children)}
-
-
-class Flight:
-    """The shared truth of one scenario: trajectory, true increments, altimeter epochs, truth at solution epochs."""
-
-    def __init__(self, scenario: Scenario, duration_s: float | None = None):
-        self.scenario = scenario
-        dur = duration_s or scenario.duration_s or None
-        self.trajectory = Trajectory(scenario.route, dur)
-        self.duration_s = self.trajectory.duration_s
-        self.dt = 1.0 / scenario.imu.rate_hz
-        self.imu_t, self.imu_truth = self.trajectory.imu_increments(scenario.imu.rate_hz)
-        alt_period_ns = int(round(1e9 / scenario.altimeter.rate_hz))
-        self.alt_t = np.arange(1, int(self.imu_t[-1] // alt_period_ns) + 1, dtype=np.int64) * alt_period_ns
-        self.alt_h = self.trajectory.state(self.alt_t * 1e-9)["h"]
-        s0 = self.trajectory.state(0.0)
-        self.initial = InitialState(0, float(s0["lat"][0]), float(s0["lon"][0]), float(s0["h"][0]),
-                                    s0["vel_ned"][0], s0["euler"][0])
-        self._windows: dict = {}
-        self._truth_epochs: dict = {}
-        self._lock = threading.Lock()
-
-    def windows(self, cfg: ColdAtomConfig):
-        """True window integrals for the window schedule and dynamic range of ``cfg`` (cached)."""
-        key = (cfg.frequency_hz, cfg.duty_cycle, cfg.offset_s, cfg.gyro_range, cfg.accel_range)
-        with self._lock:
-            if key not in self._windows:
-                self._windows[key] = true_windows(cfg, self.imu_t, self.imu_truth, self.duration_s)
-            return self._windows[key]
-
-    def truth_at(self, t_ns: np.ndarray) -> dict:
-        """True state at solution epochs ``t_ns`` (cached per distinct epoch array length and end)."""
-        key = (len(t_ns), int(t_ns[0]) if len(t_ns) else 0, int(t_ns[-1]) if len(t_ns) else 0)
-        with self._lock:
-            if key not in self._truth_epochs:
-                self._truth_epochs[key] = self.trajectory.state(np.asarray(t_ns) * 1e-9)
-            return self._truth_epochs[key]
-
-    def measured_imu(self, imu_grade: str, convention: str, rngs: dict) -> np.ndarray:
-        """The classical IMU's increments (n, 6) for one realisation (eqs. 3-4)."""
-        g = grade(imu_grade)
-        errors = ImuErrors.draw(g, rngs["imu_errors"])
-        s_th, s_dv = increment_sigma(g, convention, self.dt)
-        return measure(self.imu_truth, self.dt, errors, ImuNoise(s_th, s_dv, rngs["imu_noise"]))
-
-    def altitude(self, rng: np.random.Generator) -> np.ndarray:
-        """Altimeter heights (m) at ``alt_t`` for one realisation."""
-        noise = self.scenario.altimeter.noise_m
-        return self.alt_h + (rng.normal(0.0, noise, len(self.alt_h)) if noise > 0 else 0.0)
-
 
 @dataclass(frozen=True)
 class Case:
@@ -94,6 +40,8 @@ class Case:
     navigator: NavigatorConfig
     cold_atom: ColdAtomConfig | None
     label: str = ""
+    altimeter_noise_m: float | None = None
+    """1-sigma altimeter noise (m); None: the flight scenario's ``altimeter.noise_m``."""
 
 
 @dataclass
@@ -123,55 +71,86 @@ def navigate(flight: Flight, case: Case, imu: np.ndarray, alt_h: np.ndarray, rng
     return nav.run(flight.imu_t, imu, cam, flight.alt_t, alt_h), nav
 
 
+def run_key(case: Case) -> tuple:
+    """What a case's navigation run depends on besides the flight and the seed: cases with equal keys
+    give the same result and are navigated once.  Uncalibrated runs ignore the cold-atom sensor, the
+    sensors to calibrate and the bias filter's process noise, so all of them share one key."""
+    nav = case.navigator
+    if nav.calibration == "none":
+        nav = dataclasses.replace(nav, calibrate="both", gyro_bias_walk=0.0, accel_bias_walk=0.0)
+        return (nav, None, case.altimeter_noise_m)
+    return (nav, case.cold_atom, case.altimeter_noise_m)
+
+
+@dataclass
+class RunResult:
+    """One realisation of one run: solution epochs (int64 ns), horizontal error (m) at each, the
+    navigator's counters, and the track (lat, lon rad) when it was asked for."""
+    t_ns: np.ndarray
+    error: np.ndarray
+    counters: dict
+    track_lat: np.ndarray | None = None
+    track_lon: np.ndarray | None = None
+
+
+def realisation(flight: Flight, cases: list[Case], seed: int, r: int, track: bool = False,
+                progress=None) -> list[RunResult]:
+    """Realisation ``r`` of ``seed`` for every case (same order), on the truth ``flight``.
+
+    The classical IMU is drawn once per (grade, noise reading) and the altimeter once per noise
+    level; cases with equal :func:`run_key` are navigated once and share the result.  Each result is
+    a pure function of (flight, case, seed, r).  ``progress`` is called with 1 after each run.
+    """
+    imus: dict = {}
+    alts: dict = {}
+    done: dict = {}
+    out = []
+    for case in cases:
+        key = run_key(case)
+        if key not in done:
+            nav_cfg = case.navigator
+            ik = (nav_cfg.imu_grade, nav_cfg.noise_convention)
+            if ik not in imus:
+                imus[ik] = flight.measured_imu(nav_cfg.imu_grade, nav_cfg.noise_convention, realisation_rngs(seed, r))
+            noise = flight.scenario.altimeter.noise_m if case.altimeter_noise_m is None else case.altimeter_noise_m
+            if noise not in alts:
+                alts[noise] = altitude(flight.alt_h, noise, realisation_rngs(seed, r)["altimeter"])
+            sol, nav = navigate(flight, case, imus[ik], alts[noise], lambda: realisation_rngs(seed, r))
+            truth = flight.truth_at(sol.t_ns)
+            err = earth.horizontal_error(sol.lat, sol.lon, sol.h, truth["lat"], truth["lon"])
+            done[key] = RunResult(sol.t_ns, err, nav.counters, sol.lat.copy() if track else None,
+                                  sol.lon.copy() if track else None)
+            if progress is not None:
+                progress(1)
+        out.append(done[key])
+    return out
+
+
 def run_study(flight: Flight, cases: list[Case], realisations: int, seed: int, workers: int = 2,
               progress=None) -> dict[str, CaseResult]:
     """Run every case over ``realisations`` realisations; returns results by case name.
 
-    Realisation-major: each worker draws one realisation's IMU once per noise
-    convention and navigates every case with it.  Cases with identical
-    configurations are navigated once and share the result.  ``progress`` is
-    called with the number of navigation runs finished since the last call.
+    Realisation-major: each worker thread runs one :func:`realisation` of every case at a time.
+    ``progress`` is called with the number of navigation runs finished since the last call.
     """
-    unique: dict = {}
-    for c in cases:
-        unique.setdefault((c.navigator, c.cold_atom if c.navigator.calibration != "none" else None), c)
-    keys = list(unique)
     results: dict = {}
-    tracks: dict = {}
-    counters: dict = {}
 
     def one(r: int):
-        by_convention: dict = {}
-        alt_h = flight.altitude(realisation_rngs(seed, r)["altimeter"])
-        for key in keys:
-            case = unique[key]
-            conv = case.navigator.noise_convention
-            if conv not in by_convention:
-                by_convention[conv] = flight.measured_imu(case.navigator.imu_grade, conv, realisation_rngs(seed, r))
-            sol, nav = navigate(flight, case, by_convention[conv], alt_h, lambda: realisation_rngs(seed, r))
-            truth = flight.truth_at(sol.t_ns)
-            err = earth.horizontal_error(sol.lat, sol.lon, sol.h, truth["lat"], truth["lon"])
-            results[(key, r)] = (sol.t_ns, err)
-            if r == 0:
-                tracks[key] = (sol.lat.copy(), sol.lon.copy())
-                counters[key] = nav.counters
-            if progress is not None:
-                progress(1)
+        results[r] = realisation(flight, cases, seed, r, track=(r == 0), progress=progress)
 
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         list(pool.map(one, range(realisations)))
     out = {}
-    for c in cases:
-        key = (c.navigator, c.cold_atom if c.navigator.calibration != "none" else None)
-        t_ns = results[(key, 0)][0]
-        errors = np.vstack([results[(key, r)][1] for r in range(realisations)])
-        out[c.name] = CaseResult(c, t_ns * 1e-9, errors, *tracks[key], counters[key])
+    for i, c in enumerate(cases):
+        first = results[0][i]
+        errors = np.vstack([results[r][i].error for r in range(realisations)])
+        out[c.name] = CaseResult(c, first.t_ns * 1e-9, errors, first.track_lat, first.track_lon, first.counters)
     return out
 
 
 def unique_runs(cases: list[Case]) -> int:
-    """How many navigation runs per realisation :func:`run_study` makes for ``cases``."""
-    return len({(c.navigator, c.cold_atom if c.navigator.calibration != "none" else None) for c in cases})
+    """How many navigation runs per realisation :func:`realisation` makes for ``cases``."""
+    return len({run_key(c) for c in cases})
 
 
 def paper_cases(scenario: Scenario, calibration: str, mechanisation: str, convention: str) -> list[Case]:

@@ -237,7 +237,7 @@ def report_md(results: dict[str, CaseResult], meta: dict, figures: list[str], fl
         f"- {meta['realisations']} realisations, seed {meta['seed']}, flight {meta['duration_s']:.0f} s "
         f"({meta['distance_km']:.1f} km, {meta['route']}), mechanisation `{meta['mechanisation']}`, "
         f"noise convention `{meta['noise_convention']}`, calibration `{meta['calibration']}`.",
-        f"- Wall time {meta['wall_s']:.0f} s on {meta['workers']} worker threads, "
+        f"- Wall time {meta['wall_s']:.0f} s on {meta['workers']} workers, "
         f"{meta['navigation_runs']} navigation runs.", "",
         "## The paper's claims beside this run", "",
         "| claim | measured here | rule | verdict |", "|---|---|---|---|"]

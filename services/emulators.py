@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.montecarlo import Flight, realisation_rngs
+from hil.flight import Flight, realisation_rngs
 from protocols import imu_can, zenoh_messages as zm
 from services.common import EmulatorRun, RunOptions
 from services.faults import FaultConfig, cold_atom_plan, flip_bits, imu_plan, imu_sensor_faults
