@@ -24,11 +24,16 @@ IMU rules, in this order (the first that fails names the reason):
    in sequence (or :data:`REORDER_NS` of newer data has arrived), so a frame
    overtaken on the bus is put back, not rejected.
 2. ``invalid``: GYRO_VALID or ACCEL_VALID clear in the status word.
-3. :func:`imu_rejection`: ``saturated``, ``duplicate``, ``order``, ``stuck``.
+3. :func:`imu_rejection`: ``saturated``, ``duplicate``, ``order``, ``stuck``; then ``time_tag`` (below).
 4. Gaps: sequence numbers skipped among accepted samples count as ``imu.lost``;
    the missing periods are bridged (:func:`bridge`), counted ``imu.bridged`` and
    remembered for the IMU_GAP_BRIDGED flag; a gap over :data:`LONG_GAP_NS`, a
    saturated or a stuck sample marks the IMU unhealthy for :data:`TROUBLE_HOLD_NS`.
+   ``time_tag``: a time tag that disagrees with the sample's sequence number
+   (:func:`consistent`) or lies more than :data:`MAX_GAP_NS` ahead: a frame that
+   passed its CRC but cannot be believed.  It neither locks the stream out nor
+   is bridged to; after :data:`RESYNC_SAMPLES` such samples that agree with one
+   another the gate re-synchronises to them (``imu.resynchronised``).
 5. Re-synchronisation after a restart (:meth:`InputGate.restart`): the first
    accepted sample bridges the gap since the checkpoint's last one; windows that
    overlap that gap are rejected ``resync`` (their increments were never seen).
@@ -73,6 +78,21 @@ CA_FRESH_NS = 3_000_000_000
 """The cold-atom sensor counts as fresh while its last accepted window ended less than this (ns) before."""
 SEQ_MASK = 0xFFFF
 """The IMU sequence counter is 16 bits and wraps (protocols/IMU_CAN_ICD.md)."""
+MAX_GAP_NS = 3_600_000_000_000
+"""The longest gap (ns, one hour) bridged; a time tag further ahead of the last accepted one is an outlier."""
+RESYNC_SAMPLES = 10
+"""Consecutive samples consistent with one another (but not with the accepted stream) after which the
+gate takes them as the sensor's new sequence: a sensor whose counter or clock restarted."""
+
+
+def consistent(seq: int, t_ns: int, last_seq: int, last_t_ns: int, period_ns: int) -> bool:
+    """Whether a time tag (ns) agrees with its sequence number, given an earlier sample: the sensor
+    counts every sample it produces, so ``t - last_t`` is ``(seq - last_seq) mod 2^16`` periods, to
+    within half a period, modulo the counter's wrap (65536 periods).  A late (older) sample agrees too;
+    a time tag from a corrupted or forged frame that passed its CRC almost never does."""
+    wrap = (SEQ_MASK + 1) * period_ns
+    r = (t_ns - last_t_ns - ((seq - last_seq) & SEQ_MASK) * period_ns) % wrap
+    return min(r, wrap - r) <= period_ns // 2
 
 
 def imu_rejection(seq: int, t_ns: int, status: int, row: tuple, last_seq: int | None, last_t_ns: int,
@@ -128,7 +148,8 @@ class ReorderBuffer:
     straight through, with no added latency.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, period_ns: int = 5_000_000) -> None:
+        self.period_ns = int(period_ns)
         self._heap: list = []
         self._n = 0
         self._newest: int | None = None
@@ -137,7 +158,14 @@ class ReorderBuffer:
         """Samples that arrived after a sample with a later time tag."""
 
     def push(self, seq: int, t_ns: int, item) -> list:
-        """Add one decoded sample (``item`` is returned on release); returns the items now released."""
+        """Add one decoded sample (``item`` is returned on release); returns the items now released.
+
+        A sample whose time tag disagrees with its sequence number (:func:`consistent`, against the
+        last released sample) is released at once and moves nothing: one bad time tag must neither
+        hold the stream nor let it pass out of order."""
+        last = self._last
+        if last is not None and not consistent(seq, t_ns, last[0], last[1], self.period_ns):
+            return [item]
         if self._newest is not None and t_ns < self._newest:
             self.reordered += 1
         self._newest = t_ns if self._newest is None else max(self._newest, t_ns)
@@ -166,6 +194,10 @@ class ReorderBuffer:
             self._last = (seq, t_ns)
             out.append(item)
         return out
+
+    def resync(self, seq: int, t_ns: int) -> None:
+        """The stream has been re-synchronised to a new sequence at (seq, t_ns): release from there."""
+        self._last, self._newest = (seq, t_ns), t_ns
 
     def state(self) -> dict:
         """JSON-able state: the held samples (arrival order kept), the newest time tag, the last released."""
@@ -324,7 +356,8 @@ class InputGate:
         """Every bridged gap (``keep_log``): last sample before (ns), first after (ns), rows bridged."""
         self.on_resync = None
         """Optional callback ``(t_prev_ns, t_ns, n_bridged)`` on the first sample after a restart."""
-        self._reorder = ReorderBuffer()
+        self._reorder = ReorderBuffer(self.imu_period_ns)
+        self._candidate: tuple[int, int, int] | None = None  # (seq, t_ns, run length) of a would-be new sequence
         self.last_seq: int | None = None
         self.last_imu_t = 0
         self.last_row: tuple | None = None
@@ -366,15 +399,25 @@ class InputGate:
             self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
             return
         why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row)
+        resync = False
+        if why is None and self.last_seq is not None and (
+                t_ns - self.last_imu_t > MAX_GAP_NS
+                or not consistent(seq, t_ns, self.last_seq, self.last_imu_t, self.imu_period_ns)):
+            why, resync = "time_tag", self._new_sequence(seq, t_ns)
+        if resync:  # no loss to count across it: the counter is the new sequence's
+            why = None
+            self.counters.add("imu.resynchronised")
+            self._reorder.resync(seq, t_ns)
         if why is not None:
             self.counters.reject("imu", why, f"sample seq={seq} t={t_ns} ns (last {self.last_imu_t})")
             if why in ("saturated", "stuck"):
                 self.trouble_until_ns = max(self.trouble_until_ns, t_ns + TROUBLE_HOLD_NS)
             return
+        self._candidate = None
         if self.resync_from_ns is not None:
             self._resync(t_ns)
         elif self.last_seq is not None:
-            lost = (seq - self.last_seq - 1) & SEQ_MASK
+            lost = 0 if resync else (seq - self.last_seq - 1) & SEQ_MASK
             if lost:
                 self.counters.add(zm.counter_key("imu", "lost"), lost)
             if self.last_row is not None:
@@ -385,6 +428,16 @@ class InputGate:
             self.imu_log_t.append(t_ns)
             self.imu_log.extend(row)
         self.counters.add(zm.counter_key("imu", "received"))
+
+    def _new_sequence(self, seq: int, t_ns: int) -> bool:
+        """A sample that disagrees with the accepted stream: True once RESYNC_SAMPLES in a row agree
+        with one another, ahead of the stream by at most MAX_GAP_NS (the sensor restarted its counter
+        or its clock); until then each is rejected ``time_tag``."""
+        c = self._candidate
+        n = c[2] + 1 if c is not None and (seq - c[0]) & SEQ_MASK == 1 and consistent(
+            seq, t_ns, c[0], c[1], self.imu_period_ns) else 1
+        self._candidate = (seq, t_ns, n)
+        return n >= RESYNC_SAMPLES and 0 < t_ns - self.last_imu_t <= MAX_GAP_NS
 
     def _bridge(self, t_ns: int) -> int:
         """Fill the gap before the accepted sample at ``t_ns`` with held increments; returns their number."""
@@ -507,6 +560,7 @@ class InputGate:
                 "half_windows": [[w[0], w[1], sorted(s)] for w, s in self.half_windows.items()],
                 "last_windows": [list(w) for w in self.last_windows], "ca_seen_t": self.ca_seen_t,
                 "ca_t1s": list(self.ca_t1s), "ca_last_t1": dict(self.ca_last_t1), "alt_last": list(self.alt_last),
+                "candidate": list(self._candidate) if self._candidate else None,
                 "counters": self.counters.snapshot()}
 
     def restore(self, doc: dict) -> None:
@@ -525,5 +579,6 @@ class InputGate:
         self.ca_t1s = [int(t) for t in doc["ca_t1s"]]
         self.ca_last_t1 = {str(k): int(v) for k, v in doc["ca_last_t1"].items()}
         self.alt_last = [int(t) for t in doc["alt_last"]]
+        self._candidate = tuple(int(x) for x in doc["candidate"]) if doc["candidate"] else None
         for k, v in doc["counters"].items():
             self.counters.set(k, int(v))

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from protocols import imu_can, zenoh_messages as zm
-from services.input_gate import (LONG_GAP_NS, REORDER_NS, TROUBLE_HOLD_NS, Collector, InputGate)
+from services.input_gate import (LONG_GAP_NS, REORDER_NS, RESYNC_SAMPLES, TROUBLE_HOLD_NS, Collector,
+                                 InputGate)
 
 P = 5_000_000
 OK = int(imu_can.NOMINAL_STATUS)
@@ -120,7 +121,8 @@ def test_a_gap_is_counted_lost_and_bridged_with_the_last_increment_scaled():
     g2.imu(1, P, OK, row(1))
     g2.imu(2, P + 7 * P // 5, OK, row(2))
     assert len(s2.imu_t) == 2
-    g2.imu(3, P + 7 * P // 5 + 12 * P, OK, row(3))
+    g2.imu(14, P + 7 * P // 5 + 12 * P, OK, row(3))  # 11 samples lost
+    g2.flush()  # (nothing newer comes to release it from the reorder buffer)
     assert 12 * P > LONG_GAP_NS and g2.imu_trouble(P + 7 * P // 5 + 12 * P)
 
 
@@ -139,6 +141,40 @@ def test_a_restart_bridges_its_gap_without_counting_loss_and_drops_windows_over_
     assert g.cold_atom(window("gyro", 1.0, 1.25)) == "resync"  # starts inside the gap (before 1.505 s)
     assert g.cold_atom(window("gyro", 1.6, 1.85)) == "accepted"
     assert rejected(g, "cold_atom_gyro") == {"resync": 2}
+
+
+def test_one_time_tag_far_ahead_is_rejected_and_does_not_lock_the_stream_out():
+    g, sink = gate()
+    feed(g, range(1, 11))
+    g.imu(11, 10 ** 14, OK, row(11))  # CRC-valid, but 10^14 ns ahead of sample 10 where seq says 5 ms
+    feed(g, range(11, 31))            # the genuine samples go on
+    assert rejected(g) == {"time_tag": 1}
+    assert list(sink.imu_t) == [k * P for k in range(1, 31)]
+    assert "imu.bridged" not in g.counters.snapshot()
+
+
+def test_a_time_tag_that_disagrees_with_its_sequence_number_is_rejected():
+    g, sink = gate()
+    feed(g, range(1, 11))
+    g.imu(11, 17 * P, OK, row(11))  # seq says one period after sample 10, the time tag says seven
+    g.imu(12, 12 * P + P // 2 + 1, OK, row(12))  # more than half a period off
+    feed(g, range(11, 20))
+    assert rejected(g) == {"time_tag": 2}
+    assert len(sink.imu_t) == 19 and "imu.lost" not in g.counters.stream_counters()
+
+
+def test_a_sensor_that_restarts_its_counter_is_followed_after_resync_samples():
+    g, sink = gate()
+    feed(g, range(1, 101))
+    # from sample 101 on the counter restarts at 0 while the time tags go on (a sensor reset)
+    for j, k in enumerate(range(101, 131)):
+        g.imu(j, k * P, OK, row(k))
+    c = g.counters.snapshot()
+    assert c["imu.rejected.time_tag"] == RESYNC_SAMPLES - 1
+    assert c["imu.resynchronised"] == 1 and c.get("imu.lost", 0) == 0
+    # the rejected samples' periods are bridged from sample 100; every period up to 130 is there once
+    assert c["imu.bridged"] == RESYNC_SAMPLES - 1
+    assert list(sink.imu_t) == [k * P for k in range(1, 131)]
 
 
 # -- cold-atom and altimeter rules ------------------------------------------------------
