@@ -76,8 +76,9 @@ def paper_sweep(args):
                "navigator.calibration": args.calibration}
     if args.duration is not None:
         changes["duration_s"] = float(args.duration)
-    if args.scenario is not None:
-        changes["scenario"] = str(args.scenario)
+    if args.scenario is not None:  # a file relative to here, or a shipped name
+        p = Path(args.scenario)
+        changes["scenario"] = str(p.resolve()) if p.exists() else str(args.scenario)
     keep = (lambda name: not name.startswith("matrix/")) if args.no_matrix else None
     return sweep.load("paper-study", changes=changes, realisations=args.realisations, seed=args.seed, keep=keep)
 
@@ -107,7 +108,9 @@ def reproduce(args) -> int:
     out = Path(args.out)
     print(f"qhil reproduce: {len(sw.cases)} cases x {sw.realisations} realisations of {sw.cases[0].scenario.name} "
           f"on {args.workers} local worker processes ...", file=sys.stderr)
-    res = sweep_run.run(sw, out / "sweep", workers=args.workers, log=lambda m: print(m, file=sys.stderr))
+    # the sweep's files under a name of its digest: the same command resumes, other options do not collide
+    res = sweep_run.run(sw, out / f"sweep-{sw.digest[:12]}", workers=args.workers,
+                        log=lambda m: print(m, file=sys.stderr))
     results = case_results(sw, res["store"])
     flight = Flight(sweep_run.flight_scenario(sw.cases[0].scenario))
     flight.scenario = sw.cases[0].scenario
@@ -127,6 +130,6 @@ def reproduce(args) -> int:
     print(f"  calibrated (perfect sensor) {cal:10.1f} m   (factor {unc / cal:.2f})")
     for c in report.claims(results):
         print(f"  [{c[3]:>10}] {c[0]}")
-    print(f"Wrote {out / 'results.json'}, {out / 'REPORT.md'}, the figures and {out / 'sweep'} "
+    print(f"Wrote {out / 'results.json'}, {out / 'REPORT.md'}, the figures and {res['store'].out} "
           f"in {time.time() - t_start:.0f} s.")
     return 0

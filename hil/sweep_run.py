@@ -237,8 +237,6 @@ def client_for(scheduler: str | None, workers: int | None):
     """A Dask client: on ``scheduler`` (tcp://HOST:PORT), or on a local cluster of ``workers``
     single-threaded processes (default: every core) bound to 127.0.0.1, dashboard off."""
     from distributed import Client, LocalCluster
-    for name in ("distributed", "distributed.scheduler", "distributed.worker", "distributed.nanny"):
-        logging.getLogger(name).setLevel(logging.WARNING)
     if scheduler:
         with Client(scheduler, timeout=30, set_as_default=False) as client:
             yield client
