@@ -9,6 +9,8 @@ Key expressions (``<vehicle>`` is a vehicle id, see :func:`validate_chunk`)::
     qhil/<vehicle>/nav/solution        NavSolution
     qhil/<vehicle>/nav/status          NavStatus
     qhil/<vehicle>/health/<service>    liveliness token of a running service
+    qhil/<vehicle>/clock/start         JSON epoch of the run (services.common)
+    qhil/<vehicle>/clock/done/<svc>    JSON end-of-stream notice of one emulator
 
 Every payload carries its own scenario time (Zenoh re-stamps its
 timestamps).  Binary payloads are fixed-layout little-endian::
@@ -46,7 +48,8 @@ __all__ = [
     "SCHEMA_COLD_ATOM", "SCHEMA_ALTIMETER", "SCHEMA_TRUTH", "SCHEMA_NAV_SOLUTION", "SCHEMA_NAV_STATUS",
     "SCHEMAS", "MAGIC", "VERSION", "encode", "decode", "schema_of", "encoding_of",
     "validate_chunk", "key_cold_atom", "key_altimeter", "key_truth", "key_nav_solution",
-    "key_nav_status", "key_health", "key_health_all", "VehicleKeys", "counter_key", "STREAMS",
+    "key_nav_status", "key_health", "key_health_all", "key_clock_start", "key_clock_done", "key_clock_done_all",
+    "VehicleKeys", "counter_key", "STREAMS",
 ]
 
 MAGIC = b"QH"
@@ -123,6 +126,21 @@ def key_health_all(vehicle: str) -> str:
     return f"qhil/{validate_chunk(vehicle)}/health/*"
 
 
+def key_clock_start(vehicle: str) -> str:
+    """``qhil/<vehicle>/clock/start``: the navigator's JSON epoch (wall-clock ns of scenario time 0, speed factor)."""
+    return f"qhil/{validate_chunk(vehicle)}/clock/start"
+
+
+def key_clock_done(vehicle: str, service: str) -> str:
+    """``qhil/<vehicle>/clock/done/<service>``: an emulator's JSON end-of-stream notice (last data time ns, count)."""
+    return f"qhil/{validate_chunk(vehicle)}/clock/done/{validate_chunk(service, 'service name')}"
+
+
+def key_clock_done_all(vehicle: str) -> str:
+    """``qhil/<vehicle>/clock/done/*``: the pattern the navigator subscribes to for end-of-stream notices."""
+    return f"qhil/{validate_chunk(vehicle)}/clock/done/*"
+
+
 @dataclass(frozen=True)
 class VehicleKeys:
     """Every key expression of one vehicle."""
@@ -135,6 +153,8 @@ class VehicleKeys:
     nav_solution: str = field(init=False)
     nav_status: str = field(init=False)
     health_all: str = field(init=False)
+    clock_start: str = field(init=False)
+    clock_done_all: str = field(init=False)
 
     def __post_init__(self) -> None:
         v = self.vehicle
@@ -142,12 +162,17 @@ class VehicleKeys:
                             ("cold_atom_accel", key_cold_atom(v, "accel")),
                             ("altimeter", key_altimeter(v)), ("truth", key_truth(v)),
                             ("nav_solution", key_nav_solution(v)), ("nav_status", key_nav_status(v)),
-                            ("health_all", key_health_all(v))):
+                            ("health_all", key_health_all(v)), ("clock_start", key_clock_start(v)),
+                            ("clock_done_all", key_clock_done_all(v))):
             object.__setattr__(self, name, value)
 
     def health(self, service: str) -> str:
         """``qhil/<vehicle>/health/<service>``."""
         return key_health(self.vehicle, service)
+
+    def clock_done(self, service: str) -> str:
+        """``qhil/<vehicle>/clock/done/<service>``."""
+        return key_clock_done(self.vehicle, service)
 
 
 # ---------------------------------------------------------------------------

@@ -44,7 +44,7 @@ from protocols.nav_flags import NavFlags
 from hil import kernel as kn
 from services import checkpoint as ckpt
 from services.input_gate import CanImuDecoder, InputGate
-from services.common import EMULATORS, KEY_START, PeerWatch, RunOptions, publish_json
+from services.common import EMULATORS, PeerWatch, RunOptions, publish_json
 from services.trace import LatencyTrace
 
 log = logging.getLogger("qhil.navigator")
@@ -369,7 +369,7 @@ class NavigatorService:
                     stop.wait(0.02)
                 epoch = time.time_ns() + EPOCH_LEAD_NS
                 start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
-            publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
+            publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
             last_start = time.monotonic()
             self.save_checkpoint(start_doc)
             last_ckpt = t_resume = time.monotonic()
@@ -385,7 +385,7 @@ class NavigatorService:
                     pass
                 self._emit(self.nav.advance(self.horizon(watch)))
                 if time.monotonic() - last_start > START_REPUBLISH_S:
-                    publish_json(self.session, KEY_START.format(vehicle=self.options.vehicle), start_doc)
+                    publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
                     last_start = time.monotonic()
                 if time.monotonic() - last_ckpt >= self.checkpoint_period_s:
                     self.save_checkpoint(start_doc)

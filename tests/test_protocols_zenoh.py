@@ -92,6 +92,9 @@ def test_keys() -> None:
     assert k.nav_status == "qhil/uav-7/nav/status"
     assert k.health("navigator") == "qhil/uav-7/health/navigator"
     assert k.health_all == "qhil/uav-7/health/*"
+    assert k.clock_start == z.key_clock_start("uav-7") == "qhil/uav-7/clock/start"
+    assert k.clock_done("imu-emulator") == "qhil/uav-7/clock/done/imu-emulator"
+    assert k.clock_done_all == "qhil/uav-7/clock/done/*"
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "$x", "x#", "what?", "two words", "tab\t", None, 3])
@@ -101,6 +104,10 @@ def test_bad_vehicle_ids(bad) -> None:
     assert e.value.reason is Reason.KEY
     with pytest.raises(ProtocolError):
         z.key_health("v1", bad)
+    with pytest.raises(ProtocolError):
+        z.key_clock_done("v1", bad)
+    with pytest.raises(ProtocolError):
+        z.key_clock_start(bad)
 
 
 def test_bad_cold_atom_sensor_key() -> None:
