@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from protocols import imu_can as ic
+from protocols import imu_can as ic, imu_can_classic as icc
 
 
 def _rate(fn, n: int) -> float:
@@ -28,7 +28,7 @@ def main(n: int = 200_000) -> None:
     sample = counts.to_sample()
     encode_fd, decode_fd = ic.encode_fd, ic.decode_fd
     encode_fd_c, decode_fd_c = ic.encode_fd_counts, ic.decode_fd_counts
-    encode_cl, encode_cl_c = ic.encode_classic, ic.encode_classic_counts
+    encode_cl, encode_cl_c = icc.encode_classic, icc.encode_classic_counts
 
     def fd_physical(k: int) -> None:
         for _ in range(k):
@@ -39,7 +39,7 @@ def main(n: int = 200_000) -> None:
             decode_fd_c(encode_fd_c(counts))
 
     def classic_physical(k: int) -> None:
-        r = ic.ClassicReassembler()
+        r = icc.ClassicReassembler()
         feed = r.feed
         for i in range(k):
             sample.seq = i & 0xFFFF
@@ -48,7 +48,7 @@ def main(n: int = 200_000) -> None:
         assert r.accepted == k and r.rejected_total == 0
 
     def classic_counts(k: int) -> None:
-        r = ic.ClassicReassembler()
+        r = icc.ClassicReassembler()
         feed = r.feed_counts
         for i in range(k):
             counts.seq = i & 0xFFFF

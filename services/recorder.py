@@ -33,14 +33,12 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import struct
 import threading
 import time
-import zlib
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
+from protocols import imu_can, imu_can_classic, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from services.recording import (RAW_ZENOH_PREFIX, TOPIC_MAVLINK, TOPIC_NAV_LOCATION, TOPIC_TRUTH_LOCATION,
                                 RecordingWriter, can_topic, copy_records)
@@ -51,7 +49,6 @@ KEY_SPACE = "qhil/**"
 _SUFFIX_TYPES = {"cold_atom/gyro": zm.ColdAtomMeasurement, "cold_atom/accel": zm.ColdAtomMeasurement,
                  "altimeter": zm.AltimeterSample, "truth": zm.TruthSample, "nav/solution": zm.NavSolution,
                  "nav/status": zm.NavStatus}
-_FD_TIME = struct.Struct("<IH")
 
 
 def qhil_version() -> str:
@@ -92,14 +89,15 @@ class _CanClock:
         ids = imu_can.ImuCanIds.from_base(base_id)
         self.fd_id = ids.fd
         self.classic = set(ids.classic)
-        self.reassembler = imu_can.ClassicReassembler(base_id)
+        self.reassembler = imu_can_classic.ClassicReassembler(base_id)
         self.t_ns = 0
 
     def time_of(self, arbitration_id: int, data: bytes) -> int:
         if arbitration_id == self.fd_id:
-            if len(data) == imu_can.FD_LENGTH and zlib.crc32(data[:60]) == int.from_bytes(data[60:64], "little"):
-                lo, hi = _FD_TIME.unpack_from(data, 4)
-                self.t_ns = lo | hi << 32
+            try:
+                self.t_ns = imu_can.fd_fields(data)[1]
+            except ProtocolError:
+                pass                  # a frame that fails its length or CRC check does not move the clock
         elif arbitration_id in self.classic:
             counts = self.reassembler.feed_counts(arbitration_id, data)
             if counts is not None:

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import protocols
-from protocols import imu_can as ic
+from protocols import can_bus_load as bl, imu_can as ic, imu_can_classic as icc, imu_can_dbc as dbc
 
 DBC_PATH = Path(protocols.__file__).parent / "qhil_imu.dbc"
 BASE = 0x100
@@ -23,7 +23,7 @@ def db():
 
 
 def test_dbc_file_is_the_rendered_layout() -> None:
-    assert DBC_PATH.read_text() == ic.dbc_text(BASE)
+    assert DBC_PATH.read_text() == dbc.dbc_text(BASE)
 
 
 def test_every_frame_and_signal_matches_layout(db) -> None:
@@ -56,7 +56,7 @@ def test_scales_are_the_icd_lsbs(db) -> None:
 
 def test_classic_load_at_most_15_percent_for_dbc_lengths(db) -> None:
     lengths = [db.get_message_by_frame_id(BASE + k).length for k in range(6)]
-    bits = sum(ic.classic_frame_bits(n) for n in lengths)
+    bits = sum(bl.classic_frame_bits(n) for n in lengths)
     assert 200 * bits / 1e6 <= 0.15
 
 
@@ -97,7 +97,7 @@ def test_cantools_decodes_fd_frames_like_qhil(c: ic.ImuCounts) -> None:
 @given(counts_st)
 def test_cantools_decodes_classic_frames_like_qhil(c: ic.ImuCounts) -> None:
     db = cantools.database.load_file(str(DBC_PATH))
-    frames = ic.encode_classic_counts(c, BASE)
+    frames = icc.encode_classic_counts(c, BASE)
     raw = {}
     phys = {}
     for can_id, data in frames:

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols import imu_can as ic
+from protocols import can_bus_load as bl, imu_can as ic, imu_can_classic as icc, imu_can_encoder as ice
 from protocols.errors import ProtocolError, Reason
 
 BASE = 0x100
@@ -72,8 +72,8 @@ def test_fd_bytes_match_icd() -> None:
 
 
 def test_classic_bytes_match_icd() -> None:
-    assert ic.encode_classic_counts(EXAMPLE, BASE) == classic_by_hand(EXAMPLE)
-    r = ic.ClassicReassembler(BASE)
+    assert icc.encode_classic_counts(EXAMPLE, BASE) == classic_by_hand(EXAMPLE)
+    r = icc.ClassicReassembler(BASE)
     got = [r.feed_counts(i, d) for i, d in classic_by_hand(EXAMPLE)]
     assert got[:5] == [None] * 5 and got[5] == EXAMPLE
 
@@ -91,9 +91,9 @@ def test_physical_units() -> None:
 @given(counts_st)
 def test_round_trip_counts_both_framings(c: ic.ImuCounts) -> None:
     assert ic.decode_fd_counts(ic.encode_fd_counts(c)) == c
-    frames = ic.encode_classic_counts(c, 0x340)
-    assert ic.decode_classic_counts([d for _, d in frames]) == c
-    r = ic.ClassicReassembler(0x340)
+    frames = icc.encode_classic_counts(c, 0x340)
+    assert icc.decode_classic_counts([d for _, d in frames]) == c
+    r = icc.ClassicReassembler(0x340)
     assert [r.feed_counts(i, d) for i, d in frames][-1] == c
 
 
@@ -102,8 +102,8 @@ def test_round_trip_counts_both_framings(c: ic.ImuCounts) -> None:
 def test_round_trip_physical_exact_to_the_lsb(c: ic.ImuCounts) -> None:
     s = c.to_sample()
     assert ic.decode_fd(ic.encode_fd(s)) == s
-    r = ic.ClassicReassembler()
-    assert [r.feed(i, d) for i, d in ic.encode_classic(s)][-1] == s
+    r = icc.ClassicReassembler()
+    assert [r.feed(i, d) for i, d in icc.encode_classic(s)][-1] == s
     assert s.to_counts() == c
 
 
@@ -116,7 +116,7 @@ def test_round_trip_physical_exact_to_the_lsb(c: ic.ImuCounts) -> None:
     ic.ImuCounts(0, 0, (0, 0, 0), (0, 0, 0), 1 << 16),
 ])
 def test_encode_refuses_unrepresentable(bad: ic.ImuCounts) -> None:
-    for enc in (ic.encode_fd_counts, ic.encode_classic_counts):
+    for enc in (ic.encode_fd_counts, icc.encode_classic_counts):
         with pytest.raises(ProtocolError) as e:
             enc(bad)
         assert e.value.reason is Reason.RANGE
@@ -160,14 +160,62 @@ def test_fd_every_single_bit_flip_detected() -> None:
         assert e.value.reason is Reason.CRC
 
 
+def fd_fields_by_hand(data: bytes) -> tuple[int, int, int, tuple[int, ...], bool]:
+    """(seq, status, t_ns, six counts, CRC passes) read from the ICD's FD byte table, whatever the CRC says."""
+    signed = [int.from_bytes(data[12 + 4 * k:16 + 4 * k], "little", signed=True) for k in range(6)]
+    return (int.from_bytes(data[0:2], "little"), int.from_bytes(data[2:4], "little"),
+            int.from_bytes(data[4:10], "little"), tuple(signed),
+            zlib.crc32(data[:60]) == int.from_bytes(data[60:64], "little"))
+
+
+def test_fd_batch_matches_scalar_decoder_and_icd() -> None:
+    """decode_fd_batch reads every frame as the ICD and decode_fd_counts do, and flags exactly the corrupted ones."""
+    rnd = random.Random(11)
+    frames = []
+    for seq in range(2000):
+        c = ic.ImuCounts(rnd.randrange(2 ** 16), rnd.randrange(2 ** 48),
+                         tuple(rnd.randrange(-2 ** 31, 2 ** 31) for _ in range(3)),
+                         tuple(rnd.randrange(-2 ** 31, 2 ** 31) for _ in range(3)), rnd.randrange(2 ** 16))
+        data = bytearray(fd_by_hand(c))
+        if seq % 3 == 0:                      # one flipped bit anywhere, the CRC field included
+            bit = rnd.randrange(64 * 8)
+            data[bit // 8] ^= 1 << (bit % 8)
+        elif seq % 7 == 0:                    # garbage with a correct CRC: decodes as whatever it says
+            data[:60] = rnd.randbytes(60)
+            data[60:] = le(zlib.crc32(bytes(data[:60])), 4)
+        frames.append(bytes(data))
+    seq, status, t_ns, counts, crc_ok = ic.decode_fd_batch(b"".join(frames))
+    assert counts.shape == (2000, 6) and 600 < int((~crc_ok).sum()) <= 667
+    for k, data in enumerate(frames):
+        s, st_, t, cnt, ok = fd_fields_by_hand(data)
+        assert (int(seq[k]), int(status[k]), int(t_ns[k]), tuple(int(v) for v in counts[k]), bool(crc_ok[k])) \
+            == (s, st_, t, cnt, ok)
+        if ok:
+            assert ic.decode_fd_counts(data) == ic.ImuCounts(s, t, cnt[:3], cnt[3:], st_)
+        else:
+            with pytest.raises(ProtocolError) as e:
+                ic.decode_fd_counts(data)
+            assert e.value.reason is Reason.CRC
+
+
+def test_fd_batch_length() -> None:
+    seq, status, t_ns, counts, crc_ok = ic.decode_fd_batch(b"")
+    assert len(seq) == len(status) == len(t_ns) == len(crc_ok) == 0 and counts.shape == (0, 6)
+    good = ic.encode_fd_counts(EXAMPLE)
+    for n in (1, 63, 65, 127):
+        with pytest.raises(ProtocolError) as e:
+            ic.decode_fd_batch((good * 2)[:n])
+        assert e.value.reason is Reason.LENGTH
+
+
 def test_classic_every_single_bit_flip_detected() -> None:
-    good = ic.encode_classic_counts(EXAMPLE)
-    nxt = ic.encode_classic_counts(ic.ImuCounts(EXAMPLE.seq + 1, EXAMPLE.t_ns + 5_000_000, (1, 2, 3),
+    good = icc.encode_classic_counts(EXAMPLE)
+    nxt = icc.encode_classic_counts(ic.ImuCounts(EXAMPLE.seq + 1, EXAMPLE.t_ns + 5_000_000, (1, 2, 3),
                                                 (4, 5, 6), 3))
     n_bits = sum(len(d) for _, d in good) * 8
     assert n_bits == 41 * 8
     for bit in range(n_bits):
-        r = ic.ClassicReassembler()
+        r = icc.ClassicReassembler()
         frames = [(i, bytearray(d)) for i, d in good]
         pos = bit // 8
         for k, (_, d) in enumerate(frames):
@@ -186,10 +234,10 @@ def test_classic_every_single_bit_flip_detected() -> None:
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.integers(BASE - 2, BASE + 9), st.binary(max_size=10)), max_size=40))
 def test_reassembler_never_raises_and_recovers(frames) -> None:
-    r = ic.ClassicReassembler()
+    r = icc.ClassicReassembler()
     for can_id, data in frames:
         r.feed(can_id, data)
-    got = [r.feed_counts(i, d) for i, d in ic.encode_classic_counts(EXAMPLE)]
+    got = [r.feed_counts(i, d) for i, d in icc.encode_classic_counts(EXAMPLE)]
     assert got[-1] == EXAMPLE
 
 
@@ -197,11 +245,11 @@ def test_reassembler_never_raises_and_recovers(frames) -> None:
 
 def _sample(seq: int) -> list[tuple[int, bytes]]:
     c = ic.ImuCounts(seq, 5_000_000 * seq, (seq, -seq, 7), (1000 + seq, 2, -3), 3)
-    return ic.encode_classic_counts(c)
+    return icc.encode_classic_counts(c)
 
 
-def _run(frames, expect_reason: Reason | None, expect_accepted: int) -> ic.ClassicReassembler:
-    r = ic.ClassicReassembler()
+def _run(frames, expect_reason: Reason | None, expect_accepted: int) -> icc.ClassicReassembler:
+    r = icc.ClassicReassembler()
     out = [r.feed_counts(i, d) for i, d in frames]
     final = [r.feed_counts(i, d) for i, d in _sample(99)]
     assert final[-1] is not None and final[-1].seq == 99, "the next good sample must decode"
@@ -274,7 +322,7 @@ def test_reassembler_ignores_other_ids() -> None:
 
 
 def test_reassembler_flush() -> None:
-    r = ic.ClassicReassembler()
+    r = icc.ClassicReassembler()
     for i, d in _sample(4)[:2]:
         r.feed(i, d)
     r.flush()
@@ -313,7 +361,7 @@ def test_carry_constant_input_1e6() -> None:
     n = 10 ** 6
     gyro = np.array([7.2921159e-5 * 0.005, -1e-9, 0.3 * 2.0 ** -33])
     accel = np.array([0.0123456789, -9.80665 * 0.005, 0.49 * 2.0 ** -29])
-    enc = ic.ImuEncoder()
+    enc = ice.ImuEncoder()
     dt, dv, sat = enc.quantise_batch(np.tile(gyro, (n, 1)), np.tile(accel, (n, 1)))
     assert not sat.any()
     for axis in range(3):
@@ -332,7 +380,7 @@ def test_carry_random_input_1e6_on_grid() -> None:
     num = rng.integers(-2 ** 38, 2 ** 38, size=(n, 6))
     num[:, 3:] += 26_317 * grid
     values = num / grid
-    enc = ic.ImuEncoder()
+    enc = ice.ImuEncoder()
     dt, dv, _ = enc.quantise_batch(values[:, :3] * 2.0 ** -33, values[:, 3:] * 2.0 ** -29)
     counts = np.concatenate((dt, dv), axis=1)
     err = np.cumsum(counts, axis=0) * grid - np.cumsum(num, axis=0)
@@ -348,11 +396,11 @@ def test_carry_arbitrary_doubles_scalar_and_batch_agree() -> None:
     dt[::97, 0] = 3e-14
     dv[::89, 2] = -7.5e-300
     dt[1234, 1] = 5e-324
-    scalar = ic.ImuEncoder()
+    scalar = ice.ImuEncoder()
     rows = [scalar.quantise(a, b) for a, b in zip(dt, dv)]
     sdt = np.array([r[0] for r in rows])
     sdv = np.array([r[1] for r in rows])
-    batch = ic.ImuEncoder()
+    batch = ice.ImuEncoder()
     parts = [batch.quantise_batch(dt[i:i + 1000], dv[i:i + 1000]) for i in range(0, n, 1000)]
     assert (np.concatenate([p[0] for p in parts]) == sdt).all()
     assert (np.concatenate([p[1] for p in parts]) == sdv).all()
@@ -360,23 +408,23 @@ def test_carry_arbitrary_doubles_scalar_and_batch_agree() -> None:
         for vals, cnt, lsb in ((dt[:, axis], sdt[:, axis], 2.0 ** -33), (dv[:, axis], sdv[:, axis], 2.0 ** -29)):
             lo, hi = _exact_errors(vals, cnt, lsb)
             assert Fraction(-1, 2) <= lo and hi <= Fraction(1, 2)
-    fast = ic.ImuEncoder()
+    fast = ice.ImuEncoder()
     smooth_dt, smooth_dv = np.round(dt * 2 ** 50) / 2 ** 50, dv
     a = fast.quantise_batch(smooth_dt, smooth_dv)
-    b = ic.ImuEncoder()
+    b = ice.ImuEncoder()
     rows = [b.quantise(x, y) for x, y in zip(smooth_dt, smooth_dv)]
     assert (a[0] == np.array([r[0] for r in rows])).all() and fast.residual_lsb == b.residual_lsb
 
 
 def test_encoder_saturates_and_flags() -> None:
-    enc = ic.ImuEncoder()
+    enc = ice.ImuEncoder()
     c = enc.encode(3, 15_000_000, (1.0, 0.0, -1.0), (0.0, -10.0, 1.0))
     assert c.dtheta == (2 ** 31 - 1, 0, -(2 ** 31)) and c.dv == (0, -(2 ** 31), 2 ** 29)
     st_ = ic.ImuStatus(c.status)
     assert ic.ImuStatus.GYRO_SATURATED in st_ and ic.ImuStatus.ACCEL_SATURATED in st_
     assert ic.ImuStatus.GYRO_VALID in st_
     assert ic.encode_fd_counts(c)
-    dt, dv, sat = ic.ImuEncoder().quantise_batch(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+    dt, dv, sat = ice.ImuEncoder().quantise_batch(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
                                                  np.zeros((2, 3)))
     assert sat.tolist() == [0, int(ic.ImuStatus.GYRO_SATURATED)] and dt[1, 0] == 2 ** 31 - 1
     with pytest.raises(ProtocolError):
@@ -384,7 +432,7 @@ def test_encoder_saturates_and_flags() -> None:
 
 
 def test_encoder_scalar_constant_run() -> None:
-    enc = ic.ImuEncoder()
+    enc = ice.ImuEncoder()
     x = 0.1 * 2.0 ** -29
     sent = 0
     for i in range(1, 20001):
@@ -398,32 +446,41 @@ def test_encoder_scalar_constant_run() -> None:
 
 def test_frame_bits_by_hand() -> None:
     # Classic, 11-bit ID, s data bytes: 34 + 8s bits SOF..CRC, floor((33 + 8s)/4) stuff bits, 10 tail, 3 IFS.
-    assert ic.classic_frame_bits(8) == 34 + 64 + 24 + 10 + 3 == 135
-    assert ic.classic_frame_bits(5) == 34 + 40 + 18 + 13 == 105
-    assert ic.classic_frame_bits(7) == 34 + 56 + 22 + 13 == 125
-    assert ic.classic_frame_bits(8, extended=True) == 54 + 64 + 29 + 13 == 160
+    assert bl.classic_frame_bits(8) == 34 + 64 + 24 + 10 + 3 == 135
+    assert bl.classic_frame_bits(5) == 34 + 40 + 18 + 13 == 105
+    assert bl.classic_frame_bits(7) == 34 + 56 + 22 + 13 == 125
+    assert bl.classic_frame_bits(8, extended=True) == 54 + 64 + 29 + 13 == 160
     # FD, 64 bytes: nominal 17 + 4 stuff + 13; data 1 + 4 + 512 + (133 - 4) + 4 + 21 + 7.
-    assert ic.fd_frame_bits(64) == (34, 678)
+    assert bl.fd_frame_bits(64) == (34, 678)
     # FD, 8 bytes: stuff total floor((17 + 69 - 1)/4) = 21; CRC-17 with 6 fixed stuff bits.
-    assert ic.fd_frame_bits(8) == (34, 69 + 17 + 4 + 17 + 6)
+    assert bl.fd_frame_bits(8) == (34, 69 + 17 + 4 + 17 + 6)
 
 
 def test_bus_load_by_hand() -> None:
     classic = 200 * (3 * 135 + 2 * 105 + 125) / 1e6
-    assert classic == pytest.approx(0.148, abs=1e-12) and ic.bus_load("classic") == pytest.approx(classic)
-    assert ic.bus_load("classic") <= 0.15
-    assert ic.bus_load("fd", data_bitrate=5e6) == pytest.approx(200 * (34e-6 + 678 / 5e6))
-    assert ic.bus_load("fd", data_bitrate=5e6) == pytest.approx(0.03392)
-    assert ic.bus_load("fd", data_bitrate=2e6) == pytest.approx(0.0746)
-    assert ic.bus_load("fd") == pytest.approx(200 * 712e-6)
-    assert ic.bus_load("classic", nominal_bitrate=500e3) == pytest.approx(0.296)
+    assert classic == pytest.approx(0.148, abs=1e-12) and bl.bus_load("classic") == pytest.approx(classic)
+    assert bl.bus_load("classic") <= 0.15
+    assert bl.bus_load("fd", data_bitrate=5e6) == pytest.approx(200 * (34e-6 + 678 / 5e6))
+    assert bl.bus_load("fd", data_bitrate=5e6) == pytest.approx(0.03392)
+    assert bl.bus_load("fd", data_bitrate=2e6) == pytest.approx(0.0746)
+    assert bl.bus_load("fd") == pytest.approx(200 * 712e-6)
+    assert bl.bus_load("classic", nominal_bitrate=500e3) == pytest.approx(0.296)
 
 
 def test_sequence_of_random_samples_through_both_framings() -> None:
     rnd = random.Random(3)
-    r = ic.ClassicReassembler(0x7F0)
+    r = icc.ClassicReassembler(0x7F0)
     for seq in range(300):
         c = ic.ImuCounts(seq, rnd.randrange(2 ** 48), tuple(rnd.randrange(-2 ** 31, 2 ** 31) for _ in range(3)),
                          tuple(rnd.randrange(-2 ** 31, 2 ** 31) for _ in range(3)), rnd.randrange(2 ** 16))
-        assert [r.feed_counts(i, d) for i, d in ic.encode_classic_counts(c, 0x7F0)][-1] == c
+        assert [r.feed_counts(i, d) for i, d in icc.encode_classic_counts(c, 0x7F0)][-1] == c
         assert ic.decode_fd_counts(ic.encode_fd_counts(c)) == c
+
+
+def test_moved_names_still_reachable_from_imu_can() -> None:
+    """Callers' ``imu_can.X`` keeps working for the names that moved to the companion modules."""
+    from protocols import imu_can_dbc
+    assert ic.ClassicReassembler is icc.ClassicReassembler and ic.encode_classic_counts is icc.encode_classic_counts
+    assert ic.ImuEncoder is ice.ImuEncoder and ic.bus_load is bl.bus_load and ic.dbc_text is imu_can_dbc.dbc_text
+    with pytest.raises(AttributeError):
+        ic.no_such_name
