@@ -267,7 +267,7 @@ def cmd_sweep(a) -> None:
 
 # -- the QEMU guest --------------------------------------------------------------------------------
 def proc_sampler(out: str) -> None:
-    """Guest side: every 1 s, utime+stime of each ``hil.cli`` / receiver process; written at SIGINT/SIGTERM."""
+    """Guest side: every 1 s, utime+stime of each ``services.cli`` / receiver process; written at SIGINT/SIGTERM."""
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
@@ -282,8 +282,8 @@ def proc_sampler(out: str) -> None:
             except OSError:
                 continue
             args = [x.decode() for x in cmd if x]
-            if "hil.cli" in args:
-                name = args[args.index("hil.cli") + 1]
+            if "services.cli" in args:
+                name = args[args.index("services.cli") + 1]
             elif any(x.endswith("mavlink_receiver.py") for x in args):
                 name = "mavlink-receiver"
             else:

@@ -1,62 +1,31 @@
-"""The ``qhil`` command: one entry point, one subcommand per job.
+"""The navigation core's subcommands of ``qhil``: ``reproduce``, ``benchmark`` and ``sweep``.
 
     qhil reproduce --out DIR [--realisations N] [--duration SECONDS] [--seed N]
                    [--noise-convention density|per-sample] [--calibration running|window|both]
                    [--mechanisation euler|quaternion] [--scenario FILE] [--no-matrix] [--workers N]
-    qhil benchmark           speed and memory figures of the navigation core
-    qhil run | imu | cold-atom | altimeter | navigator   the services (see services/commands.py)
+    qhil benchmark [--realisations N] [--full-study]
+    qhil sweep ...   a sweep file of cases x realisations (options: hil/sweep_cli.py)
+
+The ``qhil`` entry point is :func:`services.cli.main`, which adds these to the
+services' subcommands (the layers point one way: this module knows nothing of
+``services/``).  ``python -m hil.cli`` runs these alone (the benchmark's full
+study starts ``reproduce`` that way).  Importing this module is cheap: a command's
+parser is built, and the core (numba, scipy) imported, only when that command runs.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import shlex
 import sys
-import time
-from pathlib import Path
 
-from hil.kernel import CAL_MODES
-from hil.strapdown import MECHANISATIONS
+COMMANDS = {"reproduce": "run the Monte Carlo study of Wright et al. 2022 and write a report",
+            "benchmark": "speed and memory figures of the navigation core",
+            "sweep": "run a sweep file of cases x realisations on every core or a Dask scheduler; Parquet results"}
+"""Subcommand -> its one-line help."""
 
 
 def _reproduce(args) -> int:
-    from tqdm import tqdm
-
-    from hil import montecarlo as mc
-    from hil import report, scenario
-    scn = scenario.load(args.scenario)
-    t_start = time.time()
-    print(f"qhil reproduce: computing the truth of {scn.name} ...", file=sys.stderr)
-    flight = mc.Flight(scn, args.duration)
-    cases = mc.paper_cases(scn, args.calibration, args.mechanisation, args.noise_convention)
-    if not args.no_matrix:
-        for conv in ("density", "per-sample"):
-            for mode in ("none", "running", "window", "both"):
-                base = cases[0] if mode == "none" else cases[1]
-                nav = dataclasses.replace(base.navigator, noise_convention=conv, calibration=mode)
-                name = "uncalibrated" if mode == "none" else "calibrated_perfect"
-                cases.append(mc.Case(f"matrix/{conv}/{mode}/{name}", nav, base.cold_atom, f"{conv}, {mode}"))
-    runs = mc.unique_runs(cases) * args.realisations
-    with tqdm(total=runs, desc="navigation runs", unit="run", file=sys.stderr) as bar:
-        results = mc.run_study(flight, cases, args.realisations, args.seed, args.workers, bar.update)
-    d = flight.trajectory.state([0.0, flight.duration_s])
-    dist = float(report.earth.horizontal_error(d["lat"][1], d["lon"][1], 0.0, d["lat"][0], d["lon"][0]))
-    meta = {"command": "qhil " + " ".join(shlex.quote(a) for a in sys.argv[1:]), "realisations": args.realisations,
-            "seed": args.seed, "duration_s": flight.duration_s, "distance_km": dist / 1e3,
-            "route": scn.route.path, "mechanisation": args.mechanisation,
-            "noise_convention": args.noise_convention, "calibration": args.calibration,
-            "workers": args.workers, "navigation_runs": runs, "wall_s": time.time() - t_start,
-            "scenario": scn.name}
-    out = Path(args.out)
-    report.write(out, results, meta, flight)
-    unc, cal = results["uncalibrated"].mean[-1], results["calibrated_perfect"].mean[-1]
-    print(f"\nMean horizontal error after {flight.duration_s / 60:.1f} min over {args.realisations} realisations:")
-    print(f"  uncalibrated                {unc:10.1f} m")
-    print(f"  calibrated (perfect sensor) {cal:10.1f} m   (factor {unc / cal:.2f})")
-    for c in report.claims(results):
-        print(f"  [{c[3]:>10}] {c[0]}")
-    print(f"Wrote {out / 'results.json'}, {out / 'REPORT.md'} and the figures in {time.time() - t_start:.0f} s.")
-    return 0
+    from hil.sweep_cli import reproduce  # the shipped paper-study sweep, then REPORT.md
+    return reproduce(args)
 
 
 def _benchmark(args) -> int:
@@ -64,10 +33,9 @@ def _benchmark(args) -> int:
     return benchmark.main(args)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="qhil", description="Hardware-in-the-loop emulator for quantum-aided inertial navigation")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("reproduce", help="run the Monte Carlo study of Wright et al. 2022 and write a report")
+def _add_reproduce(p: argparse.ArgumentParser) -> None:
+    from hil.kernel import CAL_MODES
+    from hil.strapdown import MECHANISATIONS
     p.add_argument("--out", required=True, help="output directory for results.json, REPORT.md and figures")
     p.add_argument("--realisations", type=int, default=50, help="realisations per case (default 50)")
     p.add_argument("--duration", type=float, default=None, help="flight duration in s (default: to the destination)")
@@ -77,17 +45,45 @@ def main(argv=None) -> int:
     p.add_argument("--calibration", choices=[m for m in CAL_MODES if m != "none"], default="both")
     p.add_argument("--mechanisation", choices=list(MECHANISATIONS), default="euler")
     p.add_argument("--no-matrix", action="store_true", help="skip the noise-convention x calibration-mode matrix")
-    p.add_argument("--workers", type=int, default=2, help="worker threads (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     p.set_defaults(func=_reproduce)
-    b = sub.add_parser("benchmark", help="speed and memory figures of the navigation core")
+
+
+def _add_benchmark(b: argparse.ArgumentParser) -> None:
     b.add_argument("--realisations", type=int, default=50)
     b.add_argument("--full-study", action="store_true", help="also time the whole reproduce with 50 realisations")
     b.set_defaults(func=_benchmark)
+
+
+def _add_sweep(p: argparse.ArgumentParser) -> None:
     from hil.sweep_cli import add_arguments  # qhil sweep: hil/sweep_cli.py
-    add_arguments(sub.add_parser("sweep", help="run a sweep file of cases x realisations on every core or a Dask "
-                                               "scheduler; Parquet results"))
-    from services.commands import add_commands
-    add_commands(sub)
+    add_arguments(p)
+
+
+def add_commands(sub, only: str | None = None) -> None:
+    """Register ``reproduce``, ``benchmark`` and ``sweep`` on an argparse ``add_subparsers`` object.
+
+    ``only``: the command being run; the others get only their name and help (enough for
+    ``qhil --help``), so that building the parser imports nothing heavy.  None: all in full.
+    """
+    for name, add in (("reproduce", _add_reproduce), ("benchmark", _add_benchmark), ("sweep", _add_sweep)):
+        p = sub.add_parser(name, help=COMMANDS[name])
+        if only is None or only == name:
+            add(p)
+
+
+def command_of(argv) -> str:
+    """The subcommand named on a command line (its first word that is not an option); "" if none,
+    which as ``add_commands``' ``only`` builds no command in full (``qhil --help``)."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
+def run_parsed(parser: argparse.ArgumentParser, argv) -> int:
+    """Parse ``argv``, check the options every command shares, run the command.
+
+    A :class:`ValueError` from the command (a bad option or file found late) is one
+    line on stderr and exit code 2.
+    """
     args = parser.parse_args(argv)
     if getattr(args, "realisations", 1) < 1:
         parser.error("--realisations must be at least 1")
@@ -98,6 +94,14 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"qhil: {exc}", file=sys.stderr)
         return 2
+
+
+def main(argv=None) -> int:
+    """``python -m hil.cli``: the core's subcommands alone (the full ``qhil`` is :func:`services.cli.main`)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = argparse.ArgumentParser(prog="python -m hil.cli", description="The navigation core's commands of qhil")
+    add_commands(parser.add_subparsers(dest="command", required=True), command_of(argv))
+    return run_parsed(parser, argv)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,12 @@ misalignment delta-R per realisation (eq. 14).  Outside its dynamic range (any
 axis of the true rate or specific force beyond the limit during the window) it
 returns a null measurement.
 
-Optionally the noise figures come from the interferometer phase model of
-eqs. 1-2 (:class:`PhaseModel`).
+The noise figures are the configuration's ``gyro_noise`` and ``accel_noise``.
+:class:`PhaseModel` (the interferometer phase model of eqs. 1-2) is a standalone
+model: it computes the per-measurement sigmas that a given atom number, contrast,
+phase noise and pulse separation imply, but nothing feeds them into the sensor
+model or a scenario; to use them, put its :meth:`PhaseModel.sigmas` into the
+cold-atom configuration's noise figures.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ from hil.rotation import small_angle_dcm
 
 @dataclass(frozen=True)
 class PhaseModel:
-    """Interferometer parameters of eqs. 1-2.
+    """Interferometer parameters of eqs. 1-2 (a standalone model: see the module docstring).
 
     k_eff rad/m (two-photon Raman wave number, 4 pi / 780 nm for Rb-87 by default);
     T s (pulse separation); atoms: mean atom number N; contrast: eta;

@@ -86,14 +86,6 @@ def radii_gravity(sin_lat, h):
 
 
 @njit(cache=True)
-def earth_rate_ned(lat, out):
-    """Earth rotation rate resolved in NED, rad/s: Omega (cos lat, 0, -sin lat) (paper, below eq. 6)."""
-    out[0] = OMEGA_IE * math.cos(lat)
-    out[1] = 0.0
-    out[2] = -OMEGA_IE * math.sin(lat)
-
-
-@njit(cache=True)
 def transport_rate_ned(lat, h, vn, ve, out):
     """Transport rate omega_en^n, rad/s, from NED velocity (m/s) at (lat rad, h m): paper eq. 7."""
     rn, re = radii(lat)

@@ -6,7 +6,11 @@ with b the static biases (rad/s, m/s^2), M the scale-factor (diagonal) and
 non-orthogonality (off-diagonal) matrix, and w white noise, all drawn once per
 realisation except w, drawn per sample.
 
-Noise convention (see DESIGN.md, "Where the paper is ambiguous"):
+Noise convention.  The paper is ambiguous here: Table 1 (Section 4.2) gives the
+measurement noise in units of a density (micro-g/sqrt(Hz), micro-rad/s/sqrt(Hz)), while
+the text after eqs. 3-4 says only that the noise sigma is proportional to sqrt(dt)
+at the 200 Hz integration rate.  Both readings are offered (the README's study
+table shows what each gives):
 - ``density`` (default, physically standard): the Table 1 figure N is a noise
   density (rad/s/sqrt(Hz), m/s^2/sqrt(Hz)); an increment's sigma is N sqrt(dt)
   (angle / velocity random walk).

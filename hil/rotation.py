@@ -19,38 +19,6 @@ from numba import njit
 
 
 @njit(cache=True)
-def euler_to_dcm(roll, pitch, yaw, out):
-    """Write C_b^n (3x3) for Euler angles (rad) into ``out``."""
-    sr, cr = math.sin(roll), math.cos(roll)
-    sp, cp = math.sin(pitch), math.cos(pitch)
-    sy, cy = math.sin(yaw), math.cos(yaw)
-    out[0, 0] = cp * cy
-    out[0, 1] = sr * sp * cy - cr * sy
-    out[0, 2] = cr * sp * cy + sr * sy
-    out[1, 0] = cp * sy
-    out[1, 1] = sr * sp * sy + cr * cy
-    out[1, 2] = cr * sp * sy - sr * cy
-    out[2, 0] = -sp
-    out[2, 1] = sr * cp
-    out[2, 2] = cr * cp
-
-
-@njit(cache=True)
-def quat_to_dcm(q, out):
-    """Write C(q) (3x3) for a unit quaternion q = (w, x, y, z) into ``out``."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    out[0, 0] = w * w + x * x - y * y - z * z
-    out[0, 1] = 2.0 * (x * y - w * z)
-    out[0, 2] = 2.0 * (x * z + w * y)
-    out[1, 0] = 2.0 * (x * y + w * z)
-    out[1, 1] = w * w - x * x + y * y - z * z
-    out[1, 2] = 2.0 * (y * z - w * x)
-    out[2, 0] = 2.0 * (x * z - w * y)
-    out[2, 1] = 2.0 * (y * z + w * x)
-    out[2, 2] = w * w - x * x - y * y + z * z
-
-
-@njit(cache=True)
 def euler_to_quat(roll, pitch, yaw, out):
     """Write q_nb (w, x, y, z) for Euler angles (rad) into ``out``."""
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
@@ -70,26 +38,6 @@ def quat_to_euler(q, out):
     s = 2.0 * (w * y - z * x)
     out[1] = math.asin(max(-1.0, min(1.0, s)))
     out[2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-@njit(cache=True)
-def rotvec_to_quat(rx, ry, rz, out):
-    """Write the quaternion of rotation vector (rx, ry, rz), rad, into ``out``.
-
-    Uses the series of sin(x/2)/x below 1e-4 rad, exact to double precision.
-    """
-    a2 = rx * rx + ry * ry + rz * rz
-    if a2 < 1e-8:
-        c = 1.0 - a2 / 8.0
-        s = 0.5 - a2 / 48.0
-    else:
-        a = math.sqrt(a2)
-        c = math.cos(0.5 * a)
-        s = math.sin(0.5 * a) / a
-    out[0] = c
-    out[1] = s * rx
-    out[2] = s * ry
-    out[3] = s * rz
 
 
 @njit(cache=True, inline="always")
@@ -113,7 +61,10 @@ def quat_to_dcm_t(w, x, y, z):
 
 @njit(cache=True, inline="always")
 def rotvec_to_quat_t(rx, ry, rz):
-    """Quaternion (w, x, y, z) of a rotation vector (rad) as a 4-tuple (no allocation)."""
+    """Quaternion (w, x, y, z) of a rotation vector (rad) as a 4-tuple (no allocation).
+
+    Uses the series of sin(x/2)/x below 1e-4 rad, exact to double precision.
+    """
     a2 = rx * rx + ry * ry + rz * rz
     if a2 < 1e-8:
         c = 1.0 - a2 / 8.0
@@ -134,15 +85,6 @@ def quat_mul_t(p0, p1, p2, p3, q0, q1, q2, q3):
             p0 * q3 + p1 * q2 - p2 * q1 + p3 * q0)
 
 
-@njit(cache=True)
-def quat_mul(p, q, out):
-    """Write the Hamilton product p * q into ``out`` (``out`` must not alias p or q)."""
-    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
-    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
-    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
-    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
-
-
 def euler_to_dcm_v(roll, pitch, yaw):
     """C_b^n for arrays of Euler angles (rad); returns shape (..., 3, 3)."""
     roll, pitch, yaw = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (roll, pitch, yaw)))
@@ -160,19 +102,6 @@ def euler_to_dcm_v(roll, pitch, yaw):
     c[..., 2, 1] = sr * cp
     c[..., 2, 2] = cr * cp
     return c
-
-
-def euler_to_quat_v(roll, pitch, yaw):
-    """q_nb (w, x, y, z) for arrays of Euler angles (rad); returns shape (..., 4)."""
-    cr, sr = np.cos(0.5 * np.asarray(roll)), np.sin(0.5 * np.asarray(roll))
-    cp, sp = np.cos(0.5 * np.asarray(pitch)), np.sin(0.5 * np.asarray(pitch))
-    cy, sy = np.cos(0.5 * np.asarray(yaw)), np.sin(0.5 * np.asarray(yaw))
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=-1)
 
 
 def quat_to_euler_v(q):

@@ -1,5 +1,5 @@
-"""The service subcommands of ``qhil``: run, imu, cold-atom, altimeter, navigator, router, record,
-recover, replay, export-can, faults.
+"""The service subcommands of ``qhil`` (the entry point is :mod:`services.cli`): run, faults, imu,
+cold-atom, altimeter, router, navigator, record, recover, replay, export-can.
 
 Every command takes the same options where they apply:
 
@@ -22,6 +22,10 @@ Every command takes the same options where they apply:
 
 A bad option fails at start-up with one line (exit code 2).  SIGINT and SIGTERM
 stop a service cleanly: sessions closed, files finished, exit code 0.
+
+Each command's parser is built by its own ``_add_*`` function, and only for the
+command being run (:func:`add_commands`' ``only``), so that start-up imports only
+what that command needs; the handlers ``_cmd_*`` import the rest.
 """
 from __future__ import annotations
 
@@ -30,8 +34,17 @@ import sys
 import threading
 from pathlib import Path
 
-DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
-DEFAULT_MAVLINK = "udpout:127.0.0.1:14550"
+from services.common import DEFAULT_RATE_HZ
+from services.connections import DEFAULT_MAVLINK, DEFAULT_ZENOH
+
+EMBEDDED_SPEED = 200.0
+"""``qhil run``'s default speed factor (the embedded pipeline runs faster than real time)."""
+POLL_S = 0.1
+"""Wall seconds between a waiting command's checks of its stop event (record, router)."""
+QUIET_S = 1.0
+"""``qhil record --until-done``: wall seconds without a new message, after every emulator is done, before it stops."""
+DEFAULT_FLUSH_PERIOD_S = 0.5
+"""``qhil record``: wall seconds between chunk flushes (the most a SIGKILL can lose)."""
 
 
 def _common(p: argparse.ArgumentParser, zenoh_default: str | None = DEFAULT_ZENOH, speed: float = 1.0) -> None:
@@ -80,9 +93,9 @@ def _stop_event() -> threading.Event:
 def _cmd_imu(args) -> int:
     from hil.montecarlo import Flight
     from services.connections import CanLink, parse_can
-    from services.emulators import ImuEmulator, fault_config
+    from services.emulators import ImuEmulator
     options, scn = _options(args), _scenario(args)
-    faults = fault_config(_faults(args))
+    faults = _faults(args)
     parse_can(args.can)
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
@@ -113,8 +126,8 @@ def _cmd_zenoh_emulator(args, make) -> int:
 
 
 def _cmd_cold_atom(args) -> int:
-    from services.emulators import ColdAtomEmulator, fault_config
-    faults = fault_config(_faults(args))
+    from services.emulators import ColdAtomEmulator
+    faults = _faults(args)
     return _cmd_zenoh_emulator(args, lambda flight, options, session: ColdAtomEmulator(flight, options, session, faults))
 
 
@@ -125,16 +138,14 @@ def _cmd_altimeter(args) -> int:
 
 def _cmd_router(args) -> int:
     import time
-    from services.common import install_signal_handlers
     from services.connections import open_zenoh
-    stop = threading.Event()
-    install_signal_handlers(stop)
+    stop = _stop_event()
     with open_zenoh(zenoh_endpoint(args), args.zenoh_listen, args.zenoh_config, args.zenoh_allow_remote,
                     mode="router") as session:
         print(f"qhil router: Zenoh router {session.zid()} listening on "
               f"{zenoh_endpoint(args) or 'the --zenoh-config endpoints'} (Ctrl-C to stop)", file=sys.stderr, flush=True)
         t0 = time.monotonic()
-        while not stop.wait(0.2):
+        while not stop.wait(POLL_S):
             if args.max_wall and time.monotonic() - t0 >= args.max_wall:
                 break
     return 0
@@ -238,13 +249,13 @@ def _cmd_record(args) -> int:
         t0 = time.monotonic()
         last_n, last_change = 0, time.monotonic()
         try:
-            while not stop.wait(0.1):
+            while not stop.wait(POLL_S):
                 now = time.monotonic()
                 if args.max_wall and now - t0 >= args.max_wall:
                     break
                 if rec.received != last_n:
                     last_n, last_change = rec.received, now
-                if watch is not None and watch.finished(expect) and now - last_change > 1.0:
+                if watch is not None and watch.finished(expect) and now - last_change > QUIET_S:
                     break
         finally:
             if watch is not None:
@@ -345,14 +356,12 @@ def _fault_options(p: argparse.ArgumentParser) -> None:
 
 
 def _faults(args):
-    """The run's faults: ``--faults FILE`` ([faults] table), then ``--fault KEY=VALUE`` items, then
-    the legacy ``--imu-drop-every`` / ``--imu-corrupt-every`` (alone: the legacy ImuFaults)."""
+    """The run's :class:`services.faults.FaultConfig`: ``--faults FILE`` ([faults] table), then
+    ``--fault KEY=VALUE`` items, then ``--imu-drop-every`` / ``--imu-corrupt-every`` (``qhil run``'s
+    short forms of ``imu_drop_every`` / ``imu_corrupt_every``)."""
     from services.connections import ConfigError
-    from services.emulators import ImuFaults
     from services.faults import FaultConfig
     drop, corrupt = getattr(args, "imu_drop_every", 0), getattr(args, "imu_corrupt_every", 0)
-    if not args.fault and not args.faults:
-        return ImuFaults(drop, corrupt)
     try:
         base = FaultConfig.from_toml(args.faults) if args.faults else FaultConfig()
         items = list(args.fault or [])
@@ -378,27 +387,26 @@ def _cmd_faults(args) -> int:
     return 1 if bad else 0
 
 
-def add_commands(sub) -> None:
-    """Register the service subcommands on an argparse ``add_subparsers`` object."""
-    from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
-    r = sub.add_parser("run", help="the whole pipeline: emulators, navigator, MAVLink out; a summary and a plot")
-    _common(r, zenoh_default=None, speed=200.0)
+def _add_run(r: argparse.ArgumentParser) -> None:
+    _common(r, zenoh_default=None, speed=EMBEDDED_SPEED)
     r.add_argument("--can", default=None, help="INTERFACE:CHANNEL; absent = embedded default (virtual bus, one process)")
     r.add_argument("--mavlink", default=DEFAULT_MAVLINK, help=f"MAVLink output (default {DEFAULT_MAVLINK})")
     r.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
-    r.add_argument("--rate", type=float, default=10.0, help="solution rate in Hz (default 10)")
+    r.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help=f"solution rate in Hz (default {DEFAULT_RATE_HZ:g})")
     r.add_argument("--record", default=None, help="record every bus to this MCAP file")
     r.add_argument("--imu-drop-every", type=int, default=0, metavar="N",
-                   help="embedded: do not send every Nth IMU sample (a lost frame; default 0 = off)")
+                   help="do not send every Nth IMU sample (a lost frame; the fault imu_drop_every; default 0 = off)")
     r.add_argument("--imu-corrupt-every", type=int, default=0, metavar="M",
-                   help="embedded: flip one payload bit of every Mth IMU sample (a CRC failure; default 0 = off)")
+                   help="flip one payload bit of every Mth IMU sample (a CRC failure; the fault imu_corrupt_every; "
+                        "default 0 = off)")
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
     _checkpoint_options(r)
     _fault_options(r)
     r.set_defaults(func=_cmd_run)
 
-    fm = sub.add_parser("faults", help="the fault matrix: each fault kind through the embedded pipeline, a table")
+
+def _add_faults(fm: argparse.ArgumentParser) -> None:
     fm.add_argument("--duration", type=float, default=120.0, help="scenario seconds per run (default 120)")
     fm.add_argument("--speed", type=float, default=100.0, help="speed factor (default 100)")
     fm.add_argument("--seed", type=int, default=1, help="seed of the sensors' errors and of the faults (default 1)")
@@ -408,29 +416,37 @@ def add_commands(sub) -> None:
     fm.add_argument("--out", default=None, help="keep the runs' MCAP recordings in this directory")
     fm.set_defaults(func=_cmd_faults)
 
-    i = sub.add_parser("imu", help="IMU emulator: 200 Hz increments on CAN")
+
+def _add_imu(i: argparse.ArgumentParser) -> None:
     _common(i)
     i.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     i.add_argument("--framing", choices=("fd", "classic"), default="fd")
-    i.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+    _zenoh_listen(i)
     _fault_options(i)
     i.set_defaults(func=_cmd_imu)
-    for name, func, text in (("cold-atom", _cmd_cold_atom, "cold-atom sensor emulator: window measurements on Zenoh"),
-                             ("altimeter", _cmd_altimeter, "altimeter emulator: altitude on Zenoh")):
-        e = sub.add_parser(name, help=text)
-        _common(e)
-        e.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
-        if name == "cold-atom":
-            _fault_options(e)
-        e.set_defaults(func=func)
 
-    ro = sub.add_parser("router", help="a Zenoh router on 127.0.0.1 that the services connect to "
-                                       "(any of them may then die and come back without cutting the others off)")
+
+def _add_cold_atom(e: argparse.ArgumentParser) -> None:
+    _common(e)
+    _zenoh_listen(e)
+    _fault_options(e)
+    e.set_defaults(func=_cmd_cold_atom)
+
+
+def _add_altimeter(e: argparse.ArgumentParser) -> None:
+    _common(e)
+    _zenoh_listen(e)
+    e.set_defaults(func=_cmd_altimeter)
+
+
+def _add_router(ro: argparse.ArgumentParser) -> None:
     _common(ro)
     ro.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
     ro.set_defaults(func=_cmd_router, zenoh_listen=True)
 
-    n = sub.add_parser("navigator", help="navigator: CAN + Zenoh in, MAVLink + Zenoh out")
+
+def _add_navigator(n: argparse.ArgumentParser) -> None:
+    from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
     _common(n)
     n.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     n.add_argument("--mavlink", default=None, help="MAVLink output, e.g. udpout:127.0.0.1:14550")
@@ -438,39 +454,41 @@ def add_commands(sub) -> None:
     n.add_argument("--mavlink-allow-remote", action="store_true", help="allow a non-loopback MAVLink address")
     n.add_argument("--system-id", type=int, default=DEFAULT_SYSTEM_ID)
     n.add_argument("--component-id", type=int, default=DEFAULT_COMPONENT_ID)
-    n.add_argument("--rate", type=float, default=10.0, help="solution rate in Hz (default 10)")
+    n.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help=f"solution rate in Hz (default {DEFAULT_RATE_HZ:g})")
     n.add_argument("--listen", dest="zenoh_listen", action="store_true",
                    help="listen on --zenoh (the emulators connect to it)")
-    n.add_argument("--without", action="append", choices=("cold-atom-emulator", "altimeter-emulator"),
-                   help="do not wait for this emulator (navigate without it)")
+    _without(n, "do not wait for this emulator (navigate without it)")
     n.add_argument("--out", default=None, help="directory to save the solutions and received inputs (navigator.npz)")
     _checkpoint_options(n)
     n.set_defaults(func=_cmd_navigator)
 
 
-    rc = sub.add_parser("record", help="record every CAN frame, Zenoh sample (qhil/**) and MAVLink packet to MCAP")
+def _add_record(rc: argparse.ArgumentParser) -> None:
     _common(rc)
     rc.add_argument("file", help="MCAP file to write")
     rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
-    rc.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+    _zenoh_listen(rc)
     rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
-    rc.add_argument("--rate", type=float, default=10.0, help="the navigator's solution rate in Hz, for replay (default 10)")
-    rc.add_argument("--without", action="append", choices=("cold-atom-emulator", "altimeter-emulator"),
-                    help="an emulator the navigator runs without (for replay)")
+    rc.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
+                    help=f"the navigator's solution rate in Hz, for replay (default {DEFAULT_RATE_HZ:g})")
+    _without(rc, "an emulator the navigator runs without (for replay)")
     rc.add_argument("--until-done", action="store_true",
-                    help="stop once every emulator reported done and the buses were quiet for 1 s")
+                    help=f"stop once every emulator reported done and the buses were quiet for {QUIET_S:g} s")
     rc.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
-    rc.add_argument("--flush-period", type=float, default=0.5,
-                    help="seconds between chunk flushes: the most a SIGKILL can lose (default 0.5)")
+    rc.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S,
+                    help=f"seconds between chunk flushes: the most a SIGKILL can lose (default {DEFAULT_FLUSH_PERIOD_S:g})")
     _fault_options(rc)  # the emulators' fault configuration, for the recording's metadata
     rc.set_defaults(func=_cmd_record)
 
-    rv = sub.add_parser("recover", help="salvage a recording whose recorder died (up to its last chunk)")
+
+def _add_recover(rv: argparse.ArgumentParser) -> None:
     rv.add_argument("broken")
     rv.add_argument("fixed")
     rv.set_defaults(func=_cmd_recover)
 
-    rp = sub.add_parser("replay", help="put a recording back on the buses, or --check it against the navigator core")
+
+def _add_replay(rp: argparse.ArgumentParser) -> None:
+    from services.replayer import DEFAULT_TOL_ATTITUDE_RAD, DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS
     rp.add_argument("file", help="MCAP recording")
     rp.add_argument("--check", action="store_true",
                     help="run the current navigator core over the recorded inputs and compare with the recorded "
@@ -478,7 +496,6 @@ def add_commands(sub) -> None:
     rp.add_argument("--bless", action="store_true",
                     help="with --check: rewrite the recording's solutions with the current core's output")
     rp.add_argument("--out", default=None, help="with --bless: write here instead of in place")
-    from services.replayer import DEFAULT_TOL_ATTITUDE_RAD, DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS
     rp.add_argument("--tol-position", type=float, default=DEFAULT_TOL_POSITION_M,
                     help=f"position tolerance in m (default {DEFAULT_TOL_POSITION_M:g})")
     rp.add_argument("--tol-velocity", type=float, default=DEFAULT_TOL_VELOCITY_MPS,
@@ -490,7 +507,7 @@ def add_commands(sub) -> None:
     rp.add_argument("--speed", type=float, default=1.0, help="replay pace, 1.0 = the scenario's own (default 1)")
     rp.add_argument("--can", default=None, help="INTERFACE:CHANNEL to send the CAN frames on")
     rp.add_argument("--zenoh", default=None, help="Zenoh endpoint to put the samples on, e.g. tcp/127.0.0.1:7447")
-    rp.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+    _zenoh_listen(rp)
     rp.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
     rp.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
     rp.add_argument("--mavlink", default=None, help="MAVLink link to send the recorded packets on")
@@ -499,10 +516,48 @@ def add_commands(sub) -> None:
                     help="stand in for the emulators before a live navigator (tokens, its start epoch, done)")
     rp.set_defaults(func=_cmd_replay)
 
-    ex = sub.add_parser("export-can", help="write a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc")
+
+def _add_export_can(ex: argparse.ArgumentParser) -> None:
     ex.add_argument("file", help="MCAP recording")
     ex.add_argument("out", help="output file; the suffix picks the format")
     ex.add_argument("--clock", choices=("source", "log"), default="source",
                     help="timestamps: scenario time (source, default) or receipt wall time (log)")
     ex.add_argument("--bus", default=None, help="only this bus (the NAME of /can/NAME)")
     ex.set_defaults(func=_cmd_export_can)
+
+
+def _zenoh_listen(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+
+
+def _without(p: argparse.ArgumentParser, text: str) -> None:
+    p.add_argument("--without", action="append", choices=("cold-atom-emulator", "altimeter-emulator"), help=text)
+
+
+COMMANDS = {
+    "run": (_add_run, "the whole pipeline: emulators, navigator, MAVLink out; a summary and a plot"),
+    "faults": (_add_faults, "the fault matrix: each fault kind through the embedded pipeline, a table"),
+    "imu": (_add_imu, "IMU emulator: 200 Hz increments on CAN"),
+    "cold-atom": (_add_cold_atom, "cold-atom sensor emulator: window measurements on Zenoh"),
+    "altimeter": (_add_altimeter, "altimeter emulator: altitude on Zenoh"),
+    "router": (_add_router, "a Zenoh router on 127.0.0.1 that the services connect to "
+                            "(any of them may then die and come back without cutting the others off)"),
+    "navigator": (_add_navigator, "navigator: CAN + Zenoh in, MAVLink + Zenoh out"),
+    "record": (_add_record, "record every CAN frame, Zenoh sample (qhil/**) and MAVLink packet to MCAP"),
+    "recover": (_add_recover, "salvage a recording whose recorder died (up to its last chunk)"),
+    "replay": (_add_replay, "put a recording back on the buses, or --check it against the navigator core"),
+    "export-can": (_add_export_can, "write a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc"),
+}
+"""Subcommand -> (the function that adds its options, its one-line help)."""
+
+
+def add_commands(sub, only: str | None = None) -> None:
+    """Register the service subcommands on an argparse ``add_subparsers`` object.
+
+    ``only``: the command being run; the others get only their name and help (enough for
+    ``qhil --help``), so that building the parser imports nothing heavy.  None: all in full.
+    """
+    for name, (add, text) in COMMANDS.items():
+        p = sub.add_parser(name, help=text)
+        if only is None or only == name:
+            add(p)

@@ -21,6 +21,10 @@ Start-up (all over Zenoh, loopback only):
    (JSON: its last data time and message count), and the navigator finishes once
    all the emulators it expects are done or have gone (token removed).
 
+The emulator side of steps 1, 3 and 4 is :class:`EmulatorStartup` (used by the
+emulators, through :class:`EmulatorRun`, and by ``qhil replay --as-emulators``);
+a CAN send that finds the transmit queue full is retried by :func:`send_with_retry`.
+
 Shutdown on SIGINT/SIGTERM: a shared :class:`threading.Event` stops every loop;
 sessions and files are closed by their context managers; exit code 0.
 """
@@ -38,6 +42,14 @@ KEY_DONE_ALL = "qhil/{vehicle}/clock/done/*"
 EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
 JOIN_LATE_S = 0.1
 """Wall seconds: an emulator joining a run under way skips every item already overdue by more than this."""
+DEFAULT_RATE_HZ = 10.0
+"""The navigator's solution rate (Hz) unless ``--rate`` says otherwise."""
+
+
+class ConfigError(ValueError):
+    """A connection string, option or config file that cannot be used; the message says what to fix.
+
+    (Also importable as ``services.connections.ConfigError``.)"""
 
 
 @dataclass(frozen=True)
@@ -203,11 +215,74 @@ def paced_stream(pacer: Pacer, times_ns, send_range, stop: threading.Event, max_
     return i
 
 
+class EmulatorStartup:
+    """The emulator side of start-up, for one emulator or several that one process stands in for
+    (``qhil replay --as-emulators``): their liveliness tokens, the navigator's epoch, their done messages.
+
+        with EmulatorStartup(session, vehicle, ["imu-emulator"]) as startup:
+            pacer = startup.wait(stop)       # None: stopped, or no epoch in time
+            ...                              # stream, paced by ``pacer``
+            startup.done({"t_end_ns": ..., "count": ...})
+
+    The epoch subscriber is declared before the tokens, so the navigator's first epoch
+    (sent once it sees every token) is not missed; the tokens are undeclared on leaving.
+    ``late`` (after :meth:`wait`): the epoch was first heard after its own time, i.e.
+    this emulator joins a run already under way.
+    """
+
+    def __init__(self, session, vehicle: str, names):
+        self.session, self.vehicle, self.names = session, vehicle, tuple(names)
+        self.late = False
+        self._tokens: list = []
+
+    def __enter__(self) -> "EmulatorStartup":
+        from protocols.zenoh_messages import key_health
+        self._start = StartSignal(self.session, self.vehicle)
+        self._tokens = [self.session.liveliness().declare_token(key_health(self.vehicle, name))
+                        for name in self.names]
+        return self
+
+    def wait(self, stop: threading.Event, timeout_s: float = 120.0) -> Pacer | None:
+        """The pacer once the navigator's epoch arrived; None if stopped or timed out."""
+        pacer = self._start.wait(stop, timeout_s)
+        self.late = pacer is not None and self._start.heard_wall_ns > pacer.epoch_wall_ns
+        return pacer
+
+    def done(self, doc: dict) -> None:
+        """Publish each emulator's done message (``doc``: its last data time and count)."""
+        for name in self.names:
+            publish_json(self.session, KEY_DONE.format(vehicle=self.vehicle, service=name), doc)
+
+    def __exit__(self, *exc) -> None:
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens = []
+
+
+SEND_ATTEMPTS = 100
+SEND_RETRY_S = 0.0005
+"""A CAN send that fails with ``CanOperationError`` (a full transmit queue) is tried again after this
+many seconds, up to :data:`SEND_ATTEMPTS` times in all (about 50 ms) before it counts as a send error."""
+
+
+def send_with_retry(bus, msg, attempts: int = SEND_ATTEMPTS, wait_s: float = SEND_RETRY_S) -> bool:
+    """Send ``msg`` on a python-can ``bus``, retrying on ``CanOperationError``; False if it never went."""
+    import can
+    for _ in range(attempts):
+        try:
+            bus.send(msg)
+            return True
+        except can.CanOperationError:
+            time.sleep(wait_s)
+    return False
+
+
 class EmulatorRun:
     """The life of one emulator: token, wait for the epoch, paced stream, done message.
 
-    ``prepare()`` may be slow (truth computation); it runs before the token is
-    declared, so the navigator does not start the clock before every emulator is ready.
+    The emulator's slow preparation (truth, error draws, fault plans) is done in its
+    constructor, before :meth:`run` declares the token, so the navigator does not
+    start the clock before every emulator is ready.
     """
 
     def __init__(self, name: str, session, options: RunOptions):
@@ -216,19 +291,13 @@ class EmulatorRun:
         self.options = options
 
     def run(self, times_ns, send_range, stop: threading.Event) -> int:
-        start = StartSignal(self.session, self.options.vehicle)
-        token = self.session.liveliness().declare_token(f"qhil/{self.options.vehicle}/health/{self.name}")
-        try:
-            pacer = start.wait(stop)
+        with EmulatorStartup(self.session, self.options.vehicle, [self.name]) as startup:
+            pacer = startup.wait(stop)
             # only a late joiner skips what is overdue; at the start, a thread or process that is slow
             # to get going (a loaded machine at high speed) catches up in batches and skips nothing
-            late = pacer is not None and start.heard_wall_ns > pacer.epoch_wall_ns
-            skipped = first_due(pacer, times_ns) if late else 0
+            skipped = first_due(pacer, times_ns) if startup.late else 0
             end = skipped if pacer is None else paced_stream(pacer, times_ns, send_range, stop, start=skipped)
             self.skipped = skipped
             last = int(times_ns[end - 1]) if end else 0
-            publish_json(self.session, KEY_DONE.format(vehicle=self.options.vehicle, service=self.name),
-                         {"t_end_ns": last, "count": end - skipped, "skipped": skipped})
+            startup.done({"t_end_ns": last, "count": end - skipped, "skipped": skipped})
             return end - skipped
-        finally:
-            token.undeclare()

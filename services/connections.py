@@ -25,10 +25,14 @@ import os
 import re
 from pathlib import Path
 
+from services import zenoh_security
+from services.common import ConfigError  # noqa: F401  (defined beside the start-up code; imported from here)
 
-class ConfigError(ValueError):
-    """A connection string or config file that cannot be used; the message says what to fix."""
 
+DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+"""The Zenoh endpoint the services meet on unless told otherwise (loopback)."""
+DEFAULT_MAVLINK = "udpout:127.0.0.1:14550"
+"""Where ``qhil run`` sends its MAVLink unless told otherwise (loopback, the ground station's usual port)."""
 
 CLIENT_CONNECT_TIMEOUT_MS = 30_000
 """How long a connecting session started before its router or listening peer keeps trying (ms)."""
@@ -179,7 +183,6 @@ def zenoh_config(endpoint: str | None, listen: bool, config_file: str | None = N
     "client", "router") overrides both (``qhil router``).
     """
     import zenoh
-    from services import zenoh_security
     if config_file:
         where = f"--zenoh-config {config_file}"
         if not Path(config_file).is_file():
@@ -261,6 +264,14 @@ def check_mavlink(spec: str, allow_remote: bool = False) -> str:
         return spec
     raise ConfigError(f"--mavlink {spec!r}: expected udpout:127.0.0.1:PORT, udpin:127.0.0.1:PORT, "
                       "tcp:127.0.0.1:PORT or a serial device such as /dev/ttyUSB0,57600")
+
+
+LISTENER_SYSTEM_ID = 255
+"""MAVLink system id of a listening end (the recorder's tap, a test's ground station): 255, the
+ground-control-station convention, distinct from the navigator's
+:data:`protocols.mavlink_mapping.DEFAULT_SYSTEM_ID`."""
+LISTENER_COMPONENT_ID = 190
+"""MAVLink component id of a listening end: ``MAV_COMP_ID_MISSIONPLANNER`` (190)."""
 
 
 def open_mavlink(spec: str, system_id: int, component_id: int, allow_remote: bool = False):

@@ -15,17 +15,18 @@ Monte Carlo study with that seed.  Each is a thin paced loop: encode with
 """
 from __future__ import annotations
 
-import sys
+import logging
 import threading
-from dataclasses import dataclass
 
 import numpy as np
 
 from hil.flight import Flight, realisation_rngs
 from protocols import imu_can, zenoh_messages as zm
-from services.common import EmulatorRun, RunOptions
+from services.common import EmulatorRun, RunOptions, send_with_retry
 from services.faults import FaultConfig, cold_atom_plan, flip_bits, imu_plan, imu_sensor_faults
 
+
+log = logging.getLogger("qhil.emulators")
 
 LINK_DOWN, LINK_UP = -1, -2
 """Timeline entries of :class:`ImuEmulator` that are not transmissions: the CAN link goes down, comes up."""
@@ -39,36 +40,10 @@ def _publisher(session, key: str, msg_type):
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
-@dataclass(frozen=True)
-class ImuFaults:
-    """The original periodic IMU faults (0 = off), kept for ``--imu-drop-every`` / ``--imu-corrupt-every``
-    and the recordings made with them; :meth:`to_config` gives the equivalent
-    :class:`services.faults.FaultConfig` (rules ``imu_drop_every`` / ``imu_corrupt_every``)."""
-    drop_every: int = 0
-    corrupt_every: int = 0
-
-    def __post_init__(self):
-        if self.drop_every < 0 or self.corrupt_every < 0:
-            raise ValueError("IMU fault periods must be >= 0")
-
-    def to_config(self) -> FaultConfig:
-        return FaultConfig(imu_drop_every=self.drop_every, imu_corrupt_every=self.corrupt_every)
-
-    def as_dict(self) -> dict:
-        return {"drop_every": self.drop_every, "corrupt_every": self.corrupt_every}
-
-
-def fault_config(faults) -> FaultConfig:
-    """A :class:`FaultConfig` from None, :class:`ImuFaults` or a FaultConfig."""
-    if faults is None:
-        return FaultConfig()
-    return faults.to_config() if isinstance(faults, ImuFaults) else faults
-
-
 class ImuEmulator:
     """Streams the classical IMU's increments on a CAN bus (``framing`` "fd" or "classic"),
-    optionally with deterministic faults (:class:`services.faults.FaultConfig`, or the legacy
-    :class:`ImuFaults`), drawn from the run's seed.  ``plan`` holds what was injected and
+    optionally with deterministic faults (:class:`services.faults.FaultConfig`), drawn from the
+    run's seed.  ``plan`` holds what was injected and
     ``plan.reference`` the samples a healthy sensor would have sent.  ``link``: the
     :class:`services.connections.CanLink` that ``bus`` belongs to, which the bus-down fault
     takes down and brings up (without one that fault is only a gap in the transmissions)."""
@@ -76,7 +51,7 @@ class ImuEmulator:
     name = "imu-emulator"
 
     def __init__(self, flight: Flight, options: RunOptions, bus, session, framing: str = "fd",
-                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | ImuFaults | None = None,
+                 base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | None = None,
                  link=None):
         if framing not in ("fd", "classic"):
             raise ValueError(f"--framing must be fd or classic, not {framing!r}")
@@ -85,14 +60,14 @@ class ImuEmulator:
         self.base_id = base_id
         self.ids = imu_can.ImuCanIds.from_base(base_id)
         imu = flight.measured_imu(scn.imu.grade, scn.imu.noise_convention, realisation_rngs(options.seed, 0))
-        self.faults = fault_config(faults)
+        self.faults = faults or FaultConfig()
         self.t_ns = flight.imu_t
         dtheta, dv, _, _ = imu_sensor_faults(self.faults, self.t_ns, imu[:, :3], imu[:, 3:])
         self.encoder = imu_can.ImuEncoder()
         dtheta_counts, dv_counts, sat = self.encoder.quantise_batch(dtheta, dv)
         status = int(imu_can.NOMINAL_STATUS) | sat.astype(np.int64)
         self.plan = imu_plan(self.faults, options.seed, self.t_ns, np.hstack([dtheta_counts, dv_counts]), status,
-                             framing)
+                             framing, imu_rate_hz=scn.imu.rate_hz)
         self.dtheta_counts, self.dv_counts = self.plan.counts[:, :3], self.plan.counts[:, 3:]
         self.status = self.plan.status
         self.send_errors = 0
@@ -114,14 +89,8 @@ class ImuEmulator:
         self.link_errors: list[str] = []
 
     def _send(self, msg) -> None:
-        import can
-        for _ in range(100):
-            try:
-                self.bus.send(msg)
-                return
-            except can.CanOperationError:
-                threading.Event().wait(0.0005)
-        self.send_errors += 1
+        if not send_with_retry(self.bus, msg):
+            self.send_errors += 1
 
     def _link_event(self, item: int) -> None:
         """Take the CAN link down or bring it up (a failure is reported, never fatal: the run goes on)."""
@@ -133,7 +102,7 @@ class ImuEmulator:
                 self.bus = self.link.bus
         except Exception as exc:
             self.link_errors.append(str(exc))
-            print(f"{self.name}: CAN link {'down' if item == LINK_DOWN else 'up'} failed: {exc}", file=sys.stderr)
+            log.warning("%s: CAN link %s failed: %s", self.name, "down" if item == LINK_DOWN else "up", exc)
 
     def send_range(self, i: int, j: int) -> None:
         """Timeline entries i..j-1: transmissions of the plan (one sample each: one FD frame or six
@@ -181,7 +150,7 @@ class ColdAtomEmulator:
         misalignment = cfg.draw_misalignment(rngs["misalignment"])
         from hil.cold_atom import observe
         self.m = observe(cfg, flight.windows(cfg), misalignment, rngs["cold_atom_noise"])
-        self.faults = faults if isinstance(faults, FaultConfig) else FaultConfig()
+        self.faults = faults or FaultConfig()
         self.plan = cold_atom_plan(self.faults, options.seed, self.m.t1)
         self.options, self.session = options, session
         keys = zm.VehicleKeys(options.vehicle)

@@ -49,6 +49,9 @@ MATRIX: dict[str, dict] = {
     "ca-sigma": {"ca_sigma_at_s": 20.0, "ca_sigma_gyro": 1e-7, "ca_sigma_accel": 1e-5},
 }
 """Fault name -> ``[faults]`` table, sized for a 120 s flight."""
+START_S = 5.0
+"""Solutions before this scenario time are not counted as a cold-atom dropout: in a healthy run too,
+COLD_ATOM_OK is clear until the first windows have been applied."""
 
 
 @dataclass
@@ -95,7 +98,7 @@ def _detected(name: str, c: dict, flags: np.ndarray, t_sol: np.ndarray, cfg: Fau
     if name == "ca-sigma":
         return c.get("cold_atom_gyro.rejected.sigma", 0) + c.get("cold_atom_accel.rejected.sigma", 0)
     if name == "ca-dropout":
-        return int((~(flags & int(NavFlags.COLD_ATOM_GYRO_OK)).astype(bool) & (t_sol > 5e9)).sum())
+        return int((~(flags & int(NavFlags.COLD_ATOM_GYRO_OK)).astype(bool) & (t_sol > START_S * 1e9)).sum())
     return "-"
 
 
@@ -116,7 +119,7 @@ def run_matrix(duration_s: float = 120.0, speed: float = 100.0, seed: int = 1, n
     from hil import scenario
     from hil.montecarlo import Flight
     from services import recording
-    from services.common import RunOptions
+    from services.common import DEFAULT_RATE_HZ, RunOptions
     from services.pipeline import horizontal_errors, run_embedded
     scn = scenario.load(scenario_name)
     options = RunOptions(speed=speed, duration_s=duration_s, seed=seed)
@@ -133,7 +136,7 @@ def run_matrix(duration_s: float = 120.0, speed: float = 100.0, seed: int = 1, n
             cfg = FaultConfig.from_mapping(MATRIX[name])
             path = out / f"faults-{name}.mcap"
             try:
-                res = run_embedded(scn, options, None, framing, 10.0, str(path), flight=flight, faults=cfg)
+                res = run_embedded(scn, options, None, framing, DEFAULT_RATE_HZ, str(path), flight=flight, faults=cfg)
             except Exception:  # a crash is a result of the matrix, not the end of it
                 log(f"{name}: crashed\n{traceback.format_exc()}")
                 rows.append(Row(name, "?", "?", "?", "?", float("nan"), 1, "?", "crashed"))

@@ -14,7 +14,7 @@ IMU on CAN (sample k, time tag t_k, n samples; ``u_s`` is ``rng(stream s).random
 
 - ``imu_loss_rate`` p: sample k is not sent iff ``u_1[k] < p``.
 - ``imu_burst_rate`` r (bursts/s), ``imu_burst_len`` L: a burst starts at k iff
-  ``u_2[k] < r / 200``; samples k .. k+L-1 are not sent.
+  ``u_2[k] < r / f`` (f: the scenario's IMU rate, Hz); samples k .. k+L-1 are not sent.
 - ``imu_drop_every`` N / ``imu_corrupt_every`` M: the legacy periodic rules
   ((k+1) % N == 0 not sent; (k+1) % M == 0: bit 0 of FD byte 12 / classic frame 2 byte 1 flipped).
 - ``imu_flip_rate`` p, ``imu_flip_bits`` b: the frame of sample k gets b
@@ -63,7 +63,6 @@ import numpy as np
 
 FAULT_RNG_TAG = 0x51F4
 RNG_STREAMS = {"loss": 1, "burst": 2, "flip": 3, "duplicate": 4, "reorder": 5, "stale": 6, "flip_bits": 7}
-IMU_RATE_HZ = 200.0
 
 
 def fault_rng(seed: int, stream: str) -> np.random.Generator:
@@ -207,13 +206,17 @@ def imu_sensor_faults(cfg: FaultConfig, t_ns: np.ndarray, dtheta: np.ndarray, dv
 
 
 def imu_plan(cfg: FaultConfig, seed: int, t_ns: np.ndarray, counts: np.ndarray, status: np.ndarray,
-             framing: str = "fd") -> ImuPlan:
+             framing: str = "fd", *, imu_rate_hz: float) -> ImuPlan:
     """Apply the IMU rules of the module docstring to a clean sample stream.
 
     ``counts`` (n, 6) int64 and ``status`` (n,) are the healthy sensor's samples
     (bias step already included: :func:`imu_sensor_faults`); stuck and saturation
     are applied here, the transport faults become the transmission list.
+    ``imu_rate_hz``: the scenario's IMU rate, which turns the burst rate (per second)
+    into a per-sample probability.
     """
+    if not imu_rate_hz > 0:
+        raise ValueError(f"imu_rate_hz must be > 0, got {imu_rate_hz}")
     from protocols import imu_can
     n = len(t_ns)
     k = np.arange(n)
@@ -249,7 +252,7 @@ def imu_plan(cfg: FaultConfig, seed: int, t_ns: np.ndarray, counts: np.ndarray, 
     if cfg.imu_loss_rate:
         lost |= fault_rng(seed, "loss").random(n) < cfg.imu_loss_rate
     if cfg.imu_burst_rate and cfg.imu_burst_len:
-        starts = np.flatnonzero(fault_rng(seed, "burst").random(n) < cfg.imu_burst_rate / IMU_RATE_HZ)
+        starts = np.flatnonzero(fault_rng(seed, "burst").random(n) < cfg.imu_burst_rate / imu_rate_hz)
         for s in starts:
             lost[s:s + cfg.imu_burst_len] = True
     if cfg.imu_drop_every:

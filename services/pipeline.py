@@ -30,7 +30,17 @@ from hil.montecarlo import Flight
 from hil.navigator import Navigator, Solutions
 from hil.scenario import Scenario
 from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
-from services.common import EMULATORS, RunOptions
+from services.common import DEFAULT_RATE_HZ, EMULATORS, RunOptions
+from services.connections import DEFAULT_ZENOH
+
+THREAD_JOIN_S = 5.0
+"""Embedded run: wall seconds to wait for each emulator thread once the navigator has finished."""
+POLL_S = 0.1
+"""Process run: wall seconds between checks of the service processes and the stop event."""
+RECORDER_WAIT_S = 30.0
+"""Process run: wall seconds the recorder is given to stop by itself (then SIGINT, and as long again)."""
+STOP_WAIT_S = 10.0
+"""Process run: wall seconds a process is given to exit after SIGINT before it is killed."""
 
 
 @dataclasses.dataclass
@@ -54,21 +64,22 @@ def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: f
 
 
 def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
-                 rate_hz: float = 10.0, record: str | None = None, stop: threading.Event | None = None,
+                 rate_hz: float = DEFAULT_RATE_HZ, record: str | None = None, stop: threading.Event | None = None,
                  flight: Flight | None = None, faults=None, checkpoint: str | None = None,
                  signing_key: bytes | None = None) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
     the navigator's MAVLink is tapped from its own connection).  ``faults``: an
-    :class:`services.faults.FaultConfig` (or legacy ``ImuFaults``) for the emulators.  ``checkpoint``: the
+    :class:`services.faults.FaultConfig` for the emulators (None: no faults).  ``checkpoint``: the
     navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
     ``signing_key``: 32 bytes to sign the navigator's MAVLink 2 output with.
     """
     from services.connections import CanLink, open_can, open_mavlink, open_zenoh
-    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator, ImuFaults, fault_config
-    faults = faults or ImuFaults()
-    fault_meta = faults.as_dict() if isinstance(faults, ImuFaults) else {**faults.as_dict(), "seed": options.seed}
+    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    from services.faults import FaultConfig
+    faults = faults or FaultConfig()
+    fault_meta = {**faults.as_dict(), "seed": options.seed}
     from services.navigator import NavigatorService
     stop = stop or threading.Event()
     flight = flight or Flight(scenario, options.duration_s)
@@ -86,7 +97,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
             if mav is not None:
                 recorder.tap_mavlink(mav)
         emulators = [ImuEmulator(flight, options, link_tx.bus, session, framing, faults=faults, link=link_tx),
-                     ColdAtomEmulator(flight, options, session, fault_config(faults)),
+                     ColdAtomEmulator(flight, options, session, faults),
                      AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
                                signing_key=signing_key)
@@ -98,7 +109,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
         finally:
             stop.set()
             for t in threads:
-                t.join(5.0)
+                t.join(THREAD_JOIN_S)
             for e in emulators[1:]:
                 e.close()
             if recorder is not None:
@@ -130,7 +141,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
     as the file says, to a router started beforehand (``qhil router --zenoh-config ...``).
     ``signing_key_file``: passed to the navigator as ``--mavlink-signing-key``; ``fault_args``
     (``--fault``/``--faults`` options) to the IMU and cold-atom emulators."""
-    exe = [sys.executable, "-m", "hil.cli"]
+    exe = [sys.executable, "-m", "services.cli"]
     common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed)]
     common += ["--zenoh", zenoh] if zenoh else []
     common += ["--zenoh-config", zenoh_config] if zenoh_config else []
@@ -147,7 +158,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         nav_cmd += ["--mavlink", mavlink]
         if signing_key_file:
             nav_cmd += ["--mavlink-signing-key", signing_key_file]
-    router = None if zenoh_config else exe + ["router", "--zenoh", zenoh or "tcp/127.0.0.1:7447"]
+    router = None if zenoh_config else exe + ["router", "--zenoh", zenoh or DEFAULT_ZENOH]
     cmds = [nav_cmd,
             exe + ["imu", "--can", can, "--framing", framing] + common + faults,
             exe + ["cold-atom"] + common + faults,
@@ -173,13 +184,13 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                 for p in services:
                     if p.poll() is None:
                         p.send_signal(signal.SIGINT)
-            time.sleep(0.1)
+            time.sleep(POLL_S)
         for p in services[4:]:  # the recorder stops by itself once every emulator is done
             try:
-                p.wait(30)
+                p.wait(RECORDER_WAIT_S)
             except subprocess.TimeoutExpired:
                 p.send_signal(signal.SIGINT)
-                p.wait(30)
+                p.wait(RECORDER_WAIT_S)
         for p, name in zip(services, ("navigator", "imu", "cold-atom", "altimeter", "record")):
             if p.returncode:
                 print(f"qhil run: qhil {name} exited with code {p.returncode}", file=sys.stderr)
@@ -189,7 +200,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
                 try:
-                    p.wait(10)
+                    p.wait(STOP_WAIT_S)
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()

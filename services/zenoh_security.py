@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import re
 
-from services.connections import ConfigError
+from services.common import ConfigError
 
 TLS = "transport/link/tls"
 USRPWD = "transport/auth/usrpwd"

@@ -11,7 +11,7 @@ from hil import scenario
 CASES = ["uncalibrated", "calibrated_perfect", "gyro_only", "accel_only", "misalign_0.005deg", "misalign_0.01deg",
          "misalign_0.02deg", "gyro_noise_0.05urad", "gyro_noise_0.10urad", "gyro_noise_0.20urad", "duty_0.3",
          "duty_0.4", "duty_0.5", "freq_0.5hz", "freq_1hz", "freq_2hz", "freq_4hz", "freq_5hz"]
-QHIL = [sys.executable, "-m", "hil.cli"]
+QHIL = [sys.executable, "-m", "services.cli"]
 
 
 def test_reproduce_small_run_writes_results_report_and_figures(tmp_path):
@@ -73,3 +73,52 @@ def test_shipped_scenarios_load():
         assert s.imu.rate_hz == 200.0
     with pytest.raises(scenario.ScenarioError, match="shipped"):
         scenario.load("nowhere")
+
+
+# Every subcommand, with an option only it has (checked in its --help).
+SUBCOMMANDS = {"reproduce": "--no-matrix", "benchmark": "--full-study", "sweep": "--scheduler",
+               "run": "--imu-drop-every", "faults": "--only", "imu": "--framing", "cold-atom": "--fault", "altimeter": "--zenoh-listen",
+               "router": "--max-wall", "navigator": "--system-id", "record": "--until-done", "recover": "broken",
+               "replay": "--tol-position", "export-can": "--clock"}
+
+
+def test_the_entry_point_offers_every_command_and_its_docstring_lists_them():
+    from services import cli
+    parser = cli.build_parser("")
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert set(sub.choices) == set(SUBCOMMANDS)
+    listed = {line.split()[1] for line in cli.__doc__.splitlines() if line.strip().startswith("qhil ")
+              and len(line.split()) > 1 and not line.split()[1].isupper()}
+    assert listed == set(SUBCOMMANDS)
+
+
+@pytest.mark.parametrize("name", sorted(SUBCOMMANDS))
+def test_each_command_builds_its_own_options(name, capsys):
+    from services import cli
+    with pytest.raises(SystemExit) as e:
+        cli.build_parser(name).parse_args([name, "--help"])
+    assert e.value.code == 0
+    assert SUBCOMMANDS[name] in capsys.readouterr().out
+    # built as a name only (for ``qhil --help``), a command has no options of its own
+    stub = next(a for a in cli.build_parser("")._actions if a.dest == "command").choices[name]
+    assert [a.dest for a in stub._actions] == ["help"]
+
+
+def test_run_fault_options_are_one_fault_config(tmp_path):
+    from services.cli import build_parser
+    from services.commands import _faults
+    from services.faults import FaultConfig
+    parse = build_parser("run").parse_args
+    assert _faults(parse(["run"])) == FaultConfig()
+    assert _faults(parse(["run", "--imu-drop-every", "97", "--imu-corrupt-every", "89"])) == \
+        FaultConfig(imu_drop_every=97, imu_corrupt_every=89)
+    (tmp_path / "f.toml").write_text("[faults]\nimu_loss_rate = 0.01\n")
+    args = parse(["run", "--faults", str(tmp_path / "f.toml"), "--fault", "ca_late_s=2", "--imu-drop-every", "5"])
+    assert _faults(args) == FaultConfig(imu_loss_rate=0.01, ca_late_s=2.0, imu_drop_every=5)
+
+
+def test_a_bad_fault_period_fails_with_one_line():
+    p = subprocess.run(QHIL + ["run", "--imu-drop-every", "-1", "--duration", "1"], capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines() == ["qhil: faults: fault imu_drop_every must be >= 0, got -1"]

@@ -31,7 +31,7 @@ CASES = [
 
 @pytest.mark.parametrize("argv,words", CASES, ids=[" ".join(c[0][:3]) for c in CASES])
 def test_bad_string_one_line(argv, words, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "hil.cli", *argv], capture_output=True, text=True, timeout=60,
+    p = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=60,
                        cwd=tmp_path)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2, p.stderr
@@ -42,7 +42,7 @@ def test_bad_string_one_line(argv, words, tmp_path):
 def test_bad_signing_key_content(tmp_path):
     key = tmp_path / "key"
     key.write_text("not a key")
-    p = subprocess.run([sys.executable, "-m", "hil.cli", "navigator", "--can", "virtual:x",
+    p = subprocess.run([sys.executable, "-m", "services.cli", "navigator", "--can", "virtual:x",
                         "--mavlink-signing-key", str(key)], capture_output=True, text=True, timeout=60)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and str(key) in lines[0], p.stderr

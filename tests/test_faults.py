@@ -69,7 +69,7 @@ def test_plan_follows_the_documented_rules():
     counts = np.arange(6 * n, dtype=np.int64).reshape(n, 6)
     cfg = FaultConfig(imu_loss_rate=0.05, imu_flip_rate=0.03, imu_flip_bits=3, imu_duplicate_rate=0.02,
                       imu_burst_rate=1.0, imu_burst_len=7)
-    plan = imu_plan(cfg, SEED, t, counts, np.full(n, 3))
+    plan = imu_plan(cfg, SEED, t, counts, np.full(n, 3), imu_rate_hz=200.0)
     lost = u(1, n) < 0.05
     for s in np.flatnonzero(u(2, n) < 1.0 / 200):
         lost[s:s + 7] = True
@@ -78,6 +78,24 @@ def test_plan_follows_the_documented_rules():
     assert np.array_equal(plan.duplicated, (u(4, n) < 0.02) & ~lost)
     assert all(len(set(f)) == 3 for f in plan.flips if f)
     assert len(plan.sample) == (~lost).sum() + plan.duplicated.sum()
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 400.0])
+def test_burst_probability_follows_the_imu_rate(rate_hz):
+    """A burst rate r (per second) is r / f per sample at the IMU rate f, whatever f is."""
+    n = 20000
+    t = (np.arange(n, dtype=np.int64) + 1) * round(1e9 / rate_hz)
+    cfg = FaultConfig(imu_burst_rate=2.0, imu_burst_len=3)
+    plan = imu_plan(cfg, SEED, t, np.zeros((n, 6), np.int64), np.zeros(n, np.int64), imu_rate_hz=rate_hz)
+    lost = np.zeros(n, bool)
+    for s in np.flatnonzero(u(2, n) < 2.0 / rate_hz):
+        lost[s:s + 3] = True
+    assert np.array_equal(plan.lost, lost)
+    # about r bursts per second of flight, i.e. r * n / f in all
+    starts = np.count_nonzero(u(2, n) < 2.0 / rate_hz)
+    assert abs(starts - 2.0 * n / rate_hz) < 4 * np.sqrt(2.0 * n / rate_hz)
+    with pytest.raises(ValueError, match="imu_rate_hz"):
+        imu_plan(cfg, SEED, t, np.zeros((n, 6), np.int64), np.zeros(n, np.int64), imu_rate_hz=0.0)
 
 
 def test_imu_transport_faults_detected_and_bridged(flight, baseline, tmp_path):

@@ -31,7 +31,7 @@ from services.connections import ConfigError, zenoh_config
 from services.zenoh_security import endpoints, is_loopback
 
 ROOT = Path(__file__).resolve().parents[1]
-QHIL = [sys.executable, "-m", "hil.cli"]
+QHIL = [sys.executable, "-m", "services.cli"]
 
 
 def parse(argv: list[str]):

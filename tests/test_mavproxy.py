@@ -77,7 +77,7 @@ def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
             time.sleep(0.2)
         out = tmp_path / "run"
         # 20x: 200 solutions/s (800 messages/s), which MAVProxy keeps up with on a loaded 2-core machine
-        r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", str(DURATION_S), "--speed", "20",
+        r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(DURATION_S), "--speed", "20",
                             "--mavlink", f"udpout:127.0.0.1:{port}", "--out", str(out)],
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr

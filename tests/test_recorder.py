@@ -121,7 +121,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
         up = threading.Event()
         watch = session.liveliness().declare_subscriber(
             "qhil/crash1/health/recorder", lambda s: up.set(), history=True)
-        proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "record", str(out), "--zenoh", endpoint,
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
                                  "--vehicle", "crash1", "--flush-period", "0.5"], cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:

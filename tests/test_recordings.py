@@ -101,7 +101,7 @@ def test_changed_navigator_fails_the_check(changes, recordings) -> None:
 
 
 def test_check_exit_codes(tmp_path, capsys) -> None:
-    from hil.cli import main
+    from services.cli import main
     assert main(["replay", str(GOLDEN / "imu-faults.mcap"), "--check"]) == 0
     assert main(["replay", str(GOLDEN / "imu-faults.mcap"), "--check", "--nav-set", "gyro_bias_walk=1e-7"]) == 1
     out = capsys.readouterr().out

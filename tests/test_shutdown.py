@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-QHIL = [sys.executable, "-m", "hil.cli"]
+QHIL = [sys.executable, "-m", "services.cli"]
 
 
 def free_port() -> int:

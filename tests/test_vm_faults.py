@@ -51,7 +51,7 @@ EP = "tcp/127.0.0.1:7447"
 
 
 def body(out) -> str:
-    q = f"{vm.PYTHON} -m hil.cli"
+    q = f"{vm.PYTHON} -m services.cli"
     common = f"--zenoh {EP} --speed {SPEED} --duration {DURATION_S} --seed {SEED}"
     nav = (f"{q} navigator --can socketcan:vcan0 {common} --mavlink udpout:127.0.0.1:14562 --rate 10 "
            f"--checkpoint /tmp/nav.ckpt --checkpoint-period 0.5 --out {out}/nav")

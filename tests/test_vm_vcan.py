@@ -43,7 +43,7 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(tmp_path):
     vm.prepare_host_caches(stage)
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(stage / "numba"))
     emb = tmp_path / "embedded"
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
+    r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
                         "--mavlink", "", "--out", str(emb)], cwd=vm.ROOT, env=env, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr

@@ -122,7 +122,7 @@ def _collect(listing: str, warm: str) -> None:
               "pymavlink.dialects.v20.ardupilotmega", "can.interfaces.socketcan", "can.interfaces.virtual",
               "matplotlib.pyplot", "zenoh", "json", "runpy", "tomllib"):
         importlib.import_module(m)
-    from hil import cli
+    from services import cli
     try:
         cli.main(["run", "--duration", "5", "--mavlink", "", "--out", warm])
     except SystemExit:
@@ -234,7 +234,7 @@ RX=$!
 i=0; while [ ! -e /tmp/receiver.ready ] && [ $i -lt 600 ]; do sleep 0.2; i=$((i+1)); done
 echo "receiver ready after $((i/5)) s"
 {extra}
-{PYTHON} -m hil.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} \\
+{PYTHON} -m services.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} \\
     --mavlink udpout:127.0.0.1:{mav_port} --speed {speed} --duration {duration_s} --seed {seed} \\
     --out {out}/run > {out}/run.log 2>&1
 echo $? > {out}/run.rc

@@ -1,0 +1,64 @@
+"""The ``qhil`` command: one entry point, one subcommand per job.
+
+The navigation core (:mod:`hil.cli`):
+
+    qhil reproduce     the Monte Carlo study of Wright et al. 2022, results and a report
+    qhil benchmark     speed and memory figures of the navigation core
+    qhil sweep         a sweep file of cases x realisations, locally or on a Dask scheduler; Parquet results
+
+The services (:mod:`services.commands`, which lists the options they share):
+
+    qhil run           the whole pipeline: emulators, navigator, MAVLink out; a summary and a plot
+    qhil faults        the fault matrix: each fault kind through the embedded pipeline, a table
+    qhil imu           IMU emulator: 200 Hz increments on CAN
+    qhil cold-atom     cold-atom sensor emulator: window measurements on Zenoh
+    qhil altimeter     altimeter emulator: altitude on Zenoh
+    qhil router        a Zenoh router on 127.0.0.1 for the services to connect to
+    qhil navigator     navigator: CAN + Zenoh in, MAVLink + Zenoh out
+    qhil record        record every bus to MCAP
+    qhil recover       salvage a recording whose recorder died
+    qhil replay        put a recording back on the buses, or --check it against the core
+    qhil export-can    a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc
+
+``qhil COMMAND --help`` gives each command's options.  Start-up is fast: only the
+command being run has its parser built and its modules imported (``qhil --help``
+imports neither numba nor scipy).  Logging is configured here, once: every
+service's warnings go to stderr as ``LOGGER LEVEL: message`` (e.g.
+``qhil.navigator WARNING: ...``); results are printed.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from hil import cli as core_cli
+from services import commands
+
+LOG_FORMAT = "%(name)s %(levelname)s: %(message)s"
+
+
+def configure_logging(level: int = logging.WARNING) -> None:
+    """The command line's logging: stderr, :data:`LOG_FORMAT`, warnings and above (once per process)."""
+    logging.basicConfig(level=level, format=LOG_FORMAT, stream=sys.stderr)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``qhil`` parser; ``only``: build that subcommand in full and the others as names only
+    (None: all in full; "": none)."""
+    parser = argparse.ArgumentParser(prog="qhil",
+                                     description="Hardware-in-the-loop emulator for quantum-aided inertial navigation")
+    sub = parser.add_subparsers(dest="command", required=True)
+    core_cli.add_commands(sub, only)
+    commands.add_commands(sub, only)
+    return parser
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    configure_logging()
+    return core_cli.run_parsed(build_parser(core_cli.command_of(argv)), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
