@@ -276,6 +276,11 @@ class Collector:
         self._t.append(int(t_ns))
         self._rows.extend(increments)
 
+    def add_imu_batch(self, t_ns: np.ndarray, rows: np.ndarray) -> None:
+        """Many rows at once: times (int64 ns, n) and increments (n, 6)."""
+        self._t.frombytes(np.ascontiguousarray(t_ns, np.int64).tobytes())
+        self._rows.frombytes(np.ascontiguousarray(rows, np.float64).tobytes())
+
     def add_cold_atom(self, sensor: str, t0_ns: int, t1_ns: int, integral, sigma, valid: bool) -> None:
         from hil.navigator import set_window_row
         set_window_row(self.windows, sensor, t0_ns, t1_ns, integral, sigma, valid)
@@ -389,6 +394,70 @@ class InputGate:
         if buf.reordered != before:
             self.counters.set("imu.reordered", buf.reordered)
 
+    def imu_batch(self, seq: np.ndarray, t_ns: np.ndarray, status: np.ndarray, rows: np.ndarray) -> None:
+        """Many decoded IMU samples in receive order, with the result of calling :meth:`imu` on each
+        in turn (replay's fast path; ``tests/test_input_gate.py`` holds the two equal on faulty streams).
+
+        Runs of *clean* samples, which the rules would accept one by one with no other effect, are
+        taken whole: each the next in sequence after the last accepted sample, nothing held for
+        reordering, status valid and not saturated, 0.5 to under 1.5 periods after its predecessor
+        (consistent, no gap to bridge), increments not all equal to its predecessor's, no restart
+        pending.  Every other sample goes through :meth:`imu`.
+        """
+        seq = np.asarray(seq, np.int64)
+        t_ns = np.asarray(t_ns, np.int64)
+        status = np.asarray(status, np.int64)
+        rows = np.asarray(rows, float)
+        n = len(t_ns)
+        if not n:
+            return
+        p = self.imu_period_ns
+        prev_seq = np.concatenate([[-1], seq[:-1]])
+        prev_t = np.concatenate([[0], t_ns[:-1]])
+        dt = t_ns - prev_t
+        clean = (((status & VALID) == VALID) & ((status & SATURATED) == 0) & (seq == ((prev_seq + 1) & SEQ_MASK))
+                 & (dt >= p - p // 2) & (dt < 1.5 * p))
+        clean[1:] &= ~(rows[1:] == rows[:-1]).all(axis=1)
+        bad = np.flatnonzero(~clean)  # clean[0] is recomputed against the gate's state below
+        i, b = 0, 0
+        while i < n:
+            while b < len(bad) and bad[b] <= i:
+                b += 1
+            j = int(bad[b]) if b < len(bad) else n  # samples i+1 .. j-1 are clean with respect to their predecessors
+            if self._clean_next(int(seq[i]), int(t_ns[i]), int(status[i]), rows[i]):
+                self._take(seq[i:j], t_ns[i:j], rows[i:j])
+            else:
+                self.imu(int(seq[i]), int(t_ns[i]), int(status[i]), tuple(rows[i].tolist()))
+                j = i + 1
+            i = j
+
+    def _clean_next(self, seq: int, t_ns: int, status: int, row) -> bool:
+        """Whether one sample is clean (see :meth:`imu_batch`) against the gate's present state."""
+        buf, p = self._reorder, self.imu_period_ns
+        dt = t_ns - self.last_imu_t
+        return (self.last_seq is not None and self.resync_from_ns is None and not len(buf)
+                and buf._last == (self.last_seq, self.last_imu_t) and buf._newest == self.last_imu_t
+                and status & VALID == VALID and not status & SATURATED and seq == (self.last_seq + 1) & SEQ_MASK
+                and p - p // 2 <= dt < 1.5 * p and tuple(row.tolist()) != self.last_row)
+
+    def _take(self, seq: np.ndarray, t_ns: np.ndarray, rows: np.ndarray) -> None:
+        """Accept a run of clean samples at once: the state after them is that after the last one."""
+        k = len(t_ns)
+        last_seq, last_t = int(seq[-1]), int(t_ns[-1])
+        if hasattr(self.sink, "add_imu_batch"):
+            self.sink.add_imu_batch(t_ns, rows)
+        else:
+            for t, r in zip(t_ns.tolist(), rows.tolist()):
+                self.sink.add_imu(t, tuple(r))
+        if self.keep_log:
+            self.imu_log_t.frombytes(np.ascontiguousarray(t_ns, np.int64).tobytes())
+            self.imu_log.frombytes(np.ascontiguousarray(rows, np.float64).tobytes())
+        self.last_seq, self.last_imu_t, self.last_row = last_seq, last_t, tuple(rows[-1].tolist())
+        self._candidate = None
+        buf = self._reorder
+        buf._last, buf._newest, buf._n = (last_seq, last_t), last_t, buf._n + k
+        self.counters.add(zm.counter_key("imu", "received"), k)
+
     def flush(self) -> None:
         """End of stream: release every sample the reorder buffer holds (nothing later can fill a gap)."""
         for sample in self._reorder.flush():
@@ -441,6 +510,8 @@ class InputGate:
 
     def _bridge(self, t_ns: int) -> int:
         """Fill the gap before the accepted sample at ``t_ns`` with held increments; returns their number."""
+        if t_ns - self.last_imu_t < 1.5 * self.imu_period_ns:  # no gap (bridge() would return nothing)
+            return 0
         bt, rows = bridge(self.last_imu_t, self.last_row, t_ns, self.imu_period_ns)
         if not len(bt):
             return 0

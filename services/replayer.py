@@ -105,22 +105,19 @@ class NavInputs:
     gaps: list = field(default_factory=list)
 
 
-_FD_DTYPE = np.dtype([("seq", "<u2"), ("status", "<u2"), ("tlo", "<u4"), ("thi", "<u2"), ("pad", "<u2"),
-                      ("counts", "<i4", (6,)), ("reserved", "V24"), ("crc", "<u4")])
 _CAN_FAST = re.compile(rb'\{"timestamp":\{"sec":\d+,"nsec":\d+\},"arbitration_id":(\d+),"is_fd":(?:true|false),'
                        rb'"is_extended":(?:true|false),"dlc":\d+,"data":"([A-Za-z0-9+/=]*)","channel":"[^"\\]*"'
                        rb'(?:,"bitrate_switch":true)?\}')
 """A qhil.CanFrame document of a data frame exactly as the recorder writes it (no error/remote flag): the
 two fields replay needs without building a dict; anything else goes through ``json.loads``."""
-_LSB = np.array([imu_can.LSB_DTHETA_RAD] * 3 + [imu_can.LSB_DV_MPS] * 3)
+_LSB = np.array(imu_can.LSB_AXES)
 
 
 def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
     (n, 6); frames that fail to decode are counted by reason through ``decoder`` and skipped.
 
-    FD frames are decoded in one vectorised pass (the layout and CRC-32 of
-    :func:`protocols.imu_can.decode_fd`: the fast path of
+    FD frames are decoded in one vectorised pass (:func:`protocols.imu_can.decode_fd_batch`: the fast path of
     :meth:`services.input_gate.CanImuDecoder.frame`, which every other frame goes through)."""
     fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
     can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
@@ -154,27 +151,22 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
             smp = decoder.frame(arb, b64(b64data))
             if smp is not None:
                 cl.append((order, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
-    blob = b"".join(fd_data)
-    arr = np.frombuffer(blob, _FD_DTYPE)
-    crc = zlib.crc32
-    crc_ok = np.fromiter((crc(blob[i:i + 60]) for i in range(0, len(blob), 64)), np.uint32, len(arr)) == arr["crc"]
+    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(b"".join(fd_data))
     for _ in range(int((~crc_ok).sum())):
         reject("imu", "crc", "FD frame CRC-32 mismatch")
-    arr = arr[crc_ok]
     c = np.array(cl, float).reshape(-1, 10)
     idx = np.concatenate([np.asarray(fd_order, np.int64)[crc_ok], c[:, 0].astype(np.int64)])
-    t = np.concatenate([arr["tlo"].astype(np.int64) | arr["thi"].astype(np.int64) << 32,
-                        np.array([x[1] for x in cl], np.int64)])
-    seq = np.concatenate([arr["seq"].astype(np.int64), c[:, 2].astype(np.int64)])
-    status = np.concatenate([arr["status"].astype(np.int64), c[:, 3].astype(np.int64)])
-    inc = np.concatenate([arr["counts"] * _LSB, c[:, 4:]])
-    if len(cl) and len(arr):
+    t = np.concatenate([fd_t[crc_ok], np.array([x[1] for x in cl], np.int64)])
+    seq = np.concatenate([fd_seq[crc_ok], c[:, 2].astype(np.int64)])
+    status = np.concatenate([fd_status[crc_ok], c[:, 3].astype(np.int64)])
+    inc = np.concatenate([fd_counts[crc_ok] * _LSB, c[:, 4:]])
+    if len(cl) and crc_ok.any():
         o = np.argsort(idx, kind="stable")
         t, seq, status, inc = t[o], seq[o], status[o], inc[o]
     return t, seq, status, inc
 
 
-def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID) -> NavInputs:
+def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID, fast: bool = True) -> NavInputs:
     """The inputs the navigator service accepted, from the recorded CAN frames and Zenoh samples.
 
     Every decoded message goes through :class:`services.input_gate.InputGate`, the service's own
@@ -182,7 +174,8 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     cold-atom windows and the altimeter fixes in recorded order.  The streams do not interact
     in the gate except through the sink's time, which a batch run holds at the start, so the
     order across streams cannot change what is accepted.  (What depends on the live timing,
-    windows that arrived behind the solution, is reported by :func:`_live_notes`.)
+    windows that arrived behind the solution, is reported by :func:`_live_notes`.)  ``fast``: the IMU
+    samples through :meth:`services.input_gate.InputGate.imu_batch`, else one by one (the same result).
     """
     cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
     use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
@@ -192,9 +185,11 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
                      {"gyro": info.scenario.cold_atom.gyro_noise, "accel": info.scenario.cold_atom.accel_noise},
                      keep_log=True)
     t, seq, status, inc = _imu_samples(rec, CanImuDecoder(gate, base_id))
-    feed = gate.imu
-    for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
-        feed(k, tk, sk, tuple(row))
+    if fast:
+        gate.imu_batch(seq, t, status, inc)
+    else:
+        for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
+            gate.imu(k, tk, sk, tuple(row))
     gate.flush()
     for _, _, _, data in rec.of_schema("qhil.ColdAtomMeasurement"):
         gate.cold_atom(ms.from_mcap_json("qhil.ColdAtomMeasurement", data))

@@ -259,6 +259,24 @@ def test_state_restored_into_a_fresh_gate_continues_identically():
         and c["imu.reordered"] and c["imu.bridged"]
 
 
+def test_the_batch_fast_path_equals_the_gate_one_sample_at_a_time():
+    for seed in range(6):
+        arrivals = _faulty_arrivals(3000, seed)
+        # and a time-tag outlier midway
+        arrivals.insert(1500, (arrivals[1500][0], 10 ** 14, OK, row(1)))
+        one, s1 = gate()
+        for a in arrivals:
+            one.imu(*a)
+        one.flush()
+        batch, s2 = gate()
+        seq, t, st = (np.array([a[i] for a in arrivals], np.int64) for i in range(3))
+        batch.imu_batch(seq, t, st, np.array([a[3] for a in arrivals]))
+        batch.flush()
+        assert np.array_equal(s1.imu_t, s2.imu_t) and np.array_equal(s1.imu, s2.imu)
+        assert one.counters.snapshot() == batch.counters.snapshot()
+        assert json.dumps(one.state()) == json.dumps(batch.state())
+
+
 # -- live service and replay on one stream with every fault kind -------------------------
 EVERY_FAULT = {"imu_loss_rate": 0.01, "imu_burst_rate": 0.1, "imu_burst_len": 20, "imu_flip_rate": 0.01,
                "imu_flip_bits": 3, "imu_duplicate_rate": 0.01, "imu_reorder_rate": 0.01,
@@ -291,6 +309,9 @@ def test_live_service_and_replay_accept_the_same_inputs_with_every_fault(framing
     rec = replayer.read(path)
     info = replayer.run_info(rec)
     inputs = replayer.decode_inputs(rec, info)
+    slow = replayer.decode_inputs(rec, info, fast=False)  # the gate one sample at a time, as live
+    assert slow.counters == inputs.counters and slow.gaps == inputs.gaps
+    assert np.array_equal(slow.imu_t, inputs.imu_t) and np.array_equal(slow.imu, inputs.imu)
     assert inputs.counters == live
     t_live, rows_live = nav.received_imu()
     assert np.array_equal(inputs.accepted_t, t_live) and np.array_equal(inputs.accepted, rows_live)
