@@ -393,7 +393,7 @@ def _add_run(r: argparse.ArgumentParser) -> None:
     r.add_argument("--mavlink", default=DEFAULT_MAVLINK, help=f"MAVLink output (default {DEFAULT_MAVLINK})")
     r.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
-    r.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help=f"solution rate in Hz (default {DEFAULT_RATE_HZ:g})")
+    _rate(r, "solution rate in Hz")
     r.add_argument("--record", default=None, help="record every bus to this MCAP file")
     r.add_argument("--imu-drop-every", type=int, default=0, metavar="N",
                    help="do not send every Nth IMU sample (a lost frame; the fault imu_drop_every; default 0 = off)")
@@ -454,7 +454,7 @@ def _add_navigator(n: argparse.ArgumentParser) -> None:
     n.add_argument("--mavlink-allow-remote", action="store_true", help="allow a non-loopback MAVLink address")
     n.add_argument("--system-id", type=int, default=DEFAULT_SYSTEM_ID)
     n.add_argument("--component-id", type=int, default=DEFAULT_COMPONENT_ID)
-    n.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help=f"solution rate in Hz (default {DEFAULT_RATE_HZ:g})")
+    _rate(n, "solution rate in Hz")
     n.add_argument("--listen", dest="zenoh_listen", action="store_true",
                    help="listen on --zenoh (the emulators connect to it)")
     _without(n, "do not wait for this emulator (navigate without it)")
@@ -469,14 +469,14 @@ def _add_record(rc: argparse.ArgumentParser) -> None:
     rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
     _zenoh_listen(rc)
     rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
-    rc.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
-                    help=f"the navigator's solution rate in Hz, for replay (default {DEFAULT_RATE_HZ:g})")
+    _rate(rc, "the navigator's solution rate in Hz, for replay")
     _without(rc, "an emulator the navigator runs without (for replay)")
     rc.add_argument("--until-done", action="store_true",
                     help=f"stop once every emulator reported done and the buses were quiet for {QUIET_S:g} s")
     rc.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
     rc.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S,
-                    help=f"seconds between chunk flushes: the most a SIGKILL can lose (default {DEFAULT_FLUSH_PERIOD_S:g})")
+                    help="seconds between chunk flushes: the most a SIGKILL can lose "
+                         f"(default {DEFAULT_FLUSH_PERIOD_S:g})")
     _fault_options(rc)  # the emulators' fault configuration, for the recording's metadata
     rc.set_defaults(func=_cmd_record)
 
@@ -528,6 +528,10 @@ def _add_export_can(ex: argparse.ArgumentParser) -> None:
 
 def _zenoh_listen(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", action="store_true", help="listen on --zenoh instead of connecting")
+
+
+def _rate(p: argparse.ArgumentParser, text: str) -> None:
+    p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help=f"{text} (default {DEFAULT_RATE_HZ:g})")
 
 
 def _without(p: argparse.ArgumentParser, text: str) -> None:

@@ -136,7 +136,8 @@ def run_matrix(duration_s: float = 120.0, speed: float = 100.0, seed: int = 1, n
             cfg = FaultConfig.from_mapping(MATRIX[name])
             path = out / f"faults-{name}.mcap"
             try:
-                res = run_embedded(scn, options, None, framing, DEFAULT_RATE_HZ, str(path), flight=flight, faults=cfg)
+                res = run_embedded(scn, options, None, framing, DEFAULT_RATE_HZ, str(path), flight=flight,
+                                   faults=cfg)
             except Exception:  # a crash is a result of the matrix, not the end of it
                 log(f"{name}: crashed\n{traceback.format_exc()}")
                 rows.append(Row(name, "?", "?", "?", "?", float("nan"), 1, "?", "crashed"))

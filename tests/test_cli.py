@@ -77,7 +77,8 @@ def test_shipped_scenarios_load():
 
 # Every subcommand, with an option only it has (checked in its --help).
 SUBCOMMANDS = {"reproduce": "--no-matrix", "benchmark": "--full-study", "sweep": "--scheduler",
-               "run": "--imu-drop-every", "faults": "--only", "imu": "--framing", "cold-atom": "--fault", "altimeter": "--zenoh-listen",
+               "run": "--imu-drop-every", "faults": "--only", "imu": "--framing", "cold-atom": "--fault",
+               "altimeter": "--zenoh-listen",
                "router": "--max-wall", "navigator": "--system-id", "record": "--until-done", "recover": "broken",
                "replay": "--tol-position", "export-can": "--clock"}
 
