@@ -37,8 +37,8 @@ from pathlib import Path
 from services.common import DEFAULT_RATE_HZ
 from services.connections import DEFAULT_MAVLINK, DEFAULT_ZENOH
 
-EMBEDDED_SPEED = 200.0
-"""``qhil run``'s default speed factor (the embedded pipeline runs faster than real time)."""
+PROCESS_SPEED = 200.0
+"""``qhil run --can``'s default speed factor (services as processes, paced by the wall clock)."""
 POLL_S = 0.1
 """Wall seconds between a waiting command's checks of its stop event (record, router)."""
 QUIET_S = 1.0
@@ -47,10 +47,26 @@ DEFAULT_FLUSH_PERIOD_S = 0.5
 """``qhil record``: wall seconds between chunk flushes (the most a SIGKILL can lose)."""
 
 
-def _common(p: argparse.ArgumentParser, zenoh_default: str | None = DEFAULT_ZENOH, speed: float = 1.0) -> None:
+def _speed(text: str) -> float:
+    """``--speed``: a factor (1.0 = wall clock) or ``max`` (lockstep: as fast as the services run)."""
+    from services.common import LOCKSTEP
+    if text.strip().lower() == "max":
+        return LOCKSTEP
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or max, got {text!r}") from None
+
+
+def _common(p: argparse.ArgumentParser, zenoh_default: str | None = DEFAULT_ZENOH, speed: float | None = 1.0) -> None:
     p.add_argument("--scenario", default=None, help="scenario TOML file or shipped name (default brighton-edinburgh)")
     p.add_argument("--vehicle", default="qhil1", help="vehicle id in the Zenoh key space (default qhil1)")
-    p.add_argument("--speed", type=float, default=speed, help=f"speed factor, 1.0 = wall clock (default {speed:g})")
+    if speed is None:  # qhil run
+        p.add_argument("--speed", type=_speed, default=None,
+                       help="speed factor, 1.0 = wall clock, or max (default: max embedded, "
+                            f"{PROCESS_SPEED:g} with --can)")
+    else:
+        p.add_argument("--speed", type=float, default=speed, help=f"speed factor, 1.0 = wall clock (default {speed:g})")
     p.add_argument("--duration", type=float, default=None, help="scenario seconds to fly (default: the scenario's)")
     p.add_argument("--seed", type=int, default=1, help="seed of the sensors' errors (default 1)")
     p.add_argument("--zenoh", default=None,
@@ -184,13 +200,17 @@ def _cmd_navigator(args) -> int:
 def _cmd_run(args) -> int:
     from hil.montecarlo import Flight
     from services import pipeline
-    from services.connections import check_mavlink, load_signing_key, parse_can
+    from services.common import LOCKSTEP
+    from services.connections import ConfigError, check_mavlink, load_signing_key, parse_can
+    if args.speed is None:
+        args.speed = LOCKSTEP if args.can is None else PROCESS_SPEED
+    elif args.speed == LOCKSTEP and args.can is not None:
+        raise ConfigError("--speed max (lockstep) is for the embedded run; with --can give a factor, e.g. --speed 50")
     options, scn = _options(args), _scenario(args)
     if args.mavlink:
         check_mavlink(args.mavlink)
     key = load_signing_key(args.mavlink_signing_key)
     if key is not None and not args.mavlink:
-        from services.connections import ConfigError
         raise ConfigError("--mavlink-signing-key needs a --mavlink output to sign")
     faults = _faults(args)  # checked here, once, before anything starts
     if args.can is not None:
@@ -200,8 +220,9 @@ def _cmd_run(args) -> int:
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
     if args.can is None:
+        pace = "as fast as it runs (lockstep)" if options.speed == LOCKSTEP else f"paced at {options.speed:g}x"
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
-              f"{scn.name} at {options.speed:g}x", file=sys.stderr)
+              f"{scn.name}, {pace}", file=sys.stderr)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
                                        faults, checkpoint=args.checkpoint, signing_key=key)
     else:
@@ -388,7 +409,7 @@ def _cmd_faults(args) -> int:
 
 
 def _add_run(r: argparse.ArgumentParser) -> None:
-    _common(r, zenoh_default=None, speed=EMBEDDED_SPEED)
+    _common(r, zenoh_default=None, speed=None)
     r.add_argument("--can", default=None, help="INTERFACE:CHANNEL; absent = embedded default (virtual bus, one process)")
     r.add_argument("--mavlink", default=DEFAULT_MAVLINK, help=f"MAVLink output (default {DEFAULT_MAVLINK})")
     r.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")

@@ -31,14 +31,14 @@ sessions and files are closed by their context managers; exit code 0.
 from __future__ import annotations
 
 import json
+import math
 import signal
 import threading
 import time
 from dataclasses import dataclass
 
-KEY_START = "qhil/{vehicle}/clock/start"
-KEY_DONE = "qhil/{vehicle}/clock/done/{service}"
-KEY_DONE_ALL = "qhil/{vehicle}/clock/done/*"
+from protocols.zenoh_messages import key_clock_done, key_clock_done_all, key_clock_start, key_health_all
+
 EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
 JOIN_LATE_S = 0.1
 """Wall seconds: an emulator joining a run under way skips every item already overdue by more than this."""
@@ -90,6 +90,37 @@ class Pacer:
         return False
 
 
+LOCKSTEP = math.inf
+"""The speed factor of a lockstep run (``--speed max``): no wall clock; see :class:`LockstepPacer`."""
+LOCKSTEP_BACKLOG = 2000
+"""A lockstep emulator sends while fewer than this many inputs wait in the navigator's queue
+(about 10 s of IMU data at 200 Hz): as fast as the navigator takes them, and nothing is dropped."""
+LOCKSTEP_POLL_S = 0.0005
+"""Wall seconds a lockstep emulator sleeps while the navigator's backlog is full."""
+
+
+class LockstepPacer(Pacer):
+    """Pacing by the reader instead of the wall clock (as PX4's SITL lockstep): every item is due
+    at once, but an emulator sends only while the navigator's input backlog (``backlog()``, items
+    queued) is under :data:`LOCKSTEP_BACKLOG`.  The run goes as fast as the slowest service allows
+    and loses nothing; the navigator's output is the same as in a paced run (it depends on the data alone)."""
+
+    def __init__(self, backlog) -> None:
+        super().__init__(0, LOCKSTEP)
+        self.backlog = backlog
+
+    def now_data_ns(self) -> int:
+        """Everything is due: the largest time tag (ns) there is."""
+        return 1 << 62
+
+    def wait_until(self, t_ns: int, stop: threading.Event) -> bool:
+        while not stop.is_set():
+            if self.backlog() < LOCKSTEP_BACKLOG:
+                return True
+            stop.wait(LOCKSTEP_POLL_S)
+        return False
+
+
 def install_signal_handlers(stop: threading.Event) -> None:
     """SIGINT and SIGTERM set ``stop`` (main thread only)."""
     def handler(signum, frame):
@@ -122,7 +153,7 @@ class StartSignal:
                 self._event.set()
             except (ValueError, KeyError, TypeError):
                 pass
-        self._sub = session.declare_subscriber(KEY_START.format(vehicle=vehicle), on_start)
+        self._sub = session.declare_subscriber(key_clock_start(vehicle), on_start)
 
     def wait(self, stop: threading.Event, timeout_s: float = 120.0) -> Pacer | None:
         """The pacer once the epoch arrived; None if stopped or timed out."""
@@ -144,7 +175,7 @@ class PeerWatch:
         self.done: dict[str, dict] = {}
         self.ever: set[str] = set()
         self._lock = threading.Lock()
-        prefix = f"qhil/{vehicle}/health/"
+        prefix = key_health_all(vehicle).removesuffix("*")
 
         def on_token(sample):
             name = str(sample.key_expr)[len(prefix):]
@@ -165,7 +196,7 @@ class PeerWatch:
             with self._lock:
                 self.done[name] = doc
         self._tokens = session.liveliness().declare_subscriber(prefix + "*", on_token, history=True)
-        self._done = session.declare_subscriber(KEY_DONE_ALL.format(vehicle=vehicle), on_done)
+        self._done = session.declare_subscriber(key_clock_done_all(vehicle), on_done)
 
     def assume_seen(self, names) -> None:
         """Count ``names`` as seen before (a resumed navigator: they ran before it restarted)."""
@@ -251,7 +282,7 @@ class EmulatorStartup:
     def done(self, doc: dict) -> None:
         """Publish each emulator's done message (``doc``: its last data time and count)."""
         for name in self.names:
-            publish_json(self.session, KEY_DONE.format(vehicle=self.vehicle, service=name), doc)
+            publish_json(self.session, key_clock_done(self.vehicle, name), doc)
 
     def __exit__(self, *exc) -> None:
         for token in self._tokens:
@@ -285,14 +316,19 @@ class EmulatorRun:
     start the clock before every emulator is ready.
     """
 
-    def __init__(self, name: str, session, options: RunOptions):
+    def __init__(self, name: str, session, options: RunOptions, backlog=None):
         self.name = name
         self.session = session
         self.options = options
+        self.backlog = backlog
+        if options.speed == LOCKSTEP and backlog is None:
+            raise ValueError("--speed max (lockstep) runs only embedded, where the emulators see the navigator's backlog")
 
     def run(self, times_ns, send_range, stop: threading.Event) -> int:
         with EmulatorStartup(self.session, self.options.vehicle, [self.name]) as startup:
             pacer = startup.wait(stop)
+            if pacer is not None and self.options.speed == LOCKSTEP:
+                pacer = LockstepPacer(self.backlog)
             # only a late joiner skips what is overdue; at the start, a thread or process that is slow
             # to get going (a loaded machine at high speed) catches up in batches and skips nothing
             skipped = first_due(pacer, times_ns) if startup.late else 0

@@ -49,6 +49,8 @@ class ImuEmulator:
     takes down and brings up (without one that fault is only a gap in the transmissions)."""
 
     name = "imu-emulator"
+    backlog = None
+    """Lockstep runs (``--speed max``, embedded): a callable giving the navigator's input backlog."""
 
     def __init__(self, flight: Flight, options: RunOptions, bus, session, framing: str = "fd",
                  base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | None = None,
@@ -129,7 +131,7 @@ class ImuEmulator:
 
     def run(self, stop: threading.Event) -> int:
         """Send the plan paced by each sample's time tag; returns the transmissions made."""
-        runner = EmulatorRun(self.name, self.session, self.options)
+        runner = EmulatorRun(self.name, self.session, self.options, self.backlog)
         n = runner.run(self._times, self.send_range, stop)
         self.sent = int(np.count_nonzero(self._items[runner.skipped:runner.skipped + n] >= 0))
         return self.sent
@@ -142,6 +144,8 @@ class ColdAtomEmulator:
 
     name = "cold-atom-emulator"
     unit = "windows (a gyro and an accel message each)"
+    backlog = None
+    """Lockstep runs (``--speed max``, embedded): a callable giving the navigator's input backlog."""
 
     def __init__(self, flight: Flight, options: RunOptions, session, faults: FaultConfig | None = None):
         scn = flight.scenario
@@ -174,7 +178,7 @@ class ColdAtomEmulator:
                 pub.put(zm.encode(msg))
 
     def run(self, stop: threading.Event) -> int:
-        return EmulatorRun(self.name, self.session, self.options).run(self.plan.send_t_ns, self.send_range, stop)
+        return EmulatorRun(self.name, self.session, self.options, self.backlog).run(self.plan.send_t_ns, self.send_range, stop)
 
     def close(self):
         self.pub_gyro.undeclare()
@@ -186,6 +190,8 @@ class AltimeterEmulator:
 
     name = "altimeter-emulator"
     unit = "samples"
+    backlog = None
+    """Lockstep runs (``--speed max``, embedded): a callable giving the navigator's input backlog."""
 
     def __init__(self, flight: Flight, options: RunOptions, session):
         self.t_ns = flight.alt_t
@@ -200,7 +206,7 @@ class AltimeterEmulator:
                                                       float(self.sigma), True)))
 
     def run(self, stop: threading.Event) -> int:
-        return EmulatorRun(self.name, self.session, self.options).run(self.t_ns, self.send_range, stop)
+        return EmulatorRun(self.name, self.session, self.options, self.backlog).run(self.t_ns, self.send_range, stop)
 
     def close(self):
         self.pub.undeclare()

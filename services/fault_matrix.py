@@ -88,7 +88,7 @@ def _detected(name: str, c: dict, flags: np.ndarray, t_sol: np.ndarray, cfg: Fau
         return c.get("imu.lost", 0)
     if name.startswith("imu-flip"):
         return rej("crc")
-    if name == "imu-reorder":  # put back in time-tag order by the reorder buffer (services/imu_checks.py)
+    if name == "imu-reorder":  # put back in time-tag order by the reorder buffer (services/input_gate.py)
         return c.get("imu.reordered", 0)
     table = {"imu-duplicate": "duplicate", "imu-stuck": "stuck", "imu-saturate": "saturated"}
     if name in table:

@@ -25,6 +25,7 @@ A thin loop around :class:`hil.navigator.Navigator`:
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -69,6 +70,10 @@ VERTICAL_ACCURACY_M = 1.0
 """The 1-sigma vertical accuracy (m) reported with each solution: the altimeter-aided channel's (hil/kernel.py)."""
 CALIBRATING_FRACTION = 0.5
 """CALIBRATING is set while the gyro bias estimate's sigma is above this fraction of the datasheet bias."""
+PACE_CHECK_NS = 2_000_000_000
+"""Wall time (ns) after the epoch at which a paced run checks that it holds its speed."""
+PACE_SHORTFALL = 0.8
+"""A paced run that has taken in less than this fraction of the data due by then says it cannot hold its speed."""
 QUEUE_BATCH = 4096
 """Inputs handled between two horizon checks: bounded, so the horizon (and a dropout's detection) keeps up at any speed."""
 RESUME_GRACE_S = 5.0
@@ -373,6 +378,7 @@ class NavigatorService:
             last_start = time.monotonic()
             self.save_checkpoint(start_doc)
             last_ckpt = t_resume = time.monotonic()
+            pace_checked = self.restarts > 0 or not math.isfinite(self.options.speed)
             while not stop.is_set():
                 if not reader.is_alive():
                     break
@@ -384,6 +390,9 @@ class NavigatorService:
                 except queue.Empty:
                     pass
                 self._emit(self.nav.advance(self.horizon(watch)))
+                if not pace_checked and time.time_ns() - start_doc["epoch_wall_ns"] > PACE_CHECK_NS:
+                    pace_checked = True
+                    self._check_pace(start_doc)
                 if time.monotonic() - last_start > START_REPUBLISH_S:
                     publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
                     last_start = time.monotonic()
@@ -415,6 +424,21 @@ class NavigatorService:
                 s.undeclare()
             if self.trace is not None:
                 self.trace.save()
+
+    def _check_pace(self, start_doc: dict) -> None:
+        """Early in a paced run: say at once if this machine cannot hold the speed asked for."""
+        wall_s = (time.time_ns() - start_doc["epoch_wall_ns"]) * 1e-9
+        reached = self.gate.last_imu_t * 1e-9 / wall_s
+        if reached < PACE_SHORTFALL * start_doc["speed"]:
+            log.warning("cannot hold --speed %g here: %.0fx in the first %.0f s of the run, so the emulators send "
+                        "in bursts behind schedule; embedded, --speed max runs as fast as this machine allows",
+                        start_doc["speed"], reached, wall_s)
+
+    def backlog(self) -> int:
+        """Inputs received and not yet handled (what a lockstep emulator waits on): the queue, plus
+        the CAN frames the reader has not taken from the bus when it reports them (python-can virtual)."""
+        pending = getattr(self.bus, "queue", None)
+        return self.queue.qsize() + (pending.qsize() if hasattr(pending, "qsize") else 0)
 
     def received_imu(self) -> tuple[np.ndarray, np.ndarray]:
         """Every accepted IMU sample: end times (int64 ns) and increments (n, 6: rad, m/s)."""

@@ -30,7 +30,7 @@ from hil.montecarlo import Flight
 from hil.navigator import Navigator, Solutions
 from hil.scenario import Scenario
 from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
-from services.common import DEFAULT_RATE_HZ, EMULATORS, RunOptions
+from services.common import DEFAULT_RATE_HZ, EMULATORS, LOCKSTEP, RunOptions
 from services.connections import DEFAULT_ZENOH
 
 THREAD_JOIN_S = 5.0
@@ -90,7 +90,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
         recorder = None
         if record:
             from services.recorder import Recorder
-            recorder = Recorder(record, session, [("virtual", open_can(channel))], options, scenario,
+            rec_bus = open_can(channel)
+            recorder = Recorder(record, session, [("virtual", rec_bus)], options, scenario,
                                 metadata={"mode": "embedded", "framing": framing, "rate_hz": rate_hz,
                                           "expect": list(EMULATORS), "faults": fault_meta})
             recorder.start()
@@ -101,6 +102,11 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                      AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
                                signing_key=signing_key)
+        if options.speed == LOCKSTEP:  # the emulators send as fast as the navigator and the recorder take it
+            def backlog() -> int:
+                return nav.backlog() + (rec_bus.queue.qsize() if recorder is not None else 0)
+            for e in emulators:
+                e.backlog = backlog
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
         for t in threads:
             t.start()

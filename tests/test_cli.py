@@ -123,3 +123,14 @@ def test_a_bad_fault_period_fails_with_one_line():
                        text=True, timeout=120)
     assert p.returncode == 2
     assert p.stderr.strip().splitlines() == ["qhil: faults: fault imu_drop_every must be >= 0, got -1"]
+
+
+@pytest.mark.parametrize("argv, line", [
+    (["--speed", "max", "--can", "virtual:x"],
+     "qhil: --speed max (lockstep) is for the embedded run; with --can give a factor, e.g. --speed 50"),
+    (["--speed", "fast"], "qhil run: error: argument --speed: expected a number or max, got 'fast'"),
+])
+def test_a_speed_that_cannot_be_run_fails_with_one_line(argv, line):
+    p = subprocess.run(QHIL + ["run", "--duration", "1"] + argv, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines()[-1] == line

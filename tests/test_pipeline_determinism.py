@@ -5,13 +5,14 @@ still change the solution), so wall-clock timing, thread scheduling and how far 
 lags its emulators must not show.  The runs go at 400x, where the emulators finish long before
 the navigator has drained their data: a navigator that took a finished peer for an exhausted one
 skipped the last windows and altimeter fixes still queued, and one that took its own backlog for
-a peer's dropout skipped minutes of altimeter fixes.
+a peer's dropout skipped minutes of altimeter fixes.  A lockstep run (``--speed max``, the embedded
+default), whose emulators wait on the navigator's backlog instead of the wall clock, gives the same.
 """
 import numpy as np
 
 from hil import scenario
 from hil.montecarlo import Flight
-from services.common import RunOptions
+from services.common import LOCKSTEP, RunOptions
 from services.pipeline import run_embedded
 
 
@@ -21,10 +22,14 @@ def test_repeated_embedded_runs_are_identical(tmp_path):
     flight = Flight(scn, 300.0)
     # recording every bus loads the machine further, so the navigator lags its emulators by seconds
     runs = [run_embedded(scn, opts, None, flight=flight, record=str(tmp_path / f"run{i}.mcap")) for i in range(3)]
+    # lockstep (--speed max): the emulators paced by the navigator's backlog instead of the wall clock
+    runs.append(run_embedded(scn, RunOptions(speed=LOCKSTEP, duration_s=300.0), None, flight=flight,
+                             record=str(tmp_path / "lockstep.mcap")))
     ref = runs[0]
     n_alt = int(300.0 * scn.altimeter.rate_hz)
     n_win = int(300.0 * scn.cold_atom.frequency_hz)
     for r in runs:
+        assert r.counters["imu.received"] == 300.0 * scn.navigator_config().imu_rate_hz  # nothing lost
         assert r.nav_counters["altitude_fixes"] == n_alt
         assert r.nav_counters["windows_applied_gyro"] == r.nav_counters["windows_applied_accel"] == n_win
         assert np.array_equal(r.calibrated.t_ns, ref.calibrated.t_ns)
