@@ -54,7 +54,7 @@ import numpy as np
 from protocols.errors import ProtocolError, Reason
 
 __all__ = [
-    "LSB_DTHETA_RAD", "LSB_DV_MPS", "LSB_AXES", "DEFAULT_BASE_ID", "TIME_TAG_MAX_NS", "INT32_MIN", "INT32_MAX",
+    "LSB_DTHETA_RAD", "LSB_DV_MPS", "LSB_AXES", "GYRO_RANGE_RAD_S", "ACCEL_RANGE_MPS2", "DEFAULT_BASE_ID", "TIME_TAG_MAX_NS", "INT32_MIN", "INT32_MAX",
     "ImuStatus", "NOMINAL_STATUS", "ImuCounts", "ImuSample", "ImuCanIds", "SignalLayout",
     "FrameLayout", "FRAMES", "CLASSIC_FRAMES", "CLASSIC_LENGTHS", "FD_FRAME", "FD_LENGTH", "FD_DTYPE",
     "encode_fd", "decode_fd", "encode_fd_counts", "decode_fd_counts", "decode_fd_batch", "fd_fields", "sample_of",
@@ -67,6 +67,11 @@ LSB_DV_MPS = 2.0 ** -29
 """Delta-velocity LSB in m/s (1.863e-9 m/s)."""
 LSB_AXES = (LSB_DTHETA_RAD,) * 3 + (LSB_DV_MPS,) * 3
 """LSB of each count in wire order: delta-angle x, y, z (rad), delta-velocity x, y, z (m/s)."""
+GYRO_RANGE_RAD_S = 500.0 * 3.141592653589793 / 180.0
+"""The sensor's measurement range per axis, rad/s (+-500 deg/s): an increment beyond it over its interval
+is not a measurement, whatever its CRC says (IMU_CAN_ICD.md section 1)."""
+ACCEL_RANGE_MPS2 = 50.0 * 9.80665
+"""The sensor's measurement range per axis, m/s^2 (+-50 g)."""
 DEFAULT_BASE_ID = 0x100
 """Default 11-bit base CAN identifier."""
 TIME_TAG_MAX_NS = (1 << 48) - 1

@@ -24,11 +24,11 @@ IMU rules, in this order (the first that fails names the reason):
    in sequence (or :data:`REORDER_NS` of newer data has arrived), so a frame
    overtaken on the bus is put back, not rejected.
 2. ``invalid``: GYRO_VALID or ACCEL_VALID clear in the status word.
-3. :func:`imu_rejection`: ``saturated``, ``duplicate``, ``order``, ``stuck``; then ``time_tag`` (below).
+3. :func:`imu_rejection`: ``saturated``, ``range``, ``duplicate``, ``order``, ``stuck``; then ``time_tag`` (below).
 4. Gaps: sequence numbers skipped among accepted samples count as ``imu.lost``;
    the missing periods are bridged (:func:`bridge`), counted ``imu.bridged`` and
    remembered for the IMU_GAP_BRIDGED flag; a gap over :data:`LONG_GAP_NS`, a
-   saturated or a stuck sample marks the IMU unhealthy for :data:`TROUBLE_HOLD_NS`.
+   saturated, out-of-range or stuck sample marks the IMU unhealthy for :data:`TROUBLE_HOLD_NS`.
    ``time_tag``: a time tag that disagrees with the sample's sequence number
    (:func:`consistent`) or lies more than :data:`MAX_GAP_NS` ahead: a frame that
    passed its CRC but cannot be believed.  It neither locks the stream out nor
@@ -69,7 +69,7 @@ SATURATED = int(imu_can.ImuStatus.GYRO_SATURATED | imu_can.ImuStatus.ACCEL_SATUR
 LONG_GAP_NS = 50_000_000
 """A bridged gap longer than this (10 samples at 200 Hz) is a degradation, not just a flag."""
 TROUBLE_HOLD_NS = 1_000_000_000
-"""After a long gap, a saturated or a stuck sample the IMU stays reported unhealthy this long (data time)."""
+"""After a long gap, a saturated, out-of-range or stuck sample the IMU stays reported unhealthy this long (data time)."""
 REORDER_NS = 20_000_000
 """How far (ns of data time, 4 samples at 200 Hz) a sample may be overtaken and still be put back in order."""
 SIGMA_TOLERANCE = 0.5
@@ -95,12 +95,21 @@ def consistent(seq: int, t_ns: int, last_seq: int, last_t_ns: int, period_ns: in
     return min(r, wrap - r) <= period_ns // 2
 
 
+def increment_limits(period_ns: int) -> tuple:
+    """The largest increments (dtheta rad x3, dv m/s x3) the sensor can measure over one nominal
+    period: its range (:data:`protocols.imu_can.GYRO_RANGE_RAD_S`, ``ACCEL_RANGE_MPS2``) times the period."""
+    dt = period_ns * 1e-9
+    return (imu_can.GYRO_RANGE_RAD_S * dt,) * 3 + (imu_can.ACCEL_RANGE_MPS2 * dt,) * 3
+
+
 def imu_rejection(seq: int, t_ns: int, status: int, row: tuple, last_seq: int | None, last_t_ns: int,
-                  last_row: tuple | None) -> str | None:
+                  last_row: tuple | None, limits: tuple) -> str | None:
     """The rejection reason of a valid-status sample, or None to accept it.
 
     - ``saturated``: GYRO_SATURATED or ACCEL_SATURATED set: a clipped increment is wrong by an
       unknown amount, so the sample is rejected and bridged like a lost one.
+    - ``range``: an increment beyond ``limits`` (:func:`increment_limits`): more than the sensor
+      can measure, so not a measurement (a forged or corrupted frame whose CRC still holds).
     - ``duplicate``: same sequence number and time tag (ns) as the last accepted sample.
     - ``order``: time tag not after the last accepted sample's.
     - ``stuck``: its six increments are bit-identical to the last accepted sample's.  A real
@@ -109,6 +118,10 @@ def imu_rejection(seq: int, t_ns: int, status: int, row: tuple, last_seq: int | 
     """
     if status & SATURATED:
         return "saturated"
+    a, b, c, d, e, f = row
+    ga, gb, gc, ad, ae, af = limits
+    if not (abs(a) <= ga and abs(b) <= gb and abs(c) <= gc and abs(d) <= ad and abs(e) <= ae and abs(f) <= af):
+        return "range"  # (written so that a NaN is out of range too)
     if last_seq is not None and seq == last_seq and t_ns == last_t_ns:
         return "duplicate"
     if t_ns <= last_t_ns:
@@ -351,6 +364,7 @@ class InputGate:
         from array import array
         self.sink = sink
         self.imu_period_ns = int(imu_period_ns)
+        self.limits = increment_limits(self.imu_period_ns)
         self.use_cold_atom = bool(use_cold_atom)
         self.ca_sigma = dict(ca_sigma)
         self.counters = Counters()
@@ -401,8 +415,8 @@ class InputGate:
         Runs of *clean* samples, which the rules would accept one by one with no other effect, are
         taken whole: each the next in sequence after the last accepted sample, nothing held for
         reordering, status valid and not saturated, 0.5 to under 1.5 periods after its predecessor
-        (consistent, no gap to bridge), increments not all equal to its predecessor's, no restart
-        pending.  Every other sample goes through :meth:`imu`.
+        (consistent, no gap to bridge), increments within the sensor's range and not all equal to its
+        predecessor's, no restart pending.  Every other sample goes through :meth:`imu`.
         """
         seq = np.asarray(seq, np.int64)
         t_ns = np.asarray(t_ns, np.int64)
@@ -417,6 +431,7 @@ class InputGate:
         dt = t_ns - prev_t
         clean = (((status & VALID) == VALID) & ((status & SATURATED) == 0) & (seq == ((prev_seq + 1) & SEQ_MASK))
                  & (dt >= p - p // 2) & (dt < 1.5 * p))
+        clean &= (np.abs(rows) <= np.asarray(self.limits)).all(axis=1)
         clean[1:] &= ~(rows[1:] == rows[:-1]).all(axis=1)
         bad = np.flatnonzero(~clean)  # clean[0] is recomputed against the gate's state below
         i, b = 0, 0
@@ -438,7 +453,8 @@ class InputGate:
         return (self.last_seq is not None and self.resync_from_ns is None and not len(buf)
                 and buf._last == (self.last_seq, self.last_imu_t) and buf._newest == self.last_imu_t
                 and status & VALID == VALID and not status & SATURATED and seq == (self.last_seq + 1) & SEQ_MASK
-                and p - p // 2 <= dt < 1.5 * p and tuple(row.tolist()) != self.last_row)
+                and p - p // 2 <= dt < 1.5 * p and tuple(row.tolist()) != self.last_row
+                and bool((np.abs(row) <= np.asarray(self.limits)).all()))
 
     def _take(self, seq: np.ndarray, t_ns: np.ndarray, rows: np.ndarray) -> None:
         """Accept a run of clean samples at once: the state after them is that after the last one."""
@@ -467,7 +483,7 @@ class InputGate:
         if status & VALID != VALID:
             self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
             return
-        why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row)
+        why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row, self.limits)
         resync = False
         if why is None and self.last_seq is not None and (
                 t_ns - self.last_imu_t > MAX_GAP_NS
@@ -479,7 +495,7 @@ class InputGate:
             self._reorder.resync(seq, t_ns)
         if why is not None:
             self.counters.reject("imu", why, f"sample seq={seq} t={t_ns} ns (last {self.last_imu_t})")
-            if why in ("saturated", "stuck"):
+            if why in ("saturated", "range", "stuck"):
                 self.trouble_until_ns = max(self.trouble_until_ns, t_ns + TROUBLE_HOLD_NS)
             return
         self._candidate = None

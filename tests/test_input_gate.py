@@ -68,6 +68,23 @@ def test_a_sample_older_than_the_reorder_window_is_rejected_as_out_of_order():
     assert len(sink.imu_t) == 10
 
 
+def test_an_increment_beyond_the_sensor_range_is_rejected_whatever_its_crc():
+    g, sink = gate()
+    feed(g, range(1, 4))
+    # the ICD: +-500 deg/s and +-50 g per axis, over one 5 ms period: 0.0436 rad and 2.452 m/s
+    lim_th, lim_dv = 500.0 * np.pi / 180.0 * 0.005, 50.0 * 9.80665 * 0.005
+    full_scale = imu_can.decode_fd(imu_can.encode_fd_counts(imu_can.ImuCounts(4, 4 * P, (2**31 - 1,) * 3,
+                                                                              (2**31 - 1,) * 3, OK)))
+    g.imu(4, 4 * P, OK, (*full_scale.dtheta, *full_scale.dv))   # about 50 rad/s and 800 m/s^2
+    g.imu(5, 5 * P, OK, (0.0, 1.01 * lim_th, 0.0, 0.0, 0.0, 0.0))
+    g.imu(6, 6 * P, OK, (0.0, 0.0, 0.0, 0.0, 0.0, -1.01 * lim_dv))
+    g.imu(7, 7 * P, OK, (0.99 * lim_th, 0.0, 0.0, 0.99 * lim_dv, 0.0, 0.0))  # inside: a real (violent) sample
+    g.imu(8, 8 * P, OK, (float("nan"), 0.0, 0.0, 0.0, 0.0, 0.0))
+    feed(g, range(9, 15))
+    assert rejected(g) == {"range": 4}
+    assert 7 * P in sink.imu_t.tolist() and g.imu_trouble(8 * P + TROUBLE_HOLD_NS - 1)
+
+
 def test_repeat_of_the_last_sample_is_a_duplicate():
     g, _ = gate()
     feed(g, range(1, 6))
