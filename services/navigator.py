@@ -36,9 +36,9 @@ import numpy as np
 
 from hil.error_budget import HorizontalErrorModel
 from hil.imu_model import grade, increment_sigma
-from hil.navigator import InitialState, Navigator, Solutions
+from hil.flight import initial_state
+from hil.navigator import Navigator, Solutions
 from hil.scenario import Scenario
-from hil.trajectory import Trajectory
 from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
@@ -96,9 +96,7 @@ class NavigatorService:
         self.scenario, self.options, self.bus, self.session, self.mav = scenario, options, bus, session, mavlink
         self.expect = tuple(expect)
         cfg = scenario.navigator_config(output_rate_hz=rate_hz)
-        s0 = Trajectory(scenario.route, options.duration_s or scenario.duration_s or None).state(0.0)
-        self.initial = InitialState(0, float(s0["lat"][0]), float(s0["lon"][0]), float(s0["h"][0]),
-                                    s0["vel_ned"][0], s0["euler"][0])
+        self.initial = initial_state(scenario.route, options.duration_s or scenario.duration_s)
         self.nav = Navigator(cfg, self.initial)
         self.use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in self.expect
         self.use_altimeter = "altimeter-emulator" in self.expect

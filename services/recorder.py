@@ -179,8 +179,8 @@ class Recorder:
             if vehicle:
                 self._token = self.session.liveliness().declare_token(zm.key_health(vehicle, "recorder"))
         if self.mavlink_spec:
-            from services.connections import open_mavlink
-            self._mav = open_mavlink(self.mavlink_spec, 255, 190)
+            from services.connections import LISTENER_COMPONENT_ID, LISTENER_SYSTEM_ID, open_mavlink
+            self._mav = open_mavlink(self.mavlink_spec, LISTENER_SYSTEM_ID, LISTENER_COMPONENT_ID)
             t = threading.Thread(target=self._mavlink_loop, name="recorder-mavlink", daemon=True)
             t.start()
             self._threads.append(t)

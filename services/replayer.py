@@ -44,9 +44,10 @@ from pathlib import Path
 import numpy as np
 
 from hil import kernel as kn
+from hil.earth import geodetic_to_ecef
+from hil.flight import initial_state as flight_initial_state
 from hil.navigator import InitialState, Navigator, Solutions
 from hil.scenario import Scenario, dumps, parse
-from hil.trajectory import Trajectory
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from services.input_gate import CanImuDecoder, Collector, InputGate
@@ -56,8 +57,6 @@ from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording,
 DEFAULT_TOL_POSITION_M = 1e-4
 DEFAULT_TOL_VELOCITY_MPS = 1e-6
 DEFAULT_TOL_ATTITUDE_RAD = 1e-8
-_WGS84_A = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
 
 
 # ---------------------------------------------------------------------------
@@ -203,10 +202,8 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
 
 
 def initial_state(info: RunInfo) -> InitialState:
-    """The navigator service's initial condition: the truth at t = 0."""
-    s0 = Trajectory(info.scenario.route, info.duration_s or info.scenario.duration_s or None).state(0.0)
-    return InitialState(0, float(s0["lat"][0]), float(s0["lon"][0]), float(s0["h"][0]), s0["vel_ned"][0],
-                        s0["euler"][0])
+    """The navigator service's initial condition: the truth at t = 0 (:func:`hil.flight.initial_state`)."""
+    return flight_initial_state(info.scenario.route, info.duration_s or info.scenario.duration_s)
 
 
 def navigate(inputs: NavInputs, info: RunInfo, **config_changes) -> Solutions:
@@ -225,12 +222,6 @@ def recorded_solutions(rec: Recording, info: RunInfo) -> list[zm.NavSolution]:
     key = zm.key_nav_solution(info.vehicle)
     sols = [ms.from_mcap_json("qhil.NavSolution", d) for _, _, d in rec.of_topic(key)]
     return sorted(sols, key=lambda s: s.t_ns)
-
-
-def _ecef(lat, lon, h):
-    sl, cl = np.sin(lat), np.cos(lat)
-    n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * sl * sl)
-    return np.stack([(n + h) * cl * np.cos(lon), (n + h) * cl * np.sin(lon), (n * (1.0 - _WGS84_E2) + h) * sl], -1)
 
 
 def quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
@@ -298,8 +289,9 @@ def compare(recorded: list[zm.NavSolution], replayed: Solutions,
                            tuple(tolerances), inputs or {}, notes, replayed)
     rec = [recorded[i] for i in i_rec]
     rows = replayed.rows[i_rep]
-    p1 = _ecef(np.array([s.lat_rad for s in rec]), np.array([s.lon_rad for s in rec]), np.array([s.alt_m for s in rec]))
-    p2 = _ecef(rows[:, kn.O_LAT], rows[:, kn.O_LON], rows[:, kn.O_H])
+    p1 = geodetic_to_ecef(np.array([s.lat_rad for s in rec]), np.array([s.lon_rad for s in rec]),
+                          np.array([s.alt_m for s in rec]))
+    p2 = geodetic_to_ecef(rows[:, kn.O_LAT], rows[:, kn.O_LON], rows[:, kn.O_H])
     dp = np.linalg.norm(p1 - p2, axis=1)
     dv = np.linalg.norm(np.array([s.vel_ned for s in rec]) - rows[:, kn.O_VEL:kn.O_VEL + 3], axis=1)
     da = quat_angle(np.array([s.quat_nb for s in rec]), rows[:, kn.O_QUAT:kn.O_QUAT + 4])
