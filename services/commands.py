@@ -107,7 +107,7 @@ def _stop_event() -> threading.Event:
 
 
 def _cmd_imu(args) -> int:
-    from hil.montecarlo import Flight
+    from hil.flight import Flight
     from services.connections import CanLink, parse_can
     from services.emulators import ImuEmulator
     options, scn = _options(args), _scenario(args)
@@ -127,7 +127,7 @@ def _cmd_imu(args) -> int:
 
 
 def _cmd_zenoh_emulator(args, make) -> int:
-    from hil.montecarlo import Flight
+    from hil.flight import Flight
     options, scn = _options(args), _scenario(args)
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
@@ -198,7 +198,7 @@ def _cmd_navigator(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from hil.montecarlo import Flight
+    from hil.flight import Flight
     from services import pipeline
     from services.common import LOCKSTEP
     from services.connections import ConfigError, check_mavlink, load_signing_key, parse_can

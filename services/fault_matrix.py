@@ -117,7 +117,7 @@ def run_matrix(duration_s: float = 120.0, speed: float = 100.0, seed: int = 1, n
                scenario_name: str | None = None, out_dir: Path | None = None, log=print) -> list[Row]:
     """Run the baseline and each fault of :data:`MATRIX` (or ``names``); one :class:`Row` each."""
     from hil import scenario
-    from hil.montecarlo import Flight
+    from hil.flight import Flight
     from services import recording
     from services.common import DEFAULT_RATE_HZ, RunOptions
     from services.pipeline import horizontal_errors, run_embedded

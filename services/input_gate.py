@@ -12,6 +12,9 @@ decoded, :mod:`protocols.imu_can`), cold-atom windows and altimeter fixes
   rad/s or m/s^2 of the window mean) and altimeter fixes (ellipsoidal m);
 - counters by stream and reason (``imu.rejected.crc``, ``imu.lost``, ...).
 
+Beside it, :mod:`services.imu_reorder` holds the reorder buffer and :mod:`services.gate_io` the
+CAN decoding with counted failures, the counters and the batch sink.
+
 The live navigator service (:mod:`services.navigator`), replay
 (:mod:`services.replayer`) and the checkpoint (:mod:`services.checkpoint`,
 through :meth:`InputGate.state` / :meth:`InputGate.restore`) use this class
@@ -52,17 +55,14 @@ Altimeter rules: ``invalid`` for a sample flagged invalid or not finite;
 """
 from __future__ import annotations
 
-import heapq
-import logging
 import math
-import threading
+from array import array
 
 import numpy as np
 
 from protocols import imu_can, zenoh_messages as zm
-from protocols.errors import ProtocolError
-
-log = logging.getLogger("qhil.input_gate")
+from services.gate_io import Counters
+from services.imu_reorder import SEQ_MASK, ReorderBuffer, consistent
 
 VALID = int(imu_can.ImuStatus.GYRO_VALID | imu_can.ImuStatus.ACCEL_VALID)
 SATURATED = int(imu_can.ImuStatus.GYRO_SATURATED | imu_can.ImuStatus.ACCEL_SATURATED)
@@ -70,29 +70,15 @@ LONG_GAP_NS = 50_000_000
 """A bridged gap longer than this (10 samples at 200 Hz) is a degradation, not just a flag."""
 TROUBLE_HOLD_NS = 1_000_000_000
 """After a long gap, a saturated, out-of-range or stuck sample the IMU stays reported unhealthy this long (data time)."""
-REORDER_NS = 20_000_000
-"""How far (ns of data time, 4 samples at 200 Hz) a sample may be overtaken and still be put back in order."""
 SIGMA_TOLERANCE = 0.5
 """A valid cold-atom window whose reported sigma differs from the datasheet's by more than this fraction is rejected."""
 CA_FRESH_NS = 3_000_000_000
 """The cold-atom sensor counts as fresh while its last accepted window ended less than this (ns) before."""
-SEQ_MASK = 0xFFFF
-"""The IMU sequence counter is 16 bits and wraps (protocols/IMU_CAN_ICD.md)."""
 MAX_GAP_NS = 3_600_000_000_000
 """The longest gap (ns, one hour) bridged; a time tag further ahead of the last accepted one is an outlier."""
 RESYNC_SAMPLES = 10
 """Consecutive samples consistent with one another (but not with the accepted stream) after which the
 gate takes them as the sensor's new sequence: a sensor whose counter or clock restarted."""
-
-
-def consistent(seq: int, t_ns: int, last_seq: int, last_t_ns: int, period_ns: int) -> bool:
-    """Whether a time tag (ns) agrees with its sequence number, given an earlier sample: the sensor
-    counts every sample it produces, so ``t - last_t`` is ``(seq - last_seq) mod 2^16`` periods, to
-    within half a period, modulo the counter's wrap (65536 periods).  A late (older) sample agrees too;
-    a time tag from a corrupted or forged frame that passed its CRC almost never does."""
-    wrap = (SEQ_MASK + 1) * period_ns
-    r = (t_ns - last_t_ns - ((seq - last_seq) & SEQ_MASK) * period_ns) % wrap
-    return min(r, wrap - r) <= period_ns // 2
 
 
 def increment_limits(period_ns: int) -> tuple:
@@ -148,204 +134,6 @@ def bridge(t_last_ns: int, row_last, t_next_ns: int, period_ns: int) -> tuple[np
     return t, rows
 
 
-class ReorderBuffer:
-    """Puts decoded IMU samples back in time-tag order before the checks see them.
-
-    A bus may deliver a frame late: on Linux a vcan (or any netif_rx) frame is queued on the
-    backlog of the CPU that sent it, so a sender moving between CPUs can be overtaken by its own
-    next frame.  Each pushed sample joins a min-heap on (time tag, arrival); the earliest is
-    released when it is the next in sequence after the last released sample, or repeats it exactly
-    (a duplicate, for :func:`imu_rejection` to reject), or when the newest sample seen is at least
-    :data:`REORDER_NS` later (the missing one is then lost, and bridged).  The release depends on
-    time tags and sequence numbers alone, never on arrival times.  A stream in order passes
-    straight through, with no added latency.
-    """
-
-    def __init__(self, period_ns: int = 5_000_000) -> None:
-        self.period_ns = int(period_ns)
-        self._heap: list = []
-        self._n = 0
-        self._newest: int | None = None
-        self._last: tuple[int, int] | None = None  # (seq, t_ns) of the last released sample
-        self.reordered = 0
-        """Samples that arrived after a sample with a later time tag."""
-
-    def push(self, seq: int, t_ns: int, item) -> list:
-        """Add one decoded sample (``item`` is returned on release); returns the items now released.
-
-        A sample whose time tag disagrees with its sequence number (:func:`consistent`, against the
-        last released sample) is released at once and moves nothing: one bad time tag must neither
-        hold the stream nor let it pass out of order."""
-        last = self._last
-        if last is not None and not consistent(seq, t_ns, last[0], last[1], self.period_ns):
-            return [item]
-        if self._newest is not None and t_ns < self._newest:
-            self.reordered += 1
-        self._newest = t_ns if self._newest is None else max(self._newest, t_ns)
-        heapq.heappush(self._heap, (t_ns, self._n, seq, item))
-        self._n += 1
-        return self._release(False)
-
-    def flush(self) -> list:
-        """Every held sample, in order (end of stream)."""
-        return self._release(True)
-
-    def __len__(self) -> int:
-        return len(self._heap)
-
-    def _release(self, flush: bool) -> list:
-        out = []
-        heap = self._heap
-        while heap:
-            t_ns, _, seq, item = heap[0]
-            last = self._last
-            ready = (flush or last is None or seq == (last[0] + 1) & SEQ_MASK or (seq, t_ns) == last
-                     or self._newest - t_ns >= REORDER_NS)
-            if not ready:
-                break
-            heapq.heappop(heap)
-            self._last = (seq, t_ns)
-            out.append(item)
-        return out
-
-    def resync(self, seq: int, t_ns: int) -> None:
-        """The stream has been re-synchronised to a new sequence at (seq, t_ns): release from there."""
-        self._last, self._newest = (seq, t_ns), t_ns
-
-    def state(self) -> dict:
-        """JSON-able state: the held samples (arrival order kept), the newest time tag, the last released."""
-        held = sorted(heap_item[1:] for heap_item in self._heap)
-        return {"held": [[n, seq, list(item)] for n, seq, item in held], "n": self._n, "newest": self._newest,
-                "last": list(self._last) if self._last else None, "reordered": self.reordered}
-
-    def restore(self, doc: dict) -> None:
-        """Put back what :meth:`state` returned (items are (seq, t_ns, status, row) lists)."""
-        self._heap = []
-        for n, seq, item in doc["held"]:
-            sample = (int(item[0]), int(item[1]), int(item[2]), tuple(float(x) for x in item[3]))
-            heapq.heappush(self._heap, (sample[1], int(n), int(seq), sample))
-        self._n, self._newest = int(doc["n"]), doc["newest"]
-        self._last = tuple(doc["last"]) if doc["last"] else None
-        self.reordered = int(doc["reordered"])
-
-
-class Counters:
-    """Counters by stream and reason (``imu.received``, ``imu.rejected.crc``, ...), thread-safe.
-
-    Every stream of :data:`protocols.zenoh_messages.STREAMS` starts with ``received``, ``rejected``
-    and ``lost`` at 0.  The first rejection of each (stream, reason) is logged; later ones are counted only.
-    """
-
-    def __init__(self) -> None:
-        self.c: dict[str, int] = {zm.counter_key(s, w): 0 for s in zm.STREAMS for w in ("received", "rejected", "lost")}
-        self._logged: set = set()
-        self._lock = threading.Lock()
-
-    def add(self, key: str, n: int = 1) -> None:
-        with self._lock:
-            self.c[key] = self.c.get(key, 0) + n
-
-    def set(self, key: str, n: int) -> None:
-        with self._lock:
-            self.c[key] = n
-
-    def reject(self, stream: str, reason: str, detail: str) -> None:
-        with self._lock:
-            self.c[zm.counter_key(stream, "rejected")] += 1
-            key = f"{stream}.rejected.{reason}"
-            self.c[key] = self.c.get(key, 0) + 1
-            first = (stream, reason) not in self._logged
-            self._logged.add((stream, reason))
-        if first:
-            log.warning("%s: rejected input (%s): %s; further ones are counted only", stream, reason, detail)
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self.c)
-
-    def stream_counters(self) -> dict[str, int]:
-        """The counters of the input streams alone (what replay can rebuild), without zeros."""
-        streams = tuple(f"{s}." for s in zm.STREAMS)
-        return {k: v for k, v in self.snapshot().items() if v and k.startswith(streams)}
-
-
-class Collector:
-    """A sink that keeps what the gate accepts, for a batch run of the core (replay).
-
-    It stands for a navigator that has integrated nothing yet: its time is ``t0_ns`` and it
-    can apply every window.  ``imu_t`` (int64 ns) / ``imu`` (n, 6: rad, m/s) hold the accepted and
-    bridged rows in the order the core gets them; ``windows`` the window rows keyed (t0, t1) as
-    :func:`hil.navigator.set_window_row` builds them; ``alt`` the fixes (ns, m).
-    """
-
-    def __init__(self, t0_ns: int = 0) -> None:
-        from array import array
-        self.t_ns = int(t0_ns)
-        self._t, self._rows = array("q"), array("d")
-        self.windows: dict = {}
-        self.alt: list[tuple[int, float]] = []
-
-    def add_imu(self, t_ns: int, increments) -> None:
-        self._t.append(int(t_ns))
-        self._rows.extend(increments)
-
-    def add_imu_batch(self, t_ns: np.ndarray, rows: np.ndarray) -> None:
-        """Many rows at once: times (int64 ns, n) and increments (n, 6)."""
-        self._t.frombytes(np.ascontiguousarray(t_ns, np.int64).tobytes())
-        self._rows.frombytes(np.ascontiguousarray(rows, np.float64).tobytes())
-
-    def add_cold_atom(self, sensor: str, t0_ns: int, t1_ns: int, integral, sigma, valid: bool) -> None:
-        from hil.navigator import set_window_row
-        set_window_row(self.windows, sensor, t0_ns, t1_ns, integral, sigma, valid)
-
-    def add_altitude(self, t_ns: int, h: float) -> None:
-        self.alt.append((int(t_ns), float(h)))
-
-    def accepts_window(self, t0_ns: int, t1_ns: int) -> bool:
-        return True
-
-    @property
-    def imu_t(self) -> np.ndarray:
-        return np.frombuffer(self._t, np.int64).copy()
-
-    @property
-    def imu(self) -> np.ndarray:
-        return np.frombuffer(self._rows).reshape(-1, 6).copy()
-
-
-class CanImuDecoder:
-    """IMU samples from received CAN frames (FD frame or the six classic frames), every failure
-    counted through ``gate.reject`` by its :class:`protocols.errors.Reason` (``imu.rejected.crc``,
-    ``.length``, ``.incomplete``, ...); frames of other identifiers are ignored.  Used by the live
-    service's CAN reader and by replay, so both count a bad frame the same way."""
-
-    def __init__(self, gate: "InputGate", base_id: int = imu_can.DEFAULT_BASE_ID) -> None:
-        ids = imu_can.ImuCanIds.from_base(base_id)
-        self.gate, self.fd_id, self.classic_ids = gate, ids.fd, frozenset(ids.classic)
-        self.reassembler = imu_can.ClassicReassembler(base_id)
-
-    def frame(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
-        """One received frame: the :class:`protocols.imu_can.ImuSample` it completes, else None."""
-        if is_error_frame:
-            self.gate.reject("imu", "error_frame", "CAN error frame")
-            return None
-        if arbitration_id == self.fd_id:
-            try:
-                return imu_can.decode_fd(data)
-            except ProtocolError as exc:
-                self.gate.reject("imu", str(getattr(exc.reason, "value", exc.reason)), str(exc))
-                return None
-        if arbitration_id not in self.classic_ids:
-            return None
-        r = self.reassembler
-        before = dict(r.rejected)
-        sample = r.feed(arbitration_id, data)
-        for reason, n in r.rejected.items():
-            for _ in range(n - before[reason]):
-                self.gate.reject("imu", reason.value, str(r.last_error))
-        return sample
-
-
 class InputGate:
     """The navigator's input rules (see the module docstring); feeds ``sink``, counts in ``counters``.
 
@@ -361,7 +149,6 @@ class InputGate:
 
     def __init__(self, sink, imu_period_ns: int, use_cold_atom: bool, ca_sigma: dict[str, float],
                  keep_log: bool = False) -> None:
-        from array import array
         self.sink = sink
         self.imu_period_ns = int(imu_period_ns)
         self.limits = increment_limits(self.imu_period_ns)

@@ -29,7 +29,6 @@ import math
 import queue
 import threading
 import time
-from array import array
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +43,8 @@ from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
 from hil import kernel as kn
 from services import checkpoint as ckpt
-from services.input_gate import CanImuDecoder, InputGate
+from services.gate_io import CanImuDecoder
+from services.input_gate import InputGate
 from services.common import EMULATORS, PeerWatch, RunOptions, publish_json
 from services.trace import LatencyTrace
 

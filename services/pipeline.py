@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from hil import earth
-from hil.montecarlo import Flight
+from hil.flight import Flight
 from hil.navigator import Navigator, Solutions
 from hil.scenario import Scenario
 from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID

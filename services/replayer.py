@@ -37,7 +37,6 @@ import re
 import threading
 import time
 import tomllib
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,8 +48,8 @@ from hil.flight import initial_state as flight_initial_state
 from hil.navigator import InitialState, Navigator, Solutions
 from hil.scenario import Scenario, dumps, parse
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
-from protocols.errors import ProtocolError
-from services.input_gate import CanImuDecoder, Collector, InputGate
+from services.gate_io import CanImuDecoder, Collector
+from services.input_gate import InputGate
 from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording, copy_records, json_field,
                                 qhil_metadata, read)
 

@@ -136,7 +136,7 @@ def test_imu_sensor_faults_and_bus_down(flight, baseline, tmp_path):
     clipped = in_sat & (np.abs(emu.plan.reference[:, 3:]) > lim).any(axis=1)
     assert c["imu.rejected.saturated"] == clipped.sum() > 0
     # reordering: each swapped pair's older sample arrives second; the reorder buffer
-    # (services/input_gate.ReorderBuffer) puts it back, so it is counted once and none is rejected
+    # (services/imu_reorder.ReorderBuffer) puts it back, so it is counted once and none is rejected
     want = u(5, len(t)) < 0.005
     down = (t >= 40e9) & (t < 40.5e9)
     k = np.flatnonzero(emu.plan.reordered)

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from protocols import imu_can, zenoh_messages as zm
-from services.input_gate import (LONG_GAP_NS, REORDER_NS, RESYNC_SAMPLES, TROUBLE_HOLD_NS, Collector,
-                                 InputGate)
+from services.gate_io import Collector
+from services.imu_reorder import REORDER_NS
+from services.input_gate import LONG_GAP_NS, RESYNC_SAMPLES, TROUBLE_HOLD_NS, InputGate
 
 P = 5_000_000
 OK = int(imu_can.NOMINAL_STATUS)

@@ -1,4 +1,4 @@
-"""The navigator's IMU reorder buffer (services/input_gate.ReorderBuffer).
+"""The navigator's IMU reorder buffer (services/imu_reorder.ReorderBuffer).
 
 Expected orders follow from the buffer's rule alone: samples are 5 ms apart with consecutive
 sequence numbers; a sample overtaken by fewer than REORDER_NS / 5 ms = 4 samples must come out
@@ -7,7 +7,7 @@ in time order; a lost sample must not stall the stream longer than REORDER_NS of
 import numpy as np
 import pytest
 
-from services.input_gate import REORDER_NS, ReorderBuffer
+from services.imu_reorder import REORDER_NS, ReorderBuffer
 
 P = 5_000_000
 
