@@ -1,7 +1,7 @@
 """The three sensor emulators: the classical IMU on CAN, the cold-atom sensor and the altimeter on Zenoh.
 
 Each flies the scenario with :class:`hil.flight.Flight` and draws its errors
-from realisation 0 of the run's seed (:func:`hil.montecarlo.realisation_rngs`),
+from realisation 0 of the run's seed (:func:`hil.flight.realisation_rngs`),
 so a bus run is the same flight and the same sensors as realisation 0 of a
 Monte Carlo study with that seed.  Each is a thin paced loop: encode with
 ``protocols/``, send.
