@@ -45,7 +45,8 @@ FORMAT = "qhil-sweep/1"
 CHUNK_RUNS = 24
 """Distinct navigation runs per task at most (a task of the paper study: 22 runs, about 20 s)."""
 FLUSH_S = 5.0
-"""Finished tasks are written to a part file at least this often (s): what a SIGKILL can lose."""
+"""Finished tasks are written to a part file at least this often (s): what a SIGKILL can lose
+(the environment variable QHIL_SWEEP_FLUSH_S overrides it; 0 = after every task)."""
 CURVE_BATCH_BYTES = 256 * 2 ** 20
 """Curves read back at once during the final assembly, at most."""
 COUNTERS = ("windows_applied_gyro", "windows_applied_accel", "windows_null_gyro", "windows_null_accel",
@@ -199,6 +200,8 @@ class Store:
                 self.done.add(tid)
             self._next = max(self._next, int(p.stem.split("-")[1]) + 1)
         self.existing = existing
+        for tmp in (self.parts.glob("part-*.parquet.tmp") if self.parts.is_dir() else ()):
+            tmp.unlink()  # a part being written when the sweep was killed: its tasks are not in `done`
         if not manifest.exists():
             self.out.mkdir(parents=True, exist_ok=True)
             manifest.write_text(json.dumps({"format": FORMAT, "digest": self.digest, "name": sweep.name,
@@ -213,7 +216,7 @@ class Store:
                 "curve": res.error, "t_ns": res.t_ns if task.r == 0 else None,
                 "track_lat": res.track_lat, "track_lon": res.track_lon})
         self.done.add(task.id)
-        if time.monotonic() - self._last_flush >= FLUSH_S:
+        if time.monotonic() - self._last_flush >= float(os.environ.get("QHIL_SWEEP_FLUSH_S", FLUSH_S)):
             self.flush()
 
     def flush(self) -> None:
@@ -275,7 +278,7 @@ def run(sweep: Sweep, out: str | Path, scheduler: str | None = None, workers: in
             f"running the {len(todo)} missing")
     bar = tqdm(total=n_cases * reals, initial=int(per_case.sum()), unit="run", desc="case x realisation",
                file=sys.stderr, disable=not progress, dynamic_ncols=True, smoothing=0.1)
-    bar.set_postfix_str(f"cases complete {int((per_case >= reals).sum())}/{n_cases}")
+    bar.set_postfix_str(_postfix(per_case, reals))
     try:
         if todo:
             with client_for(scheduler, workers) as client:
@@ -286,6 +289,12 @@ def run(sweep: Sweep, out: str | Path, scheduler: str | None = None, workers: in
         store.flush()
         bar.close()
     return assemble(sweep, out, store)
+
+
+def _postfix(per_case, reals) -> str:
+    """The progress bar's words: cases with every realisation done, realisations done in every case."""
+    return (f"cases complete {int((per_case >= reals).sum())}/{len(per_case)}, "
+            f"realisations complete {int(per_case.min()) if len(per_case) else 0}/{reals}")
 
 
 class _Stop(Exception):
@@ -300,7 +309,9 @@ def _execute(client, sweep, flights, todo, store, bar, per_case, stop_after, on_
     flight_futures = {}
     for g in sorted({t.group for t in todo}):
         flight_futures[g] = client.submit(build_flight, flights[g], key=f"qhil-flight-{tag}-{g}", pure=False)
-        flight_futures[g].result()  # raise here if the truth fails
+        exc = flight_futures[g].exception()  # waits for the truth without fetching it
+        if exc is not None:
+            raise exc
         with contextlib.suppress(Exception):
             client.replicate([flight_futures[g]])  # a copy on every worker: one that dies loses nothing
     pending = {}
@@ -320,7 +331,7 @@ def _execute(client, sweep, flights, todo, store, bar, per_case, stop_after, on_
     for _ in range(limit):
         submit_next()
     done = 0
-    n_cases, reals = len(sweep.cases), sweep.realisations
+    reals = sweep.realisations
     for fut in ac:
         t = pending.pop(fut.key)
         results = fut.result()
@@ -328,7 +339,7 @@ def _execute(client, sweep, flights, todo, store, bar, per_case, stop_after, on_
         store.add(t, results)
         per_case[list(t.cases)] += 1
         bar.update(len(t.cases))
-        bar.set_postfix_str(f"cases complete {int((per_case >= reals).sum())}/{n_cases}", refresh=False)
+        bar.set_postfix_str(_postfix(per_case, reals), refresh=False)
         done += 1
         if on_task is not None:
             on_task(done)

@@ -218,3 +218,38 @@ def test_results_of_another_sweep_are_refused(tmp_path, local_run):
 def test_sweep_file_round_trips_through_tomllib():
     text = sweep.path_of("paper-study").read_text()
     assert tomllib.loads(text)["sweep"]["name"] == "paper-study"
+
+
+def test_qhil_sweep_killed_with_sigkill_resumes_with_the_same_command(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    src = tmp_path / "kill.sweep.toml"
+    src.write_text('[sweep]\nrealisations = 40\nseed = 4\n[base]\nduration_s = 120.0\n'
+                   '[grid]\nnavigator.calibration = ["none", "both"]\n')
+    sw = sweep.load(src)
+    cmd = [sys.executable, "-m", "hil.cli", "sweep", str(src), "--out", str(tmp_path / "k"), "--workers", "2",
+           "--no-progress"]
+    env = {**os.environ, "QHIL_SWEEP_FLUSH_S": "0", "PYTHONPATH": str(root)}
+    p = subprocess.Popen(cmd, cwd=root, env=env, start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((tmp_path / "k" / "parts").glob("part-*.parquet")) and time.monotonic() < deadline:
+            assert p.poll() is None
+            time.sleep(0.05)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)  # the command and its worker processes, mid-sweep
+        p.wait(timeout=30)
+    assert not (tmp_path / "k" / "results.parquet").exists()
+    done = sweep_run.Store(tmp_path / "k", sw, sweep_run.plan(sw)[1]).done
+    assert 1 <= len(done) < 40
+    ran = []
+    sweep_run.run(sw, tmp_path / "k", workers=2, progress=False, on_task=ran.append)
+    assert len(ran) == 40 - len(done)
+    sweep_run.run(sw, tmp_path / "whole", workers=2, progress=False)
+    assert _tables(tmp_path / "k") == _tables(tmp_path / "whole")
