@@ -32,8 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a running Dask scheduler (default: a local cluster on every core)")
     p.add_argument("--scheduler-allow-remote", action="store_true",
                    help="allow a scheduler address that is not on 127.0.0.1")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
-    p.add_argument("--realisations", type=int, default=None, dest="sweep_realisations",
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes (default: one per core)")
+    p.add_argument("--realisations", type=int, default=None, dest="sweep_realisations", metavar="N",
                    help="realisations per case (default: the file's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_sweep)
