@@ -7,7 +7,7 @@ Monte Carlo study with that seed.  Each is a thin paced loop: encode with
 ``protocols/``, send.
 
 - IMU: 200 Hz ``ImuSample``s, quantised with remainder carry
-  (:class:`protocols.imu_can.ImuEncoder`), as one CAN FD frame or six classic
+  (:class:`protocols.imu_can_encoder.ImuEncoder`), as one CAN FD frame or six classic
   frames per sample; the sequence counter counts every sample.
 - Cold-atom: one ``ColdAtomMeasurement`` per sensor (gyro, accel) per window,
   published at the window's end t1 (null outside the dynamic range).
@@ -22,6 +22,7 @@ import numpy as np
 
 from hil.flight import Flight, realisation_rngs
 from protocols import imu_can, zenoh_messages as zm
+from protocols.imu_can_encoder import ImuEncoder
 from services.common import EmulatorRun, RunOptions, send_with_retry
 from services.faults import FaultConfig, cold_atom_plan, flip_bits, imu_plan, imu_sensor_faults
 
@@ -65,7 +66,7 @@ class ImuEmulator:
         self.faults = faults or FaultConfig()
         self.t_ns = flight.imu_t
         dtheta, dv, _, _ = imu_sensor_faults(self.faults, self.t_ns, imu[:, :3], imu[:, 3:])
-        self.encoder = imu_can.ImuEncoder()
+        self.encoder = ImuEncoder()
         dtheta_counts, dv_counts, sat = self.encoder.quantise_batch(dtheta, dv)
         status = int(imu_can.NOMINAL_STATUS) | sat.astype(np.int64)
         self.plan = imu_plan(self.faults, options.seed, self.t_ns, np.hstack([dtheta_counts, dv_counts]), status,

@@ -74,7 +74,7 @@ def wrongly_accepted(t_acc: np.ndarray, rows: np.ndarray, t_ref: np.ndarray, ref
         return 0
     k = np.searchsorted(t_ref, t_acc)
     known = (k < len(t_ref)) & (t_ref[np.minimum(k, len(t_ref) - 1)] == t_acc)
-    lsb = np.array([imu_can.LSB_DTHETA_RAD] * 3 + [imu_can.LSB_DV_MPS] * 3)
+    lsb = np.array(imu_can.LSB_AXES)
     counts = np.rint(rows / lsb).astype(np.int64)
     same = np.zeros(len(t_acc), bool)
     same[known] = (counts[known] == reference[k[known]]).all(axis=1)

@@ -12,6 +12,7 @@ import numpy as np
 
 from protocols import imu_can, zenoh_messages as zm
 from protocols.errors import ProtocolError
+from protocols.imu_can_classic import ClassicReassembler
 
 log = logging.getLogger("qhil.input_gate")
 
@@ -108,7 +109,7 @@ class CanImuDecoder:
     def __init__(self, gate, base_id: int = imu_can.DEFAULT_BASE_ID) -> None:
         ids = imu_can.ImuCanIds.from_base(base_id)
         self.gate, self.fd_id, self.classic_ids = gate, ids.fd, frozenset(ids.classic)
-        self.reassembler = imu_can.ClassicReassembler(base_id)
+        self.reassembler = ClassicReassembler(base_id)
 
     def frame(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
         """One received frame: the :class:`protocols.imu_can.ImuSample` it completes, else None."""
