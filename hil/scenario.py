@@ -13,8 +13,9 @@ Sections and keys (SI units throughout, names as in the dataclasses they fill):
     [navigator]  mechanisation, calibration, calibrate, gyro_bias_walk, accel_bias_walk,
                  output_rate_hz
 
-Any unknown section or key, or a value of the wrong type, fails with one line
-naming the file, the key and what is allowed.
+Any unknown section or key, a value of the wrong type, or one outside its physical
+range (:func:`hil.validation.check_scenario`), fails with one line naming the file,
+the key and what is allowed.  A file must give the route's start and end.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from hil import validation
 from hil.cold_atom import ColdAtomConfig
 from hil.imu_model import NOISE_CONVENTIONS, grade
 from hil.navigator import NavigatorConfig
@@ -94,9 +96,11 @@ def _build(cls, table: dict, where: str, skip=()):
         default = fields[key].default
         if isinstance(default, bool) or isinstance(default, str):
             ok = isinstance(value, type(default))
-        elif isinstance(default, (int, float)):
+        elif isinstance(default, int):  # an integer key (seed) takes no fraction: 1.5 is not silently 1
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            value = type(default)(value) if ok else value
+            value = float(value) if ok else value
         else:
             ok = True
         if not ok:
@@ -127,7 +131,16 @@ def parse(data: dict, source: str = "<scenario>") -> Scenario:
         else:
             parts[name] = _build(cls, table, f"{source} [{name}]")
     head = _build(Scenario, top, f"{source} [scenario]", skip=tuple(_SECTIONS))
-    return dataclasses.replace(head, **parts)
+    scn = dataclasses.replace(head, **parts)
+    try:
+        validation.check_scenario(scn)
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    return scn
+
+
+ROUTE_REQUIRED = ("start_lat_deg", "start_lon_deg", "end_lat_deg", "end_lon_deg")
+"""Keys a scenario file must give: a flight has no default start or destination."""
 
 
 def load(path: str | Path | None = None) -> Scenario:
@@ -151,7 +164,12 @@ def load(path: str | Path | None = None) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    return parse(data, source)
+    scn = parse(data, source)
+    missing = [k for k in ROUTE_REQUIRED if k not in data.get("route", {})]
+    if missing:
+        raise ScenarioError(f"{source}: [route] must give {', '.join(missing)} (a flight has no default start or "
+                            "destination)" + ("; the file is empty" if not data else ""))
+    return scn
 
 
 def _toml_value(v) -> str:

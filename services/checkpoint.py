@@ -47,7 +47,11 @@ import numpy as np
 
 
 MAGIC = b"QHCKPT01"
-VERSION = 3
+VERSION = 4
+"""4: the fingerprint holds the seed (a checkpoint of seed 1 does not resume a run with --seed 5)."""
+STATE_MAX_ABS = (299_792_458.0 * ((1 << 48) - 1) * 1e-9) ** 2
+"""Physics: no state value of a run may exceed (speed of light x the 48-bit time tag's 78.19 h)^2 (about 7e27,
+in m^2 for a variance, loosely above any position or velocity): larger, or NaN/inf, is not a state."""
 DEFAULT_PERIOD_S = 1.0
 """Seconds of wall time between checkpoints (``--checkpoint-period``): the most a SIGKILL loses."""
 
@@ -59,7 +63,7 @@ class CheckpointError(ValueError):
 def fingerprint(service) -> dict:
     """What must match between the run that wrote a checkpoint and the one loading it."""
     ini = service.initial
-    return {"scenario": service.scenario.name, "vehicle": service.options.vehicle,
+    return {"scenario": service.scenario.name, "vehicle": service.options.vehicle, "seed": service.options.seed,
             "config": dataclasses.asdict(service.nav.config), "expect": list(service.expect),
             "initial": [ini.t_ns, ini.lat, ini.lon, ini.h, *map(float, ini.vel_ned), *map(float, ini.euler)]}
 
@@ -125,9 +129,35 @@ def read(path: str | os.PathLike) -> tuple[dict, dict]:
         meta = json.loads(str(arrays.pop("meta")))
     except Exception as exc:  # a sound digest over a bad layout: written by something else
         raise CheckpointError(f"--checkpoint {path}: unreadable layout: {exc}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"--checkpoint {path}: unreadable layout: 'meta' is a {type(meta).__name__}, "
+                              "not a table; delete it to start afresh")
     if meta.get("version") != VERSION:
         raise CheckpointError(f"--checkpoint {path}: version {meta.get('version')!r}, expected {VERSION}")
+    for k, a in arrays.items():
+        if a.dtype.kind == "f" and a.size and not (np.isfinite(a).all() and np.abs(a).max() <= STATE_MAX_ABS):
+            raise CheckpointError(f"--checkpoint {path}: {k} holds NaN, inf or a value beyond {STATE_MAX_ABS:.1e} "
+                                  "(not a navigator state); delete it to start afresh")
+        if a.dtype.kind not in "fiub":
+            raise CheckpointError(f"--checkpoint {path}: {k} is of type {a.dtype}, not numbers; delete it")
     return arrays, meta
+
+
+def precheck(path, scenario: str, vehicle: str, seed: int) -> None:
+    """Before anything starts: a checkpoint at ``path`` (if any) is sound (:func:`read`) and of this
+    scenario, vehicle and seed; :class:`CheckpointError` otherwise.  :func:`restore` checks the rest."""
+    if path is None or not Path(path).exists():
+        return
+    _, meta = read(path)
+    got = meta.get("fingerprint")
+    if not isinstance(got, dict):
+        raise CheckpointError(f"--checkpoint {path}: no fingerprint table; not written by this qhil, delete it")
+    if meta.get("finished"):
+        return  # a finished run's checkpoint starts a fresh run (with a warning)
+    diff = [k for k, v in (("scenario", scenario), ("vehicle", vehicle), ("seed", seed)) if got.get(k) != v]
+    if diff:
+        raise CheckpointError(f"--checkpoint {path}: written by another run (differs in {', '.join(diff)}); "
+                              "delete it or give another file")
 
 
 def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
@@ -138,7 +168,9 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
     published while it was down never arrive, so the cycle is re-learnt).
     """
     want = fingerprint(service)
-    got = meta["fingerprint"]
+    got = meta.get("fingerprint")
+    if not isinstance(got, dict):
+        raise CheckpointError(f"--checkpoint {path}: no fingerprint table; not written by this qhil, delete it")
     if json.loads(json.dumps(want)) != got:
         diff = sorted(k for k in want if json.loads(json.dumps(want[k])) != got.get(k))
         raise CheckpointError(f"--checkpoint {path}: written by another run (differs in {', '.join(diff)}); "
@@ -152,5 +184,5 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
         service.flags = int(meta["flags"])
     except KeyError as exc:
         raise CheckpointError(f"--checkpoint {path}: missing {exc}") from None
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, AttributeError, IndexError) as exc:
         raise CheckpointError(f"--checkpoint {path}: {exc}") from None

@@ -43,10 +43,18 @@ def configure_logging(level: int = logging.WARNING) -> None:
     logging.basicConfig(level=level, format=LOG_FORMAT, stream=sys.stderr)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argparse parser whose usage errors are one line on stderr (``PROG: error: MESSAGE``), exit code 2;
+    ``--help`` still prints the usage.  Subparsers are of the same class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The ``qhil`` parser; ``only``: build that subcommand in full and the others as names only
     (None: all in full; "": none)."""
-    parser = argparse.ArgumentParser(prog="qhil",
+    parser = OneLineParser(prog="qhil",
                                      description="Hardware-in-the-loop emulator for quantum-aided inertial navigation")
     sub = parser.add_subparsers(dest="command", required=True)
     core_cli.add_commands(sub, only)
@@ -57,7 +65,18 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     configure_logging()
-    return core_cli.run_parsed(build_parser(core_cli.command_of(argv)), argv)
+    parser = build_parser(core_cli.command_of(argv))
+    try:
+        # every option's bounds (services.commands.check_options) before the command imports anything heavy
+        commands.check_options(parser.parse_args(argv))
+        return core_cli.run_parsed(parser, argv)
+    except ValueError as exc:
+        print(f"qhil: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that cannot be read or written: say which, and why
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"qhil: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

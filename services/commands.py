@@ -77,14 +77,80 @@ def _common(p: argparse.ArgumentParser, zenoh_default: str | None = DEFAULT_ZENO
     p.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
 
 
+def check_options(args) -> None:
+    """Every numeric option's bounds, for whichever command was parsed (hil.validation; one line naming the
+    option and the accepted range).  Called by :func:`services.cli.main` before the command starts; the
+    checks that need the scenario (``--duration`` at least one IMU sample, ``--rate`` at most the IMU's)
+    are in :func:`_scenario`."""
+    from hil import validation as v
+    from services.common import LOCKSTEP
+    get = lambda name: getattr(args, name, None)  # noqa: E731
+    if get("duration") is not None:
+        v.duration("--duration", args.duration)
+    if get("speed") is not None:
+        if args.command == "run" and args.speed == LOCKSTEP:
+            pass  # --speed max / inf: lockstep (the embedded run; --can is refused in _cmd_run)
+        else:
+            v.positive("--speed", args.speed, why="1.0 = wall clock" + (", or max" if args.command == "run" else ""))
+    if get("seed") is not None:
+        v.integer("--seed", args.seed, 0, 2 ** 63 - 1, why="numpy seeds are non-negative")
+    if get("rate") is not None:
+        v.positive("--rate", args.rate, "Hz", hi=v.IMU_RATE_MAX_HZ, why="at most one solution per IMU sample")
+    for name in ("checkpoint_period", "flush_period", "max_wall"):
+        if get(name) is not None:
+            v.positive("--" + name.replace("_", "-"), get(name), "s")
+    for name, unit in (("tol_position", "m"), ("tol_velocity", "m/s"), ("tol_attitude", "rad")):
+        if get(name) is not None:
+            v.non_negative("--" + name.replace("_", "-"), get(name), unit)
+    for name in ("workers", "realisations"):
+        if get(name) is not None:
+            v.integer("--" + name, get(name), 1)
+    if get("system_id") is not None:
+        v.integer("--system-id", args.system_id, 1, 255, why="a MAVLink system id; 0 is broadcast")
+    if get("component_id") is not None:
+        v.integer("--component-id", args.component_id, 0, 255, why="a MAVLink component id is one byte")
+
+
+    _check_paths(args)
+
+
+OUT_DIR_COMMANDS = ("run", "navigator", "faults", "reproduce", "sweep")
+"""Commands whose --out is a directory (replay's --out is a file: the blessed recording)."""
+
+
+def _check_paths(args) -> None:
+    """Output paths can be written (not a directory where a file is meant, not /proc, ...) before anything
+    starts; nothing is created here."""
+    from services.recording import check_output_dir, check_output_file
+    get = lambda name: getattr(args, name, None)  # noqa: E731
+    if get("out") is not None:
+        if args.command in OUT_DIR_COMMANDS:
+            check_output_dir(args.out, "--out")
+        elif args.command == "replay":
+            check_output_file(args.out, "--out")
+    if get("record") is not None:
+        check_output_file(args.record, "--record")
+    if get("checkpoint") is not None:
+        check_output_file(args.checkpoint, "--checkpoint")
+    if args.command == "record":
+        check_output_file(args.file, "record: file")
+
+
 def _options(args):
     from services.common import RunOptions
     return RunOptions(vehicle=args.vehicle, speed=args.speed, duration_s=args.duration, seed=args.seed)
 
 
 def _scenario(args):
-    from hil import scenario
-    return scenario.load(args.scenario)
+    """The scenario, and the options whose bounds depend on it."""
+    from hil import scenario, validation
+    scn = scenario.load(args.scenario)
+    if getattr(args, "duration", None) is not None:
+        validation.duration("--duration", args.duration, scn.imu.rate_hz)
+    if getattr(args, "rate", None) is not None:
+        validation.positive("--rate", args.rate, "Hz", hi=scn.imu.rate_hz,
+                            why="at most one solution per IMU sample (the scenario's imu.rate_hz)")
+    return scn
 
 
 def _session(args, listen: bool):
@@ -111,7 +177,7 @@ def _cmd_imu(args) -> int:
     from services.connections import CanLink, parse_can
     from services.emulators import ImuEmulator
     options, scn = _options(args), _scenario(args)
-    faults = _faults(args)
+    faults = _faults(args, scn)
     parse_can(args.can)
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
@@ -178,6 +244,7 @@ def _cmd_navigator(args) -> int:
     if args.mavlink:
         check_mavlink(args.mavlink, args.mavlink_allow_remote)
     parse_can(args.can)  # every connection string is checked before anything is opened
+    _precheck_checkpoint(args, scn)
     stop = _stop_event()
     with _session(args, args.zenoh_listen) as session, open_can(args.can) as bus:
         mav = open_mavlink(args.mavlink, args.system_id, args.component_id, args.mavlink_allow_remote) \
@@ -201,7 +268,7 @@ def _cmd_run(args) -> int:
     from hil.flight import Flight
     from services import pipeline
     from services.common import LOCKSTEP
-    from services.connections import ConfigError, check_mavlink, load_signing_key, parse_can
+    from services.connections import ConfigError, check_can_interface, check_mavlink, load_signing_key
     if args.speed is None:
         args.speed = LOCKSTEP if args.can is None else PROCESS_SPEED
     elif args.speed == LOCKSTEP and args.can is not None:
@@ -212,9 +279,10 @@ def _cmd_run(args) -> int:
     key = load_signing_key(args.mavlink_signing_key)
     if key is not None and not args.mavlink:
         raise ConfigError("--mavlink-signing-key needs a --mavlink output to sign")
-    faults = _faults(args)  # checked here, once, before anything starts
+    faults = _faults(args, scn)  # checked here, once, before anything starts
+    _precheck_checkpoint(args, scn)
     if args.can is not None:
-        parse_can(args.can)
+        check_can_interface(args.can)  # before any service starts: a missing vcan0 is said at once
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stop = _stop_event()
@@ -292,8 +360,14 @@ def _cmd_record(args) -> int:
 def _cmd_recover(args) -> int:
     from services.recorder import recover
     counts = recover(args.broken, args.fixed)
-    print(f"qhil recover: wrote {args.fixed}: {counts['messages']} messages, {counts['channels']} channels, "
-          f"{counts['metadata']} metadata records")
+    kept, skipped = counts["messages"], counts["skipped"]
+    chunks = [d for d in counts["damage"] if d.kind == "chunk"]
+    tail = [d for d in counts["damage"] if d.kind == "tail"]
+    print(f"qhil recover: wrote {args.fixed}: kept {kept} messages"
+          + (f" of at least {kept + skipped}" if skipped else "")
+          + f", {counts['channels']} channels, {counts['metadata']} metadata records"
+          + (f"; skipped {len(chunks)} damaged chunk(s) holding {skipped} messages" if chunks else "")
+          + (f"; {tail[0].text()}" if tail else "") + f"; {args.broken} left as it was")
     return 0
 
 
@@ -303,12 +377,35 @@ def _nav_changes(items) -> dict:
     for item in items or []:
         if "=" not in item:
             raise ConfigError(f"--nav-set {item!r}: expected KEY=VALUE, e.g. gyro_bias_walk=1e-7")
-        k, v = item.split("=", 1)
+        k, v = (x.strip() for x in item.split("=", 1))
         try:
             out[k] = float(v) if any(ch in v for ch in ".eE") or v.lstrip("-").isdigit() else v
         except ValueError:
             out[k] = v
+    if out:
+        _check_nav_changes(out)
     return out
+
+
+def _check_nav_changes(changes: dict) -> None:
+    """--nav-set keys are NavigatorConfig fields, of its types, within hil.validation's bounds."""
+    import dataclasses
+    from hil import validation
+    from hil.navigator import NavigatorConfig
+    from services.connections import ConfigError
+    fields = {f.name: f.default for f in dataclasses.fields(NavigatorConfig)}
+    for k, v in changes.items():
+        if k not in fields:
+            raise ConfigError(f"--nav-set {k}: no such navigator setting; known: {', '.join(fields)}")
+        if isinstance(fields[k], float) and not isinstance(v, float):
+            raise ConfigError(f"--nav-set {k}={v}: expected a number")
+        if isinstance(fields[k], str) and not isinstance(v, str):
+            raise ConfigError(f"--nav-set {k}={v!r}: expected a name, not a number")
+    try:
+        cfg = NavigatorConfig(**{**fields, **changes})
+        validation.check_navigator(cfg, prefix="--nav-set ")
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"--nav-set: {exc}") from None
 
 
 def _cmd_replay(args) -> int:
@@ -353,12 +450,39 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_export_can(args) -> int:
+    import os
     from services import recording, replayer
     rec = recording.read(args.file)
+    out = Path(args.out)
+    if out.exists() and os.path.samefile(out, args.file):
+        raise ValueError(f"export-can {args.file} {out}: the output is the input; give another file")
+    recording.check_output_file(out, "export-can: output")
     topic = f"/can/{args.bus}" if args.bus else None
-    n = replayer.export_can(rec, args.out, args.clock, topic)
+    tmp = out.with_name(f".{out.stem}.partial{out.suffix}")  # the suffix picks the format; renamed when complete
+    try:
+        n = replayer.export_can(rec, str(tmp), args.clock, topic)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
     print(f"qhil export-can: {n} frames to {args.out}")
-    return 0
+    return _damage_status("export-can", rec)
+
+
+def _damage_status(command: str, rec) -> int:
+    """Exit code 1, and one line on stderr, when a recording had damaged chunks (each already named by a
+    qhil.recording warning): the output holds everything readable, but not everything recorded."""
+    chunks = [d for d in rec.damaged if d.kind == "chunk"]
+    if not chunks:
+        return 0
+    print(f"qhil {command}: {rec.path}: {len(chunks)} damaged chunk(s) skipped, {rec.skipped} messages lost; "
+          "the rest was used", file=sys.stderr)
+    return 1
+
+
+def _precheck_checkpoint(args, scn) -> None:
+    if getattr(args, "checkpoint", None):
+        from services.checkpoint import precheck
+        precheck(args.checkpoint, scn.name, args.vehicle, args.seed)
 
 
 def _checkpoint_options(p: argparse.ArgumentParser) -> None:
@@ -376,7 +500,7 @@ def _fault_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faults", default=None, metavar="FILE", help="a TOML file with a [faults] table")
 
 
-def _faults(args):
+def _faults(args, scn=None):
     """The run's :class:`services.faults.FaultConfig`: ``--faults FILE`` ([faults] table), then
     ``--fault KEY=VALUE`` items, then ``--imu-drop-every`` / ``--imu-corrupt-every`` (``qhil run``'s
     short forms of ``imu_drop_every`` / ``imu_corrupt_every``)."""
@@ -388,13 +512,22 @@ def _faults(args):
         items = list(args.fault or [])
         items += [f"imu_drop_every={drop}"] if drop else []
         items += [f"imu_corrupt_every={corrupt}"] if corrupt else []
-        return FaultConfig.from_items(items, base)
+        cfg = FaultConfig.from_items(items, base)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"faults: {exc}") from None
+    if scn is not None and cfg.imu_burst_rate > scn.imu.rate_hz:
+        raise ConfigError(f"faults: fault imu_burst_rate = {cfg.imu_burst_rate:g}: must be in [0, "
+                          f"{scn.imu.rate_hz:g}] bursts/s (at most one burst per IMU sample, the scenario's "
+                          "imu.rate_hz)")
+    return cfg
 
 
 def _cmd_faults(args) -> int:
     from services import fault_matrix
+    from services.connections import ConfigError
+    unknown = [n for n in args.only or [] if n not in fault_matrix.MATRIX]
+    if unknown:
+        raise ConfigError(f"--only {', '.join(unknown)}: no such fault; known: {', '.join(fault_matrix.MATRIX)}")
     names = args.only or None
     rows = fault_matrix.run_matrix(args.duration, args.speed, args.seed, names, args.framing, args.scenario,
                                    Path(args.out) if args.out else None,

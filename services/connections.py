@@ -56,6 +56,15 @@ def parse_can(spec: str) -> tuple[str, str]:
     return interface, channel
 
 
+def check_can_interface(spec: str) -> None:
+    """For ``socketcan:NAME``: that the network interface exists (before any service is started), else a
+    one-line ConfigError saying how to make it.  Other interfaces are checked when they are opened."""
+    interface, channel = parse_can(spec)
+    if interface == "socketcan" and not Path("/sys/class/net", channel).exists():
+        raise ConfigError(f"--can {spec}: no network interface {channel!r} on this machine; create it "
+                          f"(e.g. ip link add dev {channel} type vcan && ip link set {channel} up) or name another")
+
+
 def open_can(spec: str, fd: bool = True, receive_own_messages: bool = False):
     """An open python-can bus for ``INTERFACE:CHANNEL``; a clear error if it cannot be opened."""
     import can

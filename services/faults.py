@@ -111,14 +111,24 @@ class FaultConfig:
     ca_sigma_accel: float = -1.0
 
     def __post_init__(self):
+        from hil import validation
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name in ("ca_sigma_gyro", "ca_sigma_accel"):
+                validation.number(f"fault {f.name}", v, unit="(< 0 = not misreported)")  # finite
+            else:
+                validation.number(f"fault {f.name}", v, hi=validation.TIME_TAG_MAX_S if f.name.endswith("_s")
+                                  else None)  # finite; a time within the 48-bit time tag's span
             if f.name.endswith("_rate") and f.name != "imu_burst_rate" and not 0.0 <= v <= 1.0:
                 raise ValueError(f"fault {f.name} must be in [0, 1], got {v}")
             if f.name in ("imu_burst_rate", "imu_burst_len", "imu_drop_every", "imu_corrupt_every",
                           "imu_stuck_s", "imu_saturate_s", "imu_bus_down_s", "ca_late_s", "ca_dropout_s",
                           "ca_stale_after_s", "imu_saturate_gyro", "imu_saturate_accel") and v < 0:
                 raise ValueError(f"fault {f.name} must be >= 0, got {v}")
+        # physics: a burst rate above the IMU's own rate (bursts/s) would start a burst at every sample;
+        # 200 Hz is the ICD's nominal rate, imu_plan scales by the scenario's rate
+        validation.number("fault imu_burst_rate", self.imu_burst_rate, 0.0, validation.IMU_RATE_MAX_HZ,
+                          unit="bursts/s", why="at most one burst per IMU sample")
         if not 1 <= self.imu_flip_bits <= 3:
             raise ValueError(f"fault imu_flip_bits must be 1..3 (what the CRCs guarantee to detect), "
                              f"got {self.imu_flip_bits}")
@@ -143,8 +153,23 @@ class FaultConfig:
     @classmethod
     def from_toml(cls, path: str | Path) -> "FaultConfig":
         """The ``[faults]`` table of a TOML file (absent = no faults)."""
-        with open(path, "rb") as f:
-            return cls.from_mapping(tomllib.load(f).get("faults", {}))
+        try:
+            with open(path, "rb") as f:
+                data = tomllib.load(f)
+        except IsADirectoryError:
+            raise ValueError(f"{path}: is a directory, not a TOML file") from None
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read: {exc.strerror}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        other = sorted(set(data) - {"faults"})
+        if other:  # a misnamed table ([fault]) would otherwise inject nothing without a word
+            raise ValueError(f"{path}: unknown table(s) or key(s) {', '.join(other)}; the file holds one [faults] "
+                             "table")
+        table = data.get("faults", {})
+        if not isinstance(table, dict):
+            raise ValueError(f"{path}: 'faults' must be a [faults] table of KEY = VALUE, got {table!r}")
+        return cls.from_mapping(table)
 
     @classmethod
     def from_items(cls, items, base: "FaultConfig | None" = None) -> "FaultConfig":

@@ -185,7 +185,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             procs.append(services[-1])
         signalled = False
         while any(p.poll() is None for p in services[:4]):
-            if stop is not None and stop.is_set() and not signalled:  # once: each stops cleanly on it
+            failed = any(p.poll() for p in services)  # a service that failed (exit != 0) ends the run
+            if ((stop is not None and stop.is_set()) or failed) and not signalled:  # once: each stops cleanly
                 signalled = True
                 for p in services:
                     if p.poll() is None:

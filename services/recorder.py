@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -392,5 +393,17 @@ class Recorder:
 
 def recover(broken: str | Path, fixed: str | Path) -> dict[str, int]:
     """Salvage a recording whose writer died before finishing: every record up to the last
-    complete chunk, rewritten as a valid, indexed MCAP file.  Returns counts of what was kept."""
-    return copy_records(broken, fixed)
+    complete chunk, rewritten as a valid, indexed MCAP file, past any chunk whose data fail their CRC
+    (skipped and counted).  ``fixed`` is written under a temporary name and renamed when complete;
+    it may not be ``broken`` (the input is never overwritten).  Returns counts of what was kept
+    (``skipped``: messages in damaged chunks) and ``damage``, the :class:`services.recording.Damage` list."""
+    from services.recording import check_output_file, check_readable
+    broken, fixed = check_readable(broken), Path(fixed)
+    if fixed.exists() and os.path.samefile(broken, fixed) or fixed.resolve() == broken.resolve():
+        raise ValueError(f"recover {broken} {fixed}: the output is the input; give another file for the salvage "
+                         "(the input is never overwritten)")
+    check_output_file(fixed, "recover: output")
+    damage: list = []
+    counts = copy_records(broken, fixed, skip_damaged=True, damage=damage)
+    counts["damage"] = damage
+    return counts

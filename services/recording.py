@@ -30,6 +30,8 @@ seeking, no summary), so a finished file and a file salvaged by
 from __future__ import annotations
 
 import json
+import logging
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -39,11 +41,14 @@ from typing import Callable, Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.exceptions import EndOfFile
+from mcap.records import Attachment, Channel, Chunk, Message, MessageIndex, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from protocols import mcap_schemas as ms
+
+_log = logging.getLogger("qhil.recording")
 
 TOPIC_NAV_LOCATION = "/nav/location"
 TOPIC_TRUTH_LOCATION = "/truth/location"
@@ -108,26 +113,191 @@ class RecordingWriter:
         self.stream.flush()
 
 
-def iter_records(path: str | Path, tolerate_truncation: bool = True) -> Iterator:
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_readable(path: str | Path, what: str = "recording") -> Path:
+    """``path`` is an existing, non-empty file that starts with the MCAP magic; else one-line ValueError."""
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"{what} {p}: no such file")
+    if p.is_dir():
+        raise ValueError(f"{what} {p}: is a directory, not an MCAP file")
+    try:
+        with open(p, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise ValueError(f"{what} {p}: cannot read: {exc.strerror}") from None
+    if not head:
+        raise ValueError(f"{what} {p}: empty file, not an MCAP recording")
+    if head != MCAP_MAGIC:
+        raise ValueError(f"{what} {p}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    return p
+
+
+def check_output_file(path: str | Path, option: str) -> Path:
+    """``path`` can be written as a file: not a directory or a special file, in an existing directory where a
+    file can be created (probed, so /proc and read-only places are refused); else one-line ValueError."""
+    p = Path(path)
+    if not str(path):
+        raise ValueError(f"{option} '': give a file name")
+    if p.is_dir():
+        raise ValueError(f"{option} {p}: is a directory; give a file name")
+    if p.exists() and not p.is_file():
+        raise ValueError(f"{option} {p}: exists and is not a regular file")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{option} {p}: directory {parent} does not exist")
+    probe = parent / f".{p.name}.{os.getpid()}.probe"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{option} {p}: cannot write in {parent}: {exc.strerror}") from None
+    return p
+
+
+def check_output_dir(path: str | Path, option: str) -> Path:
+    """``path`` is a directory that files can be written in, or can be made one (its nearest existing
+    ancestor is a writable directory; probed, nothing is created); else one-line ValueError."""
+    p = Path(path)
+    if not str(path):
+        raise ValueError(f"{option} '': give a directory")
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"{option} {p}: exists and is not a directory")
+    base = p.absolute()
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        raise ValueError(f"{option} {p}: {base} is not a directory")
+    probe = base / f".qhil.{os.getpid()}.probe"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{option} {p}: cannot write in {base}: {exc.strerror}") from None
+    return p
+
+
+@dataclass
+class Damage:
+    """A part of a recording that could not be read.  ``kind``: "chunk" (a chunk whose data fail their CRC or
+    do not decompress: ``messages`` it held, from its message index, None if unknown; its log-time span) or
+    "tail" (the file cannot be read on from byte ``offset``: a recorder killed mid-write, or damaged framing)."""
+    kind: str
+    index: int
+    offset: int
+    start_ns: int = 0
+    end_ns: int = 0
+    messages: int | None = None
+    reason: str = ""
+
+    def text(self, first_ns: int | None = None) -> str:
+        if self.kind == "tail":
+            return f"unreadable from byte {self.offset} on ({self.reason})"
+        span = (f"log time +{(self.start_ns - first_ns) * 1e-9:.3f} s to +{(self.end_ns - first_ns) * 1e-9:.3f} s"
+                if first_ns is not None else f"log time {self.start_ns} to {self.end_ns} ns")
+        n = "an unknown number of" if self.messages is None else str(self.messages)
+        return f"chunk {self.index} at byte {self.offset} ({span}) is damaged ({self.reason}): {n} messages skipped"
+
+
+class _DamageLog:
+    """Bookkeeping while a file is walked: damaged chunks, the message index records that follow them."""
+
+    def __init__(self):
+        self.found: list[Damage] = []
+        self.chunks = 0
+        self._open: Damage | None = None
+        self.first_ns: int | None = None
+
+    def chunk(self, chunk: Chunk) -> None:
+        self.chunks += 1
+        self._open = None
+        if chunk.message_start_time and (self.first_ns is None or chunk.message_start_time < self.first_ns):
+            self.first_ns = chunk.message_start_time
+
+    def failed(self, chunk: Chunk, offset: int, exc: Exception) -> None:
+        reason = "CRC mismatch" if "crc" in str(exc).lower() else f"{type(exc).__name__}: {exc}"
+        self._open = Damage("chunk", self.chunks, offset, chunk.message_start_time, chunk.message_end_time,
+                            None, reason)
+        self.found.append(self._open)
+
+    def other(self, r) -> None:
+        """A record after a chunk: its message index records count what a damaged chunk held."""
+        if self._open is not None and isinstance(r, MessageIndex):
+            self._open.messages = (self._open.messages or 0) + len(r.records)
+        elif not isinstance(r, MessageIndex):
+            self._open = None
+
+    def stopped(self, offset: int, exc: Exception, size: int) -> None:
+        if isinstance(exc, CRCValidationError) and self.found:
+            return  # the data section's CRC fails because of a chunk already reported
+        if offset >= size:
+            return
+        why = "data section CRC mismatch" if isinstance(exc, CRCValidationError) else \
+            (f"the file ends mid-record, {size - offset} bytes left" if isinstance(exc, EndOfFile)
+             else f"{type(exc).__name__}: {exc}")
+        self.found.append(Damage("tail", self.chunks, offset, reason=why))
+
+    @property
+    def skipped(self) -> int:
+        return sum(d.messages or 0 for d in self.found)
+
+
+def _walk(path: str | Path, log: _DamageLog) -> Iterator:
+    """Every record of an MCAP file (chunks as Chunk records), via the non-seeking StreamReader, with the
+    byte offset each starts at; a read error ends the walk and is logged (a truncated tail or damage)."""
+    size = Path(path).stat().st_size
+    with open(path, "rb") as f:
+        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=True)
+        stream = reader._stream  # its byte count: where each record starts (for the damage report)
+        it = iter(reader.records)
+        while True:
+            at = stream.count
+            try:
+                r = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:
+                log.stopped(at, exc, size)
+                return
+            yield at, r
+
+
+def _report(path, log: _DamageLog) -> None:
+    for d in log.found:
+        if d.kind == "chunk":
+            _log.warning("%s: %s", path, d.text(log.first_ns))
+
+
+def iter_records(path: str | Path, tolerate_truncation: bool = True, damage: list | None = None) -> Iterator:
     """Every record of an MCAP file in order, chunks opened, via the non-seeking StreamReader.
 
     With ``tolerate_truncation`` a file that ends mid-record (a recorder killed
     before ``finish``) yields everything up to its last complete record;
-    records inside a chunk come only once the whole chunk is on disk.
+    records inside a chunk come only once the whole chunk is on disk.  A chunk
+    whose data fail their CRC (or do not decompress) is skipped and the walk
+    goes on past it (the record framing is intact): each is appended to
+    ``damage`` as a :class:`Damage` and logged as a warning.
     """
-    with open(path, "rb") as f:
-        reader = StreamReader(f, skip_magic=False, validate_crcs=True)
-        it = iter(reader.records)
-        while True:
+    log = _DamageLog()
+    for at, r in _walk(path, log):
+        if isinstance(r, Chunk):
+            log.chunk(r)
             try:
-                rec = next(it)
-            except StopIteration:
-                return
-            except Exception:
-                if tolerate_truncation:
-                    return
-                raise
-            yield rec
+                inner = breakup_chunk(r, validate_crc=True)
+            except Exception as exc:
+                log.failed(r, at, exc)
+                continue
+            yield from inner
+        else:
+            log.other(r)
+            yield r
+    if damage is not None:
+        damage.extend(log.found)
+    _report(path, log)
+    if not tolerate_truncation and any(d.kind == "tail" for d in log.found):
+        raise ValueError(f"{path}: {[d for d in log.found if d.kind == 'tail'][0].text()}")
 
 
 @dataclass
@@ -146,9 +316,17 @@ class Recording:
     ``messages`` holds (channel id, log_time ns, publish_time ns, data bytes).
     """
     path: str
+    first_log_ns: int | None = None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     channels: dict[int, ChannelInfo] = field(default_factory=dict)
     messages: list[tuple[int, int, int, bytes]] = field(default_factory=list)
+    damaged: list[Damage] = field(default_factory=list)
+    """Chunks skipped because their data fail the CRC, and where reading stopped if the file ends early."""
+
+    @property
+    def skipped(self) -> int:
+        """Messages in damaged chunks (per their message indexes)."""
+        return sum(d.messages or 0 for d in self.damaged if d.kind == "chunk")
 
     def topics(self) -> dict[str, int]:
         """Message count per topic."""
@@ -195,6 +373,7 @@ def read(path: str | Path) -> Recording:
     inside a chunk are unpacked here (messages with one ``struct`` call each,
     about five times faster than a record object per message).
     """
+    check_readable(path)
     rec = Recording(str(path))
     schemas: dict[int, str] = {}
     msgs = rec.messages
@@ -212,22 +391,16 @@ def read(path: str | Path) -> Recording:
         elif isinstance(r, Message):
             append((r.channel_id, r.log_time, r.publish_time, r.data))
 
-    with open(path, "rb") as f:
-        it = iter(StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=True).records)
-        while True:
-            try:
-                r = next(it)
-            except StopIteration:
-                break
-            except Exception:
-                break            # a truncated tail: keep what came before
-            if not isinstance(r, Chunk):
-                other(r)
-                continue
-            try:
-                buf = _chunk_bytes(r)
-            except Exception:
-                break
+    log = _DamageLog()
+    for at, r in _walk(path, log):
+        if not isinstance(r, Chunk):
+            log.other(r)
+            other(r)
+            continue
+        log.chunk(r)
+        keep = len(msgs)
+        try:
+            buf = _chunk_bytes(r)
             pos, end = 0, len(buf)
             while pos + 9 <= end:
                 op = buf[pos]
@@ -241,24 +414,57 @@ def read(path: str | Path) -> Recording:
                 elif op == Opcode.SCHEMA:
                     other(Schema.read(ReadDataStream(BytesIO(buf[body:body + length]))))
                 pos = body + length
+        except Exception as exc:  # this chunk only: what it held is dropped, the walk goes on past it
+            del msgs[keep:]
+            log.failed(r, at, exc)
+    rec.damaged = log.found
+    rec.first_log_ns = log.first_ns
+    _report(path, log)
     return rec
 
 
 def copy_records(src: str | Path, dst: str | Path, transform: Callable | None = None,
                  extra_metadata: dict[str, dict[str, str]] | None = None,
-                 replace_metadata: dict[str, dict[str, str]] | None = None) -> dict[str, int]:
+                 replace_metadata: dict[str, dict[str, str]] | None = None,
+                 skip_damaged: bool = False, damage: list | None = None) -> dict[str, int]:
     """Write every readable record of ``src`` into a new, finished MCAP file ``dst``.
 
     ``transform(topic, schema, log_ns, publish_ns, data)`` may return new
     ``data`` for a message (or None to drop it).  Schema and channel ids are
     renumbered as they are registered again.  Metadata records named in
     ``replace_metadata`` are written with its values instead; ``extra_metadata``
-    records are added at the end.  ``dst`` may be ``src`` (written to a
-    temporary file, then renamed).  Returns counts of what was copied.
+    records are added at the end.  The output is written to ``DST.tmp`` and
+    renamed onto ``dst`` only when complete (removed on any error), so ``dst``
+    may be ``src``.  A damaged chunk in ``src`` (see :func:`iter_records`) is
+    an error unless ``skip_damaged`` (``qhil recover``), and never allowed when
+    ``dst`` is ``src``: nothing readable is ever lost by a copy.  Returns counts
+    of what was copied (``skipped``: messages in damaged chunks); ``damage``
+    receives the :class:`Damage` list.
     """
-    counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0}
+    src = check_readable(src)
+    counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0, "skipped": 0}
     dst = Path(dst)
+    in_place = dst.exists() and os.path.samefile(src, dst)
     tmp = dst.with_name(dst.name + ".tmp")
+    found: list[Damage] = []
+    try:
+        _copy(src, tmp, transform, extra_metadata, replace_metadata, counts, found)
+        chunks = [d for d in found if d.kind == "chunk"]
+        if chunks and (in_place or not skip_damaged):
+            raise ValueError(f"{src}: {len(chunks)} damaged chunk(s), {sum(d.messages or 0 for d in chunks)} "
+                             "messages unreadable; not copied" + (" over itself" if in_place else "")
+                             + " (qhil recover salvages the rest into another file)")
+        tmp.replace(dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    counts["skipped"] = sum(d.messages or 0 for d in found if d.kind == "chunk")
+    if damage is not None:
+        damage.extend(found)
+    return counts
+
+
+def _copy(src, tmp, transform, extra_metadata, replace_metadata, counts, found) -> None:
     with open(tmp, "wb") as f:
         w = Writer(f, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         w.start(profile="", library="qhil")
@@ -266,7 +472,7 @@ def copy_records(src: str | Path, dst: str | Path, transform: Callable | None = 
         schema_names: dict[int, str] = {}
         channel_ids: dict[int, int] = {}
         channel_info: dict[int, tuple[str, str]] = {}
-        for r in iter_records(src):
+        for r in iter_records(src, damage=found):
             if isinstance(r, Schema) and r.id not in schema_ids:
                 schema_ids[r.id] = w.register_schema(r.name, r.encoding, r.data)
                 schema_names[r.id] = r.name
@@ -294,8 +500,6 @@ def copy_records(src: str | Path, dst: str | Path, transform: Callable | None = 
         for name, data in (extra_metadata or {}).items():
             w.add_metadata(name, data)
         w.finish()
-    tmp.replace(dst)
-    return counts
 
 
 def qhil_metadata(rec: Recording) -> dict[str, str]:
