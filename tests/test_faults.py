@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from hil import scenario
+from hil.imu_model import grade
 from protocols import imu_can, mcap_schemas as ms
 from protocols.nav_flags import NavFlags
 from services import recording
@@ -31,6 +32,30 @@ def edge_trimmed(missing: np.ndarray) -> int:
     """Missing samples a sequence counter can see: not before the first nor after the last received."""
     got = np.flatnonzero(~missing)
     return int(missing[got[0]:got[-1] + 1].sum())
+
+
+def bridging_sigma_m(imu_t: np.ndarray, missing: np.ndarray, t_end_s: float) -> float:
+    """1-sigma (m, per horizontal axis) of the change in final position that bridging the
+    ``missing`` samples with the last accepted row should make, by linear error propagation.
+
+    A bridged row is the last accepted row, so its error against the sample it replaces is the
+    difference of two white-noise draws (cruise: the true increments change negligibly in 5 ms);
+    within one gap the last row's draw is common to every bridged row.  A velocity increment error
+    e at t moves the final position by e (T - t); an angle increment error tilts the platform and
+    moves it by g e (T - t)^2 / 2 (over 60 s, far below the Schuler period).  Per-increment noise:
+    the scenario's aviation grade, density reading (Table 1: sigma = noise x sqrt(dt)).
+    """
+    g = grade("aviation")
+    s_dv, s_th = g.accel_noise * np.sqrt(0.005), g.gyro_noise * np.sqrt(0.005)
+    var = 0.0
+    idx = np.flatnonzero(missing)
+    for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+        if not len(run):
+            continue
+        tau = t_end_s - imu_t[run] * 1e-9
+        for s, w in ((s_dv, tau), (s_th, 9.81 * tau ** 2 / 2)):
+            var += s ** 2 * (w.sum() ** 2 + (w ** 2).sum())  # common last-row draw + each own draw
+    return float(np.sqrt(var))
 
 
 @pytest.fixture(scope="module")
@@ -114,9 +139,12 @@ def test_imu_transport_faults_detected_and_bridged(flight, baseline, tmp_path):
     t_acc, acc = nav.received_imu()
     assert np.array_equal(t_acc, flight.imu_t[~missing])
     assert wrongly_accepted(t_acc, acc, emu.t_ns, emu.plan.reference) == 0
-    # bridging the 1 % of lost samples barely moves the solution
+    # bridging the 1 % of lost samples barely moves the solution: within 4 sigma of what the
+    # bridging's own error predicts (bridging_sigma_m; 2-D, P(|d| > 4 sigma) = exp(-8) = 3e-4).
+    # Here sigma is about 0.025 m and d 0.013 m; bridged rows set to zero move it by 0.2 m.
     d = abs(horizontal_errors(flight, res.calibrated)[-1] - horizontal_errors(flight, baseline.calibrated)[-1])
-    assert d < 1.0
+    bound = 4.0 * bridging_sigma_m(flight.imu_t, missing, DUR)
+    assert d < bound, f"bridging {missing.sum()} samples moved the final error by {d:.3f} m (bound {bound:.3f} m)"
     # the recorder lost nothing the IMU emulator sent
     rec, t_sol, flags = solution_flags(tmp_path / "a.mcap")
     assert len(rec.of_schema("qhil.CanFrame")) == emu.sent == (~lost).sum() + dup.sum()
@@ -154,8 +182,13 @@ def test_imu_sensor_faults_and_bus_down(flight, baseline, tmp_path):
     after_gap = (t_sol > 40.5e9) & (t_sol < 41.4e9)
     assert not (flags[after_gap] & NavFlags.IMU_OK).any() and (flags[after_gap] & NavFlags.DEGRADED).all()
     assert (flags[t_sol > 45e9] & NavFlags.IMU_OK).all()
+    # the stuck, saturated and bus-down spans are bridged; reordered samples are put back, so
+    # they cost nothing: the change stays within 4 sigma of the bridging's predicted error
+    # (bridging_sigma_m: about 0.2 m here, measured 0.27 m)
+    bridged = ((t >= 20e9) & (t < 20.5e9)) | clipped | down
     d = abs(horizontal_errors(flight, res.calibrated)[-1] - horizontal_errors(flight, baseline.calibrated)[-1])
-    assert d < 5.0
+    bound = 4.0 * bridging_sigma_m(t, bridged, DUR)
+    assert d < bound, f"the sensor faults moved the final error by {d:.3f} m (bound {bound:.3f} m)"
 
 
 def test_cold_atom_dropout_stale_sigma_and_resume(flight, tmp_path):

@@ -336,3 +336,81 @@ def test_live_service_and_replay_accept_the_same_inputs_with_every_fault(framing
     assert inputs.gaps == nav.gate.gap_log
     result = replayer.check(path, tolerances=(0.0, 0.0, 0.0), rec=rec)
     assert result.passed, result.text()
+
+
+# -- state round trip with every part of the state in use (issue 16: mutants of state/restore) --
+def _rich_history(g: InputGate) -> None:
+    """Drive ``g`` into a state where every field of :meth:`InputGate.state` but the reorder buffer's is in use (that one:
+    test_state_restored_into_a_fresh_gate_continues_identically): a long gap
+    (bridged, IMU in trouble), a sensor counter restart half
+    way to its resync (a candidate), a half window, two complete windows and two altimeter fixes."""
+    feed(g, range(1, 101))
+    feed(g, range(113, 121))               # 12 lost: a long gap, bridged from sample 100's row
+    for j, k in enumerate(range(121, 124)):  # the counter restarts at 0: 3 of RESYNC_SAMPLES seen
+        g.imu(j, k * P, OK, row(k))
+    for t0 in (0.05, 0.30):
+        g.cold_atom(window("gyro", t0, t0 + 0.2))
+        g.cold_atom(window("accel", t0, t0 + 0.2))
+    g.cold_atom(window("gyro", 0.55, 0.75))  # its accel half is still to come
+    g.altimeter(zm.AltimeterSample(0, 200_000_000, 100.0, 1.0, True))
+    g.altimeter(zm.AltimeterSample(1, 400_000_000, 101.0, 1.0, True))
+
+
+def _continuation(g: InputGate) -> list:
+    """The same inputs after the checkpoint, and everything the gate answers or exposes on the way."""
+    out = []
+    for j, k in enumerate(range(124, 140), start=3):   # the restarted counter goes on: resync at 10
+        g.imu(j, k * P, OK, row(k))
+    g.imu(16, 139 * P, OK, row(139))                    # the last time tag again: order
+    g.imu(17, 140 * P, OK, row(139))                    # equal increments: stuck
+    g.imu(21, 144 * P, OK, row(144))                    # 3 lost after it
+    for j, k in enumerate(range(145, 150), start=22):
+        g.imu(j, k * P, OK, row(k))
+    out += [g.cold_atom(window("accel", 0.55, 0.75)),   # completes the half window
+            g.cold_atom(window("gyro", 0.30, 0.50)),    # a repeat: stale
+            g.cold_atom(window("gyro", 0.80, 1.00)), g.cold_atom(window("accel", 0.80, 1.00))]
+    out.append(g.altimeter(zm.AltimeterSample(2, 600_000_000, 102.0, 1.0, True)))
+    g.flush()
+    grid = range(0, 2_000_000_000, 25_000_000)
+    out += [[g.imu_trouble(t) for t in grid], [g.gap_bridged(t, 100_000_000) for t in grid],
+            [g.cold_atom_fresh(t) for t in grid]]
+    out += [list(g.last_windows), g.ca_seen_t, list(g.alt_last), g.last_seq, g.last_imu_t, g.last_row]
+    out.append(g.counters.snapshot())
+    return out
+
+
+def test_every_part_of_the_state_survives_a_checkpoint():
+    # The expected behaviour is the uninterrupted gate's own (not a stored constant): restoring the
+    # checkpoint into a fresh gate must give back the same document and then the same answers,
+    # accepted rows, windows, fixes, health and counters as the gate that never stopped.
+    a, sa = gate()
+    _rich_history(a)
+    assert a.trouble_until_ns > 0 and a.bridged_gaps and a.half_windows \
+        and len(a.last_windows) == 2 and len(a.alt_last) == 2 and a._candidate
+    doc = json.loads(json.dumps(a.state()))
+    b, sb = gate()
+    b.restore(doc)
+    assert json.loads(json.dumps(b.state())) == doc
+    n_imu, n_alt = len(sa.imu_t), len(sa.alt)
+    want, got = _continuation(a), _continuation(b)
+    assert got == want
+    assert a.counters.snapshot()["imu.resynchronised"] == 1 and want[1] == "stale"
+    assert np.array_equal(sb.imu_t, sa.imu_t[n_imu:]) and np.array_equal(sb.imu, sa.imu[n_imu:])
+    assert sorted(sb.windows) == [(550_000_000, 750_000_000), (800_000_000, 1_000_000_000)]
+    assert np.array_equal(sb.windows[(800_000_000, 1_000_000_000)], sa.windows[(800_000_000, 1_000_000_000)])
+    assert sb.alt == sa.alt[n_alt:]
+
+
+def test_a_checkpoint_taken_during_a_restart_resync_still_drops_the_windows_over_the_gap():
+    a, _ = gate()
+    feed(a, range(1, 101))
+    a.restart()
+    doc = json.loads(json.dumps(a.state()))
+    b, _ = gate()
+    b.restore(doc)
+    for g in (a, b):
+        feed(g, range(301, 306))
+    assert [b.cold_atom(window("gyro", 1.0, 1.25)), b.cold_atom(window("gyro", 1.6, 1.85))] \
+        == [a.cold_atom(window("gyro", 1.0, 1.25)), a.cold_atom(window("gyro", 1.6, 1.85))] \
+        == ["resync", "accepted"]
+    assert b.counters.snapshot() == a.counters.snapshot()

@@ -18,14 +18,18 @@ def _fly(flight, mechanisation, initial=None):
 
 @pytest.mark.parametrize("mechanisation", ["euler", "quaternion"])
 def test_error_free_drift_over_full_flight_is_numerical_only(paper_flight, mechanisation):
-    # With perfect sensors and a perfect start the only error is the integration's.
-    # Bound: 1 m over 605 km, three orders of magnitude below the aviation-grade
-    # error (km) and well below pyins's ~6 m on this flight.  Measured: ~0.07 m for both.
+    # With perfect sensors and a perfect start the only error is the integration's: measured
+    # 0.07 m and 3e-5 m/s for both mechanisations over 605 km (the numerical floor).
+    # Bounds from what they guard: the smallest term of the mechanisation that matters on this
+    # cruise flight is the navigation-frame rotation of dv over the step (1/2 zeta x dv^n, zeta =
+    # (w_ie + w_en) dt ~ 4e-7 rad); leaving it out adds 0.4 m and 2.6e-4 m/s (put in by hand, see
+    # issue 16).  0.2 m and 1e-4 m/s sit between the floor and that term.  (Coning and sculling
+    # cannot show here: without vibration they change the error by under 1e-9 m.)
     sol, err, truth = _fly(paper_flight, mechanisation)
     assert sol.t_ns[-1] * 1e-9 > 6000
-    assert err.max() < 1.0
+    assert err.max() < 0.2
     vel_err = np.linalg.norm(sol.vel_ned - truth["vel_ned"], axis=1)
-    assert vel_err.max() < 1e-3
+    assert vel_err.max() < 1e-4
 
 
 def test_free_inertial_error_oscillates_with_the_schuler_period(paper_flight):
