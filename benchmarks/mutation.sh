@@ -2,7 +2,9 @@
 # Mutation testing (mutmut 3) of the modules that decide what the navigator believes.
 #
 #   benchmarks/mutation.sh [MODULE ...]      default: every module below; prints the score of each
-#   MUTMUT_MAX_CHILDREN=2 (default) parallel mutants; MUTATION_OUT=DIR keeps each module's run there
+#   MUTMUT_MAX_CHILDREN=2 (default) parallel mutants; MUTATION_OUT=DIR keeps each module's run there;
+#   MUTATION_TEST_TIMEOUT_S=120 (default): a test still running after it fails (pytest-timeout), so a
+#   mutant that makes a test wait forever is killed, not left hanging (mutmut limits only CPU time)
 #
 # Each module is mutated in its own scratch copy of the tracked tree (nothing here is touched),
 # against the test files that guard it (the table below).  Needs the `mutation` extra:
@@ -23,6 +25,17 @@ declare -A TESTS=(
 mods=("$@")
 [ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py
                                protocols/imu_can.py protocols/imu_can_classic.py)
+SUMMARY='
+import re, sys, collections
+c = collections.Counter()
+for line in open("results.txt"):
+    m = re.match(r"\s*(\S+__mutmut_\d+): (.+)", line)
+    if m:
+        c[m.group(2).strip()] += 1
+n = sum(c.values())
+k = c.get("killed", 0) + c.get("timeout", 0)
+print(f"{sys.argv[1]}: {k}/{n} killed ({100.0 * k / max(n, 1):.1f} %); " + ", ".join(f"{v} {s}" for s, v in sorted(c.items())))
+'
 out=${MUTATION_OUT:-$(mktemp -d /tmp/qhil-mutation.XXXXXX)}
 for m in "${mods[@]}"; do
   [ -n "${TESTS[$m]:-}" ] || { echo "mutation.sh: no test table entry for $m (known: ${!TESTS[*]})" >&2; exit 2; }
@@ -34,7 +47,7 @@ for m in "${mods[@]}"; do
     echo "[mutmut]"
     echo "source_paths="; for d in hil services protocols; do echo "    $d"; done
     echo "only_mutate=$m"
-    echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider; do echo "    $a"; done
+    echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-120}; do echo "    $a"; done
     echo "pytest_add_cli_args_test_selection="; for t in ${TESTS[$m]}; do echo "    $t"; done
     echo "max_children=${MUTMUT_MAX_CHILDREN:-2}"
     echo "also_copy="; echo "    recordings"
@@ -42,17 +55,7 @@ for m in "${mods[@]}"; do
   echo "== $m: tests ${TESTS[$m]} (in $w)"
   (cd "$w" && "$py" -m mutmut run > run.log 2>&1 || true
    "$py" -m mutmut results --all true > results.txt 2>&1 || true
-   "$py" - "$m" <<'PY'
-import re, sys, collections
-c = collections.Counter()
-for line in open("results.txt"):
-    m = re.match(r"\s*(\S+__mutmut_\d+): (.+)", line)
-    if m:
-        c[m.group(2).strip()] += 1
-n = sum(c.values())
-k = c.get("killed", 0)
-print(f"{sys.argv[1]}: {k}/{n} killed ({100.0 * k / max(n, 1):.1f} %); " + ", ".join(f"{v} {s}" for s, v in sorted(c.items())))
-PY
+   "$py" -c "$SUMMARY" "$m"
    grep "__mutmut_" results.txt | grep -v -e ": killed" -e ": not checked" | sed 's/^/   /' || true
    grep -q ": not checked" results.txt && echo "   (mutants not checked: the run stopped early; see $w/run.log)" || true)
 done

@@ -17,6 +17,7 @@ import argparse
 import ipaddress
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -88,7 +89,8 @@ def test_non_loopback_endpoint_in_file_refused_unless_allowed(text, tmp_path):
         zenoh_config(None, False, str(f))
     assert str(f) in str(err.value) and "\n" not in str(err.value)
     cfg = zenoh_config(None, False, str(f), allow_remote=True)  # said so explicitly
-    assert cfg is not None
+    # the file's own endpoints are kept as written (the remote one included), not replaced by loopback
+    assert all(ep in str(cfg) for ep in re.findall(r'"(tcp/[^"]+)"', text)), str(cfg)
 
 
 def inet_sockets(pid: int) -> list[tuple[str, str, int]]:

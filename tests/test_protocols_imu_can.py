@@ -423,7 +423,11 @@ def test_encoder_saturates_and_flags() -> None:
     st_ = ic.ImuStatus(c.status)
     assert ic.ImuStatus.GYRO_SATURATED in st_ and ic.ImuStatus.ACCEL_SATURATED in st_
     assert ic.ImuStatus.GYRO_VALID in st_
-    assert ic.encode_fd_counts(c)
+    # the saturated sample goes on the wire as it is: full-scale counts and both flags, CRC-valid
+    assert ic.decode_fd_counts(ic.encode_fd_counts(c)) == c
+    back = ic.decode_fd(ic.encode_fd_counts(c))
+    assert back.dtheta == ((2 ** 31 - 1) * 2.0 ** -33, 0.0, -(2 ** 31) * 2.0 ** -33)
+    assert back.dv == (0.0, -(2 ** 31) * 2.0 ** -29, 2 ** 29 * 2.0 ** -29)
     dt, dv, sat = ice.ImuEncoder().quantise_batch(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
                                                  np.zeros((2, 3)))
     assert sat.tolist() == [0, int(ic.ImuStatus.GYRO_SATURATED)] and dt[1, 0] == 2 ** 31 - 1
@@ -484,3 +488,50 @@ def test_moved_names_still_reachable_from_imu_can() -> None:
     assert ic.ImuEncoder is ice.ImuEncoder and ic.bus_load is bl.bus_load and ic.dbc_text is imu_can_dbc.dbc_text
     with pytest.raises(AttributeError):
         ic.no_such_name
+
+
+# -- what mutation testing (benchmarks/mutation.sh) found unguarded -------------------------------
+def test_codec_errors_say_what_is_wrong_in_one_line() -> None:
+    # the project's rule: a failure is one line naming what to fix (here: the byte count, the CRC,
+    # the sample that does not fit)
+    good = ic.encode_fd_counts(ic.ImuCounts(7, 5_000_000, (1, 2, 3), (4, 5, 6), int(ic.NOMINAL_STATUS)))
+    cases = [(lambda: ic.decode_fd(good[:63]), Reason.LENGTH, ("63 bytes", "64")),
+             (lambda: ic.decode_fd(good[:-1] + bytes([good[-1] ^ 1])), Reason.CRC, ("CRC-32",)),
+             (lambda: ic.decode_fd_batch(good + b"\0"), Reason.LENGTH, ("65 bytes", "multiple of 64")),
+             (lambda: ic.encode_fd_counts(ic.ImuCounts(7, 1 << 48, (0,) * 3, (0,) * 3, 0)), Reason.RANGE,
+              ("seq=7", f"t_ns={1 << 48}", "does not fit"))]
+    for call, reason, words in cases:
+        with pytest.raises(ProtocolError) as e:
+            call()
+        assert e.value.reason is reason
+        assert isinstance(e.value.detail, str) and "\n" not in e.value.detail
+        assert all(w in e.value.detail for w in words), e.value.detail
+    # the RANGE error also says why (struct's own message), not an empty "()"
+    with pytest.raises(ProtocolError) as e:
+        ic.encode_fd_counts(ic.ImuCounts(1, 0, (2 ** 31,) * 3, (0,) * 3, 0))
+    assert "()" not in e.value.detail and "(None)" not in e.value.detail
+
+
+def test_encode_fd_takes_counts_as_they_are_and_samples_rounded() -> None:
+    c = ic.ImuCounts(9, 45_000_000, (-5, 0, 2 ** 31 - 1), (3, -(2 ** 31), 1), int(ic.NOMINAL_STATUS))
+    assert ic.encode_fd(c) == ic.encode_fd_counts(c)
+    s = ic.sample_of(9, 45_000_000, -5, 0, 2 ** 31 - 1, 3, -(2 ** 31), 1, int(ic.NOMINAL_STATUS))
+    assert ic.encode_fd(s) == ic.encode_fd_counts(c)
+
+
+def test_batch_decoder_returns_integers_as_documented() -> None:
+    # int64 everywhere: a float64 array would round counts above 2^53 and time tags near 2^48 ns
+    c = ic.ImuCounts(65535, (1 << 48) - 1, (2 ** 31 - 1, -(2 ** 31), 1), (-1, 0, 2 ** 30), 0xFFFF)
+    seq, status, t_ns, counts, ok = ic.decode_fd_batch(ic.encode_fd_counts(c) * 2)
+    for a in (seq, status, t_ns, counts):
+        assert a.dtype == np.int64
+    assert ok.dtype == bool and ok.all()
+    assert seq.tolist() == [65535] * 2 and status.tolist() == [0xFFFF] * 2 and t_ns.tolist() == [(1 << 48) - 1] * 2
+    assert counts[0].tolist() == [2 ** 31 - 1, -(2 ** 31), 1, -1, 0, 2 ** 30]
+
+
+def test_names_that_moved_are_still_reachable_and_others_are_not() -> None:
+    from protocols import imu_can_classic as icc
+    assert ic.encode_classic is icc.encode_classic and ic.decode_classic_counts is icc.decode_classic_counts
+    with pytest.raises(AttributeError, match="no_such_name"):
+        ic.no_such_name  # noqa: B018

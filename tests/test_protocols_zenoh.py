@@ -279,10 +279,21 @@ def test_truncation_and_extension(msg) -> None:
 @settings(max_examples=400, deadline=None)
 @given(st.sampled_from(sorted(z.SCHEMAS)), st.binary(max_size=200))
 def test_random_bytes_only_protocol_error(schema: str, data: bytes) -> None:
+    # Any other exception fails the test; and what does decode must be a valid message of the schema
+    # (the encoder accepts it again) and, for the binary layouts, exactly the bytes it came from.
     try:
-        z.decode(schema, data)
+        msg = z.decode(schema, data)
     except ProtocolError:
-        pass
+        return
+    _assert_decoded_is_canonical(schema, msg, data)
+
+
+def _assert_decoded_is_canonical(schema, msg, data: bytes) -> None:
+    cls = z.SCHEMAS[schema] if isinstance(schema, str) else schema
+    assert isinstance(msg, cls)
+    again = z.encode(msg)  # raises ProtocolError if decode let through a value encode refuses
+    if cls is not z.NavStatus:  # JSON: whitespace and key order may differ
+        assert again == data, f"{cls.__name__}: decoded a payload that does not encode back to itself"
 
 
 @settings(max_examples=300, deadline=None)
@@ -290,7 +301,9 @@ def test_random_bytes_only_protocol_error(schema: str, data: bytes) -> None:
 def test_random_body_with_valid_crc_only_protocol_error(msg, data) -> None:
     good = z.encode(msg)
     body = data.draw(st.binary(min_size=len(good) - 8, max_size=len(good) - 8))
+    payload = _recrc(good[:4] + body + b"\0\0\0\0")
     try:
-        z.decode(type(msg), _recrc(good[:4] + body + b"\0\0\0\0"))
+        got = z.decode(type(msg), payload)
     except ProtocolError:
-        pass
+        return
+    _assert_decoded_is_canonical(type(msg), got, payload)

@@ -15,6 +15,7 @@ import threading
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
@@ -50,7 +51,13 @@ def test_golden_is_small(name) -> None:
 
 @pytest.mark.parametrize("name", sorted(GOLDENS))
 def test_golden_replays_within_tolerance(name, recordings) -> None:
-    result = replayer.check(GOLDEN / f"{name}.mcap", rec=recordings[name])
+    # Exact: the replay runs the same core over the same inputs on the same machine type, so today it
+    # reproduces every recorded solution to the last bit; the replayer's own tolerances (1e-4 m) would
+    # let a change of 1e-6 m pass.  An intended numerical change re-blesses the goldens
+    # (recordings/README.md).  (errstate: replayer.compare divides by the zero tolerances to rank
+    # the worst row; see issue 16's report.)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        result = replayer.check(GOLDEN / f"{name}.mcap", tolerances=(0.0, 0.0, 0.0), rec=recordings[name])
     assert result.passed, result.text()
     duration = GOLDENS[name][0]
     assert result.n_compared == duration * SOLUTION_HZ

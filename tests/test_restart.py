@@ -36,6 +36,7 @@ from hil import cold_atom, kernel as kn, montecarlo, scenario
 from hil.navigator import Navigator, windows_array
 from protocols import imu_can, zenoh_messages as zm
 from protocols.nav_flags import NavFlags
+from bounds import bridging_sigma_m
 from services import checkpoint as ckpt
 from services.common import JOIN_LATE_S, RunOptions
 from services.navigator import NavigatorService
@@ -381,8 +382,13 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
     assert applied > 0.8 * 2.0 * (DURATION_S - t_gap1 * 1e-9 - 1)  # calibration goes on at 2 windows/s
     from services.pipeline import horizontal_errors
     err = horizontal_errors(flight, sol)
-    print(f"restart: gap {(t_gap1 - t_gap0) * 1e-9:.2f} s bridged, final horizontal error {err[-1]:.1f} m, "
-          f"max {err.max():.1f} m; windows applied {applied}")
+    # Bound: the uninterrupted 60 s run's error (0.05 m, tests/test_faults.py's baseline; 0.5 m allows
+    # ten times that for this run's own timing) plus 4 sigma of the error that bridging the gap with
+    # the last row predicts (tests/bounds.py: linear propagation of the bridged rows' noise).
+    gap = (flight.imu_t > t_gap0) & (flight.imu_t < t_gap1)
+    bound = 0.5 + 4.0 * bridging_sigma_m(flight.imu_t, gap, DURATION_S)
+    assert err[-1] < bound, (f"restart: gap {(t_gap1 - t_gap0) * 1e-9:.2f} s bridged, final horizontal error "
+                             f"{err[-1]:.2f} m over the bound {bound:.2f} m (max {err.max():.2f} m)")
 
 
 CA_SPEED = 4.0

@@ -20,6 +20,12 @@ import pytest
 QHIL = [sys.executable, "-m", "services.cli"]
 
 
+def _listening(endpoint: str) -> bool:
+    """Whether something accepts TCP connections on a ``tcp/127.0.0.1:PORT`` endpoint."""
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", int(endpoint.rsplit(":", 1)[1]))) == 0
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -39,6 +45,49 @@ def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float) -> list
     raise AssertionError(f"no {needle!r} within {timeout_s} s: {''.join(lines)}")
 
 
+def wait_until(cond, timeout_s: float, what: str, poll_s: float = 0.1):
+    """Poll ``cond()`` until it is true; fail naming ``what`` was waited for after ``timeout_s`` s."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"waited {timeout_s} s for {what}; it did not happen")
+        time.sleep(poll_s)
+
+
+class AltimeterWatch:
+    """A Zenoh client session on ``endpoint`` counting the altimeter samples on the bus (the emulators'
+    clock has started once one is there)."""
+
+    def __init__(self, endpoint: str):
+        from protocols import zenoh_messages as zm
+        from services.connections import open_zenoh
+        self.n = 0
+        self._session = open_zenoh(endpoint, False, mode="client")
+        self._sub = self._session.declare_subscriber(zm.key_altimeter("qhil1"), self._got)
+
+    def _got(self, _sample) -> None:
+        self.n += 1
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._session.close()
+
+
+def mavlink_position_count(sock: socket.socket) -> int:
+    """GLOBAL_POSITION_INT (id 33) packets read so far from a non-blocking UDP socket: one per solution."""
+    n = 0
+    while True:
+        try:
+            data = sock.recv(65536)
+        except BlockingIOError:
+            return n
+        if len(data) >= 10 and data[0] == 0xFD and int.from_bytes(data[7:10], "little") == 33:
+            n += 1
+
+
 def _signal_and_wait(p: subprocess.Popen, sig) -> tuple[str, str]:
     """Send ``sig`` to ``p``; its (stdout, stderr) once it has exited, with exit code 0."""
     p.send_signal(sig)
@@ -50,17 +99,30 @@ def _signal_and_wait(p: subprocess.Popen, sig) -> tuple[str, str]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
     out = tmp_path / "run"
-    p = subprocess.Popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink", "", "--out", str(out)],
+    mav = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav.bind(("127.0.0.1", 0))
+    mav.setblocking(False)
+    p = subprocess.Popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink",
+                                 f"udpout:127.0.0.1:{mav.getsockname()[1]}", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for_line(p, "embedded pipeline", 60)
-        time.sleep(4.0)  # the clock starts 0.3 s after every emulator is up; a few seconds of flight
+        wait_for_line(p, "embedded pipeline", 120)
+        seen = [0]
+
+        def two_solutions_or_exit() -> bool:
+            seen[0] += mavlink_position_count(mav)
+            return seen[0] >= 2 or p.poll() is not None
+
+        # mid-flight: the navigator has put out solutions (counted on its MAVLink stream)
+        wait_until(two_solutions_or_exit, 120, "two GLOBAL_POSITION_INT solutions on the MAVLink stream")
+        assert p.poll() is None, "qhil run ended before it was signalled"
         t0 = time.monotonic()
         stdout, stderr = _signal_and_wait(p, sig)
     finally:
+        mav.close()
         if p.poll() is None:
             p.kill()
-    assert time.monotonic() - t0 < 30
+    assert time.monotonic() - t0 < 60  # _signal_and_wait's own limit: it stopped, not timed out
     assert "qhil run:" in stdout and "IMU samples received" in stdout
     sol = np.load(out / "run_solutions.npz")
     assert 0 < len(sol["t_ns"]) < 600 * 10  # stopped mid-run, what it had is saved
@@ -72,12 +134,15 @@ def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig)
     common = ["--speed", "1", "--duration", "600", "--zenoh", zenoh]
     nav = subprocess.Popen(QHIL + ["navigator", "--can", f"virtual:nav-{sig}", "--listen", "--out",
                                    str(tmp_path)] + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    emus = []
+    emus, watch = [], None
     try:
-        time.sleep(1.0)
+        wait_until(lambda: nav.poll() is not None or _listening(zenoh), 120, f"the navigator listening on {zenoh}")
         emus = [subprocess.Popen(QHIL + cmd + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                 for cmd in (["imu", "--can", f"virtual:imu-{sig}"], ["cold-atom"], ["altimeter"])]
-        time.sleep(8.0)  # imports, flight computation, start-up handshake, then a few seconds of the clock
+        watch = AltimeterWatch(zenoh)
+        # the clock has started and the navigator has had altimeter samples: three on the bus (1 Hz of
+        # data) means the navigator's subscriber, on the same session graph, has had at least two
+        wait_until(lambda: watch.n >= 3 or nav.poll() is not None, 180, "three altimeter samples on the bus")
         assert nav.poll() is None and all(e.poll() is None for e in emus)
         nav.send_signal(sig)
         _, nav_err = nav.communicate(timeout=30)
@@ -92,6 +157,8 @@ def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig)
             _, err = e.communicate(timeout=30)
             assert e.returncode == 0, err
     finally:
+        if watch is not None:
+            watch.close()
         for p in [nav] + emus:
             if p.poll() is None:
                 p.kill()
@@ -129,7 +196,12 @@ def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
         while len(_processes_with(zenoh)) < 6:  # run, router, navigator, imu, cold-atom, altimeter
             assert time.monotonic() < deadline and p.poll() is None, _processes_with(zenoh)
             time.sleep(0.2)
-        time.sleep(6.0)  # imports and the start-up handshake: the emulators are streaming
+        watch = AltimeterWatch(zenoh)
+        try:  # the emulators are streaming: the clock has started and altimeter samples are on the bus
+            wait_until(lambda: watch.n >= 2 or p.poll() is not None, 180, "two altimeter samples via the router")
+        finally:
+            watch.close()
+        assert p.poll() is None
         stdout, stderr = _signal_and_wait(p, sig)
     finally:
         if p.poll() is None:
