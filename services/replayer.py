@@ -296,7 +296,8 @@ def compare(recorded: list[zm.NavSolution], replayed: Solutions,
     da = quat_angle(np.array([s.quat_nb for s in rec]), rows[:, kn.O_QUAT:kn.O_QUAT + 4])
     tp, tv, ta = tolerances
     tiny = np.finfo(float).tiny  # a zero tolerance (an exact check) still ranks the epochs
-    worst = int(np.argmax(np.maximum.reduce([dp / max(tp, tiny), dv / max(tv, tiny), da / max(ta, tiny)])))
+    with np.errstate(over="ignore"):
+        worst = int(np.argmax(np.maximum.reduce([dp / max(tp, tiny), dv / max(tv, tiny), da / max(ta, tiny)])))
     return CheckResult(len(t_rec), len(replayed.t_ns), len(common), float(dp.max()), float(dv.max()),
                        float(da.max()), float(common[worst]) * 1e-9, tuple(tolerances), inputs or {}, notes, replayed)
 
