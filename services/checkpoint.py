@@ -128,7 +128,9 @@ def read(path: str | os.PathLike) -> tuple[dict, dict]:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(str(arrays.pop("meta")))
     except Exception as exc:  # a sound digest over a bad layout: written by something else
-        raise CheckpointError(f"--checkpoint {path}: unreadable layout: {exc}") from None
+        why = "it holds objects, not arrays" if "allow_pickle" in str(exc) else str(exc).split(". ")[0]
+        raise CheckpointError(f"--checkpoint {path}: unreadable layout ({why}): not written by this qhil; "
+                              "delete it to start afresh") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"--checkpoint {path}: unreadable layout: 'meta' is a {type(meta).__name__}, "
                               "not a table; delete it to start afresh")

@@ -273,6 +273,9 @@ def _cmd_run(args) -> int:
         args.speed = LOCKSTEP if args.can is None else PROCESS_SPEED
     elif args.speed == LOCKSTEP and args.can is not None:
         raise ConfigError("--speed max (lockstep) is for the embedded run; with --can give a factor, e.g. --speed 50")
+    if args.can is None and (args.zenoh or args.zenoh_config):  # not silently ignored: the embedded run has none
+        raise ConfigError("--zenoh / --zenoh-config: the embedded run (no --can) uses an in-process Zenoh "
+                          "session and no endpoint; give --can for services as processes")
     options, scn = _options(args), _scenario(args)
     if args.mavlink:
         check_mavlink(args.mavlink)
@@ -288,6 +291,8 @@ def _cmd_run(args) -> int:
     stop = _stop_event()
     flight = Flight(scn, options.duration_s)
     if args.can is None:
+        if not args.mavlink:
+            print("qhil run: no MAVLink output (--mavlink '')", file=sys.stderr)
         pace = "as fast as it runs (lockstep)" if options.speed == LOCKSTEP else f"paced at {options.speed:g}x"
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
               f"{scn.name}, {pace}", file=sys.stderr)
@@ -424,6 +429,8 @@ def _cmd_replay(args) -> int:
                   f"{result.max_attitude_rad:.3e} rad)")
             return 0
         return 0 if result.passed else 1
+    if not (args.can or args.zenoh or args.zenoh_config or args.mavlink):
+        raise ValueError("replay: nothing to replay onto; give --can, --zenoh and/or --mavlink (or --check)")
     rec = recording.read(args.file)
     stop = _stop_event()
     if args.mavlink:

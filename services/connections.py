@@ -270,6 +270,12 @@ def check_mavlink(spec: str, allow_remote: bool = False) -> str:
             raise ConfigError(f"--mavlink {spec}: port out of range")
         return spec
     if spec.startswith("/dev/") or re.match(r"^COM\d+", spec):
+        import importlib.util
+        device = spec.split(",", 1)[0]
+        if spec.startswith("/dev/") and not Path(device).exists():
+            raise ConfigError(f"--mavlink {spec}: no serial device {device}")
+        if importlib.util.find_spec("serial") is None:
+            raise ConfigError(f"--mavlink {spec}: a serial link needs pyserial (pip install pyserial)")
         return spec
     raise ConfigError(f"--mavlink {spec!r}: expected udpout:127.0.0.1:PORT, udpin:127.0.0.1:PORT, "
                       "tcp:127.0.0.1:PORT or a serial device such as /dev/ttyUSB0,57600")

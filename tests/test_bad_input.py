@@ -130,6 +130,10 @@ def test_a_scenario_value_out_of_range_is_one_line(tmp_path, name):
     (["run", "--out", "afile"], ["--out", "not a directory"]),
     (["run", "--out", "/proc/qhil-out"], ["--out", "/proc"]),
     (["run", "--checkpoint", "adir"], ["--checkpoint", "directory"]),
+    (["run", "--zenoh", "tcp/0.0.0.0:7447"], ["--zenoh", "embedded"]),   # used to be ignored silently
+    (["run", "--zenoh", "garbage"], ["--zenoh"]),
+    (["run", "--mavlink", "/dev/doesnotexist"], ["/dev/doesnotexist"]),  # was "No module named 'serial'"
+    (["replay", GOLDEN], ["nothing to replay onto"]),                    # sent 0 messages, exit 0
 ])
 def test_a_bad_option_is_one_line(tmp_path, args, words):
     (tmp_path / "number.toml").write_text("faults = 3\n")
