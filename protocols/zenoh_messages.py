@@ -96,49 +96,33 @@ def key_cold_atom(vehicle: str, sensor: str) -> str:
     return f"qhil/{validate_chunk(vehicle)}/cold_atom/{sensor}"
 
 
-def key_altimeter(vehicle: str) -> str:
-    """``qhil/<vehicle>/altimeter``."""
-    return f"qhil/{validate_chunk(vehicle)}/altimeter"
+def _vehicle_key(suffix: str, doc: str):
+    """A key builder ``(vehicle) -> "qhil/<vehicle>/<suffix>"`` (the vehicle id checked), with ``doc``."""
+    def key(vehicle: str) -> str:
+        return f"qhil/{validate_chunk(vehicle)}/{suffix}"
+    key.__doc__ = f"``qhil/<vehicle>/{suffix}``{doc}"
+    return key
 
 
-def key_truth(vehicle: str) -> str:
-    """``qhil/<vehicle>/truth``."""
-    return f"qhil/{validate_chunk(vehicle)}/truth"
+def _service_key(middle: str, doc: str):
+    """A key builder ``(vehicle, service) -> "qhil/<vehicle>/<middle>/<service>"`` (both names checked)."""
+    def key(vehicle: str, service: str) -> str:
+        return f"qhil/{validate_chunk(vehicle)}/{middle}/{validate_chunk(service, 'service name')}"
+    key.__doc__ = f"``qhil/<vehicle>/{middle}/<service>``{doc}"
+    return key
 
 
-def key_nav_solution(vehicle: str) -> str:
-    """``qhil/<vehicle>/nav/solution``."""
-    return f"qhil/{validate_chunk(vehicle)}/nav/solution"
-
-
-def key_nav_status(vehicle: str) -> str:
-    """``qhil/<vehicle>/nav/status``."""
-    return f"qhil/{validate_chunk(vehicle)}/nav/status"
-
-
-def key_health(vehicle: str, service: str) -> str:
-    """``qhil/<vehicle>/health/<service>``: the liveliness token a running service declares."""
-    return f"qhil/{validate_chunk(vehicle)}/health/{validate_chunk(service, 'service name')}"
-
-
-def key_health_all(vehicle: str) -> str:
-    """``qhil/<vehicle>/health/*``: the pattern a health watcher subscribes to."""
-    return f"qhil/{validate_chunk(vehicle)}/health/*"
-
-
-def key_clock_start(vehicle: str) -> str:
-    """``qhil/<vehicle>/clock/start``: the navigator's JSON epoch (wall-clock ns of scenario time 0, speed factor)."""
-    return f"qhil/{validate_chunk(vehicle)}/clock/start"
-
-
-def key_clock_done(vehicle: str, service: str) -> str:
-    """``qhil/<vehicle>/clock/done/<service>``: an emulator's JSON end-of-stream notice (last data time ns, count)."""
-    return f"qhil/{validate_chunk(vehicle)}/clock/done/{validate_chunk(service, 'service name')}"
-
-
-def key_clock_done_all(vehicle: str) -> str:
-    """``qhil/<vehicle>/clock/done/*``: the pattern the navigator subscribes to for end-of-stream notices."""
-    return f"qhil/{validate_chunk(vehicle)}/clock/done/*"
+key_altimeter = _vehicle_key("altimeter", ".")
+key_truth = _vehicle_key("truth", ".")
+key_nav_solution = _vehicle_key("nav/solution", ".")
+key_nav_status = _vehicle_key("nav/status", ".")
+key_health = _service_key("health", ": the liveliness token a running service declares.")
+key_health_all = _vehicle_key("health/*", ": the pattern a health watcher subscribes to.")
+key_clock_start = _vehicle_key("clock/start", ": the navigator's JSON epoch (wall-clock ns of scenario time 0, "
+                                              "speed factor).")
+key_clock_done = _service_key("clock/done", ": an emulator's JSON end-of-stream notice (last data time ns, count).")
+key_clock_done_all = _vehicle_key("clock/done/*", ": the pattern the navigator subscribes to for end-of-stream "
+                                                  "notices.")
 
 
 @dataclass(frozen=True)
