@@ -68,6 +68,19 @@ def _wrap_pi(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+@njit(cache=True, inline="always")
+def _rotate(c00, c01, c02, c10, c11, c12, c20, c21, c22, x, y, z):
+    """The body vector (x, y, z) in NED through the body-to-NED matrix given row by row."""
+    return (c00 * x + c01 * y + c02 * z, c10 * x + c11 * y + c12 * z, c20 * x + c21 * y + c22 * z)
+
+
+@njit(cache=True, inline="always")
+def _earth_and_transport_rates(vn, ve, h, sl, cl, rn, re):
+    """Eq. 7: Earth rate (north, down) and transport rate (north, east, down) in NED, rad/s, from the
+    velocity (m/s), height (m), sin and cos of latitude and the meridian and transverse radii (m)."""
+    return (OMEGA_IE * cl, -OMEGA_IE * sl, ve / (re + h), -vn / (rn + h), -ve * (sl / cl) / (re + h))
+
+
 @njit(cache=True)
 def step_euler(nav, dtheta, dv, dt):
     """Advance ``nav`` by one IMU interval with the paper's Euler mechanisation (eqs. 5-11)."""
@@ -78,14 +91,8 @@ def step_euler(nav, dtheta, dv, dt):
     c00, c01, c02, c10, c11, c12, c20, c21, c22 = euler_to_dcm_t(nav[ROLL], nav[PITCH], nav[YAW])
     fx, fy, fz = dv[0] / dt, dv[1] / dt, dv[2] / dt
     wx, wy, wz = dtheta[0] / dt, dtheta[1] / dt, dtheta[2] / dt
-    fn = c00 * fx + c01 * fy + c02 * fz
-    fe = c10 * fx + c11 * fy + c12 * fz
-    fd = c20 * fx + c21 * fy + c22 * fz
-    # Earth rate and transport rate in NED (eq. 7).
-    wie_n, wie_d = OMEGA_IE * cl, -OMEGA_IE * sl
-    wen_n = ve / (re + h)
-    wen_e = -vn / (rn + h)
-    wen_d = -ve * (sl / cl) / (re + h)
+    fn, fe, fd = _rotate(c00, c01, c02, c10, c11, c12, c20, c21, c22, fx, fy, fz)
+    wie_n, wie_d, wen_n, wen_e, wen_d = _earth_and_transport_rates(vn, ve, h, sl, cl, rn, re)
     # eqs. 5-6: a = f^n + g - (2 w_ie + w_en) x v
     ox, oy, oz = 2.0 * wie_n + wen_n, wen_e, 2.0 * wie_d + wen_d
     an = fn - (oy * vd - oz * ve)
@@ -142,13 +149,8 @@ def step_quaternion(nav, dtheta, dv, dt):
     b1 = v1 + 0.5 * (a2 * v0 - a0 * v2) + ((p2 * v0 - p0 * v2) + (u2 * a0 - u0 * a2)) / 12.0
     b2 = v2 + 0.5 * (a0 * v1 - a1 * v0) + ((p0 * v1 - p1 * v0) + (u0 * a1 - u1 * a0)) / 12.0
     c00, c01, c02, c10, c11, c12, c20, c21, c22 = quat_to_dcm_t(nav[QW], nav[QX], nav[QY], nav[QZ])
-    sn = c00 * b0 + c01 * b1 + c02 * b2
-    se = c10 * b0 + c11 * b1 + c12 * b2
-    sd = c20 * b0 + c21 * b1 + c22 * b2
-    wie_n, wie_d = OMEGA_IE * cl, -OMEGA_IE * sl
-    wen_n = ve / (re + h)
-    wen_e = -vn / (rn + h)
-    wen_d = -ve * (sl / cl) / (re + h)
+    sn, se, sd = _rotate(c00, c01, c02, c10, c11, c12, c20, c21, c22, b0, b1, b2)
+    wie_n, wie_d, wen_n, wen_e, wen_d = _earth_and_transport_rates(vn, ve, h, sl, cl, rn, re)
     z0, z1, z2 = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
     # Navigation-frame rotation over the interval: dv^n -= 1/2 zeta x dv^n.
     sn2 = sn - 0.5 * (z1 * sd - z2 * se)
