@@ -259,9 +259,64 @@ def _walk(path: str | Path, log: _DamageLog) -> Iterator:
             except StopIteration:
                 return
             except Exception as exc:
-                log.stopped(at, exc, size)
+                resumed = _resync(f, at, log) if at < size else []
+                if not resumed:
+                    log.stopped(at, exc, size)
+                    return
+                yield from resumed
                 return
             yield at, r
+
+
+def _resync(f, at: int, log: _DamageLog) -> list:
+    """After the record framing broke at byte ``at`` of a finished file: the chunks from there on, found
+    through the summary's chunk index (the format's way to seek); one that cannot be read is logged as
+    damage with its time span and the message count of its message index.  [] if the file has no
+    readable summary (an unfinished recording: what follows ``at`` is lost)."""
+    from mcap.reader import SeekingReader
+    try:
+        f.seek(0)
+        summary = SeekingReader(f).get_summary()
+    except Exception:
+        return []
+    if summary is None or not summary.chunk_indexes:
+        return []
+    out = []
+    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if ci.chunk_start_offset + ci.chunk_length <= at:
+            continue  # read before the break
+        try:
+            f.seek(ci.chunk_start_offset)
+            head = f.read(9)
+            if head[0] != Opcode.CHUNK:
+                raise ValueError("no chunk record where the chunk index points")
+            chunk = Chunk.read(ReadDataStream(BytesIO(f.read(struct.unpack_from("<Q", head, 1)[0]))))
+            if chunk.compression and chunk.compression not in ("zstd", "lz4"):
+                raise ValueError(f"compression {chunk.compression!r}")
+            out.append((ci.chunk_start_offset, chunk))
+        except Exception as exc:
+            n = 0
+            try:
+                for off in ci.message_index_offsets.values():
+                    f.seek(off)
+                    head = f.read(9)
+                    n += len(MessageIndex.read(ReadDataStream(BytesIO(f.read(struct.unpack_from("<Q", head, 1)[0]))))
+                             .records)
+            except Exception:
+                n = None
+            log.chunks += 1
+            log.found.append(Damage("chunk", log.chunks, ci.chunk_start_offset, ci.message_start_time,
+                                    ci.message_end_time, n, f"record framing damaged ({type(exc).__name__})"))
+    for mi in summary.metadata_indexes or []:  # metadata written after the break (e.g. a blessing's record)
+        if mi.offset > at:
+            try:
+                f.seek(mi.offset)
+                head = f.read(9)
+                out.append((mi.offset, Metadata.read(ReadDataStream(BytesIO(f.read(struct.unpack_from("<Q", head,
+                                                                                                     1)[0]))))))
+            except Exception:
+                pass
+    return sorted(out, key=lambda x: x[0])
 
 
 def _report(path, log: _DamageLog) -> None:

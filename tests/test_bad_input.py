@@ -224,14 +224,21 @@ def test_recover_onto_its_input_refuses_and_leaves_it(tmp_path):
     assert files_in(tmp_path) == {"rec.mcap"}
 
 
-@pytest.fixture(scope="module")
-def damaged(tmp_path_factory):
-    """The golden recording with 16 bytes flipped in the middle (inside one chunk's compressed data)."""
+@pytest.fixture(scope="module", params=["data", "framing"])
+def damaged(tmp_path_factory, request):
+    """The golden recording with 16 bytes flipped: in the middle of the file (inside one chunk's compressed
+    data: its CRC / zstd check fails) or over a chunk record's opcode and length (the stream cannot go on;
+    the summary's chunk index says where the next chunks are)."""
+    from mcap.reader import SeekingReader
     d = tmp_path_factory.mktemp("damaged")
     data = bytearray(GOLDEN.read_bytes())
-    mid = len(data) // 2
+    at = len(data) // 2
+    if request.param == "framing":
+        with open(GOLDEN, "rb") as f:
+            chunks = sorted(SeekingReader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+        at = chunks[len(chunks) // 2].chunk_start_offset
     for i in range(16):
-        data[mid + i] ^= 0xFF
+        data[at + i] ^= 0xFF
     (d / "bad.mcap").write_bytes(bytes(data))
     return d
 
