@@ -81,13 +81,20 @@ def _earth_and_transport_rates(vn, ve, h, sl, cl, rn, re):
     return (OMEGA_IE * cl, -OMEGA_IE * sl, ve / (re + h), -vn / (rn + h), -ve * (sl / cl) / (re + h))
 
 
+@njit(cache=True, inline="always")
+def _position_terms(nav):
+    """From the state: latitude (rad), height (m), velocity north, east, down (m/s), sin and cos of
+    latitude, meridian and transverse radii (m) and gravity (m/s^2) there."""
+    lat, h = nav[LAT], nav[H]
+    sl = math.sin(lat)
+    rn, re, g = radii_gravity(sl, h)
+    return lat, h, nav[VN], nav[VE], nav[VD], sl, math.cos(lat), rn, re, g
+
+
 @njit(cache=True)
 def step_euler(nav, dtheta, dv, dt):
     """Advance ``nav`` by one IMU interval with the paper's Euler mechanisation (eqs. 5-11)."""
-    lat, h = nav[LAT], nav[H]
-    vn, ve, vd = nav[VN], nav[VE], nav[VD]
-    sl, cl = math.sin(lat), math.cos(lat)
-    rn, re, g = radii_gravity(sl, h)
+    lat, h, vn, ve, vd, sl, cl, rn, re, g = _position_terms(nav)
     c00, c01, c02, c10, c11, c12, c20, c21, c22 = euler_to_dcm_t(nav[ROLL], nav[PITCH], nav[YAW])
     fx, fy, fz = dv[0] / dt, dv[1] / dt, dv[2] / dt
     wx, wy, wz = dtheta[0] / dt, dtheta[1] / dt, dtheta[2] / dt
@@ -128,10 +135,7 @@ def step_euler(nav, dtheta, dv, dt):
 @njit(cache=True)
 def step_quaternion(nav, dtheta, dv, dt):
     """Advance ``nav`` by one IMU interval with the coning/sculling quaternion mechanisation."""
-    lat, h = nav[LAT], nav[H]
-    vn, ve, vd = nav[VN], nav[VE], nav[VD]
-    sl, cl = math.sin(lat), math.cos(lat)
-    rn, re, g = radii_gravity(sl, h)
+    lat, h, vn, ve, vd, sl, cl, rn, re, g = _position_terms(nav)
     a0, a1, a2 = dtheta[0], dtheta[1], dtheta[2]
     v0, v1, v2 = dv[0], dv[1], dv[2]
     if nav[HAVE_PREV] > 0.0:
