@@ -38,23 +38,20 @@ def main(n: int = 200_000) -> None:
         for _ in range(k):
             decode_fd_c(encode_fd_c(counts))
 
-    def classic_physical(k: int) -> None:
-        r = icc.ClassicReassembler()
-        feed = r.feed
-        for i in range(k):
-            sample.seq = i & 0xFFFF
-            for can_id, data in encode_cl(sample):
-                feed(can_id, data)
-        assert r.accepted == k and r.rejected_total == 0
+    def classic(item, encode, feed_name):
+        """A classic-framing loop: ``item`` (ImuSample or ImuCounts) encoded and fed back ``k`` times."""
+        def run(k: int) -> None:
+            r = icc.ClassicReassembler()
+            feed = getattr(r, feed_name)
+            for i in range(k):
+                item.seq = i & 0xFFFF
+                for can_id, data in encode(item):
+                    feed(can_id, data)
+            assert r.accepted == k and r.rejected_total == 0
+        return run
 
-    def classic_counts(k: int) -> None:
-        r = icc.ClassicReassembler()
-        feed = r.feed_counts
-        for i in range(k):
-            counts.seq = i & 0xFFFF
-            for can_id, data in encode_cl_c(counts):
-                feed(can_id, data)
-        assert r.accepted == k and r.rejected_total == 0
+    classic_physical = classic(sample, encode_cl, "feed")
+    classic_counts = classic(counts, encode_cl_c, "feed_counts")
 
     for name, fn in (("fd  physical (ImuSample)", fd_physical), ("fd  counts   (ImuCounts)", fd_counts),
                      ("classic physical (ImuSample)", classic_physical),
