@@ -19,6 +19,22 @@ def test_windows_fall_where_frequency_and_duty_put_them(freq, duty):
     assert t1[-1] <= 20e9
 
 
+
+@pytest.mark.parametrize("freq,duty,duration,count", [
+    (2.0, 0.5, 10.2, 20),    # window 20 starts at 10.0 s and would end at 10.25 s > 10.2 s: left out
+    (2.0, 0.5, 10.3, 21),    # ... and fits by 10.3 s
+    (0.3, 0.3, 7.0, 2),      # 3.333 s cycles, 1 s windows: the third (6.667-7.667 s) does not fit
+    (0.3, 0.3, 7.7, 3),
+    (5.0, 0.4, 1.07, 5),     # starts 0, 0.2, ..., 1.0 s; the last would end at 1.08 s
+])
+def test_a_duration_that_ends_inside_a_cycle_keeps_only_complete_windows(freq, duty, duration, count):
+    # the fractional part of duration x frequency is non-zero in every case (the branch the
+    # integer cases above never reach); counts worked out by hand in the comments
+    t0, t1 = ColdAtomConfig(frequency_hz=freq, duty_cycle=duty).windows(duration)
+    assert len(t0) == len(t1) == count
+    np.testing.assert_array_equal(t0, np.round(np.arange(count) / freq * 1e9).astype(np.int64))
+    assert t1[-1] <= duration * 1e9 < t1[-1] + 1e9 / freq
+
 def test_bad_config_is_refused_with_the_key():
     with pytest.raises(ValueError, match="duty_cycle"):
         ColdAtomConfig(duty_cycle=1.5)
