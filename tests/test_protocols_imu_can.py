@@ -532,6 +532,24 @@ def test_batch_decoder_returns_integers_as_documented() -> None:
 
 def test_names_that_moved_are_still_reachable_and_others_are_not() -> None:
     from protocols import imu_can_classic as icc
+    for name in ("encode_classic", "decode_classic_counts"):
+        vars(ic).pop(name, None)  # as on first use (the module keeps what it looked up once)
     assert ic.encode_classic is icc.encode_classic and ic.decode_classic_counts is icc.decode_classic_counts
     with pytest.raises(AttributeError, match="no_such_name"):
         ic.no_such_name  # noqa: B018
+
+
+def test_base_id_range_ends_are_both_usable_and_its_error_names_the_rule() -> None:
+    # the ICD: an 11-bit identifier, a multiple of 16, at most 0x7F0 (0x7F0 + 5 = 0x7F5 fits 11 bits)
+    assert ic.ImuCanIds.from_base(0).classic == (0, 1, 2, 3, 4, 5)
+    assert ic.ImuCanIds.from_base(0x7F0).classic[-1] == 0x7F5
+    for bad in (-16, 0x800, 0x101, 1.0 * 0x100):
+        with pytest.raises(ProtocolError) as e:
+            ic.ImuCanIds.from_base(bad)
+        assert e.value.reason is Reason.RANGE and "multiple of 0x10" in e.value.detail
+
+
+def test_a_non_finite_increment_is_refused_with_its_reason() -> None:
+    with pytest.raises(ProtocolError) as e:
+        ic.ImuSample(1, 0, (float("nan"), 0.0, 0.0), (0.0,) * 3, 0).to_counts()
+    assert e.value.reason is Reason.VALUE and "finite" in e.value.detail
