@@ -165,6 +165,28 @@ def zenoh_endpoint(args) -> str | None:
     return None if args.zenoh_config else getattr(args, "zenoh_default", DEFAULT_ZENOH)
 
 
+def _flight(make, scn, duration_s):
+    """The flight's truth; SIGINT or SIGTERM while it is computed (a 78 h flight takes minutes) ends the
+    command at once with exit code 0 and one line: nothing has started yet."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        old = [(sig, signal.signal(sig, interrupt)) for sig in (signal.SIGINT, signal.SIGTERM)]
+    except ValueError:  # not the main thread: leave the handlers alone
+        old = []
+    try:
+        return make(scn, duration_s)
+    except KeyboardInterrupt:  # stopped cleanly, as the services do: exit code 0
+        print("qhil: stopped while computing the flight; nothing was started", file=sys.stderr)
+        raise SystemExit(0) from None
+    finally:
+        for sig, handler in old:
+            signal.signal(sig, handler)
+
+
 def _stop_event() -> threading.Event:
     from services.common import install_signal_handlers
     stop = threading.Event()
@@ -179,8 +201,8 @@ def _cmd_imu(args) -> int:
     options, scn = _options(args), _scenario(args)
     faults = _faults(args, scn)
     parse_can(args.can)
+    flight = _flight(Flight, scn, options.duration_s)
     stop = _stop_event()
-    flight = Flight(scn, options.duration_s)
     with CanLink(args.can, fd=args.framing == "fd") as link:
         if faults.imu_bus_down_s > 0:  # before Zenoh: a local problem is said first
             link.check_can_cycle("imu_bus_down")
@@ -195,8 +217,8 @@ def _cmd_imu(args) -> int:
 def _cmd_zenoh_emulator(args, make) -> int:
     from hil.flight import Flight
     options, scn = _options(args), _scenario(args)
+    flight = _flight(Flight, scn, options.duration_s)
     stop = _stop_event()
-    flight = Flight(scn, options.duration_s)
     with _session(args, args.zenoh_listen) as session:
         emu = make(flight, options, session)
         try:
@@ -288,8 +310,8 @@ def _cmd_run(args) -> int:
         check_can_interface(args.can)  # before any service starts: a missing vcan0 is said at once
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    flight = _flight(Flight, scn, options.duration_s)
     stop = _stop_event()
-    flight = Flight(scn, options.duration_s)
     if args.can is None:
         if not args.mavlink:
             print("qhil run: no MAVLink output (--mavlink '')", file=sys.stderr)

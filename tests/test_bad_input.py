@@ -12,6 +12,7 @@ import hashlib
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -279,3 +280,26 @@ def test_recover_and_export_can_carry_on_past_a_damaged_chunk(damaged):
     assert frames == n_can_fixed and n_can // 2 < frames < n_can
     assert len((damaged / "out.log").read_text().splitlines()) >= frames
     assert not [f for f in os.listdir(damaged) if "partial" in f or f.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its_flight(tmp_path, sig):
+    """A 100000 s flight (allowed: under the time tag's 78 h) takes minutes to compute before the services start;
+    a signal then ends the command at once, cleanly (exit 0, as the README promises) with one line."""
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "--duration", "100000", "--out", "out"],
+                         cwd=tmp_path, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        time.sleep(4.0)
+        assert p.poll() is None
+        t0 = time.monotonic()
+        p.send_signal(sig)
+        p.wait(10)
+        assert time.monotonic() - t0 < 2.0
+        err = p.stderr.read()
+        assert "Traceback" not in err
+        assert p.returncode == 0 and err.strip().splitlines() == [
+            "qhil: stopped while computing the flight; nothing was started"]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
