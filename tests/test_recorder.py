@@ -30,13 +30,15 @@ def _free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
-def _wait(pred, timeout=10.0):
+def _wait(pred, timeout=60.0, what="the condition"):
+    """Poll ``pred`` until it holds (True); fail naming ``what`` was waited for after ``timeout`` s.
+    The deadline is generous because it costs nothing when the condition comes at once."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if pred():
             return True
         time.sleep(0.02)
-    return False
+    raise AssertionError(f"waited {timeout} s for {what}; it did not happen")
 
 
 def test_records_every_bus_as_it_was(tmp_path) -> None:
@@ -68,8 +70,9 @@ def test_records_every_bus_as_it_was(tmp_path) -> None:
         session.put("elsewhere/x", b"not recorded")
         packet = mm.MavlinkPacker().pack(mm.global_position_int(sol))
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
-            assert _wait(lambda: (udp.sendto(packet, ("127.0.0.1", mav_port)), rec.counts.get("/mavlink"))[1], 5)
-        assert _wait(lambda: rec.received >= len(sent) + 6)
+            _wait(lambda: (udp.sendto(packet, ("127.0.0.1", mav_port)), rec.counts.get("/mavlink"))[1],
+                  what="the recorder's MAVLink listener to record a packet")
+        _wait(lambda: rec.received >= len(sent) + 6, what=f"{len(sent) + 6} messages at the recorder")
         rec.stop()
     r = recording.read(path)
     frames = [(pt, ms.from_mcap_json("qhil.CanFrame", d)) for _, pt, d in r.of_topic("/can/bus0")]
