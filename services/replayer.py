@@ -48,11 +48,14 @@ from hil.flight import initial_state as flight_initial_state
 from hil.navigator import InitialState, Navigator, Solutions
 from hil.scenario import Scenario, dumps, parse
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
+from protocols.errors import ProtocolError
 from services.gate_io import CanImuDecoder, Collector
 from services.input_gate import InputGate
 from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording, copy_records, json_field,
                                 qhil_metadata, read)
 
+MALFORMED = "recording.malformed"
+"""Counter of input records that do not parse (an edited or damaged recording): skipped, not fatal."""
 DEFAULT_TOL_POSITION_M = 1e-4
 DEFAULT_TOL_VELOCITY_MPS = 1e-6
 DEFAULT_TOL_ATTITUDE_RAD = 1e-8
@@ -118,6 +121,9 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     FD frames are decoded in one vectorised pass (:func:`protocols.imu_can.decode_fd_batch`: the fast path of
     :meth:`services.input_gate.CanImuDecoder.frame`, which every other frame goes through)."""
     fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
+
+    def malformed() -> None:  # a record the recorder did not write (edited or damaged): counted, skipped
+        decoder.gate.counters.add(MALFORMED)
     can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
     loads, b64 = json.loads, binascii.a2b_base64
     fast = _CAN_FAST.fullmatch
@@ -133,20 +139,29 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
             arb, b64data = m.groups()
             arb = int(arb)
         else:
-            d = loads(data)
-            if d.get("is_error_frame"):
-                decoder.frame(d["arbitration_id"], b"", True)
+            try:
+                d = loads(data)
+                arb = int(d["arbitration_id"])
+                if d.get("is_error_frame"):
+                    decoder.frame(arb, b"", True)
+                    continue
+                b64data = d["data"]
+            except (ValueError, KeyError, TypeError, AttributeError):
+                malformed()
                 continue
-            arb, b64data = d["arbitration_id"], d["data"]
-        if arb == fd_id:
+        try:
             payload = b64(b64data)
+        except (binascii.Error, TypeError, ValueError):
+            malformed()
+            continue
+        if arb == fd_id:
             if len(payload) != imu_can.FD_LENGTH:
                 decoder.frame(arb, payload)  # counted as the service counts it
                 continue
             fd_order.append(order)
             fd_data.append(payload)
         elif arb in classic:
-            smp = decoder.frame(arb, b64(b64data))
+            smp = decoder.frame(arb, payload)
             if smp is not None:
                 cl.append((order, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
     fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(b"".join(fd_data))
@@ -189,14 +204,22 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
         for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
             gate.imu(k, tk, sk, tuple(row))
     gate.flush()
-    for _, _, _, data in rec.of_schema("qhil.ColdAtomMeasurement"):
-        gate.cold_atom(ms.from_mcap_json("qhil.ColdAtomMeasurement", data))
-    for _, _, _, data in rec.of_schema("qhil.AltimeterSample"):
-        gate.altimeter(ms.from_mcap_json("qhil.AltimeterSample", data))
+    for schema, take in (("qhil.ColdAtomMeasurement", gate.cold_atom), ("qhil.AltimeterSample", gate.altimeter)):
+        for _, _, _, data in rec.of_schema(schema):
+            try:
+                msg = ms.from_mcap_json(schema, data)
+            except (ValueError, KeyError, TypeError, ProtocolError):
+                gate.counters.add(MALFORMED)
+                continue
+            take(msg)
     alts = sorted(sink.alt)  # the core integrates fixes in time order
     acc_t, acc = gate.accepted_imu()
+    counters = gate.counters.stream_counters()
+    n_bad = gate.counters.snapshot().get(MALFORMED, 0)
+    if n_bad:
+        counters[MALFORMED] = n_bad
     return NavInputs(sink.imu_t, sink.imu, sink.windows, np.array([a[0] for a in alts], np.int64),
-                     np.array([a[1] for a in alts], float), gate.counters.stream_counters(), acc_t, acc,
+                     np.array([a[1] for a in alts], float), counters, acc_t, acc,
                      list(gate.gap_log))
 
 
@@ -303,8 +326,11 @@ def compare(recorded: list[zm.NavSolution], replayed: Solutions,
 
 
 def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs) -> list[str]:
-    """Things the live navigator reported that replay cannot reproduce (stale windows depend on timing)."""
+    """Things the live navigator reported that replay cannot reproduce (stale windows depend on timing),
+    and records of the recording that could not be read."""
     notes = []
+    if inputs.counters.get(MALFORMED):
+        notes.append(f"{inputs.counters[MALFORMED]} malformed input records in the recording were skipped")
     key = zm.key_nav_status(info.vehicle)
     last = None
     for _, _, d in rec.of_topic(key):

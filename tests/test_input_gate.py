@@ -414,3 +414,80 @@ def test_a_checkpoint_taken_during_a_restart_resync_still_drops_the_windows_over
         == [a.cold_atom(window("gyro", 1.0, 1.25)), a.cold_atom(window("gyro", 1.6, 1.85))] \
         == ["resync", "accepted"]
     assert b.counters.snapshot() == a.counters.snapshot()
+
+
+def test_malformed_records_in_a_recording_are_counted_and_skipped_not_fatal(tmp_path):
+    from services import replayer
+    from services.recording import copy_records
+    src, out = "recordings/nominal.mcap", tmp_path / "edited.mcap"
+    seen = {"can": 0, "alt": 0}
+    spoilt = [b'{"not": "a frame"', b'{"arbitration_id": 264, "data": "@@@@"}', b"[]", b'{"data": "AAAA"}']
+
+    def transform(topic, schema, log_ns, pub_ns, data):
+        if schema == "qhil.CanFrame":
+            seen["can"] += 1
+            if 1000 <= seen["can"] < 1010:  # ten frames in a row made unreadable, four kinds of damage
+                return spoilt[seen["can"] % len(spoilt)]
+        if schema == "qhil.AltimeterSample":
+            seen["alt"] += 1
+            if seen["alt"] == 50:
+                return b'{"seq": "x"}'
+        return data
+    copy_records(src, out, transform)
+    result = replayer.check(out)
+    # frames 1000..1009 take spoilt[k % 4]: k % 4 == 1 (1001, 1005, 1009) is a readable record whose data
+    # decodes to no bytes, an FD frame of the wrong length as the service counts it; the other seven and
+    # the altimeter record do not parse
+    assert result.inputs["recording.malformed"] == 8 and result.inputs["imu.rejected.length"] == 3
+    assert any("8 malformed" in n for n in result.notes)
+    # the ten lost IMU frames are bridged like any gap (one gap of ten periods)
+    assert result.inputs["imu.bridged"] == 10 and result.inputs["imu.received"] == 24000 - 10
+    assert result.inputs["altimeter.received"] == 1199
+
+
+# -- the resync window's ends and a checkpoint of a gate that has seen nothing (mutmut survivors) --
+def _restarted_counter(g: InputGate, t_first_ns: int, n: int = RESYNC_SAMPLES) -> None:
+    """``n`` consistent samples, the counter restarted at 0, the first at ``t_first_ns``."""
+    for j in range(n):
+        g.imu(j, t_first_ns + j * P, OK, row(1000 + j))
+
+
+@pytest.mark.parametrize("t_last_s", [1.0, 2000.0])  # 2000 s: t + t_last exceeds MAX_GAP_NS (1 h)
+def test_a_restarted_counter_is_followed_up_to_max_gap_ahead_and_not_beyond(t_last_s):
+    from services.input_gate import MAX_GAP_NS
+    k_last = int(t_last_s * 1e9) // P
+    # the RESYNC_SAMPLES-th agreeing sample lands exactly MAX_GAP_NS after the last accepted one: followed
+    g, sink = gate()
+    feed(g, range(k_last - 9, k_last + 1))
+    _restarted_counter(g, k_last * P + MAX_GAP_NS - (RESYNC_SAMPLES - 1) * P)
+    assert g.counters.snapshot().get("imu.resynchronised", 0) == 1
+    assert sink.imu_t[-1] == k_last * P + MAX_GAP_NS
+    # one period further: an outlier, never followed
+    g, _ = gate()
+    feed(g, range(k_last - 9, k_last + 1))
+    _restarted_counter(g, k_last * P + MAX_GAP_NS - (RESYNC_SAMPLES - 2) * P)
+    assert g.counters.snapshot().get("imu.resynchronised", 0) == 0
+
+
+def test_a_restarted_counter_whose_time_tags_do_not_advance_is_never_followed():
+    g, sink = gate()
+    feed(g, range(1, 101))
+    # ten agreeing samples ending exactly at the last accepted time tag (0 ns ahead), and ten behind it
+    _restarted_counter(g, 100 * P - (RESYNC_SAMPLES - 1) * P)
+    _restarted_counter(g, 50 * P)
+    assert g.counters.snapshot().get("imu.resynchronised", 0) == 0
+    assert sink.imu_t[-1] == 100 * P
+
+
+def test_a_gate_that_has_seen_nothing_checkpoints_and_restores():
+    a, sa = gate()
+    doc = json.loads(json.dumps(a.state()))
+    assert doc["last_seq"] is None and doc["last_row"] is None
+    b, sb = gate()
+    b.restore(doc)
+    assert b.last_seq is None and b.last_row is None
+    for g in (a, b):
+        feed(g, range(1, 5))
+        feed(g, range(8, 12))  # a gap, bridged from sample 4's row
+    assert np.array_equal(sa.imu_t, sb.imu_t) and np.array_equal(sa.imu, sb.imu)
+    assert b.counters.snapshot() == a.counters.snapshot()
