@@ -458,13 +458,13 @@ def test_a_restarted_counter_is_followed_up_to_max_gap_ahead_and_not_beyond(t_la
     k_last = int(t_last_s * 1e9) // P
     # the RESYNC_SAMPLES-th agreeing sample lands exactly MAX_GAP_NS after the last accepted one: followed
     g, sink = gate()
-    feed(g, range(k_last - 9, k_last + 1))
+    feed(g, range(k_last - 9, k_last + 1), rows={k: row(k % 1000) for k in range(k_last - 9, k_last + 1)})
     _restarted_counter(g, k_last * P + MAX_GAP_NS - (RESYNC_SAMPLES - 1) * P)
     assert g.counters.snapshot().get("imu.resynchronised", 0) == 1
     assert sink.imu_t[-1] == k_last * P + MAX_GAP_NS
     # one period further: an outlier, never followed
     g, _ = gate()
-    feed(g, range(k_last - 9, k_last + 1))
+    feed(g, range(k_last - 9, k_last + 1), rows={k: row(k % 1000) for k in range(k_last - 9, k_last + 1)})
     _restarted_counter(g, k_last * P + MAX_GAP_NS - (RESYNC_SAMPLES - 2) * P)
     assert g.counters.snapshot().get("imu.resynchronised", 0) == 0
 
