@@ -4,7 +4,8 @@
 #   benchmarks/mutation.sh [MODULE ...]      default: every module below; prints the score of each
 #   MUTMUT_MAX_CHILDREN=2 (default) parallel mutants; MUTATION_OUT=DIR keeps each module's run there;
 #   MUTATION_TEST_TIMEOUT_S=120 (default): a test still running after it fails (pytest-timeout), so a
-#   mutant that makes a test wait forever is killed, not left hanging (mutmut limits only CPU time)
+#   mutant that makes a test wait forever is killed, not left hanging (mutmut limits only CPU time;
+#   the thread method, because a test blocked in a lock never sees the signal method's SIGALRM)
 #
 # Each module is mutated in its own scratch copy of the tracked tree (nothing here is touched),
 # against the test files that guard it (the table below).  Needs the `mutation` extra:
@@ -47,7 +48,7 @@ for m in "${mods[@]}"; do
     echo "[mutmut]"
     echo "source_paths="; for d in hil services protocols; do echo "    $d"; done
     echo "only_mutate=$m"
-    echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-120}; do echo "    $a"; done
+    echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-120} --timeout-method=thread; do echo "    $a"; done
     echo "pytest_add_cli_args_test_selection="; for t in ${TESTS[$m]}; do echo "    $t"; done
     echo "max_children=${MUTMUT_MAX_CHILDREN:-2}"
     echo "also_copy="; echo "    recordings"
