@@ -20,7 +20,6 @@ the key and what is allowed.  A file must give the route's start and end.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -87,10 +86,7 @@ _SECTIONS = {"route": Route, "imu": ImuConfig, "cold_atom": ColdAtomConfig,
 
 def _build(cls, table: dict, where: str, skip=()):
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
-    unknown = set(table) - set(fields)
-    if unknown:
-        raise ScenarioError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; "
-                            f"known: {', '.join(fields)}")
+    validation.reject_unknown(table, list(fields), where, "key(s)", ScenarioError)
     kwargs = {}
     for key, value in table.items():
         default = fields[key].default
@@ -116,10 +112,7 @@ def parse(data: dict, source: str = "<scenario>") -> Scenario:
     """A :class:`Scenario` from a parsed TOML table."""
     data = dict(data)
     top = data.pop("scenario", {})
-    unknown = set(data) - set(_SECTIONS)
-    if unknown:
-        raise ScenarioError(f"{source}: unknown section(s) {', '.join(sorted(unknown))}; "
-                            f"known: scenario, {', '.join(_SECTIONS)}")
+    validation.reject_unknown(data, ["scenario", *_SECTIONS], source, "section(s)", ScenarioError)
     parts = {}
     for name, cls in _SECTIONS.items():
         table = dict(data.get(name, {}))
@@ -154,16 +147,10 @@ def load(path: str | Path | None = None) -> Scenario:
             raise ScenarioError(f"no scenario file {path!r} and no shipped scenario of that name; shipped: "
                                 + ", ".join(sorted(f.name[:-5] for f in (resources.files('hil') / 'scenarios').iterdir()
                                                    if f.name.endswith('.toml'))))
-        text, source = shipped.read_text(), f"{path}.toml"
+        p, source = shipped, f"{path}.toml"
     else:
-        try:
-            text, source = p.read_text(), str(p)
-        except OSError as exc:
-            raise ScenarioError(f"cannot read scenario file {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+        source = str(p)
+    data, _ = validation.read_toml(p, ScenarioError, "scenario file")
     scn = parse(data, source)
     missing = [k for k in ROUTE_REQUIRED if k not in data.get("route", {})]
     if missing:

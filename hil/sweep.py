@@ -57,6 +57,7 @@ from hil.montecarlo import Case
 from hil.navigator import NavigatorConfig
 from hil.scenario import AltimeterConfig, ImuConfig, Scenario, ScenarioError
 from hil.trajectory import Route
+from hil.validation import read_toml
 
 SUFFIX = ".sweep.toml"
 _TOP = {"sweep", "base", "grid", "cases"}
@@ -313,13 +314,6 @@ def load(name_or_path: str | Path, **kwargs) -> Sweep:
     p = path_of(name_or_path)
     if p is None:
         raise SweepError(f"no sweep file {str(name_or_path)!r} (and no shipped sweep of that name)")
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise SweepError(f"cannot read sweep file {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{p}: not valid TOML: {exc}") from None
+    data, _ = read_toml(p, SweepError, "sweep file")
     return parse(data, str(p) if p.parent != Path(str(resources.files('hil') / 'scenarios')) else p.name,
                  p.parent, **kwargs)

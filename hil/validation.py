@@ -42,6 +42,30 @@ ROUTE_MIN_M = 1.0
 EARTH_MEAN_RADIUS_M = 6_371_008.8
 
 
+def read_toml(path, error, what: str) -> tuple[dict, str]:
+    """The parsed TOML of file ``path`` and its text; ``error`` (an exception class) with one line
+    naming ``what`` and the file when it cannot be read or is not TOML."""
+    import tomllib
+    from pathlib import Path
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file (a {what} is TOML)") from None
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
+def reject_unknown(given, known, where: str, what: str, error) -> None:
+    """``error`` naming the unknown ``what`` (keys, sections) of ``given`` and the ``known`` ones."""
+    unknown = set(given) - set(known)
+    if unknown:
+        raise error(f"{where}: unknown {what} {', '.join(sorted(unknown))}; known: {', '.join(known)}")
+
+
 class BoundsError(ValueError):
     """A value outside what qhil accepts; the message names the key and the accepted range."""
 

@@ -148,13 +148,18 @@ def check_output_file(path: str | Path, option: str) -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise ValueError(f"{option} {p}: directory {parent} does not exist")
-    probe = parent / f".{p.name}.{os.getpid()}.probe"
+    _probe_writable(parent, f".{p.name}.{os.getpid()}.probe", option, p)
+    return p
+
+
+def _probe_writable(directory: Path, probe_name: str, option: str, p: Path) -> None:
+    """Create and remove a probe file in ``directory``; one-line ValueError naming ``option`` if it cannot."""
+    probe = directory / probe_name
     try:
         os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
         os.unlink(probe)
     except OSError as exc:
-        raise ValueError(f"{option} {p}: cannot write in {parent}: {exc.strerror}") from None
-    return p
+        raise ValueError(f"{option} {p}: cannot write in {directory}: {exc.strerror}") from None
 
 
 def check_output_dir(path: str | Path, option: str) -> Path:
@@ -170,12 +175,7 @@ def check_output_dir(path: str | Path, option: str) -> Path:
         base = base.parent
     if not base.is_dir():
         raise ValueError(f"{option} {p}: {base} is not a directory")
-    probe = base / f".qhil.{os.getpid()}.probe"
-    try:
-        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-        os.unlink(probe)
-    except OSError as exc:
-        raise ValueError(f"{option} {p}: cannot write in {base}: {exc.strerror}") from None
+    _probe_writable(base, f".qhil.{os.getpid()}.probe", option, p)
     return p
 
 
