@@ -134,6 +134,7 @@ class NavigatorService:
         self._started_wall = time.monotonic()
         self._peer_rx_wall: dict[str, float] = {}  # peer -> monotonic time (s) of its last Zenoh input
         self._stale: dict[str, int | None] = {}  # peer -> data time (ns) the horizon holds at while it rejoins
+        self._stale_since: dict[str, int] = {}  # peer -> data time (ns) up to which its stream was known
         self._status_text = ""
         if path is None or not Path(path).exists():
             return
@@ -221,6 +222,7 @@ class NavigatorService:
             self._rejoining(peer)
         elif outcome == "complete" or (kind == "altimeter" and outcome == "accepted"):  # a full input: rejoined
             self._stale.pop(peer, None)
+            self._stale_since.pop(peer, None)
 
     # -- the horizon ------------------------------------------------------
     def _rejoining(self, peer: str) -> None:
@@ -259,7 +261,8 @@ class NavigatorService:
         # a dropout: far behind in data time, quiet, and not a peer that reported done
         dropout = last_imu - h > DROPOUT_NS and peer not in watch.done and self._quiet(peer)
         if (last_imu - h > STALE_NS and gone) or dropout:
-            self._stale[peer] = None  # DEGRADED while it lasts (_solution_flags)
+            self._stale[peer] = None  # DEGRADED while it lasts (_solution_flags), for solutions after h
+            self._stale_since[peer] = h
             self.gate.forget_cycle("cold_atom" if peer == "cold-atom-emulator" else "altimeter")
             return last_imu
         return h
@@ -311,9 +314,12 @@ class NavigatorService:
                 f |= NavFlags.DEGRADED
             if np.sqrt(np.mean(self.nav.bias_variance[:3])) > CALIBRATING_FRACTION * self._gyro_bias_sigma:
                 f |= NavFlags.CALIBRATING
-        if self._stale:  # carrying on without a peer that went away or is in a dropout
+        # carrying on without a peer that went away or is in a dropout: the solutions after the data time up
+        # to which its stream was known (not those before it that a lagging navigator emits only now)
+        without = {p for p, since in self._stale_since.items() if t > since}
+        if without:
             f |= NavFlags.DEGRADED
-        if self.use_altimeter and c["altitude_fixes"] and "altimeter-emulator" not in self._stale:
+        if self.use_altimeter and c["altitude_fixes"] and "altimeter-emulator" not in without:
             f |= NavFlags.ALTIMETER_OK
         return f
 

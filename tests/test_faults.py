@@ -13,7 +13,7 @@ from hil import scenario
 from protocols import imu_can, mcap_schemas as ms
 from protocols.nav_flags import NavFlags
 from services import recording
-from services.common import RunOptions
+from services.common import LOCKSTEP, RunOptions
 from services.fault_matrix import wrongly_accepted
 from services.faults import FaultConfig, imu_plan
 from services.pipeline import horizontal_errors, run_embedded
@@ -22,7 +22,9 @@ from bounds import bridging_sigma_m
 
 SEED = 1
 DUR = 60.0
-OPTIONS = RunOptions(speed=200.0, duration_s=DUR, seed=SEED)
+OPTIONS = RunOptions(speed=LOCKSTEP, duration_s=DUR, seed=SEED)
+"""Lockstep: the emulators wait on the navigator's backlog, not the wall clock, so a busy machine that cannot
+hold a fixed speed (bursts behind schedule, a starved emulator thread taken for a dropout) cannot fail these."""
 
 
 def u(stream: int, n: int) -> np.ndarray:
