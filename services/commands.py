@@ -130,10 +130,19 @@ def _check_paths(args) -> None:
             check_output_file(args.out, "--out")
     if get("record") is not None:
         check_output_file(args.record, "--record")
+        _check_not_there(args.record, "--record", args)
     if get("checkpoint") is not None:
         check_output_file(args.checkpoint, "--checkpoint")
     if args.command == "record":
         check_output_file(args.file, "record: file")
+        _check_not_there(args.file, "record: file", args)
+
+
+def _check_not_there(path: str, option: str, args) -> None:
+    """A recording is never written over an existing file unless ``--overwrite`` says so."""
+    if Path(path).exists() and not getattr(args, "overwrite", False):
+        raise ValueError(f"{option} {path}: exists; give another file name, or --overwrite to replace it "
+                         "(the old file stays until the new recording is finished)")
 
 
 def _options(args):
@@ -319,7 +328,7 @@ def _cmd_run(args) -> int:
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
               f"{scn.name}, {pace}", file=sys.stderr)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
-                                       faults, checkpoint=args.checkpoint, signing_key=key)
+                                       faults, checkpoint=args.checkpoint, signing_key=key, overwrite=args.overwrite)
     else:
         zenoh = args.zenoh or (None if args.zenoh_config else DEFAULT_ZENOH)
         print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh or args.zenoh_config}", file=sys.stderr)
@@ -330,7 +339,7 @@ def _cmd_run(args) -> int:
         rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
                                     args.rate, out, args.record, stop, checkpoint=args.checkpoint,
                                     signing_key_file=args.mavlink_signing_key, zenoh_config=args.zenoh_config,
-                                    fault_args=fault_args)
+                                    fault_args=fault_args, overwrite=args.overwrite)
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
@@ -358,7 +367,7 @@ def _cmd_record(args) -> int:
         meta["faults"] = {**_faults(args).as_dict(), "seed": options.seed}
     with _session(args, args.zenoh_listen) as session:
         rec = Recorder(args.file, session, buses, options, scn, args.mavlink, metadata=meta,
-                       flush_period_s=args.flush_period)
+                       flush_period_s=args.flush_period, overwrite=args.overwrite)
         watch = PeerWatch(session, options.vehicle) if args.until_done else None
         rec.start()
         print(f"qhil record: recording to {args.file} (Ctrl-C to stop)", file=sys.stderr)
@@ -577,7 +586,8 @@ def _add_run(r: argparse.ArgumentParser) -> None:
     r.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
     _rate(r, "solution rate in Hz")
-    r.add_argument("--record", default=None, help="record every bus to this MCAP file")
+    r.add_argument("--record", default=None, help="record every bus to this MCAP file (a new file, or --overwrite)")
+    _overwrite(r)
     r.add_argument("--imu-drop-every", type=int, default=0, metavar="N",
                    help="do not send every Nth IMU sample (a lost frame; the fault imu_drop_every; default 0 = off)")
     r.add_argument("--imu-corrupt-every", type=int, default=0, metavar="M",
@@ -648,7 +658,8 @@ def _add_navigator(n: argparse.ArgumentParser) -> None:
 
 def _add_record(rc: argparse.ArgumentParser) -> None:
     _common(rc)
-    rc.add_argument("file", help="MCAP file to write")
+    rc.add_argument("file", help="MCAP file to write (a new file, or --overwrite)")
+    _overwrite(rc)
     rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
     _zenoh_listen(rc)
     rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
@@ -707,6 +718,11 @@ def _add_export_can(ex: argparse.ArgumentParser) -> None:
                     help="timestamps: scenario time (source, default) or receipt wall time (log)")
     ex.add_argument("--bus", default=None, help="only this bus (the NAME of /can/NAME)")
     ex.set_defaults(func=_cmd_export_can)
+
+
+def _overwrite(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing recording (written beside it as FILE.partial, moved over it when finished)")
 
 
 def _zenoh_listen(p: argparse.ArgumentParser) -> None:

@@ -14,6 +14,7 @@ calibration, and writes a plot (and, with ``--record``, an MCAP recording).
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -66,10 +67,11 @@ def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: f
 def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
                  rate_hz: float = DEFAULT_RATE_HZ, record: str | None = None, stop: threading.Event | None = None,
                  flight: Flight | None = None, faults=None, checkpoint: str | None = None,
-                 signing_key: bytes | None = None) -> RunResult:
+                 signing_key: bytes | None = None, overwrite: bool = False) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
+    ``overwrite``: it may replace an existing file once finished;
     the navigator's MAVLink is tapped from its own connection).  ``faults``: an
     :class:`services.faults.FaultConfig` for the emulators (None: no faults).  ``checkpoint``: the
     navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
@@ -91,7 +93,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
         if record:
             from services.recorder import Recorder
             rec_bus = open_can(channel)
-            recorder = Recorder(record, session, [("virtual", rec_bus)], options, scenario,
+            recorder = Recorder(record, session, [("virtual", rec_bus)], options, scenario, overwrite=overwrite,
                                 metadata={"mode": "embedded", "framing": framing, "rate_hz": rate_hz,
                                           "expect": list(EMULATORS), "faults": fault_meta})
             recorder.start()
@@ -138,7 +140,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                   framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
                   stop: threading.Event | None = None, checkpoint: str | None = None,
                   signing_key_file: str | None = None, zenoh_config: str | None = None,
-                  fault_args: list[str] | None = None) -> int:
+                  fault_args: list[str] | None = None, overwrite: bool = False) -> int:
     """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code.
 
     Without ``zenoh_config`` a ``qhil router`` process listens on ``zenoh`` first and every
@@ -170,7 +172,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             exe + ["cold-atom"] + common + faults,
             exe + ["altimeter"] + common]
     if record:
-        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done"] + common + faults)
+        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done"] + common + faults
+                    + (["--overwrite"] if overwrite else []))
     procs, services = [], []
     try:
         if router is not None:
@@ -276,9 +279,14 @@ def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out_dir / "run_error.png", dpi=110)
+    # each file whole or not at all (temp file, then rename): a run stopped here leaves no half-written output
+    from services.checkpoint import write_atomic
+    png, npz = io.BytesIO(), io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
     plt.close(fig)
-    np.savez(out_dir / "run_solutions.npz", t_ns=result.calibrated.t_ns, rows=result.calibrated.rows,
+    np.savez(npz, t_ns=result.calibrated.t_ns, rows=result.calibrated.rows,
              unc_t_ns=result.uncalibrated.t_ns, unc_rows=result.uncalibrated.rows)
+    write_atomic(out_dir / "run_error.png", png.getvalue())
+    write_atomic(out_dir / "run_solutions.npz", npz.getvalue())
     lines.append(f"  wrote {out_dir / 'run_error.png'} and {out_dir / 'run_solutions.npz'}")
     return "\n".join(lines)

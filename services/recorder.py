@@ -123,12 +123,19 @@ class Recorder:
         flush_period_s: the longest a received message waits before its chunk
             is on disk (s).
         chunk_size, compression: MCAP chunking (bytes) and compression.
+        overwrite: ``path`` may exist; the recording is then written beside it
+            (``path.partial``) and replaces it only once finished, so a run that
+            dies keeps the old file (and a partial one that ``qhil recover`` reads).
     """
 
     def __init__(self, path, session=None, buses=(), options=None, scenario=None, mavlink: str | None = None,
                  metadata: dict | None = None, flush_period_s: float = 0.5, chunk_size: int = 512 * 1024,
-                 compression: str = "zstd", key_expr: str = KEY_SPACE, base_id: int = imu_can.DEFAULT_BASE_ID):
+                 compression: str = "zstd", key_expr: str = KEY_SPACE, base_id: int = imu_can.DEFAULT_BASE_ID,
+                 overwrite: bool = False):
         self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise FileExistsError(f"{self.path}: exists; give another file name, or --overwrite to replace it")
+        self._writing = self.path.with_name(self.path.name + ".partial") if self.path.exists() else self.path
         self.session = session
         self.buses = [b if isinstance(b, tuple) else (self._bus_name(b, i), b) for i, b in enumerate(buses)]
         self.mavlink_spec = mavlink
@@ -163,7 +170,7 @@ class Recorder:
     def start(self) -> "Recorder":
         """Open the file, write the metadata, start draining every input."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        self._file = open(self._writing, "wb")
         self._w = RecordingWriter(self._file, self._chunk_size, self._compression)
         for name, data in self._meta.items():
             self._w.metadata(name, data)
@@ -213,6 +220,8 @@ class Recorder:
         self._q.put(None)
         if self._writer_thread is not None:
             self._writer_thread.join()
+        if self._writing != self.path:  # --overwrite: the finished recording replaces the old file now
+            os.replace(self._writing, self.path)
         self._started = False
         return self.counts
 

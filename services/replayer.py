@@ -329,6 +329,8 @@ def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs) -> list[str]:
     """Things the live navigator reported that replay cannot reproduce (stale windows depend on timing),
     and records of the recording that could not be read."""
     notes = []
+    for d in rec.damaged:  # what could not be read is not compared: say so, with where it was
+        notes.append(f"damaged recording: {d.text(rec.first_log_ns)}; the check compares what remains")
     if inputs.counters.get(MALFORMED):
         notes.append(f"{inputs.counters[MALFORMED]} malformed input records in the recording were skipped")
     key = zm.key_nav_status(info.vehicle)

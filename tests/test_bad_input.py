@@ -225,6 +225,46 @@ def test_recover_onto_its_input_refuses_and_leaves_it(tmp_path):
     assert files_in(tmp_path) == {"rec.mcap"}
 
 
+@pytest.mark.parametrize("command", [["run", "--duration", "1", "--mavlink", "", "--record", "old.mcap"],
+                                     ["record", "old.mcap", "--max-wall", "1"]], ids=["run --record", "record"])
+def test_a_recording_is_not_written_over_an_existing_file(tmp_path, command):
+    old = tmp_path / "old.mcap"
+    old.write_bytes(GOLDEN.read_bytes())
+    digest = sha(old)
+    p = qhil(command, tmp_path)
+    one_line_error(p, "old.mcap", "exists", "--overwrite")
+    assert sha(old) == digest
+    assert files_in(tmp_path) == {"old.mcap"}
+
+
+def test_overwrite_replaces_the_old_recording_only_once_the_new_one_is_finished(tmp_path):
+    """With --overwrite the new recording is written beside the old file: while it is written (and
+    after a crash) the old file is untouched; once finished, it replaces the old one."""
+    from services.common import RunOptions
+    from services.connections import open_can
+    from services.recorder import Recorder
+    from services.recording import read
+    old = tmp_path / "old.mcap"
+    old.write_bytes(GOLDEN.read_bytes())
+    digest = sha(old)
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        Recorder(old, None, [], RunOptions(vehicle="t1"), None)
+    rec = Recorder(old, None, [("bus0", open_can("virtual:overwrite-test"))], RunOptions(vehicle="t1"), None,
+                   overwrite=True, flush_period_s=0.05).start()
+    tx = open_can("virtual:overwrite-test")
+    import can
+    tx.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+    deadline = time.monotonic() + 60
+    while rec.received < 1 and time.monotonic() < deadline:  # until the recorder has the frame
+        time.sleep(0.02)
+    assert sha(old) == digest and (tmp_path / "old.mcap.partial").exists()
+    rec.stop()
+    tx.shutdown()
+    assert files_in(tmp_path) == {"old.mcap"}
+    topics = read(old).topics()
+    assert topics.get("/can/bus0") == 1, topics  # the new recording, with its one frame, not the golden
+
+
 @pytest.fixture(scope="module", params=["data", "framing"])
 def damaged(tmp_path_factory, request):
     """The golden recording with 16 bytes flipped: in the middle of the file (inside one chunk's compressed
@@ -280,6 +320,17 @@ def test_recover_and_export_can_carry_on_past_a_damaged_chunk(damaged):
     assert frames == n_can_fixed and n_can // 2 < frames < n_can
     assert len((damaged / "out.log").read_text().splitlines()) >= frames
     assert not [f for f in os.listdir(damaged) if "partial" in f or f.endswith(".tmp")]
+
+
+def test_replay_check_names_the_damaged_chunk_in_its_report(damaged):
+    """A check of a damaged recording fails (what the chunk held is missing) and its report says why,
+    with the number of messages the chunk held (its message index), not only "epochs differ"."""
+    from services import recording
+    lost = [x for x in recording.read(damaged / "bad.mcap").damaged if x.kind == "chunk"][0]
+    p = qhil(["replay", "bad.mcap", "--check"], damaged, timeout=120)
+    assert p.returncode == 1, p.stdout + p.stderr
+    notes = [ln for ln in p.stdout.splitlines() if "damaged recording" in ln]
+    assert len(notes) == 1 and f"{lost.messages} messages skipped" in notes[0], p.stdout
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
