@@ -39,6 +39,7 @@ from io import BytesIO
 from pathlib import Path
 from typing import Callable, Iterator
 
+import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.exceptions import EndOfFile
@@ -224,9 +225,11 @@ class _DamageLog:
 
     def other(self, r) -> None:
         """A record after a chunk: its message index records count what a damaged chunk held."""
-        if self._open is not None and isinstance(r, MessageIndex):
-            self._open.messages = (self._open.messages or 0) + len(r.records)
-        elif not isinstance(r, MessageIndex):
+        if isinstance(r, (MessageIndex, _IndexCount)):
+            if self._open is not None:
+                self._open.messages = (self._open.messages or 0) + (
+                    r.entries if isinstance(r, _IndexCount) else len(r.records))
+        else:
             self._open = None
 
     def stopped(self, offset: int, exc: Exception, size: int) -> None:
@@ -244,12 +247,33 @@ class _DamageLog:
         return sum(d.messages or 0 for d in self.found)
 
 
-def _walk(path: str | Path, log: _DamageLog) -> Iterator:
+@dataclass(frozen=True)
+class _IndexCount:
+    """A message index record, counted and not parsed: its channel and number of entries."""
+    channel_id: int
+    entries: int
+
+
+class _CountingStreamReader(StreamReader):
+    """mcap's StreamReader, except that message index records are counted, not parsed into (time, offset)
+    pairs: a one-hour recording holds a million entries, which took seconds in Python, and only their
+    number is used (what a damaged chunk held).  The bytes are read all the same (CRC and offsets kept)."""
+
+    def _read_record(self, opcode: int, length: int):
+        if opcode == Opcode.MESSAGE_INDEX and length >= 6:
+            body = self._stream.read(length)
+            return _IndexCount(int.from_bytes(body[:2], "little"), (int.from_bytes(body[2:6], "little")) // 16)
+        return super()._read_record(opcode, length)
+
+
+def _walk(path: str | Path, log: _DamageLog, count_indexes: bool = False) -> Iterator:
     """Every record of an MCAP file (chunks as Chunk records), via the non-seeking StreamReader, with the
-    byte offset each starts at; a read error ends the walk and is logged (a truncated tail or damage)."""
+    byte offset each starts at; a read error ends the walk and is logged (a truncated tail or damage).
+    ``count_indexes``: message index records come as :class:`_IndexCount` (for readers that need no more)."""
     size = Path(path).stat().st_size
     with open(path, "rb") as f:
-        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=True)
+        reader = (_CountingStreamReader if count_indexes else StreamReader)(f, skip_magic=False, emit_chunks=True,
+                                                                            validate_crcs=True)
         stream = reader._stream  # its byte count: where each record starts (for the damage report)
         it = iter(reader.records)
         while True:
@@ -391,18 +415,34 @@ class Recording:
             out[t] = out.get(t, 0) + 1
         return out
 
+    def in_file_order(self, ids) -> list[tuple[int, int, int, bytes]]:
+        """The messages of the channels ``ids``, in file order (a one-hour recording holds a million
+        messages: the messages' positions by channel are found once and kept, not searched per call)."""
+        if getattr(self, "_index_len", -1) != len(self.messages):
+            import numpy as np
+            cids = np.fromiter((m[0] for m in self.messages), np.int64, len(self.messages))
+            order = np.argsort(cids, kind="stable")
+            bounds = np.flatnonzero(np.diff(cids[order])) + 1
+            self._index = {int(cids[g[0]]): g for g in np.split(order, bounds) if len(g)}
+            self._index_len = len(self.messages)
+        groups = [self._index[c] for c in ids if c in self._index]
+        if not groups:
+            return []
+        import numpy as np
+        at = np.sort(np.concatenate(groups)) if len(groups) > 1 else groups[0]
+        return list(map(self.messages.__getitem__, at.tolist()))
+
     def of_schema(self, schema: str) -> list[tuple[ChannelInfo, int, int, bytes]]:
         """(channel, log_time, publish_time, data) of every message whose channel has ``schema``."""
         ids = {c.id for c in self.channels.values() if c.schema == schema}
-        return [(self.channels[c], lt, pt, d) for c, lt, pt, d in self.messages if c in ids]
+        return [(self.channels[c], lt, pt, d) for c, lt, pt, d in self.in_file_order(ids)]
 
     def of_topic(self, topic: str) -> list[tuple[int, int, bytes]]:
         """(log_time, publish_time, data) of every message on ``topic``."""
         ids = {c.id for c in self.channels.values() if c.topic == topic}
-        return [(lt, pt, d) for c, lt, pt, d in self.messages if c in ids]
+        return [(lt, pt, d) for c, lt, pt, d in self.in_file_order(ids)]
 
 
-_MSG_HEAD = struct.Struct("<HIQQ")
 
 
 def _chunk_bytes(chunk: Chunk) -> bytes:
@@ -425,16 +465,15 @@ def read(path: str | Path) -> Recording:
     """Read a recording (finished or salvaged) with the non-seeking StreamReader.
 
     The StreamReader walks the file and hands over whole chunks; the records
-    inside a chunk are unpacked here (messages with one ``struct`` call each,
-    about five times faster than a record object per message).
+    inside a chunk are indexed in one compiled pass (:func:`services.mcap_scan.scan`)
+    and each message becomes one tuple, with no record object per message.
     """
     check_readable(path)
     rec = Recording(str(path))
     schemas: dict[int, str] = {}
+    from services.mcap_scan import MESSAGE_HEAD, scan
     msgs = rec.messages
     append = msgs.append
-    unpack = _MSG_HEAD.unpack_from
-    u64 = struct.Struct("<Q").unpack_from
 
     def other(r) -> None:
         if isinstance(r, Channel):
@@ -447,7 +486,7 @@ def read(path: str | Path) -> Recording:
             append((r.channel_id, r.log_time, r.publish_time, r.data))
 
     log = _DamageLog()
-    for at, r in _walk(path, log):
+    for at, r in _walk(path, log, count_indexes=True):
         if not isinstance(r, Chunk):
             log.other(r)
             other(r)
@@ -456,19 +495,23 @@ def read(path: str | Path) -> Recording:
         keep = len(msgs)
         try:
             buf = _chunk_bytes(r)
-            pos, end = 0, len(buf)
-            while pos + 9 <= end:
-                op = buf[pos]
-                length = u64(buf, pos + 1)[0]
-                body = pos + 9
-                if op == Opcode.MESSAGE:
-                    cid, _, lt, pt = unpack(buf, body)
-                    append((cid, lt, pt, buf[body + 22:body + length]))
-                elif op == Opcode.CHANNEL:
-                    other(Channel.read(ReadDataStream(BytesIO(buf[body:body + length]))))
-                elif op == Opcode.SCHEMA:
-                    other(Schema.read(ReadDataStream(BytesIO(buf[body:body + length]))))
-                pos = body + length
+            ops, starts, lengths, cid, log_t, pub_t, stop = scan(np.frombuffer(buf, np.uint8))
+            if stop + 9 <= len(buf):
+                raise ValueError(f"MCAP record at chunk offset {stop} overruns the chunk")
+            is_msg = ops == Opcode.MESSAGE
+            if is_msg.all():
+                data_at = (starts + MESSAGE_HEAD).tolist()
+                msgs.extend(zip(cid.tolist(), log_t.tolist(), pub_t.tolist(),
+                                map(buf.__getitem__, map(slice, data_at, (starts + lengths).tolist()))))
+            else:  # channels and schemas inside the chunk: in order, one by one
+                for i in range(len(ops)):
+                    body, length = int(starts[i]), int(lengths[i])
+                    if is_msg[i]:
+                        append((int(cid[i]), int(log_t[i]), int(pub_t[i]), buf[body + MESSAGE_HEAD:body + length]))
+                    elif ops[i] == Opcode.CHANNEL:
+                        other(Channel.read(ReadDataStream(BytesIO(buf[body:body + length]))))
+                    elif ops[i] == Opcode.SCHEMA:
+                        other(Schema.read(ReadDataStream(BytesIO(buf[body:body + length]))))
         except Exception as exc:  # this chunk only: what it held is dropped, the walk goes on past it
             del msgs[keep:]
             log.failed(r, at, exc)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import binascii
 import dataclasses
+import itertools
 import json
 import math
 import re
@@ -106,77 +107,129 @@ class NavInputs:
     gaps: list = field(default_factory=list)
 
 
-_CAN_FAST = re.compile(rb'\{"timestamp":\{"sec":\d+,"nsec":\d+\},"arbitration_id":(\d+),"is_fd":(?:true|false),'
-                       rb'"is_extended":(?:true|false),"dlc":\d+,"data":"([A-Za-z0-9+/=]*)","channel":"[^"\\]*"'
-                       rb'(?:,"bitrate_switch":true)?\}')
-"""A qhil.CanFrame document of a data frame exactly as the recorder writes it (no error/remote flag): the
-two fields replay needs without building a dict; anything else goes through ``json.loads``."""
+_CAN_FAST = re.compile(rb'^\{"timestamp":\{"sec":\d+,"nsec":\d+\},"arbitration_id":(\d+),"is_fd":(?:true|false),'
+                       rb'"is_extended":(?:true|false),"dlc":\d+,"data":"([A-Za-z0-9+/=]*)","channel":"[^"\\\n]*"'
+                       rb'(?:,"bitrate_switch":true)?\}$', re.MULTILINE)
+"""A qhil.CanFrame document of a data frame exactly as the recorder writes it (no error/remote flag), one
+per line: the two fields replay needs, found in all the documents at once (``findall`` over the documents
+joined by newlines, which JSON text never holds); anything else goes through ``json.loads``."""
 _LSB = np.array(imu_can.LSB_AXES)
+_B64 = np.full(256, 255, np.uint8)
+_B64[np.frombuffer(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/", np.uint8)] = np.arange(64)
+_FD_B64 = 4 * -(-imu_can.FD_LENGTH // 3)  # 88 characters, the last two "=" padding
+
+
+def _fd_payloads(texts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """Base64 of many 64-byte FD payloads decoded at once: ((n, 64) uint8, ok (n,) bool).  A text that is
+    not 86 base64 characters and "==" is not ok (its row is zeros): it goes through ``binascii`` alone.
+
+    Each text's first 84 characters (63 bytes, no padding) are decoded together in one strict
+    ``binascii`` call; the 64th byte comes from characters 85 and 86 by table."""
+    n, full = len(texts), imu_can.FD_LENGTH // 3 * 4
+    out = np.zeros((n, imu_can.FD_LENGTH), np.uint8)
+    ok = np.fromiter(map(len, texts), np.int64, n) == _FD_B64
+    if not ok.any():
+        return out, ok
+    chars = np.frombuffer(b"".join(itertools.compress(texts, ok.tolist())), np.uint8).reshape(-1, _FD_B64)
+    tail = _B64[chars[:, full:full + 2]]
+    good = (tail != 255).all(axis=1) & (chars[:, full + 2:] == ord("=")).all(axis=1)
+    head = chars[:, :full]
+    try:
+        decoded = binascii.a2b_base64(head.tobytes(), strict_mode=True)
+    except binascii.Error:  # a character outside the alphabet (or "=") somewhere: find the rows
+        good &= (_B64[head] != 255).all(axis=1)
+        head = head[good]
+        decoded = binascii.a2b_base64(head.tobytes(), strict_mode=True)
+    rows = out[np.flatnonzero(ok)]
+    rows_head = np.frombuffer(decoded, np.uint8).reshape(-1, full // 4 * 3)
+    if len(rows_head) == len(rows):
+        rows[:, :-1] = rows_head
+    else:
+        rows[good, :-1] = rows_head
+    rows[:, -1] = (tail[:, 0].astype(np.uint16) << 2 | tail[:, 1] >> 4).astype(np.uint8)
+    rows[~good] = 0
+    out[np.flatnonzero(ok)] = rows
+    ok[np.flatnonzero(ok)] = good
+    return out, ok
 
 
 def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
     (n, 6); frames that fail to decode are counted by reason through ``decoder`` and skipped.
 
-    FD frames are decoded in one vectorised pass (:func:`protocols.imu_can.decode_fd_batch`: the fast path of
-    :meth:`services.input_gate.CanImuDecoder.frame`, which every other frame goes through)."""
+    FD frames in the recorder's own form are decoded in one vectorised pass (base64 by table,
+    :func:`protocols.imu_can.decode_fd_batch`: the fast path of
+    :meth:`services.gate_io.CanImuDecoder.frame`, which every other frame goes through)."""
     fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
-
-    def malformed() -> None:  # a record the recorder did not write (edited or damaged): counted, skipped
-        decoder.gate.counters.add(MALFORMED)
     can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
-    loads, b64 = json.loads, binascii.a2b_base64
-    fast = _CAN_FAST.fullmatch
-    fd_order, fd_data = [], []
+    docs = [m[3] for m in rec.in_file_order(can_ids)]
+    blob = b"\n".join(docs)
+    found = _CAN_FAST.findall(blob) if docs else []
+    if len(found) == len(docs) and blob.count(b"\n") == len(docs) - 1:  # all in the recorder's form (usual)
+        arb = np.array([a for a, _ in found]).astype(np.int64) if found else np.zeros(0, np.int64)
+        texts = [t for _, t in found]
+    else:
+        arb, texts = _parse_each(docs, decoder)
+    is_fd = arb == fd_id
+    fd_idx = np.flatnonzero(is_fd)
+    payloads, ok = _fd_payloads([texts[i] for i in fd_idx.tolist()])
+    fd_order, more_order, more = [fd_idx[ok]], [], []
     cl = []
-    order = 0
-    for cid, _, _, data in rec.messages:
-        if cid not in can_ids:
+    for i in np.concatenate([fd_idx[~ok], np.flatnonzero(~is_fd)]).tolist():  # the rest, one by one
+        a = int(arb[i])
+        if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
             continue
-        order += 1
-        m = fast(data)
-        if m is not None:
-            arb, b64data = m.groups()
-            arb = int(arb)
-        else:
-            try:
-                d = loads(data)
-                arb = int(d["arbitration_id"])
-                if d.get("is_error_frame"):
-                    decoder.frame(arb, b"", True)
-                    continue
-                b64data = d["data"]
-            except (ValueError, KeyError, TypeError, AttributeError):
-                malformed()
-                continue
         try:
-            payload = b64(b64data)
+            payload = binascii.a2b_base64(texts[i])
         except (binascii.Error, TypeError, ValueError):
-            malformed()
+            decoder.gate.counters.add(MALFORMED)
             continue
-        if arb == fd_id:
-            if len(payload) != imu_can.FD_LENGTH:
-                decoder.frame(arb, payload)  # counted as the service counts it
-                continue
-            fd_order.append(order)
-            fd_data.append(payload)
-        elif arb in classic:
-            smp = decoder.frame(arb, payload)
-            if smp is not None:
-                cl.append((order, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
-    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(b"".join(fd_data))
+        if a == fd_id and len(payload) == imu_can.FD_LENGTH:  # not in the table's form, but a frame
+            more_order.append(i)
+            more.append(payload)
+            continue
+        smp = decoder.frame(a, payload) if (a == fd_id or a in classic) else None
+        if smp is not None:
+            cl.append((i, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
+    fd_order = np.concatenate(fd_order + [np.array(more_order, np.int64)])
+    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(payloads[ok].tobytes() + b"".join(more))
     for _ in range(int((~crc_ok).sum())):
         reject("imu", "crc", "FD frame CRC-32 mismatch")
     c = np.array(cl, float).reshape(-1, 10)
-    idx = np.concatenate([np.asarray(fd_order, np.int64)[crc_ok], c[:, 0].astype(np.int64)])
+    idx = np.concatenate([fd_order[crc_ok], c[:, 0].astype(np.int64)])
     t = np.concatenate([fd_t[crc_ok], np.array([x[1] for x in cl], np.int64)])
     seq = np.concatenate([fd_seq[crc_ok], c[:, 2].astype(np.int64)])
     status = np.concatenate([fd_status[crc_ok], c[:, 3].astype(np.int64)])
     inc = np.concatenate([fd_counts[crc_ok] * _LSB, c[:, 4:]])
-    if len(cl) and crc_ok.any():
-        o = np.argsort(idx, kind="stable")
-        t, seq, status, inc = t[o], seq[o], status[o], inc[o]
-    return t, seq, status, inc
+    o = np.argsort(idx, kind="stable")
+    return t[o], seq[o], status[o], inc[o]
+
+
+def _parse_each(docs: list[bytes], decoder: CanImuDecoder) -> tuple[np.ndarray, list]:
+    """(arbitration ids, base64 texts) document by document, when some are not in the recorder's form.
+    An error frame is handed to ``decoder`` (counted as the service counts it) and a document that does
+    not parse is counted (``recording.malformed``); both get id -1 and are skipped."""
+    fast, loads = _CAN_FAST.fullmatch, json.loads
+    arb, texts = [], []
+    for data in docs:
+        m = fast(data)
+        if m is not None:
+            a, text = int(m.group(1)), m.group(2)
+        else:
+            try:
+                d = loads(data)
+                a = int(d["arbitration_id"])
+                if d.get("is_error_frame"):
+                    decoder.frame(a, b"", True)
+                    a, text = -1, b""
+                else:
+                    text = d["data"]
+            except (ValueError, KeyError, TypeError, AttributeError):
+                decoder.gate.counters.add(MALFORMED)
+                a, text = -1, b""
+        arb.append(a)
+        texts.append(text)
+    return np.array(arb, np.int64), texts
 
 
 def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID, fast: bool = True) -> NavInputs:

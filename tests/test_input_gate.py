@@ -491,3 +491,24 @@ def test_a_gate_that_has_seen_nothing_checkpoints_and_restores():
         feed(g, range(8, 12))  # a gap, bridged from sample 4's row
     assert np.array_equal(sa.imu_t, sb.imu_t) and np.array_equal(sa.imu, sb.imu)
     assert b.counters.snapshot() == a.counters.snapshot()
+
+
+def test_fd_payloads_by_table_equal_binascii_and_refuse_what_it_would_not_read_the_same():
+    """Replay's vectorised base64 (services.replayer._fd_payloads) against the standard library's
+    decoder on random 64-byte payloads; texts of another length, with a character outside the
+    alphabet or without the "==" padding are not ok (they go through binascii one by one)."""
+    import base64
+    from services.replayer import _fd_payloads
+    rng = np.random.default_rng(7)
+    raw = [rng.integers(0, 256, 64, dtype=np.uint8).tobytes() for _ in range(500)]
+    texts = [base64.b64encode(r) for r in raw]
+    bad = {3: texts[3][:-1], 10: texts[10][:40] + b"*" + texts[10][41:], 20: texts[20][:-2] + b"AA",
+           30: texts[30] + b"AAAA", 40: b""}
+    for i, t in bad.items():
+        texts[i] = t
+    out, ok = _fd_payloads(texts)
+    assert ok.tolist() == [i not in bad for i in range(500)]
+    for i in np.flatnonzero(ok):
+        assert out[i].tobytes() == raw[i]
+    out, ok = _fd_payloads([])
+    assert out.shape == (0, 64) and ok.shape == (0,)
