@@ -277,7 +277,7 @@ def _cmd_navigator(args) -> int:
     parse_can(args.can)  # every connection string is checked before anything is opened
     _precheck_checkpoint(args, scn)
     stop = _stop_event()
-    with _session(args, args.zenoh_listen) as session, open_can(args.can) as bus:
+    with _session(args, args.zenoh_listen) as session, open_can(args.can, receiver=True) as bus:
         mav = open_mavlink(args.mavlink, args.system_id, args.component_id, args.mavlink_allow_remote) \
             if args.mavlink else None
         try:
@@ -360,7 +360,7 @@ def _cmd_record(args) -> int:
         check_mavlink(args.mavlink)
     stop = _stop_event()
     expect = [e for e in EMULATORS if e not in (args.without or [])]
-    buses = [(spec.split(":", 1)[1].replace("/", "_"), open_can(spec)) for spec in (args.can or [])]
+    buses = [(spec.split(":", 1)[1].replace("/", "_"), open_can(spec, receiver=True)) for spec in (args.can or [])]
     meta = {"mode": "record", "rate_hz": args.rate, "expect": expect, "can": args.can or [],
             "zenoh": zenoh_endpoint(args)}
     if args.fault or args.faults:  # the emulators' fault configuration, as they were given it

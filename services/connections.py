@@ -65,17 +65,47 @@ def check_can_interface(spec: str) -> None:
                           f"(e.g. ip link add dev {channel} type vcan && ip link set {channel} up) or name another")
 
 
-def open_can(spec: str, fd: bool = True, receive_own_messages: bool = False):
-    """An open python-can bus for ``INTERFACE:CHANNEL``; a clear error if it cannot be opened."""
+RX_BUFFER_BYTES = 8 * 1024 * 1024
+"""Socket receive buffer asked for on a receiving ``socketcan`` bus (the navigator's, the recorder's):
+about 10000 CAN FD frames (the kernel charges ~800 bytes of buffer per frame), 50 s of the IMU at
+200 Hz.  The default (``net.core.rmem_default``, 208 KiB: ~250 frames, about a second) overflows
+when a busy reader falls a second behind, and the kernel drops what does not fit."""
+
+
+def open_can(spec: str, fd: bool = True, receive_own_messages: bool = False, receiver: bool = False):
+    """An open python-can bus for ``INTERFACE:CHANNEL``; a clear error if it cannot be opened.
+    ``receiver``: a bus that takes in a stream (on ``socketcan``, its receive buffer is enlarged to
+    :data:`RX_BUFFER_BYTES`, see :func:`_enlarge_rx_buffer`)."""
     import can
     interface, channel = parse_can(spec)
     kwargs = {"interface": interface, "channel": channel, "fd": fd}
     if interface == "virtual":
         kwargs["receive_own_messages"] = receive_own_messages
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
     except (OSError, can.CanError, ValueError) as exc:
         raise ConfigError(f"--can {spec}: cannot open: {exc}") from None
+    if receiver and interface == "socketcan":
+        _enlarge_rx_buffer(bus)
+    return bus
+
+
+def _enlarge_rx_buffer(bus, size: int = RX_BUFFER_BYTES) -> int:
+    """Ask for a ``size``-byte receive buffer on a socketcan bus's socket: SO_RCVBUFFORCE where this
+    process may (CAP_NET_ADMIN), else SO_RCVBUF (capped by ``net.core.rmem_max``).  Returns what the
+    kernel granted (bytes, as getsockopt reports it); a socket that refuses keeps its buffer."""
+    import socket
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return 0
+    force = getattr(socket, "SO_RCVBUFFORCE", 33)
+    for opt in (force, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            break
+        except OSError:
+            continue
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
 CAP_NET_ADMIN = 12

@@ -3,6 +3,7 @@
 Each case is a command a user could type; the expected words in the message are what the user
 must change (the interface, the address, the port), so a test fails if the message says nothing useful.
 """
+import os
 import subprocess
 import sys
 
@@ -46,3 +47,20 @@ def test_bad_signing_key_content(tmp_path):
                         "--mavlink-signing-key", str(key)], capture_output=True, text=True, timeout=60)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and str(key) in lines[0], p.stderr
+
+
+def test_a_receiving_socket_gets_the_larger_buffer():
+    """The enlargement asked for on the navigator's and the recorder's socketcan sockets, on a real kernel
+    socket (a UDP socket, never bound or connected: the option is the same SOL_SOCKET one).  The kernel
+    reports twice what was granted (socket(7)); without CAP_NET_ADMIN the grant is capped by
+    net.core.rmem_max, so the expectation is read from there."""
+    import socket
+    from types import SimpleNamespace
+    from services.connections import RX_BUFFER_BYTES, _enlarge_rx_buffer, _has_net_admin
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        before = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        got = _enlarge_rx_buffer(SimpleNamespace(socket=s))
+        rmem_max = int(open("/proc/sys/net/core/rmem_max").read())
+        can_force = _has_net_admin()
+        expect = 2 * (RX_BUFFER_BYTES if can_force else min(RX_BUFFER_BYTES, rmem_max))
+        assert got == expect and got >= before, (before, got, rmem_max)
