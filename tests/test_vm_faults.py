@@ -1,22 +1,25 @@
 """Faults on real buses in a real kernel: vcan0 set down and up, the navigator and a Zenoh peer SIGKILLed.
 
 Marker ``vm`` (stock Debian kernel in QEMU, ``tests/vm_harness.py``); skipped with
-the reason when qemu, a /boot kernel, busybox or vng is missing.  About 7 minutes.
+the reason when qemu, a /boot kernel, busybox or vng is missing.  It shares one guest
+boot with ``tests/test_vm_vcan.py`` (the ``guest_checks`` fixture); its own part takes
+about 11 minutes on a 2-core host without KVM (both checks in one boot: 22 minutes, measured).  The guest commands are
+:func:`vm_harness.faults_body`; the data times below are :data:`vm_harness.FAULTS`.
 
 In the guest, every service is its own process: ``qhil router`` on
 tcp/127.0.0.1:7447 (so that killing one peer cuts no other off), the
 navigator with a checkpoint, the three emulators (the IMU in classic CAN
 framing, six 8-byte frames per sample: the equality test
 ``tests/test_vm_vcan.py`` runs CAN FD) and a MAVLink receiver.  The
-run is 120 s of scenario time at 0.5x, counted from the instant the navigator
+run is 150 s of scenario time at 0.5x, counted from the instant the navigator
 writes its first checkpoint (it does so when it publishes the run's epoch).
 
 - Data time 15-16 s: the IMU emulator's fault ``imu_bus_down`` sets vcan0 itself
   down and up (``ip link``); the navigator's socket sees ENETDOWN and the
   silence, and carries on with the same socket once the interface is up.
-- Data time 20 s: the cold-atom emulator is killed with SIGKILL and started again
-  at once; the new one joins the running epoch (after its start-up, tens of
-  seconds in the guest).
+- Data time 10 s: the cold-atom emulator is killed with SIGKILL and started again
+  at once; the new one joins the running epoch (after its start-up: one to three
+  minutes of wall time in the guest, i.e. 30-90 s of data time).
 - Data time 50 s: the navigator is killed with SIGKILL and started again with the
   same command; it resumes from its checkpoint, bridges the IMU gap and says so.
 - After the run: the IMU emulator with the same fault but without CAP_NET_ADMIN
@@ -44,70 +47,21 @@ import vm_harness as vm
 REASON = vm.missing()
 pytestmark = [pytest.mark.vm, pytest.mark.skipif(REASON is not None, reason=f"no QEMU guest: {REASON}")]
 
-DURATION_S, SPEED, SEED = 120.0, 0.5, 4
-BUS_DOWN_AT_S, BUS_DOWN_S = 15.0, 1.0
-KILL_CA_AT_S, KILL_NAV_AT_S = 20.0, 50.0
-EP = "tcp/127.0.0.1:7447"
+F = vm.FAULTS
+DURATION_S, SPEED, SEED = F["duration_s"], F["speed"], F["seed"]
+BUS_DOWN_AT_S, BUS_DOWN_S = F["bus_down_at_s"], F["bus_down_s"]
+KILL_CA_AT_S, KILL_NAV_AT_S = F["kill_ca_at_s"], F["kill_nav_at_s"]
 
 
-def body(out) -> str:
-    q = f"{vm.PYTHON} -m services.cli"
-    common = f"--zenoh {EP} --speed {SPEED} --duration {DURATION_S} --seed {SEED}"
-    nav = (f"{q} navigator --can socketcan:vcan0 {common} --mavlink udpout:127.0.0.1:14562 --rate 10 "
-           f"--checkpoint /tmp/nav.ckpt --checkpoint-period 0.5 --out {out}/nav")
-    wall = lambda t: int(t / SPEED)  # noqa: E731  data seconds -> wall seconds after the start
-    return f"""
-{vm.PYTHON} {vm.ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:14562 --out {out}/mavlink.jsonl \\
-    --ready /tmp/receiver.ready > {out}/receiver.log 2>&1 &
-RX=$!
-{q} router --zenoh {EP} > {out}/router.log 2>&1 &
-ROUTER=$!
-i=0; while ! grep -q listening {out}/router.log && [ $i -lt 900 ]; do sleep 0.2; i=$((i+1)); done
-echo "router up after $((i/5)) s"
-{nav} > {out}/nav1.log 2>&1 &
-NAV=$!
-{q} imu --can socketcan:vcan0 --framing classic {common} --fault imu_bus_down_at_s={BUS_DOWN_AT_S} \\
-    --fault imu_bus_down_s={BUS_DOWN_S} > {out}/imu.log 2>&1 &
-IMU=$!
-{q} cold-atom {common} > {out}/ca1.log 2>&1 &
-CA=$!
-{q} altimeter {common} > {out}/alt.log 2>&1 &
-ALT=$!
-i=0; while [ ! -e /tmp/nav.ckpt ] && [ $i -lt 1500 ]; do sleep 0.2; i=$((i+1)); done
-T0=$(date +%s)
-echo "run started after $((i/5)) s"
-until_wall() {{ while [ $(( $(date +%s) - T0 )) -lt $1 ]; do sleep 0.2; done; }}
-until_wall {wall(KILL_CA_AT_S)}
-kill -KILL $CA; wait $CA; echo "cold-atom killed at $(( $(date +%s) - T0 )) s"
-{q} cold-atom {common} > {out}/ca2.log 2>&1 &
-CA=$!
-until_wall {wall(KILL_NAV_AT_S)}
-kill -KILL $NAV; wait $NAV; echo "navigator killed at $(( $(date +%s) - T0 )) s"
-{nav} > {out}/nav2.log 2>&1
-echo $? > {out}/nav2.rc
-wait $IMU; echo $? > {out}/imu.rc
-wait $CA; echo $? > {out}/ca2.rc
-wait $ALT; echo $? > {out}/alt.rc
-kill -INT $ROUTER; wait $ROUTER; echo $? > {out}/router.rc
-sleep 1
-kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc
-ip -s link show vcan0
-setpriv --bounding-set=-net_admin {q} imu --can socketcan:vcan0 --duration 5 --fault imu_bus_down_s=1 \
-    > {out}/nocap.log 2>&1
-echo $? > {out}/nocap.rc
-"""
-
-
-def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(tmp_path):
-    stage = tmp_path / "stage"
-    vm.prepare_host_caches(stage)
-    out = tmp_path / "guest"
-    out.mkdir()
-    script = vm.write_script(out, body(out), stage)
-    boot = vm.boot(script, tmp_path, timeout_s=900)
+def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(guest_checks):
+    out = guest_checks["faults"]
     logs = {p.name: p.read_text() for p in out.glob("*.log")}
-    why = "\n".join(f"--- {k}\n{v[-2500:]}" for k, v in sorted(logs.items())) + boot.stderr[-2000:]
-    assert boot.returncode == 0 and (out / "guest.rc").exists(), why
+    why = ("\n".join(f"--- {k}\n{v[-2500:]}" for k, v in sorted(logs.items())) + "\n--- guest\n"
+           + guest_checks["log"][-3000:] + guest_checks["boot"].stderr[-2000:])
+    unfinished = vm.check_finished(guest_checks, "faults")
+    assert unfinished is None, unfinished + why
+    timed_out = [p.stem for p in out.glob("*.rc") if p.read_text().strip() == "124"]
+    assert not timed_out, f"timed out after {vm.RUN_TIMEOUT_S} s in the guest: {timed_out}\n{why}"
     for name in ("nav2", "imu", "ca2", "alt", "router", "receiver"):
         assert (out / f"{name}.rc").read_text().strip() == "0", f"{name} failed\n{why}"
 
@@ -152,4 +106,4 @@ def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(tmp_path):
     print(f"vm faults: can.errors {counters['can.errors']}, IMU lost {counters['imu.lost']}, bridged "
           f"{counters['imu.bridged']}, cold-atom rejoined at {joined_s:.1f} s, navigator re-synchronised at "
           f"{resync_s:.1f} s, windows applied {nav_counters['windows_applied_gyro']} (>= 0.9 x {expect:.0f}); "
-          f"guest {boot.wall_s:.0f} s")
+          f"guest {guest_checks['boot'].wall_s:.0f} s")

@@ -1,9 +1,11 @@
 """Services as separate processes on a real vcan0 (stock Debian kernel in QEMU) equal the embedded run.
 
 Marker ``vm``; skipped with the reason when qemu, a /boot kernel, busybox or vng
-is missing.  About 4 minutes: guest boot ~20 s, staging ~25 s, 60 s of
-scenario time at 0.5x (the guest emulates the CPU ~20x slower), start-up and
-the run's summary.  Inside the guest: ``qhil run --can socketcan:vcan0 --zenoh
+is missing.  It shares one guest boot with
+``tests/test_vm_faults.py`` (the ``guest_checks`` fixture); its own part takes about
+8 minutes on a 2-core host without KVM (464 s measured): 60 s of scenario time at 0.5x (the guest
+emulates the CPU 20-40x slower), the services' start-up (imports alone take
+40-50 s each) and the run's summary.  Inside the guest: ``qhil run --can socketcan:vcan0 --zenoh
 tcp/127.0.0.1:7447 --mavlink udpout:127.0.0.1:14561`` starts the navigator and
 the three emulators as processes; a separate receiver process
 (``tests/mavlink_receiver.py``) records the MAVLink stream into the shared
@@ -35,12 +37,11 @@ import vm_harness as vm
 REASON = vm.missing()
 pytestmark = [pytest.mark.vm, pytest.mark.skipif(REASON is not None, reason=f"no QEMU guest: {REASON}")]
 
-DURATION_S, SPEED, SEED = 60.0, 0.5, 3
+DURATION_S, SPEED, SEED = vm.VCAN["duration_s"], vm.VCAN["speed"], vm.VCAN["seed"]
 
 
-def test_processes_on_real_vcan0_stream_equals_embedded_run(tmp_path):
-    stage = tmp_path / "stage"
-    vm.prepare_host_caches(stage)
+def test_processes_on_real_vcan0_stream_equals_embedded_run(guest_checks, tmp_path):
+    stage = guest_checks["stage"]
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(stage / "numba"))
     emb = tmp_path / "embedded"
     r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
@@ -48,14 +49,13 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(tmp_path):
                        timeout=300)
     assert r.returncode == 0, r.stderr
 
-    guest_out = tmp_path / "guest"
-    guest_out.mkdir()
-    script = vm.write_script(guest_out, vm.pipeline_body(guest_out, SPEED, DURATION_S, SEED), stage)
-    boot = vm.boot(script, tmp_path, timeout_s=480)
-    log = (guest_out / "guest.log").read_text() if (guest_out / "guest.log").exists() else boot.stdout[-3000:]
-    assert boot.returncode == 0 and (guest_out / "guest.rc").exists(), f"guest failed:\n{log}\n{boot.stderr[-3000:]}"
+    guest_out = guest_checks["vcan"]
+    unfinished = vm.check_finished(guest_checks, "vcan")
+    assert unfinished is None, unfinished
     run_log = (guest_out / "run.log").read_text()
-    assert (guest_out / "run.rc").read_text().strip() == "0", run_log
+    rc = (guest_out / "run.rc").read_text().strip()
+    assert rc != "124", f"qhil run did not end within {vm.RUN_TIMEOUT_S} s in the guest:\n{run_log}"
+    assert rc == "0", run_log
     assert (guest_out / "receiver.rc").read_text().strip() == "0", (guest_out / "receiver.log").read_text()
 
     nav = np.load(guest_out / "run" / "navigator.npz")

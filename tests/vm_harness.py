@@ -220,27 +220,150 @@ def write_script(out: Path, body: str, stage: Path, name: str = "guest.sh") -> P
     return path
 
 
+VCAN = {"duration_s": 60.0, "speed": 0.5, "seed": 3}
+"""The equality check (``tests/test_vm_vcan.py``): 60 s of scenario time at 0.5x, CAN FD."""
+
+FAULTS = {"duration_s": 150.0, "speed": 0.5, "seed": 4, "bus_down_at_s": 15.0, "bus_down_s": 1.0,
+          "kill_ca_at_s": 10.0, "kill_nav_at_s": 50.0}
+"""The fault check (``tests/test_vm_faults.py``): data times (s) of its events.  The cold-atom
+emulator is killed early, because its replacement needs minutes of guest time to start (in a guest
+on this 2-core host, alone: ``import services.emulators`` 41 s, the flight's truth ~25 s per minute of
+flight; with the other services running, the restart took 181 s of wall time in CI), and the run is
+long enough for it to join with margin."""
+
+RUN_TIMEOUT_S = 900
+"""Guest seconds any one service process (or ``qhil run``) may take before ``timeout`` ends it with
+exit code 124, which the tests report as 'timed out' with what it was."""
+
+
+def _limit(cmd: str, seconds: int = RUN_TIMEOUT_S) -> str:
+    """``cmd`` ended after ``seconds`` (exit 124, then SIGKILL 10 s later if it ignores SIGTERM)."""
+    return f"timeout -k 10 {seconds} {cmd}"
+
+
+def _wait_for(test: str, what: str, limit_s: int) -> str:
+    """Shell: poll ``test`` every 0.2 s for up to ``limit_s``; say how long it took, or that it never came."""
+    n = limit_s * 5
+    return (f"i=0; while ! {test} && [ $i -lt {n} ]; do sleep 0.2; i=$((i+1)); done\n"
+            f"if {test}; then echo \"{what} after $((i/5)) s\"; else echo \"TIMEOUT: no {what} after {limit_s} s\"; fi")
+
+
 def pipeline_body(out: Path, speed: float, duration_s: float, seed: int = 1, mav_port: int = 14561,
                   zenoh_port: int = 7447, extra: str = "") -> str:
     """Guest commands: a MAVLink receiver process, then ``qhil run --can socketcan:vcan0`` (services as processes).
 
     Writes into ``out``: ``mavlink.jsonl`` (receiver), ``run/navigator.npz`` and
-    ``run/run_solutions.npz`` (the run), ``run.log``, ``run.rc``, ``receiver.rc``.
+    ``run/run_solutions.npz`` (the run), ``run.log``, ``run.rc`` (124: it did not end within
+    :data:`RUN_TIMEOUT_S`), ``receiver.rc``.
     """
+    run = _limit(f"{PYTHON} -m services.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} "
+                 f"--mavlink udpout:127.0.0.1:{mav_port} --speed {speed} --duration {duration_s} --seed {seed} "
+                 f"--out {out}/run")
     return f"""
+rm -f /tmp/receiver.ready
 {PYTHON} {ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:{mav_port} --out {out}/mavlink.jsonl \\
     --ready /tmp/receiver.ready > {out}/receiver.log 2>&1 &
 RX=$!
-i=0; while [ ! -e /tmp/receiver.ready ] && [ $i -lt 600 ]; do sleep 0.2; i=$((i+1)); done
-echo "receiver ready after $((i/5)) s"
+{_wait_for("[ -e /tmp/receiver.ready ]", "MAVLink receiver ready", 120)}
 {extra}
-{PYTHON} -m services.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} \\
-    --mavlink udpout:127.0.0.1:{mav_port} --speed {speed} --duration {duration_s} --seed {seed} \\
-    --out {out}/run > {out}/run.log 2>&1
+{run} > {out}/run.log 2>&1
 echo $? > {out}/run.rc
 sleep 1
 kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc
 """
+
+
+def faults_body(out: Path, duration_s: float, speed: float, seed: int, bus_down_at_s: float, bus_down_s: float,
+                kill_ca_at_s: float, kill_nav_at_s: float, mav_port: int = 14562, zenoh_port: int = 7447) -> str:
+    """Guest commands of the fault check (``tests/test_vm_faults.py``): ``qhil router``, the navigator with a
+    checkpoint, the three emulators (the IMU in classic framing with the bus-down fault) and a MAVLink
+    receiver, each its own process; the cold-atom emulator and the navigator SIGKILLed and restarted at
+    the given data times; then the bus-down fault without CAP_NET_ADMIN.  Each process's log and exit
+    code (``NAME.log``, ``NAME.rc``; 124: timed out) go into ``out``.  The processes that are killed
+    (the first navigator and cold-atom emulator) and those stopped with SIGINT at the end (router,
+    receiver) run without ``timeout``, so the signal reaches them and not a wrapper."""
+    q = f"{PYTHON} -m services.cli"
+    ep = f"tcp/127.0.0.1:{zenoh_port}"
+    common = f"--zenoh {ep} --speed {speed} --duration {duration_s} --seed {seed}"
+    nav = (f"{q} navigator --can socketcan:vcan0 {common} --mavlink udpout:127.0.0.1:{mav_port} --rate 10 "
+           f"--checkpoint /tmp/nav.ckpt --checkpoint-period 0.5 --out {out}/nav")
+    wall = lambda t: int(t / speed)  # noqa: E731  data seconds -> wall seconds after the start
+    return f"""
+rm -f /tmp/receiver.ready /tmp/nav.ckpt
+{PYTHON} {ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:{mav_port} --out {out}/mavlink.jsonl \\
+    --ready /tmp/receiver.ready > {out}/receiver.log 2>&1 &
+RX=$!
+{q} router --zenoh {ep} > {out}/router.log 2>&1 &
+ROUTER=$!
+{_wait_for(f"grep -q listening {out}/router.log", "Zenoh router listening", 180)}
+{nav} > {out}/nav1.log 2>&1 &
+NAV=$!
+{_limit(f"{q} imu --can socketcan:vcan0 --framing classic {common} --fault imu_bus_down_at_s={bus_down_at_s} "
+        f"--fault imu_bus_down_s={bus_down_s}")} > {out}/imu.log 2>&1 &
+IMU=$!
+{q} cold-atom {common} > {out}/ca1.log 2>&1 &
+CA=$!
+{_limit(f"{q} altimeter {common}")} > {out}/alt.log 2>&1 &
+ALT=$!
+{_wait_for("[ -e /tmp/nav.ckpt ]", "run started (the navigator's first checkpoint)", 400)}
+T0=$(date +%s)
+until_wall() {{ while [ $(( $(date +%s) - T0 )) -lt $1 ]; do sleep 0.2; done; }}
+until_wall {wall(kill_ca_at_s)}
+kill -KILL $CA; wait $CA; echo "cold-atom killed at $(( $(date +%s) - T0 )) s"
+{_limit(f"{q} cold-atom {common}")} > {out}/ca2.log 2>&1 &
+CA=$!
+until_wall {wall(kill_nav_at_s)}
+kill -KILL $NAV; wait $NAV; echo "navigator killed at $(( $(date +%s) - T0 )) s"
+{_limit(nav)} > {out}/nav2.log 2>&1
+echo $? > {out}/nav2.rc
+wait $IMU; echo $? > {out}/imu.rc
+wait $CA; echo $? > {out}/ca2.rc
+wait $ALT; echo $? > {out}/alt.rc
+kill -INT $ROUTER; wait $ROUTER; echo $? > {out}/router.rc
+sleep 1
+kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc
+ip -s link show vcan0
+{_limit(f"setpriv --bounding-set=-net_admin {q} imu --can socketcan:vcan0 --duration 5 --fault imu_bus_down_s=1", 300)} \\
+    > {out}/nocap.log 2>&1
+echo $? > {out}/nocap.rc
+"""
+
+
+GUEST_TIMEOUT_S = 2400
+"""Wall seconds one boot running every guest check may take (about 21 minutes on an idle 2-core host
+without KVM, measured: staging 2 min, the equality run 8, the fault run 11)."""
+
+
+def run_checks(base: Path, checks: list[str]) -> dict:
+    """Boot one guest that runs ``checks`` (of "vcan", "faults") one after the other, each into
+    ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
+    NAME: output directory}.  One boot and one staging for every check of a test session."""
+    stage = base / "stage"
+    prepare_host_caches(stage)
+    out = base / "guest"
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"stage": stage}
+    parts = []
+    for name in checks:
+        d = base / name
+        d.mkdir(parents=True, exist_ok=True)
+        result[name] = d
+        body = (pipeline_body(d, VCAN["speed"], VCAN["duration_s"], VCAN["seed"]) if name == "vcan"
+                else faults_body(d, **FAULTS))
+        parts.append(f'echo "== check {name} at $(( $(date +%s) - t0 )) s"\n{body}\ntouch {d}/done')
+    script = write_script(out, "\n".join(parts) + "\ntrue", stage)
+    boot_result = boot(script, base, timeout_s=GUEST_TIMEOUT_S)
+    result["boot"] = boot_result
+    log = out / "guest.log"
+    result["log"] = log.read_text() if log.exists() else boot_result.stdout[-3000:]
+    return result
+
+
+def check_finished(run: dict, name: str) -> str | None:
+    """Why check ``name`` of :func:`run_checks` did not run to its end (the guest log and vng's stderr), or None."""
+    if (run[name] / "done").exists():
+        return None
+    return f"guest check {name!r} did not finish:\n{run['log'][-4000:]}\n{run['boot'].stderr[-3000:]}"
 
 
 if __name__ == "__main__":
