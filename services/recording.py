@@ -419,7 +419,6 @@ class Recording:
         """The messages of the channels ``ids``, in file order (a one-hour recording holds a million
         messages: the messages' positions by channel are found once and kept, not searched per call)."""
         if getattr(self, "_index_len", -1) != len(self.messages):
-            import numpy as np
             cids = np.fromiter((m[0] for m in self.messages), np.int64, len(self.messages))
             order = np.argsort(cids, kind="stable")
             bounds = np.flatnonzero(np.diff(cids[order])) + 1
@@ -428,7 +427,6 @@ class Recording:
         groups = [self._index[c] for c in ids if c in self._index]
         if not groups:
             return []
-        import numpy as np
         at = np.sort(np.concatenate(groups)) if len(groups) > 1 else groups[0]
         return list(map(self.messages.__getitem__, at.tolist()))
 
@@ -441,8 +439,6 @@ class Recording:
         """(log_time, publish_time, data) of every message on ``topic``."""
         ids = {c.id for c in self.channels.values() if c.topic == topic}
         return [(lt, pt, d) for c, lt, pt, d in self.in_file_order(ids)]
-
-
 
 
 def _chunk_bytes(chunk: Chunk) -> bytes:

@@ -175,7 +175,7 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     payloads, ok = _fd_payloads([texts[i] for i in fd_idx.tolist()])
     fd_order, more_order, more = [fd_idx[ok]], [], []
     cl = []
-    for i in np.concatenate([fd_idx[~ok], np.flatnonzero(~is_fd)]).tolist():  # the rest, one by one
+    for i in np.sort(np.concatenate([fd_idx[~ok], np.flatnonzero(~is_fd)])).tolist():  # the rest, in bus order
         a = int(arb[i])
         if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
             continue
