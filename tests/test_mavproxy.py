@@ -27,6 +27,7 @@ MAVPROXY = shutil.which("mavproxy.py", path=f"{Path(sys.executable).parent}{os.p
 pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy)")
 
 DURATION_S = 60.0
+TLOG_WAIT_S = 60.0  # for MAVProxy to write the last message it was sent
 
 
 def free_udp_port() -> int:
@@ -63,11 +64,24 @@ def read_tlog(path: Path, kind: str) -> list[dict]:
     return out
 
 
+def wait_for_tlog(path: Path, kind: str, count: int, timeout_s: float) -> None:
+    """Wait until MAVProxy's tlog holds ``count`` messages of ``kind`` (it lags the sender on a busy machine);
+    on timeout return, and let the comparison say what is missing."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and len(read_tlog(path, kind)) >= count:
+            return
+        time.sleep(0.5)
+
+
 def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
     port = free_udp_port()
     tlog = tmp_path / "run.tlog"
     gcs = subprocess.Popen([MAVPROXY, "--master", f"udpin:127.0.0.1:{port}", "--daemon", "--logfile", str(tlog),
-                            "--state-basedir", str(tmp_path), "--default-modules", ""],
+                            "--state-basedir", str(tmp_path), "--default-modules", "",
+                            # the tlog flushed on every packet, so the test can see it complete before stopping
+                            # MAVProxy: its log writer is a daemon thread, and what is queued at SIGTERM is lost
+                            "--cmd", "set flushlogs True"],
                            cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
     try:
@@ -82,7 +96,7 @@ def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
                             "--mavlink", f"udpout:127.0.0.1:{port}", "--out", str(out)],
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
-        time.sleep(2.0)  # let MAVProxy drain and write
+        wait_for_tlog(tlog, "GLOBAL_POSITION_INT", int(DURATION_S * 10), TLOG_WAIT_S)
     finally:
         gcs.send_signal(signal.SIGTERM)
         try:
