@@ -4,17 +4,21 @@ Used by the QEMU/vcan0 test and the benchmarks as the *consumer* process of
 the navigator's MAVLink stream (a separate process, as a ground station would be).
 
     python tests/mavlink_receiver.py --url udpin:127.0.0.1:14561 --out rx.jsonl \
-        [--ready FILE] [--idle-exit SECONDS] [--signing-key FILE]
+        [--ready FILE] [--idle-exit SECONDS] [--signing-key FILE] [--rcvbuf BYTES]
 
 Each line is one message: ``{"rx_mono_ns": <CLOCK_MONOTONIC ns at receipt>,
 "type": "GLOBAL_POSITION_INT", ...fields as pymavlink's to_dict()}`` (units as
 on the wire: lat/lon degE7, alt mm, vx/vy/vz cm/s, hdg cdeg).  Messages are kept
 in memory and written once at exit (SIGINT, SIGTERM, or ``--idle-exit`` seconds
-after the last message), so a slow filesystem never delays reception.
+after the last message; after SIGUSR1, "drain": once the socket has been quiet
+for 2 s, so everything queued has been read), so a slow filesystem never delays reception.
 ``--ready`` is created once the socket is bound.  With ``--signing-key`` the
 receiver checks MAVLink 2 signatures (unsigned and forged packets are dropped),
 each line gets ``"signed": true|false``, and ``OUT.signing.json`` holds
-pymavlink's signing counters.  Exit code 0.
+pymavlink's signing counters.  ``--rcvbuf`` asks the kernel for a larger UDP
+receive buffer (SO_RCVBUFFORCE where permitted, else SO_RCVBUF, which the
+kernel caps at net.core.rmem_max), so a receiver descheduled for a moment on a
+busy machine loses nothing.  Exit code 0.
 """
 from __future__ import annotations
 
@@ -22,11 +26,15 @@ import argparse
 import json
 import os
 import signal
+import socket
 import sys
 import threading
 import time
 
 KEEP = ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "ATTITUDE", "ESTIMATOR_STATUS", "HEARTBEAT", "SYS_STATUS")
+
+
+DRAIN_IDLE_S = 2.0  # after SIGUSR1: exit once this long has passed with no packet
 
 
 def main(argv=None) -> int:
@@ -36,15 +44,23 @@ def main(argv=None) -> int:
     p.add_argument("--ready", default=None, help="file created once listening")
     p.add_argument("--idle-exit", type=float, default=0.0, help="exit this many s after the last message (0: never)")
     p.add_argument("--signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key to verify with")
+    p.add_argument("--rcvbuf", type=int, default=0, help="UDP receive buffer to ask for, bytes (0: the kernel's default)")
     a = p.parse_args(argv)
     if not a.url.split(":")[1].startswith("127."):
         p.error("--url must be on 127.0.0.1")
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
     stop = threading.Event()
+    drain_from: list[float] = []  # CLOCK_MONOTONIC s of the SIGUSR1 that asked for a drain
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
+    signal.signal(signal.SIGUSR1, lambda *_: drain_from.append(time.monotonic()))
     conn = mavutil.mavlink_connection(a.url, dialect="common")
+    if a.rcvbuf:
+        try:  # SO_RCVBUFFORCE is 33 on Linux; Python's socket module does not name it
+            conn.port.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), a.rcvbuf)
+        except OSError:  # without CAP_NET_ADMIN: as much as net.core.rmem_max allows
+            conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, a.rcvbuf)
     if a.signing_key:
         sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
         from protocols.mavlink_mapping import configure_signing, parse_signing_key
@@ -58,6 +74,8 @@ def main(argv=None) -> int:
         msg = conn.recv_match(blocking=True, timeout=0.2)
         if msg is None:
             if a.idle_exit and last is not None and time.monotonic() - last > a.idle_exit:
+                break
+            if drain_from and time.monotonic() - max(last or 0.0, drain_from[0]) > DRAIN_IDLE_S:
                 break
             continue
         now = time.monotonic_ns()

@@ -70,32 +70,56 @@ def forged_packets(key: bytes) -> dict[str, bytes]:
             "tampered": tamper(signed)}
 
 
+RX_DRAIN_S = 60.0       # how long the test waits for that exit once the navigator has finished
+RX_BUFFER_BYTES = 8 << 20  # 20 s at 5x is ~4,000 packets: a receiver descheduled for seconds still loses none
+
+
 def start_receiver(tmp_path: Path, port: int, key_file: Path, name: str):
     out, ready = tmp_path / f"{name}.jsonl", tmp_path / f"{name}.ready"
     proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "mavlink_receiver.py"), "--url",
                              f"udpin:127.0.0.1:{port}", "--out", str(out), "--ready", str(ready),
-                             "--signing-key", str(key_file)], stderr=subprocess.PIPE, text=True)
+                             "--signing-key", str(key_file),
+                             "--rcvbuf", str(RX_BUFFER_BYTES)], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30
     while not ready.exists():
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() else "timeout"
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() < deadline, "TIMEOUT: the MAVLink receiver did not bind its port within 30 s"
         time.sleep(0.05)
     return proc, out
 
 
-def stop_receiver(proc) -> None:
-    proc.send_signal(signal.SIGINT)
+def drain_receiver(proc) -> None:
+    """Tell the receiver to drain (SIGUSR1: exit once its socket has been quiet 2 s, so it has read every
+    packet the kernel queued for it) and wait; stop it and fail, saying so, when it has not exited within RX_DRAIN_S."""
+    proc.send_signal(signal.SIGUSR1)
     try:
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        _, err = proc.communicate(timeout=RX_DRAIN_S)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        pytest.fail(f"TIMEOUT: the MAVLink receiver still reading {RX_DRAIN_S:.0f} s after the navigator finished")
     assert proc.returncode == 0, err
 
 
+def stop_receiver(proc) -> None:
+    """Stop a receiver the test gave up on (the test has already failed)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+
+
 def qhil_run(tmp_path: Path, port: int, key_file: Path) -> int:
-    """Run the embedded pipeline for 20 s of flight (at 20x: the receiver keeps up) with signed MAVLink to ``port``; the solution count."""
+    """Run the embedded pipeline for 20 s of flight at 5x with signed MAVLink to ``port``; the solution count."""
     out = tmp_path / "run"
-    p = subprocess.run(QHIL + ["run", "--duration", "20", "--speed", "20", "--mavlink", f"udpout:127.0.0.1:{port}",
+    p = subprocess.run(QHIL + ["run", "--duration", "20", "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{port}",
                                "--mavlink-signing-key", str(key_file), "--out", str(out)],
                        capture_output=True, text=True, timeout=240, cwd=ROOT)
     assert p.returncode == 0, p.stderr
@@ -122,10 +146,9 @@ def test_navigator_signs_and_keyed_receiver_drops_forgeries(tmp_path, keys):
             for pkt in forged_packets(key).values():
                 attacker.sendto(pkt, ("127.0.0.1", port))
             attacker.sendto(control, ("127.0.0.1", port))
-            time.sleep(0.3)
             attacker.sendto(control, ("127.0.0.1", port))  # a replay: same signature timestamp
         n_solutions = qhil_run(tmp_path, port, key_file)
-        time.sleep(0.5)
+        drain_receiver(rx)
     finally:
         stop_receiver(rx)
     got = [json.loads(line) for line in out.read_text().splitlines()]
@@ -134,7 +157,8 @@ def test_navigator_signs_and_keyed_receiver_drops_forgeries(tmp_path, keys):
     assert [m["lat"] for m in pos].count(CONTROL_LAT) == 1  # the genuine one once, its replay dropped
     assert not [m for m in pos if m["lat"] in (FORGED_LAT, FORGED_LAT ^ 0x01, FORGED_LAT ^ 0x0101)]
     nav = [m for m in pos if m["lat"] != CONTROL_LAT]
-    assert len(nav) >= 0.9 * n_solutions > 0  # loopback UDP: essentially all of the navigator's stream
+    # one GLOBAL_POSITION_INT per solution; loopback UDP into a drained, large buffer loses none
+    assert len(nav) == n_solutions > 0
     assert all(m["signed"] for m in got)
     # wrong key, tampered, replay fail the signature check (pymavlink counts no unsigned packet
     # when there is no allow-unsigned callback: it is BAD_DATA, checked above by its absence)
@@ -147,7 +171,7 @@ def test_receiver_with_wrong_key_accepts_nothing_from_navigator(tmp_path, keys):
     rx, out = start_receiver(tmp_path, port, wrong_file, "wrong")
     try:
         n_solutions = qhil_run(tmp_path, port, key_file)
-        time.sleep(0.5)
+        drain_receiver(rx)
     finally:
         stop_receiver(rx)
     counters = json.loads((tmp_path / "wrong.jsonl.signing.json").read_text())
@@ -155,9 +179,12 @@ def test_receiver_with_wrong_key_accepts_nothing_from_navigator(tmp_path, keys):
     assert counters["badsig_count"] >= n_solutions > 0, counters
 
 
-def recv_all(conn, seconds: float) -> list:
-    got, deadline = [], time.monotonic() + seconds
-    while time.monotonic() < deadline:
+def recv_through_control(conn, timeout_s: float = 30.0) -> list:
+    """What ``conn`` accepts up to and including the control position (sent last, after every forgery, into one
+    loopback socket's queue: once it is read, so is everything sent before it)."""
+    got, deadline = [], time.monotonic() + timeout_s
+    while not any(m.get_type() == "GLOBAL_POSITION_INT" and m.lat == CONTROL_LAT for m in got):
+        assert time.monotonic() < deadline, f"TIMEOUT: the ground station's signed position not accepted in {timeout_s} s"
         msg = conn.recv_match(blocking=True, timeout=0.1)
         if msg is not None and msg.get_type() != "BAD_DATA":
             got.append(msg)
@@ -182,7 +209,7 @@ def test_navigator_link_takes_only_signed_packets_from_ground(tmp_path, keys):
             for pkt in forged_packets(key).values():
                 attacker.sendto(pkt, nav_addr)
         gcs.mav.send(position(CONTROL_LAT))  # genuine, signed by the ground station
-        got = recv_all(nav, 1.5)
+        got = recv_through_control(nav)
         assert [m.lat for m in got if m.get_type() == "GLOBAL_POSITION_INT"] == [CONTROL_LAT]
         assert all(m.get_signed() for m in got)
         assert nav.mav.signing.badsig_count >= 2  # wrong key, tampered
