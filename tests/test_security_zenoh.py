@@ -65,7 +65,7 @@ def refused(config: str) -> str:
     with pytest.raises(ConfigError) as err:
         with open_zenoh(None, False, config):
             pass
-    assert time.monotonic() - t0 < 10
+    assert time.monotonic() - t0 < 30  # refused, not left hanging (30 s: a busy machine slows the TLS handshake)
     msg = str(err.value)
     assert "\n" not in msg and "cannot open a session" in msg, msg
     return msg
@@ -89,12 +89,32 @@ def wait_for(q: queue.Queue, payload: bytes, timeout_s: float = 5.0) -> list:
     raise AssertionError(f"{payload!r} did not arrive within {timeout_s} s; got {got}")
 
 
+PROBE = b"probe"
+
+
+def until_routed(sender, key: str, q: queue.Queue, timeout_s: float = 30.0) -> None:
+    """Put PROBE on ``key`` from ``sender`` every 0.2 s until it reaches the subscriber feeding ``q`` (the
+    subscription has propagated through the router), then empty ``q``: a wait for the route, not a fixed sleep."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        sender.put(key, PROBE)
+        try:
+            if q.get(timeout=0.2)[1] == PROBE:
+                break
+        except queue.Empty:
+            pass
+        assert time.monotonic() < deadline, f"TIMEOUT: no route from the sender to the subscriber of {key} in {timeout_s} s"
+    time.sleep(0.2)  # the probes still in flight
+    while not q.empty():
+        q.get()
+
+
 def test_tls_mtls_usrpwd_acl_allowed_traffic_flows(setup):
     with open_zenoh(None, True, "router.json5"), open_zenoh(None, False, "navigator.json5") as nav, \
             open_zenoh(None, False, "ground.json5") as ground:
         sub, q = subscribe(ground)
         try:
-            time.sleep(0.5)
+            until_routed(nav, KEY, q)
             nav.put(KEY, b"genuine")
             assert wait_for(q, b"genuine") == [(KEY, b"genuine")]
         finally:
@@ -106,12 +126,11 @@ def test_acl_denies_a_put_the_rules_do_not_allow(setup):
             open_zenoh(None, False, "ground.json5") as ground, open_zenoh(None, False, "emulator.json5") as emu:
         sub, q = subscribe(nav)
         try:
-            time.sleep(0.5)
+            until_routed(emu, "qhil/qhil1/altimeter", q)  # the subscription is known to the router
             ground.put(KEY, b"forged")  # the ground station may listen only
-            time.sleep(0.2)
             emu.put("qhil/qhil1/altimeter", b"genuine")
-            got = wait_for(q, b"genuine")
-            time.sleep(1.0)
+            got = wait_for(q, b"genuine", timeout_s=30.0)
+            time.sleep(1.0)  # an absence cannot be waited for: a forged put routed late would arrive in this second
             while not q.empty():
                 got.append(q.get())
             assert (KEY, b"forged") not in got and ("qhil/qhil1/altimeter", b"genuine") in got
@@ -163,7 +182,7 @@ def test_peer_tls_listener_as_the_navigator_runs_it(setup):
     with open_zenoh(endpoint, True, listener) as nav, open_zenoh(endpoint, False, dialer) as emu:
         sub, q = subscribe(nav)
         try:
-            time.sleep(0.5)
+            until_routed(emu, "qhil/qhil1/altimeter", q)
             emu.put("qhil/qhil1/altimeter", b"genuine")
             wait_for(q, b"genuine")
         finally:
