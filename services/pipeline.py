@@ -67,7 +67,9 @@ def uncalibrated_replay(scenario: Scenario, initial, imu_t, imu, alt, rate_hz: f
 def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, framing: str = "fd",
                  rate_hz: float = DEFAULT_RATE_HZ, record: str | None = None, stop: threading.Event | None = None,
                  flight: Flight | None = None, faults=None, checkpoint: str | None = None,
-                 signing_key: bytes | None = None, overwrite: bool = False) -> RunResult:
+                 signing_key: bytes | None = None, overwrite: bool = False,
+                 mavlink_out: dict | None = None, foxglove: tuple[str, int] | None = None,
+                 foxglove_allow_remote: bool = False) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
@@ -75,7 +77,12 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     the navigator's MAVLink is tapped from its own connection).  ``faults``: an
     :class:`services.faults.FaultConfig` for the emulators (None: no faults).  ``checkpoint``: the
     navigator's checkpoint file (resumed from when present, see :mod:`services.checkpoint`).
-    ``signing_key``: 32 bytes to sign the navigator's MAVLink 2 output with.
+    ``signing_key``: 32 bytes to sign the navigator's MAVLink 2 output with.  ``mavlink_out``: the
+    navigator's MAVLink output options (``mavlink_vehicle``, ``gps_input``, ``gps_time_origin_ns`` of
+    :class:`services.navigator.NavigatorService`); as a vehicle the link speaks as component 1.
+    ``foxglove``: (host, port) to serve the live view on for the length of the run
+    (:class:`services.foxglove_view.FoxgloveView` on the in-process session; loopback unless
+    ``foxglove_allow_remote``).
     """
     from services.connections import CanLink, open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
@@ -88,7 +95,10 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     channel = f"virtual:qhil-{os.getpid()}-{id(stop)}"
     t_start = time.monotonic()
     with open_zenoh(None, True) as session, CanLink(channel) as link_tx, open_can(channel) as bus_rx:
-        mav = open_mavlink(mavlink, DEFAULT_SYSTEM_ID, DEFAULT_COMPONENT_ID) if mavlink else None
+        mavlink_out = dict(mavlink_out or {})
+        from protocols.mavlink_mapping import VEHICLE_COMPONENT_ID
+        component = VEHICLE_COMPONENT_ID if mavlink_out.get("mavlink_vehicle") else DEFAULT_COMPONENT_ID
+        mav = open_mavlink(mavlink, DEFAULT_SYSTEM_ID, component) if mavlink else None
         recorder = None
         if record:
             from services.recorder import Recorder
@@ -103,12 +113,17 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                      ColdAtomEmulator(flight, options, session, faults),
                      AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
-                               signing_key=signing_key)
+                               signing_key=signing_key, **mavlink_out)
         if options.speed == LOCKSTEP:  # the emulators send as fast as the navigator and the recorder take it
             def backlog() -> int:
                 return nav.backlog() + (rec_bus.queue.qsize() if recorder is not None else 0)
             for e in emulators:
                 e.backlog = backlog
+        view = None
+        if foxglove is not None:
+            from services.foxglove_view import FoxgloveView
+            view = FoxgloveView(session, options.vehicle, *foxglove, allow_remote=foxglove_allow_remote)
+            print(f"qhil run: Foxglove live view on ws://{foxglove[0]}:{view.port}", file=sys.stderr, flush=True)
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
         for t in threads:
             t.start()
@@ -118,6 +133,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
             stop.set()
             for t in threads:
                 t.join(THREAD_JOIN_S)
+            if view is not None:
+                view.close()
             for e in emulators[1:]:
                 e.close()
             if recorder is not None:
@@ -140,7 +157,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                   framing: str, rate_hz: float, out_dir: Path, record: str | None = None,
                   stop: threading.Event | None = None, checkpoint: str | None = None,
                   signing_key_file: str | None = None, zenoh_config: str | None = None,
-                  fault_args: list[str] | None = None, overwrite: bool = False) -> int:
+                  fault_args: list[str] | None = None, overwrite: bool = False,
+                  navigator_args: list[str] | None = None) -> int:
     """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code.
 
     Without ``zenoh_config`` a ``qhil router`` process listens on ``zenoh`` first and every
@@ -162,6 +180,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
     nav_cmd = exe + ["navigator", "--can", can, "--rate", str(rate_hz), "--out", str(out_dir)] + common
     if checkpoint:
         nav_cmd += ["--checkpoint", checkpoint]
+    nav_cmd += list(navigator_args or [])  # the navigator's own options (MAVLink output: --gps-input, ...)
     if mavlink:
         nav_cmd += ["--mavlink", mavlink]
         if signing_key_file:
@@ -221,13 +240,15 @@ def save_navigator_run(nav, path: Path) -> None:
     sol = nav.all_solutions()
     imu_t, imu = nav.received_imu()
     alt = np.array(nav.alt_log, float).reshape(-1, 2)
+    import io
+    from services.checkpoint import write_atomic
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, t_ns=sol.t_ns, rows=sol.rows, imu_t=imu_t, imu=imu, alt_t=alt[:, 0].astype(np.int64),
+    buf = io.BytesIO()
+    np.savez(buf, t_ns=sol.t_ns, rows=sol.rows, imu_t=imu_t, imu=imu, alt_t=alt[:, 0].astype(np.int64),
              alt_h=alt[:, 1], initial=np.array([nav.initial.lat, nav.initial.lon, nav.initial.h,
                                                  *nav.initial.vel_ned, *nav.initial.euler]),
              counters=json.dumps(nav.counters.snapshot()), nav_counters=json.dumps(nav.nav.counters))
-    os.replace(tmp, path)
+    write_atomic(path, buf.getvalue())  # a crash mid-write leaves the previous file, never half of one
 
 
 def load_navigator_run(path: Path, scenario: Scenario, rate_hz: float) -> RunResult:
