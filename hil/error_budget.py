@@ -67,3 +67,7 @@ class HorizontalErrorModel:
     def horizontal_sigma(self) -> float:
         """sqrt(sigma_N^2 + sigma_E^2) of position (m)."""
         return float(np.sqrt(2.0 * self.p[0, 0]))
+
+    def horizontal_speed_sigma(self) -> float:
+        """sqrt(sigma_vN^2 + sigma_vE^2) of velocity (m/s), at the time of the last :meth:`advance`."""
+        return float(np.sqrt(2.0 * self.p[1, 1]))

@@ -101,6 +101,18 @@ class Flight:
                 self._truth_epochs[key] = self.trajectory.state(np.asarray(t_ns) * 1e-9)
             return self._truth_epochs[key]
 
+    def truth_samples(self, t_ns: np.ndarray) -> dict:
+        """The true state at times ``t_ns`` (int ns) as the bus's ``TruthSample`` carries it: lat, lon
+        (rad), h (m), vel_ned (n, 3) m/s and quat_nb (n, 4) w, x, y, z body to NED (from the 3-2-1 Euler
+        angles, :func:`hil.rotation.euler_to_quat`'s formula)."""
+        s = self.trajectory.state(np.asarray(t_ns) * 1e-9)
+        half = 0.5 * s["euler"]
+        cr, cp, cy = np.cos(half).T
+        sr, sp, sy = np.sin(half).T
+        q = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                      cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=-1)
+        return {"lat": s["lat"], "lon": s["lon"], "h": s["h"], "vel_ned": s["vel_ned"], "quat_nb": q}
+
     def measured_imu(self, imu_grade: str, convention: str, rngs: dict) -> np.ndarray:
         """The classical IMU's increments (n, 6) for one realisation (eqs. 3-4)."""
         g = grade(imu_grade)

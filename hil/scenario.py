@@ -11,7 +11,8 @@ Sections and keys (SI units throughout, names as in the dataclasses they fill):
                  misalignment_deg, gyro_range (rad/s), accel_range (m/s^2), offset_s
     [altimeter]  rate_hz, noise_m
     [navigator]  mechanisation, calibration, calibrate, gyro_bias_walk, accel_bias_walk,
-                 output_rate_hz
+                 output_rate_hz (the batch navigator's solution rows per second: qhil reproduce,
+                 qhil sweep; the navigator service publishes at its --rate instead)
 
 Any unknown section or key, a value of the wrong type, or one outside its physical
 range (:func:`hil.validation.check_scenario`), fails with one line naming the file,

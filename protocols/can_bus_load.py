@@ -56,7 +56,7 @@ def fd_frame_bits(data_bytes: int, extended: bool = False) -> tuple[int, int]:
 
 
 def bus_load(framing: str, rate_hz: float = 200.0, nominal_bitrate: float = 1e6,
-             data_bitrate: float | None = None, base_id: int = DEFAULT_BASE_ID) -> float:
+             data_bitrate: float | None = None, base_id: int = DEFAULT_BASE_ID, authenticated: bool = False) -> float:
     """Fraction of bus time the IMU's frames take at ``rate_hz`` samples/s, worst-case stuffing.
 
     Args:
@@ -65,10 +65,12 @@ def bus_load(framing: str, rate_hz: float = 200.0, nominal_bitrate: float = 1e6,
         nominal_bitrate: arbitration bit rate in bit/s.
         data_bitrate: CAN FD data-phase bit rate in bit/s (default: the nominal rate, no bit-rate switch).
         base_id: the IMU's base identifier; only 11-bit identifiers are used.
+        authenticated: the authenticated profile (IMU_CAN_ICD.md section 6): classic adds the 8-byte
+            authenticator frame per sample; the FD frame keeps its 64 bytes (the MAC is in reserved bytes).
     """
     ImuCanIds.from_base(base_id)
     if framing == "classic":
-        bits = sum(classic_frame_bits(n) for n in CLASSIC_LENGTHS)
+        bits = sum(classic_frame_bits(n) for n in CLASSIC_LENGTHS + ((8,) if authenticated else ()))
         return rate_hz * bits / nominal_bitrate
     if framing == "fd":
         nominal, data = fd_frame_bits(FD_LENGTH)

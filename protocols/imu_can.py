@@ -29,6 +29,11 @@ Two framings carry the same sample:
   sample sequence (its low byte), checked together by CRC-16/CCITT-FALSE
   over all six payloads (:mod:`protocols.imu_can_classic`).
 
+Either framing may carry the optional authenticated profile (ICD section 6, AUTOSAR-SecOC style):
+a 64-bit truncated AES-128-CMAC in the FD frame's bytes 36-47, or in one extra classic frame at
+``base + 6`` (:data:`AUTH_FRAME`); :mod:`protocols.imu_can_auth` signs and verifies.  Without
+it the frames are as they always were.
+
 This module is the ICD in code: the :data:`FRAMES` table of both framings,
 the sample types, the CRCs and the FD codec.  Built on it:
 :mod:`protocols.imu_can_classic` (the classic framing: encode, decode and
@@ -56,7 +61,7 @@ from protocols.errors import ProtocolError, Reason
 __all__ = [
     "LSB_DTHETA_RAD", "LSB_DV_MPS", "LSB_AXES", "GYRO_RANGE_RAD_S", "ACCEL_RANGE_MPS2", "DEFAULT_BASE_ID", "TIME_TAG_MAX_NS", "INT32_MIN", "INT32_MAX",
     "ImuStatus", "NOMINAL_STATUS", "ImuCounts", "ImuSample", "ImuCanIds", "SignalLayout",
-    "FrameLayout", "FRAMES", "CLASSIC_FRAMES", "CLASSIC_LENGTHS", "FD_FRAME", "FD_LENGTH", "FD_DTYPE",
+    "FrameLayout", "FRAMES", "CLASSIC_FRAMES", "AUTH_FRAME", "CLASSIC_LENGTHS", "FD_FRAME", "FD_LENGTH", "FD_DTYPE",
     "encode_fd", "decode_fd", "encode_fd_counts", "decode_fd_counts", "decode_fd_batch", "fd_fields", "sample_of",
     "range_error", "crc16_ccitt_false", "crc32",
 ]
@@ -186,6 +191,11 @@ class ImuCanIds(NamedTuple):
                                 f"IMU base CAN ID {base_id!r} must be a multiple of 0x10 in 0x000..0x7F0")
         return cls(tuple(base_id + k for k in range(6)), base_id + 8, base_id, 0x7F0)
 
+    @property
+    def auth(self) -> int:
+        """The classic framing's authenticator frame (``base + 6``, authenticated profile only)."""
+        return self.filter_id + 6
+
 
 # ---------------------------------------------------------------------------
 # Layout table: the one description of every frame.  The DBC is rendered
@@ -273,13 +283,28 @@ FD_FRAME = FrameLayout(
         SignalLayout("TimeTag", 32, 48, False, 1, "ns", "end of the integration interval, scenario time"),
         _incr("DeltaThetaX", 96), _incr("DeltaThetaY", 128), _incr("DeltaThetaZ", 160),
         _incr("DeltaVelX", 192), _incr("DeltaVelY", 224), _incr("DeltaVelZ", 256),
-        SignalLayout("Crc32", 480, 32, False, 1, "", "CRC-32 (ISO-HDLC) over bytes 0-59"),
+        SignalLayout("AuthProfile", 288, 8, False, 1, "",
+                     "authenticated profile (IMU_CAN_ICD.md section 6): 0 = none (bytes 36-47 all 0), "
+                     "1 = AES-128-CMAC truncated to 64 bits, freshness = time tag and sequence"),
+        SignalLayout("Mac", 320, 64, False, 1, "",
+                     "profile 1: the first 8 bytes of the AES-128-CMAC, in byte order (read little-endian); "
+                     "0 without a profile"),
+        SignalLayout("Crc32", 480, 32, False, 1, "", "CRC-32 (ISO-HDLC) over bytes 0-59, the MAC included"),
     ),
-    "CAN FD sample: one frame per 200 Hz sample; bytes 10-11 and 36-59 reserved (sent 0, ignored)",
+    "CAN FD sample: one frame per 200 Hz sample; bytes 36-47 the optional authenticator, "
+    "bytes 10-11, 37-39 and 48-59 reserved (sent 0)",
 )
 
-FRAMES: tuple[FrameLayout, ...] = CLASSIC_FRAMES + (FD_FRAME,)
-"""Every frame of the interface, classic frames 0..5 then the FD frame."""
+AUTH_FRAME = FrameLayout(
+    "IMU_CA", 6, 8, False,
+    (SignalLayout("Mac", 0, 64, False, 1, "",
+                  "AES-128-CMAC of frames 0-5 truncated to 64 bits, in byte order (read little-endian)"),),
+    "classic authenticator (optional profile 1, IMU_CAN_ICD.md section 6): sent right after frame 5",
+)
+"""The classic framing's authenticator frame at ``base + 6`` (only with the authenticated profile)."""
+
+FRAMES: tuple[FrameLayout, ...] = CLASSIC_FRAMES + (FD_FRAME, AUTH_FRAME)
+"""Every frame of the interface: classic frames 0..5, the FD frame, the classic authenticator frame."""
 CLASSIC_LENGTHS = tuple(f.length for f in CLASSIC_FRAMES)
 """Payload bytes of classic frames 0..5: 8, 8, 8, 5, 5, 7."""
 FD_LENGTH = FD_FRAME.length

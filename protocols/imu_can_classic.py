@@ -150,6 +150,10 @@ class ClassicReassembler:
         out["dropped_frames"] = self.dropped_frames
         return out
 
+    def sample_bytes(self) -> bytes:
+        """The 41 bytes of frames 0..5 of the sample just completed (for its authenticator, IMU_CAN_ICD.md §6)."""
+        return b"".join(self._parts)
+
     @property
     def rejected_total(self) -> int:
         """Samples rejected for any reason."""

@@ -15,6 +15,17 @@ id ``MAV_COMP_ID_ONBOARD_COMPUTER`` (191) by default.  ``base_mode`` has
 ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` and ``custom_mode`` carries the
 :class:`~protocols.nav_flags.NavFlags` word unchanged.
 
+As a vehicle (``heartbeat(flags, vehicle=True)``, ``qhil navigator --mavlink-vehicle``): a ground
+station such as QGroundControl makes a vehicle only from an autopilot's heartbeat of component 1, so
+the navigator can present itself as one: ``type = MAV_TYPE_FIXED_WING`` (the scenarios fly an
+aircraft), ``autopilot = MAV_AUTOPILOT_GENERIC``, component ``MAV_COMP_ID_AUTOPILOT1``
+(:data:`VEHICLE_COMPONENT_ID`).  Only for a ground station watching qhil alone: beside a real
+autopilot it would be a second vehicle of the same system id.
+
+External navigation source (:func:`gps_input`): GPS_INPUT, which ArduPilot takes with
+``GPS_TYPE = 14`` (MAV).  See its docstring for the fields, the fix type and the time fields
+(:func:`gps_week_ms`).
+
 Units (MAVLink common.xml): GLOBAL_POSITION_INT lat/lon in degE7, alt and
 relative_alt in mm, vx/vy/vz in cm/s (NED), hdg in cdeg (UINT16_MAX when
 unknown), time_boot_ms = scenario time in ms (wraps at 2^32);
@@ -45,10 +56,14 @@ __all__ = [
     "heartbeat", "global_position_int", "attitude_quaternion", "attitude", "estimator_status",
     "sys_status", "solution_messages", "estimator_flags", "system_state", "sensor_bits",
     "parse_signing_key", "configure_signing", "MavlinkPacker",
+    "VEHICLE_COMPONENT_ID", "GPS_EPOCH_UNIX_S", "LEAP_SECONDS", "gps_utc_offset_s", "gps_week_ms",
+    "gps_fix_type", "gps_input_ignore_flags", "gps_input",
 ]
 
 DEFAULT_SYSTEM_ID = 1
 DEFAULT_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+VEHICLE_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+"""Component id of the navigator presented as a vehicle (``heartbeat(..., vehicle=True)``): 1."""
 UINT16_MAX = 0xFFFF
 _NAN3 = (math.nan, math.nan, math.nan)
 
@@ -94,10 +109,16 @@ def system_state(flags: int) -> int:
     return mavlink.MAV_STATE_ACTIVE
 
 
-def heartbeat(flags: int) -> mavlink.MAVLink_heartbeat_message:
-    """HEARTBEAT of the navigator; ``custom_mode`` = the NavFlags word."""
+def heartbeat(flags: int, vehicle: bool = False) -> mavlink.MAVLink_heartbeat_message:
+    """HEARTBEAT of the navigator; ``custom_mode`` = the NavFlags word.
+
+    ``vehicle``: present the navigator as a vehicle to a ground station (``MAV_TYPE_FIXED_WING``,
+    ``MAV_AUTOPILOT_GENERIC``; send it from :data:`VEHICLE_COMPONENT_ID`); else a navigation component
+    (``MAV_TYPE_ONBOARD_CONTROLLER``, ``MAV_AUTOPILOT_INVALID``)."""
+    kind, autopilot = ((mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_GENERIC) if vehicle
+                       else (mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID))
     return mavlink.MAVLink_heartbeat_message(
-        type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER, autopilot=mavlink.MAV_AUTOPILOT_INVALID,
+        type=kind, autopilot=autopilot,
         base_mode=mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode=int(flags) & 0xFFFFFFFF,
         system_status=system_state(flags), mavlink_version=3)
 
@@ -232,6 +253,124 @@ def solution_messages(sol: NavSolution, body_rates: Sequence[float] = _NAN3, hom
     """Every per-solution message: GLOBAL_POSITION_INT, ATTITUDE_QUATERNION, ATTITUDE, ESTIMATOR_STATUS."""
     return [global_position_int(sol, home_alt_m, geoid_separation_m), attitude_quaternion(sol, body_rates),
             attitude(sol, body_rates), estimator_status(sol)]
+
+
+# ---------------------------------------------------------------------------
+# GPS_INPUT: the navigator as an autopilot's external position source.
+
+GPS_EPOCH_UNIX_S = 315964800
+"""1980-01-06T00:00:00 UTC, the GPS time origin, in Unix seconds."""
+LEAP_SECONDS = (  # (Unix second from which it holds, GPS - UTC in s): IERS Bulletin C, 1981-2017
+    (362793600, 1), (394329600, 2), (425865600, 3), (489024000, 4), (567993600, 5), (631152000, 6),
+    (662688000, 7), (709948800, 8), (741484800, 9), (773020800, 10), (820454400, 11), (867715200, 12),
+    (915148800, 13), (1136073600, 14), (1230768000, 15), (1341100800, 16), (1435708800, 17),
+    (1483228800, 18))
+"""GPS - UTC after each leap second since the GPS epoch.  The last is 2017-01-01; a leap second
+announced later (IERS Bulletin C) must be added here."""
+_WEEK_S = 7 * 86400
+_GPS_IGNORE_ALWAYS = (mavlink.GPS_INPUT_IGNORE_FLAG_HDOP | mavlink.GPS_INPUT_IGNORE_FLAG_VDOP)
+_GPS_IGNORE_VERTICAL = (mavlink.GPS_INPUT_IGNORE_FLAG_ALT | mavlink.GPS_INPUT_IGNORE_FLAG_VEL_VERT
+                        | mavlink.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY)
+
+
+def gps_utc_offset_s(unix_s: float) -> int:
+    """GPS - UTC (s) at the UTC instant ``unix_s`` (Unix seconds): the leap seconds since 1980."""
+    off = 0
+    for since, n in LEAP_SECONDS:
+        if unix_s >= since:
+            off = n
+    return off
+
+
+def gps_week_ms(utc_ns: int) -> tuple[int, int]:
+    """(GPS week, ms of the week) of the UTC instant ``utc_ns`` (ns since the Unix epoch, UTC).
+
+    GPS time = UTC + :func:`gps_utc_offset_s`, counted from :data:`GPS_EPOCH_UNIX_S`; the week is the
+    full week number (not modulo 1024), as GPS_INPUT's uint16 ``time_week`` carries it."""
+    utc_ms = utc_ns // 1_000_000
+    gps_ms = utc_ms + 1000 * (gps_utc_offset_s(utc_ms / 1000.0) - GPS_EPOCH_UNIX_S)
+    if gps_ms < 0:
+        raise ProtocolError(Reason.RANGE, f"UTC {utc_ns} ns is before the GPS epoch (1980-01-06)")
+    week, ms = divmod(gps_ms, _WEEK_S * 1000)
+    return int(week), int(ms)
+
+
+def gps_fix_type(flags: int) -> int:
+    """GPS_INPUT ``fix_type`` from the navigator's state.
+
+    No fix (``GPS_FIX_TYPE_NO_FIX``) without SOLUTION_VALID, or while IMU_OK is clear (the solution is
+    being bridged over a gap or a bad sample, not navigated); a 3D fix with ALTIMETER_OK (the vertical
+    channel is held by the altimeter); else a 2D fix (the free-inertial vertical channel is unstable).
+    DEGRADED alone keeps the fix: the accuracies say how good it is."""
+    f = int(flags)
+    if not f & NavFlags.SOLUTION_VALID or not f & NavFlags.IMU_OK:
+        return mavlink.GPS_FIX_TYPE_NO_FIX
+    return mavlink.GPS_FIX_TYPE_3D_FIX if f & NavFlags.ALTIMETER_OK else mavlink.GPS_FIX_TYPE_2D_FIX
+
+
+def gps_input_ignore_flags(fix_type: int, have_speed_accuracy: bool = True) -> int:
+    """GPS_INPUT ``ignore_flags`` for what :func:`gps_input` fills.
+
+    Always ignored: HDOP and VDOP (no satellites: a dilution of precision does not exist for an
+    inertial solution; the accuracies are given instead).  Without a 3D fix: altitude, vertical
+    velocity and vertical accuracy.  Without a fix: everything but the position fields' zeros
+    (horizontal velocity and every accuracy too).  Speed accuracy when none is known."""
+    out = _GPS_IGNORE_ALWAYS
+    if fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:
+        out |= _GPS_IGNORE_VERTICAL
+    if fix_type < mavlink.GPS_FIX_TYPE_2D_FIX:
+        out |= (mavlink.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ | mavlink.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
+                | mavlink.GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY)
+    if not have_speed_accuracy:
+        out |= mavlink.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
+    return out
+
+
+def gps_input(sol: NavSolution, utc_ns: int, speed_accuracy_mps: float | None = None,
+              geoid_separation_m: float = 0.0, gps_id: int = 0) -> mavlink.MAVLink_gps_input_message:
+    """GPS_INPUT from a solution: the navigator as an autopilot's position source (ArduPilot GPS_TYPE 14).
+
+    Args:
+        sol: the solution.
+        utc_ns: UTC of the solution's instant, ns since the Unix epoch (the navigator service: the
+            time origin of the run + ``sol.t_ns``); gives ``time_week`` / ``time_week_ms``
+            (:func:`gps_week_ms`).
+        speed_accuracy_mps: 1-sigma velocity accuracy (m/s) from the navigator's covariance, or None
+            (then flagged ignored).
+        geoid_separation_m: as for :func:`global_position_int`: ``alt`` = h - N (default 0: ellipsoidal).
+        gps_id: the GPS instance (0: the first).
+
+    Fields: ``time_usec`` = scenario time in us (time since boot, as every other message's time);
+    lat/lon degE7; ``alt`` m; vn/ve/vd m/s; ``horiz_accuracy`` = the solution's
+    ``horiz_accuracy_m`` (1-sigma, root-sum-square of north and east), ``vert_accuracy`` = its
+    ``vert_accuracy_m``; ``fix_type`` by :func:`gps_fix_type`; ``ignore_flags`` by
+    :func:`gps_input_ignore_flags`; ``satellites_visible`` 0 (there are none: an autopilot's checks that
+    count satellites or DOP must be off for this source, e.g. ArduPilot EK3_GPS_CHECK 0); ``yaw`` the
+    heading in cdeg, 36000 for north, 0 when unknown (no valid solution).
+    """
+    fix = gps_fix_type(sol.flags)
+    week, week_ms = gps_week_ms(utc_ns)
+    valid = fix >= mavlink.GPS_FIX_TYPE_2D_FIX
+    have_sa = valid and speed_accuracy_mps is not None and math.isfinite(speed_accuracy_mps)
+    vn, ve, vd = sol.vel_ned
+    if valid:
+        yaw = round((math.degrees(euler_from_quat(sol.quat_nb)[2]) % 360.0) * 100.0) % 36000
+        yaw = yaw or 36000
+    else:
+        yaw = 0
+    vertical = fix >= mavlink.GPS_FIX_TYPE_3D_FIX
+    return mavlink.MAVLink_gps_input_message(
+        time_usec=sol.t_ns // 1000, gps_id=gps_id, ignore_flags=gps_input_ignore_flags(fix, have_sa),
+        time_week_ms=week_ms, time_week=week, fix_type=fix,
+        lat=round(math.degrees(sol.lat_rad) * 1e7) if valid else 0,
+        lon=round(math.degrees(sol.lon_rad) * 1e7) if valid else 0,
+        alt=float(sol.alt_m - geoid_separation_m) if vertical else 0.0,
+        hdop=0.0, vdop=0.0,
+        vn=float(vn) if valid else 0.0, ve=float(ve) if valid else 0.0, vd=float(vd) if vertical else 0.0,
+        speed_accuracy=float(speed_accuracy_mps) if have_sa else 0.0,
+        horiz_accuracy=float(sol.horiz_accuracy_m) if valid else 0.0,
+        vert_accuracy=float(sol.vert_accuracy_m) if vertical else 0.0,
+        satellites_visible=0, yaw=yaw)
 
 
 # ---------------------------------------------------------------------------

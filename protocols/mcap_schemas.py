@@ -10,7 +10,10 @@ schema bytes)`` ready for ``mcap.writer.Writer.register_schema``;
 Schemas:
 
 * ``qhil.CanFrame``: one raw CAN or CAN FD frame as seen on the bus.
-* ``qhil.ImuSample``: a decoded IMU sample (rad, m/s, body axes).
+* ``qhil.ImuSample``: a decoded IMU sample (rad, m/s, body axes), with its mean rate (rad/s) and
+  specific force (m/s^2) over the interval (:func:`to_imu_json`).
+* ``qhil.NavError``: the solution against the truth at one epoch (m) beside its 1-sigma
+  (:func:`to_nav_error`).
 * ``qhil.ColdAtomMeasurement``, ``qhil.AltimeterSample``, ``qhil.TruthSample``,
   ``qhil.NavSolution``, ``qhil.NavStatus``: JSON mirrors of the Zenoh
   messages, same field names and units; NaN is written as ``null``.
@@ -19,10 +22,14 @@ Schemas:
   that fails to decode), key expression, encoding and raw bytes.
 * ``foxglove.LocationFix``: a solution or truth position, drawn by
   Foxglove's map panel (degrees, metres, ENU covariance in m^2).
+* ``foxglove.Log``: a status line or warning, shown by Foxglove's log panel
+  (:func:`to_log`).  Both Foxglove schemas are Foxglove's own definitions in
+  JSON form, checked field by field against foxglove-sdk in a test.
 
 Every message has a ``timestamp`` ``{sec, nsec}`` of scenario time (for a
 cold-atom window, its end ``t1_ns``).  The
-recorder uses it as MCAP publish time and its own clock as log time.
+recorder uses it as MCAP log time and its own clock as publish time (or the
+other way round, ``--log-time receipt``: :mod:`services.recording`).
 :func:`from_mcap_json` turns a channel's JSON back into the message it
 mirrors (the replayer's side).
 """
@@ -45,8 +52,8 @@ from protocols.zenoh_messages import (AltimeterSample, ColdAtomMeasurement, NavS
                                       TruthSample)
 
 __all__ = ["SCHEMA_ENCODING", "MESSAGE_ENCODING", "SCHEMAS", "CanFrame", "MavlinkPacket",
-           "to_mcap_json", "to_location_fix", "schema_name_of", "timestamp_json", "zenoh_sample_json",
-           "from_mcap_json"]
+           "to_mcap_json", "to_location_fix", "to_log", "to_imu_json", "to_nav_error", "LOG_LEVELS", "schema_name_of", "timestamp_json",
+           "zenoh_sample_json", "from_mcap_json"]
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -106,10 +113,25 @@ _SCHEMA_DOCS: dict[str, dict] = {
         "kind": {"type": "string", "enum": ["put", "delete"]},
         "payload": {"type": "string", "contentEncoding": "base64", "description": "payload bytes, base64"},
     }),
-    "qhil.ImuSample": _obj("qhil.ImuSample", "decoded IMU increments (body x fwd, y right, z down)", {
-        "seq": _U16, "t_ns": _NS,
+    "qhil.ImuSample": _with_optional(_obj("qhil.ImuSample", "a decoded IMU sample: its increments, or its mean "
+                                                            "rate and specific force over the interval (body x "
+                                                            "fwd, y right, z down)", {
+        "seq": _U16, "t_ns": _NS, "status": _U16,
+    }), {
         "dtheta": _vec(3, "delta-angle, rad"), "dv": _vec(3, "delta-velocity, m/s"),
-        "status": _U16,
+        "dt_s": {"type": "number", "exclusiveMinimum": 0,
+                 "description": "the integration interval the increments span (the IMU's nominal period), s"},
+        "rate": _vec(3, "mean angular rate over the interval, dtheta / dt_s, rad/s, body FRD"),
+        "specific_force": _vec(3, "mean specific force over the interval, dv / dt_s, m/s^2, body FRD"),
+    }),
+    "qhil.NavError": _obj("qhil.NavError", "the navigation solution against the truth at one epoch", {
+        "t_ns": _NS,
+        "horizontal_error_m": _num("horizontal distance solution - truth, m"),
+        "north_error_m": _num("north component of solution - truth, m"),
+        "east_error_m": _num("east component of solution - truth, m"),
+        "vertical_error_m": _num("up component of solution - truth (ellipsoidal height), m"),
+        "horiz_accuracy_m": _num("the navigator's own 1-sigma horizontal accuracy at that epoch, m"),
+        "normalised": _num("horizontal_error_m / horiz_accuracy_m (null when the accuracy is 0)", True),
     }),
     "qhil.ColdAtomMeasurement": _obj("qhil.ColdAtomMeasurement", "cold-atom measurement window", {
         "sensor": {"type": "string", "enum": ["gyro", "accel"]},
@@ -152,6 +174,9 @@ _SCHEMA_DOCS: dict[str, dict] = {
         "signed": {"type": "boolean"},
         "fields": {"type": "object", "description": "decoded fields in MAVLink units"},
     }),
+    # Foxglove's well-known schemas, field for field as foxglove-sdk publishes them (its protobuf
+    # definitions, google.protobuf.Timestamp as Foxglove's JSON {sec, nsec}); tests/test_foxglove_view.py
+    # checks every field name, type, enum value and nested message against the installed SDK.
     "foxglove.LocationFix": {
         "title": "foxglove.LocationFix",
         "description": "A navigation satellite fix for any Global Navigation Satellite System",
@@ -172,6 +197,39 @@ _SCHEMA_DOCS: dict[str, dict] = {
                 "title": "foxglove.PositionCovarianceType", "description": "Type of covariance",
                 "oneOf": [{"title": "UNKNOWN", "const": 0}, {"title": "APPROXIMATED", "const": 1},
                           {"title": "DIAGONAL_KNOWN", "const": 2}, {"title": "KNOWN", "const": 3}]},
+            "heading": {"type": "number", "description": "Heading (yaw angle), in radians, measured clockwise "
+                                                         "from north"},
+            "velocity": {"title": "foxglove.Vector3", "type": "object",
+                         "description": "Velocity in local East-North-Up (ENU) frame in m/s",
+                         "properties": {a: {"type": "number", "description": f"{a}-axis component"}
+                                        for a in "xyz"}},
+            "color": {"title": "foxglove.Color", "type": "object",
+                      "description": "Color used to visualize the location",
+                      "properties": {c: {"type": "number", "minimum": 0, "maximum": 1, "description": d}
+                                     for c, d in (("r", "Red value between 0 and 1"),
+                                                  ("g", "Green value between 0 and 1"),
+                                                  ("b", "Blue value between 0 and 1"),
+                                                  ("a", "Alpha value between 0 and 1"))}},
+            "metadata": {"type": "array", "description": "Additional user-provided metadata associated with the "
+                                                         "location fix. Keys must be unique.",
+                         "items": {"title": "foxglove.KeyValuePair", "type": "object",
+                                   "properties": {"key": {"type": "string", "description": "Key"},
+                                                  "value": {"type": "string", "description": "Value"}}}},
+        },
+    },
+    "foxglove.Log": {
+        "title": "foxglove.Log",
+        "description": "A log message",
+        "type": "object",
+        "properties": {
+            "timestamp": {**_TIME, "description": "Timestamp of log message"},
+            "level": {"title": "foxglove.LogLevel", "description": "Log level",
+                      "oneOf": [{"title": name, "const": i} for i, name in
+                                enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
+            "message": {"type": "string", "description": "Log message"},
+            "name": {"type": "string", "description": "Process or node name"},
+            "file": {"type": "string", "description": "Filename"},
+            "line": {"type": "integer", "minimum": 0, "maximum": 4294967295, "description": "Line number in the file"},
         },
     },
 }
@@ -285,6 +343,50 @@ def to_location_fix(msg: NavSolution | TruthSample, frame_id: str = "nav") -> by
     return _dump({"timestamp": timestamp_json(msg.t_ns), "frame_id": frame_id,
                   "latitude": math.degrees(msg.lat_rad), "longitude": math.degrees(msg.lon_rad),
                   "altitude": msg.alt_m, "position_covariance": cov, "position_covariance_type": kind})
+
+
+
+LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+"""``foxglove.Log`` level name -> its enum value (Foxglove's ``LogLevel``)."""
+
+
+def to_log(t_ns: int, level: str, message: str, name: str, file: str = "", line: int = 0) -> bytes:
+    """``foxglove.Log`` JSON: ``t_ns`` scenario time in ns, ``level`` a key of :data:`LOG_LEVELS`,
+    ``name`` the process (e.g. ``navigator``), ``file``/``line`` where it was said (0: not known)."""
+    if level not in LOG_LEVELS:
+        raise ProtocolError(Reason.VALUE, f"log level must be one of {', '.join(LOG_LEVELS)}, not {level!r}")
+    return _dump({"timestamp": timestamp_json(t_ns), "level": LOG_LEVELS[level], "message": str(message),
+                  "name": str(name), "file": str(file), "line": int(line)})
+
+def to_imu_json(sample: ImuSample | ImuCounts, dt_s: float, increments: bool = False) -> bytes:
+    """``qhil.ImuSample`` JSON of one decoded sample as a plot wants it: ``rate`` (rad/s) and
+    ``specific_force`` (m/s^2), the increments over ``dt_s``, the interval they span (s), body FRD;
+    ``increments``: ``dtheta``/``dv`` too (a recording leaves them out: its raw CAN frames hold them
+    exactly, and they would double the channel's size).  Non-finite increments are refused
+    (``ProtocolError``); decoded ones are always finite (int32 counts)."""
+    s = sample.to_sample() if isinstance(sample, ImuCounts) else sample
+    if not dt_s > 0:
+        raise ProtocolError(Reason.RANGE, f"IMU interval must be > 0 s, got {dt_s!r}")
+    a, b, c = s.dtheta
+    d, e, f = s.dv
+    if not all(map(math.isfinite, (a, b, c, d, e, f))):
+        raise ProtocolError(Reason.VALUE, f"IMU sample seq={s.seq}: increments must be finite")
+    ts = timestamp_json(s.t_ns)
+    doc = {"timestamp": ts, "seq": s.seq, "t_ns": s.t_ns, "status": s.status,
+           "dt_s": float(dt_s), "rate": [a / dt_s, b / dt_s, c / dt_s], "specific_force": [d / dt_s, e / dt_s, f / dt_s]}
+    if increments:
+        doc["dtheta"], doc["dv"] = [a, b, c], [d, e, f]
+    return orjson.dumps(doc)
+
+
+def to_nav_error(t_ns: int, north_m: float, east_m: float, up_m: float, horiz_accuracy_m: float) -> bytes:
+    """``qhil.NavError`` JSON: solution minus truth at scenario time ``t_ns`` (m, local north/east/up)
+    beside the solution's 1-sigma horizontal accuracy (m)."""
+    h = math.hypot(north_m, east_m)
+    return _dump({"timestamp": timestamp_json(t_ns), "t_ns": t_ns, "horizontal_error_m": h,
+                  "north_error_m": north_m, "east_error_m": east_m, "vertical_error_m": up_m,
+                  "horiz_accuracy_m": horiz_accuracy_m,
+                  "normalised": h / horiz_accuracy_m if horiz_accuracy_m > 0 else None})
 
 
 _NAMES = {CanFrame: "qhil.CanFrame", ImuSample: "qhil.ImuSample", ImuCounts: "qhil.ImuSample",

@@ -4,7 +4,7 @@ The same word travels in :class:`protocols.zenoh_messages.NavSolution.flags`,
 :class:`protocols.zenoh_messages.NavStatus.flags`, the MAVLink HEARTBEAT
 ``custom_mode`` field, and (mapped) in ESTIMATOR_STATUS and SYS_STATUS; see
 :mod:`protocols.mavlink_mapping`.  Bit 0 is the least significant bit; bits
-11-31 are spare (sent 0, ignored on receipt).
+12-31 are spare (sent 0, ignored on receipt).
 """
 
 from __future__ import annotations
@@ -28,5 +28,6 @@ class NavFlags(IntFlag):
     DEGRADED = 1 << 8                   #: solution usable but below specification now (clears when the cause passes)
     RESTARTED_FROM_CHECKPOINT = 1 << 9  #: the navigator resumed from a saved state
     SOLUTION_VALID = 1 << 10            #: initialised and aligned: position, velocity, attitude are meaningful
+    IMU_AUTH_ALARM = 1 << 11            #: authenticated CAN: two different IMU frames claimed one sequence (a forger) lately
 
     COLD_ATOM_OK = COLD_ATOM_GYRO_OK | COLD_ATOM_ACCEL_OK  #: both cold-atom streams fine

@@ -19,6 +19,8 @@ The services (:mod:`services.commands`, which lists the options they share):
     qhil recover       salvage a recording whose recorder died
     qhil replay        put a recording back on the buses, or --check it against the core
     qhil export-can    a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc
+    qhil export-mavlink  a recording's MAVLink packets as a tlog (mavlogdump, MAVExplorer)
+    qhil view          live view in Foxglove: the Zenoh key space as Foxglove WebSocket on 127.0.0.1
 
 ``qhil COMMAND --help`` gives each command's options.  Start-up is fast: only the
 command being run has its parser built and its modules imported (``qhil --help``

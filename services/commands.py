@@ -1,5 +1,5 @@
 """The service subcommands of ``qhil`` (the entry point is :mod:`services.cli`): run, faults, imu,
-cold-atom, altimeter, router, navigator, record, recover, replay, export-can.
+cold-atom, altimeter, router, navigator, record, recover, replay, export-can, export-mavlink, view.
 
 Every command takes the same options where they apply:
 
@@ -18,6 +18,12 @@ Every command takes the same options where they apply:
     --checkpoint FILE     navigator (and run): resume from FILE if present, rewrite it every
                           --checkpoint-period s (services/checkpoint.py)
     --mavlink-signing-key FILE   sign MAVLink 2 output with this 32-byte key (navigator, run)
+    --can-auth-key FILE   imu, navigator, run: the authenticated IMU CAN profile's 16-byte key (the
+                          IMU signs every sample, the navigator believes only verified ones)
+    --mavlink-vehicle     navigator, run: appear to a ground station as a vehicle (HEARTBEAT
+                          MAV_TYPE_FIXED_WING / MAV_AUTOPILOT_GENERIC from component 1)
+    --gps-input           navigator, run: also send GPS_INPUT (an autopilot's external position
+                          source, ArduPilot GPS_TYPE 14); --gps-time-origin UTC sets its GPS time
     --fault KEY=VALUE, --faults FILE   inject faults (services/faults.py): run, imu, cold-atom
 
 A bad option fails at start-up with one line (exit code 2).  SIGINT and SIGTERM
@@ -35,7 +41,7 @@ import threading
 from pathlib import Path
 
 from services.common import DEFAULT_RATE_HZ
-from services.connections import DEFAULT_MAVLINK, DEFAULT_ZENOH
+from services.connections import DEFAULT_FOXGLOVE, DEFAULT_MAVLINK, DEFAULT_ZENOH
 
 PROCESS_SPEED = 200.0
 """``qhil run --can``'s default speed factor (services as processes, paced by the wall clock)."""
@@ -109,6 +115,11 @@ def check_options(args) -> None:
         v.integer("--system-id", args.system_id, 1, 255, why="a MAVLink system id; 0 is broadcast")
     if get("component_id") is not None:
         v.integer("--component-id", args.component_id, 0, 255, why="a MAVLink component id is one byte")
+    if get("gps_time_origin") is not None:
+        _utc_ns(args.gps_time_origin, "--gps-time-origin")
+    for name in ("gps_input", "mavlink_vehicle", "gps_time_origin"):
+        if get(name) and not get("mavlink"):
+            raise ValueError(f"--{name.replace('_', '-')} needs a --mavlink output")
 
 
     _check_paths(args)
@@ -159,7 +170,27 @@ def _scenario(args):
     if getattr(args, "rate", None) is not None:
         validation.positive("--rate", args.rate, "Hz", hi=scn.imu.rate_hz,
                             why="at most one solution per IMU sample (the scenario's imu.rate_hz)")
+        if getattr(args, "command", None) in RATE_NOTE_COMMANDS and (note := study_rate_note(scn, args.rate)):
+            print(f"qhil {args.command}: {note}", file=sys.stderr)
     return scn
+
+
+RATE_NOTE_COMMANDS = ("run", "navigator")
+"""The commands whose navigator publishes solutions at ``--rate``."""
+
+
+def study_rate_note(scn, rate_hz: float) -> str | None:
+    """One line when the scenario's ``[navigator] output_rate_hz`` was changed from its default (1 Hz) to
+    something other than the services' ``--rate`` (Hz): that key sets the solution rows of the batch
+    navigator (``qhil reproduce``, ``qhil sweep``), while the navigator service publishes at ``--rate``, so a
+    user who set it for the live run is told which rate applies.  None when there is nothing to say."""
+    from hil.navigator import NavigatorConfig
+    study = scn.navigator.output_rate_hz
+    if study == NavigatorConfig.output_rate_hz or study == rate_hz:
+        return None
+    return (f"the scenario's [navigator] output_rate_hz = {study:g} Hz sets the batch navigator's solution rows "
+            f"(qhil reproduce, qhil sweep); the navigator service publishes at --rate {rate_hz:g} Hz "
+            f"(give --rate {study:g} for that rate)")
 
 
 def _session(args, listen: bool):
@@ -205,18 +236,20 @@ def _stop_event() -> threading.Event:
 
 def _cmd_imu(args) -> int:
     from hil.flight import Flight
-    from services.connections import CanLink, parse_can
+    from services.connections import CanLink, load_can_auth_key, parse_can
     from services.emulators import ImuEmulator
     options, scn = _options(args), _scenario(args)
     faults = _faults(args, scn)
     parse_can(args.can)
+    can_key = load_can_auth_key(args.can_auth_key)
     flight = _flight(Flight, scn, options.duration_s)
     stop = _stop_event()
     with CanLink(args.can, fd=args.framing == "fd") as link:
         if faults.imu_bus_down_s > 0:  # before Zenoh: a local problem is said first
             link.check_can_cycle("imu_bus_down")
         with _session(args, args.zenoh_listen) as session:
-            emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link)
+            emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link,
+                              can_auth_key=can_key)
             sent = emu.run(stop)
     print(f"imu-emulator: sent {sent} samples ({args.framing}), send errors {emu.send_errors}, "
           f"link cycles {link.cycles}", file=sys.stderr)
@@ -272,17 +305,21 @@ def _cmd_navigator(args) -> int:
     options, scn = _options(args), _scenario(args)
     expect = tuple(e for e in EMULATORS if e not in (args.without or []))
     key = load_signing_key(args.mavlink_signing_key)
+    from services.connections import load_can_auth_key
+    can_key = load_can_auth_key(args.can_auth_key)
     if args.mavlink:
         check_mavlink(args.mavlink, args.mavlink_allow_remote)
     parse_can(args.can)  # every connection string is checked before anything is opened
     _precheck_checkpoint(args, scn)
     stop = _stop_event()
     with _session(args, args.zenoh_listen) as session, open_can(args.can, receiver=True) as bus:
-        mav = open_mavlink(args.mavlink, args.system_id, args.component_id, args.mavlink_allow_remote) \
+        out_opts = _mavlink_out(args)
+        mav = open_mavlink(args.mavlink, args.system_id, _component_id(args), args.mavlink_allow_remote) \
             if args.mavlink else None
         try:
             nav = NavigatorService(scn, options, bus, session, mav, expect, args.rate, signing_key=key,
-                                   checkpoint=args.checkpoint, checkpoint_period_s=args.checkpoint_period)
+                                   checkpoint=args.checkpoint, checkpoint_period_s=args.checkpoint_period,
+                                   can_auth_key=can_key, **out_opts)
             nav.run(stop)
         finally:
             if mav is not None:
@@ -293,6 +330,61 @@ def _cmd_navigator(args) -> int:
     if args.out:
         save_navigator_run(nav, Path(args.out) / "navigator.npz")
     return 0
+
+
+def _mavlink_out_options(p: argparse.ArgumentParser) -> None:
+    """The navigator's MAVLink output options (navigator, run): identity and GPS_INPUT."""
+    p.add_argument("--mavlink-vehicle", action="store_true",
+                   help="appear to a ground station (QGroundControl) as a vehicle: HEARTBEAT MAV_TYPE_FIXED_WING, "
+                        "MAV_AUTOPILOT_GENERIC, from component 1 (default: a navigation component, 191, "
+                        "MAV_AUTOPILOT_INVALID)")
+    p.add_argument("--gps-input", action="store_true",
+                   help="also send GPS_INPUT with every solution: the navigator as an autopilot's position source "
+                        "(ArduPilot GPS_TYPE 14), accuracies from its own covariance")
+    p.add_argument("--gps-time-origin", default=None, metavar="UTC",
+                   help="GPS_INPUT's GPS time: the UTC of scenario time 0, ISO 8601 with a zone, e.g. "
+                        "2026-06-01T12:00:00Z (default: the run's start, the wall clock)")
+
+
+def _utc_ns(text: str, option: str) -> int:
+    """An ISO 8601 time with a zone -> ns since the Unix epoch (exact, integer arithmetic)."""
+    import datetime as dt
+    try:
+        t = dt.datetime.fromisoformat(text.strip())
+    except ValueError:
+        raise ValueError(f"{option} {text!r}: expected an ISO 8601 time, e.g. 2026-06-01T12:00:00Z") from None
+    if t.tzinfo is None:
+        raise ValueError(f"{option} {text!r}: give the zone, e.g. 2026-06-01T12:00:00Z (UTC)")
+    d = t - dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
+    ns = (d.days * 86400 + d.seconds) * 1_000_000_000 + d.microseconds * 1000
+    from protocols.mavlink_mapping import GPS_EPOCH_UNIX_S
+    if ns < GPS_EPOCH_UNIX_S * 1_000_000_000:
+        raise ValueError(f"{option} {text!r}: before the GPS epoch, 1980-01-06")
+    return ns
+
+
+def _mavlink_out(args) -> dict:
+    """The navigator's MAVLink output options as :class:`services.navigator.NavigatorService` keywords."""
+    origin = getattr(args, "gps_time_origin", None)
+    return {"mavlink_vehicle": bool(getattr(args, "mavlink_vehicle", False)),
+            "gps_input": bool(getattr(args, "gps_input", False)),
+            "gps_time_origin_ns": None if origin is None else _utc_ns(origin, "--gps-time-origin")}
+
+
+def _mavlink_out_args(args) -> list[str]:
+    """The same options for a ``qhil navigator`` process."""
+    out = ["--mavlink-vehicle"] if getattr(args, "mavlink_vehicle", False) else []
+    out += ["--gps-input"] if getattr(args, "gps_input", False) else []
+    out += ["--gps-time-origin", args.gps_time_origin] if getattr(args, "gps_time_origin", None) else []
+    return out
+
+
+def _component_id(args) -> int:
+    """--component-id, else 1 as a vehicle (--mavlink-vehicle), else the onboard computer's 191."""
+    from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, VEHICLE_COMPONENT_ID
+    if args.component_id is not None:
+        return args.component_id
+    return VEHICLE_COMPONENT_ID if args.mavlink_vehicle else DEFAULT_COMPONENT_ID
 
 
 def _cmd_run(args) -> int:
@@ -307,12 +399,15 @@ def _cmd_run(args) -> int:
     if args.can is None and (args.zenoh or args.zenoh_config):  # not silently ignored: the embedded run has none
         raise ConfigError("--zenoh / --zenoh-config: the embedded run (no --can) uses an in-process Zenoh "
                           "session and no endpoint; give --can for services as processes")
+    foxglove = _foxglove(args)
     options, scn = _options(args), _scenario(args)
     if args.mavlink:
         check_mavlink(args.mavlink)
     key = load_signing_key(args.mavlink_signing_key)
     if key is not None and not args.mavlink:
         raise ConfigError("--mavlink-signing-key needs a --mavlink output to sign")
+    from services.connections import load_can_auth_key
+    can_key = load_can_auth_key(args.can_auth_key)
     faults = _faults(args, scn)  # checked here, once, before anything starts
     _precheck_checkpoint(args, scn)
     if args.can is not None:
@@ -328,7 +423,10 @@ def _cmd_run(args) -> int:
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
               f"{scn.name}, {pace}", file=sys.stderr)
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
-                                       faults, checkpoint=args.checkpoint, signing_key=key, overwrite=args.overwrite)
+                                       faults, checkpoint=args.checkpoint, signing_key=key, overwrite=args.overwrite,
+                                       mavlink_out=_mavlink_out(args), foxglove=foxglove,
+                                       foxglove_allow_remote=args.foxglove_allow_remote, can_auth_key=can_key,
+                                       log_time=args.log_time)
     else:
         zenoh = args.zenoh or (None if args.zenoh_config else DEFAULT_ZENOH)
         print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh or args.zenoh_config}", file=sys.stderr)
@@ -336,10 +434,21 @@ def _cmd_run(args) -> int:
         fault_args += ["--faults", args.faults] if args.faults else []
         fault_args += [f"--fault=imu_drop_every={args.imu_drop_every}"] if args.imu_drop_every else []
         fault_args += [f"--fault=imu_corrupt_every={args.imu_corrupt_every}"] if args.imu_corrupt_every else []
-        rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
-                                    args.rate, out, args.record, stop, checkpoint=args.checkpoint,
-                                    signing_key_file=args.mavlink_signing_key, zenoh_config=args.zenoh_config,
-                                    fault_args=fault_args, overwrite=args.overwrite)
+        close_view = None
+        if foxglove is not None:  # in this process, a client of the run's router like the services
+            from services.foxglove_view import start_beside
+            close_view = start_beside(zenoh, args.zenoh_config, args.zenoh_allow_remote, options.vehicle, *foxglove,
+                                      allow_remote=args.foxglove_allow_remote)
+        try:
+            rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
+                                        args.rate, out, args.record, stop, checkpoint=args.checkpoint,
+                                        signing_key_file=args.mavlink_signing_key, zenoh_config=args.zenoh_config,
+                                        fault_args=fault_args, overwrite=args.overwrite,
+                                        navigator_args=_mavlink_out_args(args), can_auth_key_file=args.can_auth_key,
+                                        log_time=args.log_time)
+        finally:
+            if close_view is not None:
+                close_view()
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
@@ -347,6 +456,26 @@ def _cmd_run(args) -> int:
     print(pipeline.summary(flight, result, out))
     if args.record:
         print(f"  recorded every bus to {args.record}")
+    return 0
+
+
+def _cmd_view(args) -> int:
+    import time
+    from services.foxglove_view import FoxgloveView
+    host, port = _foxglove(args)
+    stop = _stop_event()
+    with _session(args, args.zenoh_listen) as session, \
+            FoxgloveView(session, args.vehicle, host, port, allow_remote=args.foxglove_allow_remote) as view:
+        print(f"qhil view: Foxglove WebSocket on ws://{host}:{view.port} for qhil/{args.vehicle}/** on "
+              f"{zenoh_endpoint(args) or args.zenoh_config} (Foxglove: Open connection, Foxglove WebSocket; "
+              "layout services/foxglove-layout.json); Ctrl-C to stop", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        while not stop.wait(POLL_S):
+            if args.max_wall and time.monotonic() - t0 >= args.max_wall:
+                break
+    counts = view.counts
+    print(f"qhil view: {sum(counts.values())} messages on {len(counts)} topics"
+          + (f", {view.dropped} dropped" if view.dropped else ""), file=sys.stderr)
     return 0
 
 
@@ -367,7 +496,7 @@ def _cmd_record(args) -> int:
         meta["faults"] = {**_faults(args).as_dict(), "seed": options.seed}
     with _session(args, args.zenoh_listen) as session:
         rec = Recorder(args.file, session, buses, options, scn, args.mavlink, metadata=meta,
-                       flush_period_s=args.flush_period, overwrite=args.overwrite)
+                       flush_period_s=args.flush_period, overwrite=args.overwrite, log_time=args.log_time)
         watch = PeerWatch(session, options.vehicle) if args.until_done else None
         rec.start()
         print(f"qhil record: recording to {args.file} (Ctrl-C to stop)", file=sys.stderr)
@@ -487,23 +616,46 @@ def _cmd_replay(args) -> int:
     return 0
 
 
-def _cmd_export_can(args) -> int:
+def _export(args, command: str, tmp_name: str, write) -> int:
+    """An export of recording ``args.file`` to ``args.out``: never onto its input, written as ``tmp_name``
+    beside it and renamed when complete; ``write(rec, tmp)`` writes it and returns the line to print."""
     import os
-    from services import recording, replayer
+    from services import recording
     rec = recording.read(args.file)
     out = Path(args.out)
     if out.exists() and os.path.samefile(out, args.file):
-        raise ValueError(f"export-can {args.file} {out}: the output is the input; give another file")
-    recording.check_output_file(out, "export-can: output")
-    topic = f"/can/{args.bus}" if args.bus else None
-    tmp = out.with_name(f".{out.stem}.partial{out.suffix}")  # the suffix picks the format; renamed when complete
+        raise ValueError(f"{command} {args.file} {out}: the output is the input; give another file")
+    recording.check_output_file(out, f"{command}: output")
+    tmp = out.with_name(tmp_name)
     try:
-        n = replayer.export_can(rec, str(tmp), args.clock, topic)
+        line = write(rec, tmp)
         tmp.replace(out)
     finally:
         tmp.unlink(missing_ok=True)
-    print(f"qhil export-can: {n} frames to {args.out}")
-    return _damage_status("export-can", rec)
+    print(f"qhil {command}: {line}")
+    return _damage_status(command, rec)
+
+
+def _cmd_export_can(args) -> int:
+    from services import replayer
+    topic = f"/can/{args.bus}" if args.bus else None
+    out = Path(args.out)
+
+    def write(rec, tmp):
+        n = replayer.export_can(rec, str(tmp), args.clock, topic, channel=args.channel,
+                                relative=args.timestamps == "relative")
+        return f"{n} frames to {args.out}"
+    # the suffix picks the format, so the temporary name keeps it
+    return _export(args, "export-can", f".{out.stem}.partial{out.suffix}", write)
+
+
+def _cmd_export_mavlink(args) -> int:
+    from services import replayer
+
+    def write(rec, tmp):
+        n, bad = replayer.export_mavlink(rec, tmp, args.clock, args.topic)
+        return f"{n} packets to {args.out}" + (f"; {bad} recorded packets do not parse as MAVLink 2" if bad else "")
+    return _export(args, "export-mavlink", f".{Path(args.out).name}.partial", write)
 
 
 def _damage_status(command: str, rec) -> int:
@@ -584,10 +736,13 @@ def _add_run(r: argparse.ArgumentParser) -> None:
     r.add_argument("--can", default=None, help="INTERFACE:CHANNEL; absent = embedded default (virtual bus, one process)")
     r.add_argument("--mavlink", default=DEFAULT_MAVLINK, help=f"MAVLink output (default {DEFAULT_MAVLINK})")
     r.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
+    _can_auth_option(r)
+    _mavlink_out_options(r)
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
     _rate(r, "solution rate in Hz")
     r.add_argument("--record", default=None, help="record every bus to this MCAP file (a new file, or --overwrite)")
     _overwrite(r)
+    _log_time(r)
     r.add_argument("--imu-drop-every", type=int, default=0, metavar="N",
                    help="do not send every Nth IMU sample (a lost frame; the fault imu_drop_every; default 0 = off)")
     r.add_argument("--imu-corrupt-every", type=int, default=0, metavar="M",
@@ -596,7 +751,15 @@ def _add_run(r: argparse.ArgumentParser) -> None:
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
     _checkpoint_options(r)
     _fault_options(r)
+    _foxglove_options(r, optional=True)
     r.set_defaults(func=_cmd_run)
+
+
+def _can_auth_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--can-auth-key", default=None, metavar="FILE",
+                   help="the authenticated IMU CAN profile's 16-byte AES-128 key (32 hex digits or 16 raw bytes; "
+                        "protocols/IMU_CAN_ICD.md section 6): the IMU signs every sample, the navigator believes "
+                        "only those whose MAC verifies")
 
 
 def _add_faults(fm: argparse.ArgumentParser) -> None:
@@ -614,6 +777,7 @@ def _add_imu(i: argparse.ArgumentParser) -> None:
     _common(i)
     i.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     i.add_argument("--framing", choices=("fd", "classic"), default="fd")
+    _can_auth_option(i)
     _zenoh_listen(i)
     _fault_options(i)
     i.set_defaults(func=_cmd_imu)
@@ -645,8 +809,11 @@ def _add_navigator(n: argparse.ArgumentParser) -> None:
     n.add_argument("--mavlink", default=None, help="MAVLink output, e.g. udpout:127.0.0.1:14550")
     n.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
     n.add_argument("--mavlink-allow-remote", action="store_true", help="allow a non-loopback MAVLink address")
+    _can_auth_option(n)
     n.add_argument("--system-id", type=int, default=DEFAULT_SYSTEM_ID)
-    n.add_argument("--component-id", type=int, default=DEFAULT_COMPONENT_ID)
+    n.add_argument("--component-id", type=int, default=None,
+                   help=f"default {DEFAULT_COMPONENT_ID} (onboard computer), 1 with --mavlink-vehicle")
+    _mavlink_out_options(n)
     _rate(n, "solution rate in Hz")
     n.add_argument("--listen", dest="zenoh_listen", action="store_true",
                    help="listen on --zenoh (the emulators connect to it)")
@@ -660,6 +827,7 @@ def _add_record(rc: argparse.ArgumentParser) -> None:
     _common(rc)
     rc.add_argument("file", help="MCAP file to write (a new file, or --overwrite)")
     _overwrite(rc)
+    _log_time(rc)
     rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
     _zenoh_listen(rc)
     rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
@@ -715,9 +883,32 @@ def _add_export_can(ex: argparse.ArgumentParser) -> None:
     ex.add_argument("file", help="MCAP recording")
     ex.add_argument("out", help="output file; the suffix picks the format")
     ex.add_argument("--clock", choices=("source", "log"), default="source",
-                    help="timestamps: scenario time (source, default) or receipt wall time (log)")
+                    help="timestamps: scenario time (source, default) or the receipt wall clock (log; whichever "
+                         "of the recording's MCAP times holds it, see --log-time)")
     ex.add_argument("--bus", default=None, help="only this bus (the NAME of /can/NAME)")
+    ex.add_argument("--channel", default=None, metavar="IFACE",
+                    help="candump .log: the interface name written on each line, e.g. vcan0 for canplayer "
+                         "(default: the recorded bus name)")
+    ex.add_argument("--timestamps", choices=("absolute", "relative"), default="absolute",
+                    help="absolute: the --clock's own times (default); relative: from 0 at the first frame")
     ex.set_defaults(func=_cmd_export_can)
+
+
+def _add_export_mavlink(ex: argparse.ArgumentParser) -> None:
+    ex.add_argument("file", help="MCAP recording")
+    ex.add_argument("out", help="tlog to write (8-byte big-endian microseconds + the raw packet, as MAVProxy writes)")
+    ex.add_argument("--clock", choices=("log", "source"), default="log",
+                    help="timestamps: the receipt wall clock (log, default, as a ground station's tlog has; "
+                         "whichever of the recording's MCAP times holds it, see --log-time) or scenario time (source)")
+    ex.add_argument("--topic", default=None, help="only this MAVLink channel (default: every qhil.MavlinkPacket one)")
+    ex.set_defaults(func=_cmd_export_mavlink)
+
+
+def _log_time(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-time", choices=("scenario", "receipt"), default="scenario",
+                   help="what the recording's MCAP log time is (Foxglove plays by it): scenario time (default; "
+                        "the receipt wall clock is then the publish time) or the receipt wall clock (scenario "
+                        "time then the publish time); written to the recording's metadata")
 
 
 def _overwrite(p: argparse.ArgumentParser) -> None:
@@ -731,6 +922,35 @@ def _zenoh_listen(p: argparse.ArgumentParser) -> None:
 
 def _rate(p: argparse.ArgumentParser, text: str) -> None:
     p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help=f"{text} (default {DEFAULT_RATE_HZ:g})")
+
+
+def _foxglove_options(p: argparse.ArgumentParser, optional: bool) -> None:
+    """``--foxglove [HOST:PORT]`` (``qhil run``: off unless given; ``qhil view``: always on) and its allow flag."""
+    if optional:
+        p.add_argument("--foxglove", nargs="?", const=DEFAULT_FOXGLOVE, default=None, metavar="HOST:PORT",
+                       help=f"serve the live view to Foxglove (WebSocket; default address {DEFAULT_FOXGLOVE})")
+    else:
+        p.add_argument("--foxglove", default=DEFAULT_FOXGLOVE, metavar="HOST:PORT",
+                       help=f"where to serve the Foxglove WebSocket (default {DEFAULT_FOXGLOVE})")
+    p.add_argument("--foxglove-allow-remote", action="store_true", help="allow a non-loopback --foxglove address")
+
+
+def _foxglove(args) -> tuple[str, int] | None:
+    """(host, port) of ``--foxglove``, checked (loopback unless --foxglove-allow-remote), or None when not asked for."""
+    from services.connections import check_foxglove
+    return None if args.foxglove is None else check_foxglove(args.foxglove, args.foxglove_allow_remote)
+
+
+def _add_view(v: argparse.ArgumentParser) -> None:
+    v.add_argument("--vehicle", default="qhil1", help="vehicle id in the Zenoh key space (default qhil1)")
+    v.add_argument("--zenoh", default=None, help=f"Zenoh endpoint (default {DEFAULT_ZENOH}, or the --zenoh-config "
+                                                 "file's endpoints)")
+    v.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file (TLS, credentials, access control)")
+    v.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
+    _zenoh_listen(v)
+    _foxglove_options(v, optional=False)
+    v.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
+    v.set_defaults(func=_cmd_view, zenoh_default=DEFAULT_ZENOH)
 
 
 def _without(p: argparse.ArgumentParser, text: str) -> None:
@@ -750,6 +970,8 @@ COMMANDS = {
     "recover": (_add_recover, "salvage a recording whose recorder died (up to its last chunk)"),
     "replay": (_add_replay, "put a recording back on the buses, or --check it against the navigator core"),
     "export-can": (_add_export_can, "write a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc"),
+    "view": (_add_view, "live view in Foxglove: the Zenoh key space served as Foxglove WebSocket on 127.0.0.1"),
+    "export-mavlink": (_add_export_mavlink, "write a recording's MAVLink packets as a tlog (mavlogdump, MAVExplorer)"),
 }
 """Subcommand -> (the function that adds its options, its one-line help)."""
 

@@ -134,6 +134,16 @@ def publish_json(session, key: str, doc: dict) -> None:
     session.put(key, json.dumps(doc).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
+def zenoh_encoding(msg_type):
+    """The Zenoh encoding every publisher of a qhil message type declares: its MIME type with the
+    schema name (``application/octet-stream;qhil.NavSolution/1``, ``application/json;qhil.NavStatus/1``;
+    :func:`protocols.zenoh_messages.encoding_of`).  The payload bytes are the same either way."""
+    import zenoh
+    from protocols import zenoh_messages as zm
+    mime, schema = zm.encoding_of(msg_type)
+    return zenoh.Encoding(mime).with_schema(schema)
+
+
 class StartSignal:
     """Waits for the navigator's epoch on ``clock/start`` (an emulator's side of start-up)."""
 

@@ -33,11 +33,15 @@ DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
 """The Zenoh endpoint the services meet on unless told otherwise (loopback)."""
 DEFAULT_MAVLINK = "udpout:127.0.0.1:14550"
 """Where ``qhil run`` sends its MAVLink unless told otherwise (loopback, the ground station's usual port)."""
+DEFAULT_FOXGLOVE = "127.0.0.1:8765"
+"""Where the Foxglove live view (``qhil view``, ``qhil run --foxglove``) serves unless told otherwise (loopback,
+Foxglove's usual port)."""
 
 CLIENT_CONNECT_TIMEOUT_MS = 30_000
 """How long a connecting session started before its router or listening peer keeps trying (ms)."""
 
 _LOOPBACK = re.compile(r"^(tcp|tls|udp|quic)/(127\.\d+\.\d+\.\d+|localhost|\[::1\]):(\d+)$")
+_LOOPBACK_HOST = re.compile(r"^(127\.\d{1,3}\.\d{1,3}\.\d{1,3}|localhost)$")
 
 
 def parse_can(spec: str) -> tuple[str, str]:
@@ -205,6 +209,18 @@ def check_zenoh_endpoint(endpoint: str, allow_remote: bool = False) -> str:
     return endpoint
 
 
+def check_foxglove(address: str, allow_remote: bool = False) -> tuple[str, int]:
+    """``--foxglove HOST:PORT`` -> (host, port) for the Foxglove WebSocket server: a loopback address
+    (127.x.x.x; ``localhost`` becomes 127.0.0.1) unless ``allow_remote``; port 0 lets the system choose."""
+    host, sep, port = str(address).rpartition(":")
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ConfigError(f"--foxglove {address!r}: expected HOST:PORT, e.g. {DEFAULT_FOXGLOVE}")
+    if not allow_remote and not _LOOPBACK_HOST.match(host):
+        raise ConfigError(f"--foxglove {address}: only loopback addresses (127.0.0.1:PORT) are allowed "
+                          "unless --foxglove-allow-remote is given")
+    return ("127.0.0.1" if host == "localhost" else host), int(port)
+
+
 def zenoh_config(endpoint: str | None, listen: bool, config_file: str | None = None, allow_remote: bool = False,
                  mode: str | None = None):
     """A ``zenoh.Config`` that stays on loopback: no multicast scouting, no gossip.
@@ -343,14 +359,26 @@ def open_mavlink(spec: str, system_id: int, component_id: int, allow_remote: boo
     return conn
 
 
-def load_signing_key(path: str | None) -> bytes | None:
-    """The 32-byte MAVLink 2 signing key in the file ``path`` (64 hex digits or 32 raw bytes); None for None."""
-    from protocols.mavlink_mapping import parse_signing_key
+def _load_key(path: str | None, option: str, parse) -> bytes | None:
+    """The key ``parse`` finds in the file ``path``; None for None; a one-line ConfigError naming ``option``."""
     if path is None:
         return None
     try:
-        return parse_signing_key(Path(path).read_bytes())
+        return parse(Path(path).read_bytes())
     except OSError as exc:
-        raise ConfigError(f"--mavlink-signing-key {path}: cannot read: {exc.strerror}") from None
+        raise ConfigError(f"{option} {path}: cannot read: {exc.strerror}") from None
     except ValueError as exc:
-        raise ConfigError(f"--mavlink-signing-key {path}: {exc}") from None
+        raise ConfigError(f"{option} {path}: {exc}") from None
+
+
+def load_signing_key(path: str | None) -> bytes | None:
+    """The 32-byte MAVLink 2 signing key in the file ``path`` (64 hex digits or 32 raw bytes); None for None."""
+    from protocols.mavlink_mapping import parse_signing_key
+    return _load_key(path, "--mavlink-signing-key", parse_signing_key)
+
+
+def load_can_auth_key(path: str | None) -> bytes | None:
+    """The 16-byte AES-128 key of the authenticated IMU CAN profile in the file ``path`` (32 hex digits or
+    16 raw bytes, ``protocols/IMU_CAN_ICD.md`` section 6); None for None."""
+    from protocols.imu_can_auth import parse_can_auth_key
+    return _load_key(path, "--can-auth-key", parse_can_auth_key)

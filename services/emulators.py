@@ -11,7 +11,10 @@ Monte Carlo study with that seed.  Each is a thin paced loop: encode with
   frames per sample; the sequence counter counts every sample.
 - Cold-atom: one ``ColdAtomMeasurement`` per sensor (gyro, accel) per window,
   published at the window's end t1 (null outside the dynamic range).
-- Altimeter: ``AltimeterSample`` at the scenario's rate.
+- Altimeter: ``AltimeterSample`` at the scenario's rate; beside it the flight's truth
+  (``TruthSample`` on ``qhil/<vehicle>/truth``, :data:`TRUTH_RATE_HZ`) for the live view and
+  the recordings (``/truth/location``, the error against truth).  The navigator never
+  subscribes to the truth key: it cannot reach the input gate.
 """
 from __future__ import annotations
 
@@ -21,23 +24,25 @@ import threading
 import numpy as np
 
 from hil.flight import Flight, realisation_rngs
-from protocols import imu_can, zenoh_messages as zm
+from protocols import imu_can, imu_can_auth, zenoh_messages as zm
 from protocols.imu_can_encoder import ImuEncoder
-from services.common import EmulatorRun, RunOptions, send_with_retry
+from services.common import EmulatorRun, RunOptions, send_with_retry, zenoh_encoding
 from services.faults import FaultConfig, cold_atom_plan, flip_bits, imu_plan, imu_sensor_faults
 
 
 log = logging.getLogger("qhil.emulators")
 
+TRUTH_RATE_HZ = 2.0
+"""Truth samples per second of scenario time (at every Nth altimeter epoch: N = altimeter rate / this,
+at least 1); 0 publishes none."""
 LINK_DOWN, LINK_UP = -1, -2
 """Timeline entries of :class:`ImuEmulator` that are not transmissions: the CAN link goes down, comes up."""
 
 
 def _publisher(session, key: str, msg_type):
     import zenoh
-    mime, schema = zm.encoding_of(msg_type)
-    enc = zenoh.Encoding(mime).with_schema(schema)
-    return session.declare_publisher(key, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK,
+    return session.declare_publisher(key, encoding=zenoh_encoding(msg_type),
+                                     congestion_control=zenoh.CongestionControl.BLOCK,
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
@@ -55,13 +60,15 @@ class ImuEmulator:
 
     def __init__(self, flight: Flight, options: RunOptions, bus, session, framing: str = "fd",
                  base_id: int = imu_can.DEFAULT_BASE_ID, faults: FaultConfig | None = None,
-                 link=None):
+                 link=None, can_auth_key: bytes | None = None):
         if framing not in ("fd", "classic"):
             raise ValueError(f"--framing must be fd or classic, not {framing!r}")
         scn = flight.scenario
         self.flight, self.options, self.bus, self.session, self.framing = flight, options, bus, session, framing
         self.base_id = base_id
         self.ids = imu_can.ImuCanIds.from_base(base_id)
+        # the authenticated profile (protocols/IMU_CAN_ICD.md section 6): every sample signed with this 16-byte key
+        self.auth = None if can_auth_key is None else imu_can_auth.CanAuthKey(can_auth_key)
         imu = flight.measured_imu(scn.imu.grade, scn.imu.noise_convention, realisation_rngs(options.seed, 0))
         self.faults = faults or FaultConfig()
         self.t_ns = flight.imu_t
@@ -122,10 +129,15 @@ class ImuEmulator:
                                        tuple(int(v) for v in self.dv_counts[k]), int(self.status[k]))
             if self.framing == "fd":
                 data = imu_can.encode_fd(counts)
+                if self.auth is not None:
+                    data = imu_can_auth.sign_fd(self.auth, self.ids.fd, data)
                 self._send(can.Message(arbitration_id=self.ids.fd, data=flip_bits(data, flips) if flips else data,
                                        is_fd=True, bitrate_switch=True, is_extended_id=False))
             else:
-                for n, (can_id, data) in enumerate(imu_can.encode_classic_counts(counts, self.base_id)):
+                frames = imu_can.encode_classic_counts(counts, self.base_id)
+                if self.auth is not None:
+                    frames.append(imu_can_auth.classic_auth_frame(self.auth, self.base_id, frames))
+                for n, (can_id, data) in enumerate(frames):
                     self._send(can.Message(arbitration_id=can_id,
                                            data=flip_bits(data, flips) if flips and n == 2 else data,
                                            is_extended_id=False))
@@ -187,27 +199,41 @@ class ColdAtomEmulator:
 
 
 class AltimeterEmulator:
-    """Publishes altimeter heights on Zenoh at the scenario's altimeter rate."""
+    """Publishes altimeter heights on Zenoh at the scenario's altimeter rate, and the flight's truth at
+    ``truth_rate_hz`` (:data:`TRUTH_RATE_HZ`; 0: none) on ``qhil/<vehicle>/truth``."""
 
     name = "altimeter-emulator"
     unit = "samples"
     backlog = None
     """Lockstep runs (``--speed max``, embedded): a callable giving the navigator's input backlog."""
 
-    def __init__(self, flight: Flight, options: RunOptions, session):
+    def __init__(self, flight: Flight, options: RunOptions, session, truth_rate_hz: float = TRUTH_RATE_HZ):
         self.t_ns = flight.alt_t
         self.h = flight.altitude(realisation_rngs(options.seed, 0)["altimeter"])
         self.sigma = flight.scenario.altimeter.noise_m
         self.options, self.session = options, session
-        self.pub = _publisher(session, zm.VehicleKeys(options.vehicle).altimeter, zm.AltimeterSample)
+        keys = zm.VehicleKeys(options.vehicle)
+        self.pub = _publisher(session, keys.altimeter, zm.AltimeterSample)
+        self.truth_every = max(1, round(flight.scenario.altimeter.rate_hz / truth_rate_hz)) if truth_rate_hz > 0 else 0
+        self.pub_truth = _publisher(session, keys.truth, zm.TruthSample) if self.truth_every else None
+        self.truth = flight.truth_samples(self.t_ns[self.truth_every - 1::self.truth_every]) if self.truth_every \
+            else None
 
     def send_range(self, i: int, j: int) -> None:
+        every = self.truth_every
         for k in range(i, j):
             self.pub.put(zm.encode(zm.AltimeterSample(k & 0xFFFFFFFF, int(self.t_ns[k]), float(self.h[k]),
                                                       float(self.sigma), True)))
+            if every and (k + 1) % every == 0:
+                n, tr = (k + 1) // every - 1, self.truth
+                self.pub_truth.put(zm.encode(zm.TruthSample(
+                    int(self.t_ns[k]), float(tr["lat"][n]), float(tr["lon"][n]), float(tr["h"][n]),
+                    tuple(map(float, tr["vel_ned"][n])), tuple(map(float, tr["quat_nb"][n])))))
 
     def run(self, stop: threading.Event) -> int:
         return EmulatorRun(self.name, self.session, self.options, self.backlog).run(self.t_ns, self.send_range, stop)
 
     def close(self):
         self.pub.undeclare()
+        if self.pub_truth is not None:
+            self.pub_truth.undeclare()

@@ -1,16 +1,19 @@
 """What goes into and out of the input gate (:mod:`services.input_gate`), bus-free: the CAN frames
-decoded with every failure counted by reason (:class:`CanImuDecoder`), the counters by stream and
-reason (:class:`Counters`), and the sink that keeps what the gate accepts for a batch run of the core
-(:class:`Collector`, replay)."""
+decoded with every failure counted by reason (:class:`CanImuDecoder`, which also checks the
+authenticated profile's MAC when given the key: :class:`AuthenticatedSample`), the counters by
+stream and reason (:class:`Counters`), and the sink that keeps what the gate accepts for a batch
+run of the core (:class:`Collector`, replay)."""
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from array import array
+from dataclasses import dataclass
 
 import numpy as np
 
-from protocols import imu_can, zenoh_messages as zm
+from protocols import imu_can, imu_can_auth as auth, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.imu_can_classic import ClassicReassembler
 
@@ -36,6 +39,13 @@ class Counters:
     def set(self, key: str, n: int) -> None:
         with self._lock:
             self.c[key] = n
+
+    def add_first(self, key: str, n: int = 1) -> bool:
+        """Add like :meth:`add`; True when the counter was 0 before (the first event: log it)."""
+        with self._lock:
+            before = self.c.get(key, 0)
+            self.c[key] = before + n
+        return before == 0
 
     def reject(self, stream: str, reason: str, detail: str) -> None:
         with self._lock:
@@ -100,34 +110,108 @@ class Collector:
         return np.frombuffer(self._rows).reshape(-1, 6).copy()
 
 
+@dataclass(slots=True)
+class AuthenticatedSample(imu_can.ImuSample):
+    """A decoded sample with the verdict on its authenticator, from a :class:`CanImuDecoder` given
+    the key: ``auth`` is :data:`protocols.imu_can_auth.AUTH_OK`, ``AUTH_NONE`` or ``AUTH_BAD``;
+    ``digest`` 8 bytes (BLAKE2b) of the frame as received, so the gate can tell two different frames
+    that claim one sequence number from a repeat of one frame.  The gate decides what to believe."""
+
+    auth: str = auth.AUTH_NONE
+    digest: bytes = b""
+
+
+def _digest(data: bytes) -> bytes:
+    return hashlib.blake2b(data, digest_size=8).digest()
+
+
 class CanImuDecoder:
     """IMU samples from received CAN frames (FD frame or the six classic frames), every failure
     counted through ``gate.reject`` by its :class:`protocols.errors.Reason` (``imu.rejected.crc``,
     ``.length``, ``.incomplete``, ...); frames of other identifiers are ignored.  Used by the live
-    service's CAN reader and by replay, so both count a bad frame the same way."""
+    service's CAN reader and by replay, so both count a bad frame the same way.
 
-    def __init__(self, gate, base_id: int = imu_can.DEFAULT_BASE_ID) -> None:
+    ``auth_key`` (:class:`protocols.imu_can_auth.CanAuthKey`): the authenticated profile
+    (IMU_CAN_ICD.md section 6).  Every sample that passed its CRC is then returned as an
+    :class:`AuthenticatedSample` carrying the MAC verdict (for the gate to reject or accept; a classic
+    sample waits for its authenticator frame at ``base + 6``, or the next frame 0 that says it has
+    none).  Without a key, frames that carry an authenticator are decoded as always and reported to
+    ``gate.auth_unverified`` (a navigator without the key on an authenticated bus says so)."""
+
+    def __init__(self, gate, base_id: int = imu_can.DEFAULT_BASE_ID, auth_key: auth.CanAuthKey | None = None) -> None:
         ids = imu_can.ImuCanIds.from_base(base_id)
         self.gate, self.fd_id, self.classic_ids = gate, ids.fd, frozenset(ids.classic)
+        self.base_id, self.auth_id, self.key = base_id, ids.auth, auth_key
         self.reassembler = ClassicReassembler(base_id)
+        self._pending: tuple | None = None  # keyed classic: (sample, its 41 bytes) awaiting its authenticator
 
     def frame(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
-        """One received frame: the :class:`protocols.imu_can.ImuSample` it completes, else None."""
+        """One received frame: the :class:`protocols.imu_can.ImuSample` it completes, else None
+        (with a key: an :class:`AuthenticatedSample`, also for a sample whose MAC fails)."""
         if is_error_frame:
             self.gate.reject("imu", "error_frame", "CAN error frame")
             return None
         if arbitration_id == self.fd_id:
             try:
-                return imu_can.decode_fd(data)
+                sample = imu_can.decode_fd(data)
             except ProtocolError as exc:
                 self.gate.reject("imu", str(getattr(exc.reason, "value", exc.reason)), str(exc))
                 return None
+            if self.key is not None:
+                return AuthenticatedSample(sample.seq, sample.t_ns, sample.dtheta, sample.dv, sample.status,
+                                           auth.verify_fd(self.key, arbitration_id, data), _digest(data))
+            if data[auth.FD_PROFILE_AT]:
+                self.gate.auth_unverified(f"FD frame seq={sample.seq} has AuthProfile {data[auth.FD_PROFILE_AT]}")
+            return sample
+        if arbitration_id == self.auth_id:
+            return self._auth_frame(bytes(data))
         if arbitration_id not in self.classic_ids:
             return None
+        if self.key is not None:
+            return self._classic_keyed(arbitration_id, data)
+        before = dict(self.reassembler.rejected)
+        sample = self.reassembler.feed(arbitration_id, data)
+        self._count_reassembly(before)
+        return sample
+
+    def _count_reassembly(self, before: dict) -> None:
         r = self.reassembler
-        before = dict(r.rejected)
-        sample = r.feed(arbitration_id, data)
         for reason, n in r.rejected.items():
             for _ in range(n - before[reason]):
                 self.gate.reject("imu", reason.value, str(r.last_error))
-        return sample
+
+    def _classic_keyed(self, arbitration_id: int, data: bytes):
+        """A classic frame 0..5 with the key: a completed sample waits for its authenticator frame;
+        a new frame 0 first releases a waiting sample as unauthenticated."""
+        out = None
+        if arbitration_id == self.base_id and self._pending is not None:
+            out = self._release(None)
+        r = self.reassembler
+        before = dict(r.rejected)
+        counts = r.feed_counts(arbitration_id, data)
+        self._count_reassembly(before)
+        if counts is not None:
+            self._pending = (counts, r.sample_bytes())
+        return out
+
+    def _release(self, mac: bytes | None) -> AuthenticatedSample:
+        counts, raw = self._pending
+        self._pending = None
+        verdict = auth.verify_classic(self.key, self.base_id, raw, mac)
+        s = counts.to_sample()
+        return AuthenticatedSample(s.seq, s.t_ns, s.dtheta, s.dv, s.status, verdict,
+                                   _digest(raw + (mac if mac is not None else b"")))
+
+    def _auth_frame(self, data: bytes):
+        """The classic authenticator frame (``base + 6``)."""
+        if self.key is None:
+            self.gate.auth_unverified(f"classic authenticator frame at 0x{self.auth_id:03X}")
+            return None
+        if self._pending is None:  # its sample failed (already counted) or never came: nothing to authenticate
+            self.reassembler.dropped_frames += 1
+            return None
+        return self._release(data)
+
+    def flush(self):
+        """End of stream: a classic sample still waiting for its authenticator (keyed), else None."""
+        return self._release(None) if self._pending is not None else None

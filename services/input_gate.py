@@ -52,6 +52,22 @@ the same (t0, t1) make a complete window: the last two give the stream's cycle
 
 Altimeter rules: ``invalid`` for a sample flagged invalid or not finite;
 ``stale`` for one at or before the sink's time (it can no longer be applied).
+
+Authenticated IMU frames (``authenticated=True``: the navigator has the CAN authentication key,
+``protocols/IMU_CAN_ICD.md`` section 6; :class:`services.gate_io.CanImuDecoder` checks each MAC and
+hands the verdict with the sample), before rule 1:
+
+- every frame that passed its CRC is a *claim* on its sequence number; two different frames (by
+  their digest) claiming one of the last :data:`CLAIM_WINDOW` sequence numbers are a collision of a
+  genuine and a forged frame: counted ``imu.auth.collisions``, logged, and :meth:`InputGate.auth_alarm`
+  is True for :data:`AUTH_ALARM_HOLD_NS` of data time (the IMU_AUTH_ALARM flag);
+- ``unauthenticated``: no authenticator (FD profile 0, or no classic frame at ``base + 6``);
+- ``mac``: an authenticator that does not verify (forged, or another key);
+- ``stale``: a verified sample whose freshness (its time tag) is not after the last accepted
+  sample's: a replay.  After reordering, the rules' ``duplicate`` and ``order`` are ``stale`` too.
+
+Without the key, frames that carry an authenticator are accepted as ever, unverified, and said so
+once (``imu.auth.unverified``, :meth:`InputGate.auth_unverified`).
 """
 from __future__ import annotations
 
@@ -60,8 +76,8 @@ from array import array
 
 import numpy as np
 
-from protocols import imu_can, zenoh_messages as zm
-from services.gate_io import Counters
+from protocols import imu_can, imu_can_auth as auth, zenoh_messages as zm
+from services.gate_io import Counters, log
 from services.imu_reorder import SEQ_MASK, ReorderBuffer, consistent
 
 VALID = int(imu_can.ImuStatus.GYRO_VALID | imu_can.ImuStatus.ACCEL_VALID)
@@ -79,6 +95,11 @@ MAX_GAP_NS = 3_600_000_000_000
 RESYNC_SAMPLES = 10
 """Consecutive samples consistent with one another (but not with the accepted stream) after which the
 gate takes them as the sensor's new sequence: a sensor whose counter or clock restarted."""
+CLAIM_WINDOW = 64
+"""Authenticated profile: the last this many sequence numbers are remembered with the digest of the first
+frame that claimed each, to notice a second, different frame claiming one (a collision)."""
+AUTH_ALARM_HOLD_NS = 10_000_000_000
+"""After a collision of two different frames for one sequence, the alarm (IMU_AUTH_ALARM) holds this long (ns)."""
 
 
 def increment_limits(period_ns: int) -> tuple:
@@ -145,10 +166,12 @@ class InputGate:
             when not, they are counted received and otherwise ignored.
         ca_sigma: the cold-atom sensors' datasheet sigma: {"gyro": rad/s, "accel": m/s^2}.
         keep_log: keep every accepted IMU sample (time ns, row) and fix, for the service's output.
+        authenticated: the navigator has the CAN authentication key: only IMU samples whose MAC
+            verifies are believed (the rules in the module docstring).
     """
 
     def __init__(self, sink, imu_period_ns: int, use_cold_atom: bool, ca_sigma: dict[str, float],
-                 keep_log: bool = False) -> None:
+                 keep_log: bool = False, authenticated: bool = False) -> None:
         self.sink = sink
         self.imu_period_ns = int(imu_period_ns)
         self.limits = increment_limits(self.imu_period_ns)
@@ -179,15 +202,29 @@ class InputGate:
         self.ca_last_t1: dict[str, int] = {}
         self.alt_last: list[int] = []
         """The last two accepted altimeter times (ns): the stream's cycle."""
+        self.authenticated = bool(authenticated)
+        self._claims: dict[int, bytes] = {}  # seq -> digest of the first frame claiming it (the last CLAIM_WINDOW)
+        self.auth_alarm_ns: tuple[int, int] = (-1, -1)
+        """[from, until) ns of data time in which the collision alarm is raised."""
 
     # -- IMU ----------------------------------------------------------------
     def reject(self, stream: str, reason: str, detail: str) -> None:
         """Count a message that failed before the gate's rules (decoding: CRC, length, ...)."""
         self.counters.reject(stream, reason, detail)
 
-    def imu(self, seq: int, t_ns: int, status: int, row: tuple) -> None:
+    def sample(self, s) -> None:
+        """One sample from :class:`services.gate_io.CanImuDecoder` (an ``ImuSample``, or an
+        ``AuthenticatedSample`` with its MAC verdict and digest): :meth:`imu`."""
+        self.imu(s.seq, s.t_ns, s.status, (*s.dtheta, *s.dv), getattr(s, "auth", None), getattr(s, "digest", None))
+
+    def imu(self, seq: int, t_ns: int, status: int, row: tuple, auth_verdict: str | None = None,
+            digest: bytes | None = None) -> None:
         """One decoded IMU sample: sequence number, time tag (ns), status word, increments
-        (dtheta rad x3, dv m/s x3, a tuple of floats), in receive order."""
+        (dtheta rad x3, dv m/s x3, a tuple of floats), in receive order.  With ``authenticated``:
+        ``auth_verdict`` (:data:`protocols.imu_can_auth.AUTH_OK`, ``AUTH_NONE``, ``AUTH_BAD``; None
+        is no authenticator) and the frame's ``digest`` (bytes) decide first (module docstring)."""
+        if self.authenticated and not self._authentic(seq, t_ns, auth_verdict, digest):
+            return
         buf = self._reorder
         before = buf.reordered
         for sample in buf.push(seq, t_ns, (seq, t_ns, status, row)):
@@ -211,6 +248,10 @@ class InputGate:
         rows = np.asarray(rows, float)
         n = len(t_ns)
         if not n:
+            return
+        if self.authenticated:  # rows carry no authenticator: each is rejected as :meth:`imu` rejects it
+            for k, t, st, r in zip(seq.tolist(), t_ns.tolist(), status.tolist(), rows.tolist()):
+                self.imu(k, t, st, tuple(r))
             return
         p = self.imu_period_ns
         prev_seq = np.concatenate([[-1], seq[:-1]])
@@ -272,6 +313,8 @@ class InputGate:
             return
         why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row, self.limits)
         resync = False
+        if why in ("duplicate", "order") and self.authenticated:
+            why = "stale"  # a verified frame that is not fresh: a replay
         if why is None and self.last_seq is not None and (
                 t_ns - self.last_imu_t > MAX_GAP_NS
                 or not consistent(seq, t_ns, self.last_seq, self.last_imu_t, self.imu_period_ns)):
@@ -300,6 +343,58 @@ class InputGate:
             self.imu_log_t.append(t_ns)
             self.imu_log.extend(row)
         self.counters.add(zm.counter_key("imu", "received"))
+
+    # -- the authenticated profile --------------------------------------------
+    def _authentic(self, seq: int, t_ns: int, verdict: str | None, digest: bytes | None) -> bool:
+        """The authenticated profile's rules (module docstring); True to go on to the IMU rules."""
+        if digest is not None:
+            self._claim(seq, t_ns, digest)
+        if verdict != auth.AUTH_OK:
+            if verdict == auth.AUTH_BAD:
+                self.counters.reject("imu", "mac", f"sample seq={seq} t={t_ns} ns: its MAC does not verify "
+                                                   "(forged, or sent with another key)")
+            else:
+                self.counters.reject("imu", "unauthenticated", f"sample seq={seq} t={t_ns} ns carries no "
+                                                               "authenticator, and --can-auth-key is given")
+            return False
+        if self.last_seq is not None and t_ns <= self.last_imu_t:
+            self.counters.reject("imu", "stale", f"authenticated sample seq={seq} t={t_ns} ns is not after the "
+                                                 f"last accepted one (t={self.last_imu_t} ns): a replay")
+            return False
+        return True
+
+    def _claim(self, seq: int, t_ns: int, digest: bytes) -> None:
+        """A frame that passed its CRC claims ``seq``: a second, different one is a collision (the alarm)."""
+        claims = self._claims
+        first = claims.get(seq)
+        if first is None:
+            claims[seq] = digest
+            if len(claims) > CLAIM_WINDOW:
+                del claims[next(iter(claims))]
+            return
+        if first == digest:  # the same frame again: a repeat, for the stale rule
+            return
+        self.counters.add("imu.auth.collisions")
+        now = max(self.last_imu_t, 0)
+        a0, a1 = self.auth_alarm_ns
+        active = a0 <= now < a1
+        self.auth_alarm_ns = (a0 if active else now, now + AUTH_ALARM_HOLD_NS)
+        if not active:
+            log.warning("imu: CAN forgery alarm: two different frames claim IMU sequence %d (one at t=%d ns): "
+                        "genuine and forged frames collide (%d collisions so far); only the one whose MAC "
+                        "verifies is believed", seq, t_ns, self.counters.snapshot()["imu.auth.collisions"])
+
+    def auth_alarm(self, t_ns: int) -> bool:
+        """Whether the collision alarm is raised at data time ``t_ns`` (the IMU_AUTH_ALARM flag)."""
+        a0, a1 = self.auth_alarm_ns
+        return a0 <= t_ns < a1
+
+    def auth_unverified(self, detail: str) -> None:
+        """Without the key: a frame carrying an authenticator was accepted unverified (counted; said once)."""
+        if self.counters.add_first("imu.auth.unverified"):
+            log.warning("imu: authenticated IMU frames seen (%s) but no --can-auth-key was given: they are accepted "
+                        "UNVERIFIED, so a forged frame cannot be told from a genuine one (imu.auth.unverified)",
+                        detail)
 
     def _new_sequence(self, seq: int, t_ns: int) -> bool:
         """A sample that disagrees with the accepted stream: True once RESYNC_SAMPLES in a row agree
@@ -435,6 +530,8 @@ class InputGate:
                 "last_windows": [list(w) for w in self.last_windows], "ca_seen_t": self.ca_seen_t,
                 "ca_t1s": list(self.ca_t1s), "ca_last_t1": dict(self.ca_last_t1), "alt_last": list(self.alt_last),
                 "candidate": list(self._candidate) if self._candidate else None,
+                "auth_claims": [[k, d.hex()] for k, d in self._claims.items()],
+                "auth_alarm_ns": list(self.auth_alarm_ns),
                 "counters": self.counters.snapshot()}
 
     def restore(self, doc: dict) -> None:
@@ -454,5 +551,9 @@ class InputGate:
         self.ca_last_t1 = {str(k): int(v) for k, v in doc["ca_last_t1"].items()}
         self.alt_last = [int(t) for t in doc["alt_last"]]
         self._candidate = tuple(int(x) for x in doc["candidate"]) if doc["candidate"] else None
+        # the authenticated profile's state (absent from checkpoints written before it: nothing claimed yet)
+        self._claims = {int(k): bytes.fromhex(d) for k, d in doc.get("auth_claims", [])}
+        a0, a1 = doc.get("auth_alarm_ns", (-1, -1))
+        self.auth_alarm_ns = (int(a0), int(a1))
         for k, v in doc["counters"].items():
             self.counters.set(k, int(v))

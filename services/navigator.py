@@ -19,8 +19,13 @@ A thin loop around :class:`hil.navigator.Navigator`:
   depends on the data alone, not on arrival order or latency, and is the same
   in one process, across processes on vcan0, and in replay.
 - Each solution goes out as MAVLink (GLOBAL_POSITION_INT, ATTITUDE_QUATERNION,
-  ATTITUDE, ESTIMATOR_STATUS; HEARTBEAT and SYS_STATUS once per second of data
-  time) and on Zenoh (NavSolution, NavStatus).
+  ATTITUDE, ESTIMATOR_STATUS, and GPS_INPUT with ``gps_input``; HEARTBEAT and SYS_STATUS
+  once per second of data time) and on Zenoh (NavSolution, NavStatus).
+  ``mavlink_vehicle``: the HEARTBEAT presents a vehicle (the caller opens the link as
+  component 1, :data:`protocols.mavlink_mapping.VEHICLE_COMPONENT_ID`).  GPS_INPUT's GPS time
+  is ``gps_time_origin_ns`` (UTC ns of scenario time 0) + the solution's scenario time; by
+  default the origin is the run's start epoch (the wall clock at scenario time 0), so at
+  ``--speed 1`` it is the wall clock, and at other speeds GPS time runs with the data.
 """
 from __future__ import annotations
 
@@ -38,14 +43,14 @@ from hil.imu_model import grade, increment_sigma
 from hil.flight import initial_state
 from hil.navigator import Navigator, Solutions
 from hil.scenario import Scenario
-from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm
+from protocols import imu_can, imu_can_auth, mavlink_mapping as mm, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
 from hil import kernel as kn
 from services import checkpoint as ckpt
 from services.gate_io import CanImuDecoder
 from services.input_gate import InputGate
-from services.common import EMULATORS, PeerWatch, RunOptions, publish_json
+from services.common import EMULATORS, PeerWatch, RunOptions, publish_json, zenoh_encoding
 from services.trace import LatencyTrace
 
 log = logging.getLogger("qhil.navigator")
@@ -92,8 +97,15 @@ class NavigatorService:
     def __init__(self, scenario: Scenario, options: RunOptions, bus, session, mavlink=None,
                  expect=EMULATORS, rate_hz: float = 10.0, base_id: int = imu_can.DEFAULT_BASE_ID,
                  signing_key: bytes | None = None, checkpoint: str | None = None,
-                 checkpoint_period_s: float = ckpt.DEFAULT_PERIOD_S):
+                 checkpoint_period_s: float = ckpt.DEFAULT_PERIOD_S, mavlink_vehicle: bool = False,
+                 gps_input: bool = False, gps_time_origin_ns: int | None = None,
+                 can_auth_key: bytes | None = None):
         self.scenario, self.options, self.bus, self.session, self.mav = scenario, options, bus, session, mavlink
+        self.mavlink_vehicle, self.gps_input = bool(mavlink_vehicle), bool(gps_input)
+        self.gps_time_origin_ns = gps_time_origin_ns
+        alt = scenario.altimeter
+        # 1-sigma of the vertical velocity, the difference of two altimeter fixes one period apart (m/s)
+        self._vd_sigma = math.sqrt(2.0) * alt.noise_m * alt.rate_hz
         self.expect = tuple(expect)
         cfg = scenario.navigator_config(output_rate_hz=rate_hz)
         self.initial = initial_state(scenario.route, options.duration_s or scenario.duration_s)
@@ -108,12 +120,16 @@ class NavigatorService:
                                            g.accel_bias, g.gyro_bias)
         self.gate = InputGate(self.nav, int(round(1e9 / cfg.imu_rate_hz)), self.use_cold_atom,
                               {"gyro": scenario.cold_atom.gyro_noise, "accel": scenario.cold_atom.accel_noise},
-                              keep_log=True)
+                              keep_log=True, authenticated=can_auth_key is not None)
         self.gate.on_resync = self._resynced
-        self.decoder = CanImuDecoder(self.gate, base_id)
+        # can_auth_key: the 16-byte key of the authenticated IMU profile (protocols/IMU_CAN_ICD.md section 6)
+        self.decoder = CanImuDecoder(self.gate, base_id,
+                                     None if can_auth_key is None else imu_can_auth.CanAuthKey(can_auth_key))
         self.counters = self.gate.counters
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.keys = zm.VehicleKeys(options.vehicle)
+        # every put declares its payload's encoding and schema name, as the emulators' publishers do
+        self._encodings = {t: zenoh_encoding(t) for t in (zm.NavSolution, zm.NavStatus)}
         if mavlink is not None and signing_key is not None:
             mm.configure_signing(mavlink, signing_key)
         self.solutions: list[Solutions] = []
@@ -214,7 +230,7 @@ class NavigatorService:
     def _handle(self, kind: str, msg) -> None:
         """One queued input through the gate; the horizon learns from what it accepted."""
         if kind == "imu":
-            self.gate.imu(msg.seq, msg.t_ns, msg.status, (*msg.dtheta, *msg.dv))
+            self.gate.sample(msg)
             return
         outcome = self.gate.cold_atom(msg) if kind != "altimeter" else self.gate.altimeter(msg)
         peer = _PEER_OF_STREAM[kind]
@@ -303,6 +319,8 @@ class NavigatorService:
             f = (f & ~NavFlags.IMU_OK) | NavFlags.DEGRADED
         if g.gap_bridged(t, self.nav.out_period_ns):
             f |= NavFlags.IMU_GAP_BRIDGED
+        if g.auth_alarm(t):
+            f |= NavFlags.IMU_AUTH_ALARM
         c = self.nav.counters
         if self.use_cold_atom:
             fresh, seen = g.cold_atom_fresh(t)
@@ -340,22 +358,30 @@ class NavigatorService:
                                 tuple(map(float, r[kn.O_QUAT:kn.O_QUAT + 4])), acc, VERTICAL_ACCURACY_M,
                                 tuple(map(float, r[kn.O_BIAS:kn.O_BIAS + 3])), tuple(map(float, r[kn.O_BIAS + 3:kn.O_BIAS + 6])),
                                 flags)
-            self.session.put(self.keys.nav_solution, zm.encode(ns))
+            self.session.put(self.keys.nav_solution, zm.encode(ns), encoding=self._encodings[zm.NavSolution])
             if self.mav is not None:
                 for m in mm.solution_messages(ns, home_alt_m=self.initial.h):
                     self.mav.mav.send(m)
+                if self.gps_input:
+                    self.mav.mav.send(mm.gps_input(ns, (self.gps_time_origin_ns or 0) + t, self._speed_sigma(flags)))
             if self.trace is not None:
                 self.trace.solution_sent(t)
             if t >= self._next_status_ns:
                 self._next_status_ns = (t // 1_000_000_000 + 1) * 1_000_000_000
                 self._status(t, flags)
 
+    def _speed_sigma(self, flags: int) -> float:
+        """GPS_INPUT's speed accuracy (m/s): the horizontal velocity 1-sigma of the error model, with the
+        altimeter-derived vertical velocity's when that is sent (ALTIMETER_OK)."""
+        h = self.errors.horizontal_speed_sigma()
+        return math.hypot(h, self._vd_sigma) if flags & NavFlags.ALTIMETER_OK else h
+
     def _status(self, t: int, flags: int) -> None:
         counters = self.counters.snapshot()
         st = zm.NavStatus(t, {k: v for k, v in counters.items() if v >= 0}, flags, self._status_text)
-        self.session.put(self.keys.nav_status, zm.encode(st))
+        self.session.put(self.keys.nav_status, zm.encode(st), encoding=self._encodings[zm.NavStatus])
         if self.mav is not None:
-            self.mav.mav.send(mm.heartbeat(flags))
+            self.mav.mav.send(mm.heartbeat(flags, self.mavlink_vehicle))
             present = ["imu", "altimeter"] + (["cold_atom_gyro", "cold_atom_accel"] if self.use_cold_atom else [])
             self.mav.mav.send(mm.sys_status(st, self._status_prev, present))
         self._status_prev = st
@@ -379,6 +405,8 @@ class NavigatorService:
                 epoch = time.time_ns() + EPOCH_LEAD_NS
                 start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
             publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
+            if self.gps_time_origin_ns is None:  # GPS_INPUT's time: the run's epoch (UTC of scenario time 0)
+                self.gps_time_origin_ns = int(start_doc["epoch_wall_ns"])
             last_start = time.monotonic()
             self.save_checkpoint(start_doc)
             last_ckpt = t_resume = time.monotonic()

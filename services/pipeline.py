@@ -69,7 +69,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                  flight: Flight | None = None, faults=None, checkpoint: str | None = None,
                  signing_key: bytes | None = None, overwrite: bool = False,
                  mavlink_out: dict | None = None, foxglove: tuple[str, int] | None = None,
-                 foxglove_allow_remote: bool = False) -> RunResult:
+                 foxglove_allow_remote: bool = False, can_auth_key: bytes | None = None,
+                 log_time: str = "scenario") -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
@@ -82,7 +83,9 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     :class:`services.navigator.NavigatorService`); as a vehicle the link speaks as component 1.
     ``foxglove``: (host, port) to serve the live view on for the length of the run
     (:class:`services.foxglove_view.FoxgloveView` on the in-process session; loopback unless
-    ``foxglove_allow_remote``).
+    ``foxglove_allow_remote``).  ``can_auth_key``: the authenticated IMU CAN profile's 16-byte key
+    (protocols/IMU_CAN_ICD.md section 6), given to the IMU emulator (signs) and the navigator (verifies).
+    ``log_time``: the recording's MCAP log time, "scenario" or "receipt" (:mod:`services.recording`).
     """
     from services.connections import CanLink, open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
@@ -104,16 +107,18 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
             from services.recorder import Recorder
             rec_bus = open_can(channel)
             recorder = Recorder(record, session, [("virtual", rec_bus)], options, scenario, overwrite=overwrite,
+                                log_time=log_time,
                                 metadata={"mode": "embedded", "framing": framing, "rate_hz": rate_hz,
                                           "expect": list(EMULATORS), "faults": fault_meta})
             recorder.start()
             if mav is not None:
                 recorder.tap_mavlink(mav)
-        emulators = [ImuEmulator(flight, options, link_tx.bus, session, framing, faults=faults, link=link_tx),
+        emulators = [ImuEmulator(flight, options, link_tx.bus, session, framing, faults=faults, link=link_tx,
+                                 can_auth_key=can_auth_key),
                      ColdAtomEmulator(flight, options, session, faults),
                      AltimeterEmulator(flight, options, session)]
         nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
-                               signing_key=signing_key, **mavlink_out)
+                               signing_key=signing_key, can_auth_key=can_auth_key, **mavlink_out)
         if options.speed == LOCKSTEP:  # the emulators send as fast as the navigator and the recorder take it
             def backlog() -> int:
                 return nav.backlog() + (rec_bus.queue.qsize() if recorder is not None else 0)
@@ -158,7 +163,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                   stop: threading.Event | None = None, checkpoint: str | None = None,
                   signing_key_file: str | None = None, zenoh_config: str | None = None,
                   fault_args: list[str] | None = None, overwrite: bool = False,
-                  navigator_args: list[str] | None = None) -> int:
+                  navigator_args: list[str] | None = None, can_auth_key_file: str | None = None,
+                  log_time: str = "scenario") -> int:
     """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code.
 
     Without ``zenoh_config`` a ``qhil router`` process listens on ``zenoh`` first and every
@@ -166,7 +172,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
     others off.  With ``zenoh_config`` (TLS, credentials: a client's file) the services connect
     as the file says, to a router started beforehand (``qhil router --zenoh-config ...``).
     ``signing_key_file``: passed to the navigator as ``--mavlink-signing-key``; ``fault_args``
-    (``--fault``/``--faults`` options) to the IMU and cold-atom emulators."""
+    (``--fault``/``--faults`` options) to the IMU and cold-atom emulators; ``can_auth_key_file``: to the IMU
+    emulator and the navigator as ``--can-auth-key``."""
     exe = [sys.executable, "-m", "services.cli"]
     common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed)]
     common += ["--zenoh", zenoh] if zenoh else []
@@ -180,6 +187,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
     nav_cmd = exe + ["navigator", "--can", can, "--rate", str(rate_hz), "--out", str(out_dir)] + common
     if checkpoint:
         nav_cmd += ["--checkpoint", checkpoint]
+    can_auth = ["--can-auth-key", can_auth_key_file] if can_auth_key_file else []
+    nav_cmd += can_auth
     nav_cmd += list(navigator_args or [])  # the navigator's own options (MAVLink output: --gps-input, ...)
     if mavlink:
         nav_cmd += ["--mavlink", mavlink]
@@ -187,11 +196,12 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             nav_cmd += ["--mavlink-signing-key", signing_key_file]
     router = None if zenoh_config else exe + ["router", "--zenoh", zenoh or DEFAULT_ZENOH]
     cmds = [nav_cmd,
-            exe + ["imu", "--can", can, "--framing", framing] + common + faults,
+            exe + ["imu", "--can", can, "--framing", framing] + common + faults + can_auth,
             exe + ["cold-atom"] + common + faults,
             exe + ["altimeter"] + common]
     if record:
-        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done"] + common + faults
+        cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done",
+                           "--log-time", log_time] + common + faults
                     + (["--overwrite"] if overwrite else []))
     procs, services = [], []
     try:

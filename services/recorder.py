@@ -16,8 +16,20 @@ single writer thread empties (layout of the file: :mod:`services.recording`):
   own connection (:meth:`Recorder.tap_mavlink`: every packet exactly as it was
   written to the link, none lost to a UDP socket buffer).
 
-Times: ``log_time`` = wall-clock ns at receipt.  ``publish_time`` = source
-time, scenario ns: a Zenoh message's own time tag (cold-atom: window end
+Derived channels, written beside what they come from: each IMU sample decoded
+from a bus's frames (:class:`services.gate_io.CanImuDecoder`, the navigator's
+own decode path) as ``qhil.ImuSample`` on ``/imu/<bus>`` with its mean rate
+(rad/s) and specific force (m/s^2) over the IMU's nominal interval, body FRD;
+the navigator's status lines and warnings and the emulators' start and end as
+``foxglove.Log`` on ``/log``; the solution's error against the truth (when truth
+is published) as ``qhil.NavError`` on ``/nav/error`` (both
+:mod:`services.derived`, as in the live view).
+
+Times: each message has a receipt time (wall-clock ns at receipt) and a
+source time, scenario ns; ``log_time`` (``"scenario"``, the default, or
+``"receipt"``) says which is the MCAP log time, the other is its publish
+time (:mod:`services.recording`; written to the ``qhil`` metadata as
+``log_time`` and ``publish_time``).  Source time: a Zenoh message's own time tag (cold-atom: window end
 ``t1_ns``); for a CAN frame, the time tag of the latest IMU sample completed
 on that bus up to and including this frame (an FD frame carries its own; the
 six classic frames of a sample get it from the sixth, the first five carry
@@ -39,14 +51,18 @@ import time
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from protocols import imu_can, imu_can_classic, mcap_schemas as ms, zenoh_messages as zm
+from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
-from services.recording import (RAW_ZENOH_PREFIX, TOPIC_MAVLINK, TOPIC_NAV_LOCATION, TOPIC_TRUTH_LOCATION,
-                                RecordingWriter, can_topic, copy_records)
+from services.derived import NavErrorTracker, StatusLog
+from services.recording import (DEFAULT_LOG_TIME, LOG_TIMES, RAW_ZENOH_PREFIX, TOPIC_LOG, TOPIC_MAVLINK,
+                                TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, TOPIC_TRUTH_LOCATION, RecordingWriter,
+                                can_topic, copy_records, imu_topic)
 
 log = logging.getLogger("qhil.recorder")
 
 KEY_SPACE = "qhil/**"
+ICD_IMU_RATE_HZ = 200.0
+"""The IMU's sample rate (Hz) per protocols/IMU_CAN_ICD.md, for the decoded rates when no scenario says."""
 _SUFFIX_TYPES = {"cold_atom/gyro": zm.ColdAtomMeasurement, "cold_atom/accel": zm.ColdAtomMeasurement,
                  "altimeter": zm.AltimeterSample, "truth": zm.TruthSample, "nav/solution": zm.NavSolution,
                  "nav/status": zm.NavStatus}
@@ -83,27 +99,37 @@ def run_metadata(options=None, scenario=None, **extra) -> dict[str, dict[str, st
     return out
 
 
+class _Rejects:
+    """The gate side of a :class:`services.gate_io.CanImuDecoder` for the recorder: frames that do
+    not decode are counted (they are recorded raw all the same), never acted on."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def reject(self, stream: str, reason: str, detail: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+
+    def auth_unverified(self, detail: str) -> None:
+        pass  # the recorder holds no key: authenticated samples are decoded, their MACs not checked
+
+
 class _CanClock:
-    """Source time of CAN frames on one bus from the IMU's own time tags (see the module docstring)."""
+    """Source time of CAN frames on one bus from the IMU's own time tags (see the module docstring),
+    and the samples they complete, decoded as the navigator decodes them."""
 
     def __init__(self, base_id: int):
-        ids = imu_can.ImuCanIds.from_base(base_id)
-        self.fd_id = ids.fd
-        self.classic = set(ids.classic)
-        self.reassembler = imu_can_classic.ClassicReassembler(base_id)
+        from services.gate_io import CanImuDecoder
+        self.rejects = _Rejects()
+        self.decoder = CanImuDecoder(self.rejects, base_id)
         self.t_ns = 0
 
-    def time_of(self, arbitration_id: int, data: bytes) -> int:
-        if arbitration_id == self.fd_id:
-            try:
-                self.t_ns = imu_can.fd_fields(data)[1]
-            except ProtocolError:
-                pass                  # a frame that fails its length or CRC check does not move the clock
-        elif arbitration_id in self.classic:
-            counts = self.reassembler.feed_counts(arbitration_id, data)
-            if counts is not None:
-                self.t_ns = counts.t_ns
-        return self.t_ns
+    def feed(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
+        """(source time ns, the :class:`protocols.imu_can.ImuSample` this frame completes or None); a
+        frame that fails its length or CRC check does not move the clock."""
+        sample = self.decoder.frame(arbitration_id, data, is_error_frame)
+        if sample is not None:
+            self.t_ns = sample.t_ns
+        return self.t_ns, sample
 
 
 class Recorder:
@@ -126,12 +152,16 @@ class Recorder:
         overwrite: ``path`` may exist; the recording is then written beside it
             (``path.partial``) and replaces it only once finished, so a run that
             dies keeps the old file (and a partial one that ``qhil recover`` reads).
+        log_time: the MCAP log time, "scenario" (source time; publish time = receipt wall clock)
+            or "receipt" (the other way round); see :mod:`services.recording`.
     """
 
     def __init__(self, path, session=None, buses=(), options=None, scenario=None, mavlink: str | None = None,
                  metadata: dict | None = None, flush_period_s: float = 0.5, chunk_size: int = 512 * 1024,
                  compression: str = "zstd", key_expr: str = KEY_SPACE, base_id: int = imu_can.DEFAULT_BASE_ID,
-                 overwrite: bool = False):
+                 overwrite: bool = False, log_time: str = DEFAULT_LOG_TIME):
+        if log_time not in LOG_TIMES:
+            raise ValueError(f"--log-time must be one of {', '.join(LOG_TIMES)}, not {log_time!r}")
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             raise FileExistsError(f"{self.path}: exists; give another file name, or --overwrite to replace it")
@@ -142,7 +172,14 @@ class Recorder:
         self.flush_period_s = flush_period_s
         self.key_expr = key_expr
         self.base_id = base_id
+        self.log_time = log_time
         self._meta = run_metadata(options, scenario, **(metadata or {}))
+        self._meta["qhil"].update(log_time=log_time, publish_time="receipt" if log_time == "scenario" else "scenario")
+        self._imu_dt_s = 1.0 / (scenario.imu.rate_hz if scenario is not None else ICD_IMU_RATE_HZ)
+        self._meta["qhil"]["imu_dt_s"] = repr(self._imu_dt_s)
+        vehicle = self._meta["qhil"].get("vehicle") or "qhil1"
+        self._status_log = StatusLog(zm.VehicleKeys(vehicle))
+        self._nav_error = NavErrorTracker()
         self._chunk_size, self._compression = chunk_size, compression
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop_inputs = threading.Event()
@@ -171,7 +208,7 @@ class Recorder:
         """Open the file, write the metadata, start draining every input."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self._writing, "wb")
-        self._w = RecordingWriter(self._file, self._chunk_size, self._compression)
+        self._w = RecordingWriter(self._file, self._chunk_size, self._compression, self.log_time)
         for name, data in self._meta.items():
             self._w.metadata(name, data)
         self._w.flush()
@@ -322,7 +359,7 @@ class Recorder:
             if clock is None:
                 clock = clocks[name] = _CanClock(self.base_id)
             data = bytes(msg.data)
-            t = clock.time_of(msg.arbitration_id, data)
+            t, sample = clock.feed(msg.arbitration_id, data, bool(msg.is_error_frame))
             if t > self._source_ns:
                 self._source_ns = t
             topic = can_topic(name)
@@ -332,8 +369,17 @@ class Recorder:
             frame = ms.CanFrame(t, msg.arbitration_id, data, bool(msg.is_fd), bool(msg.is_extended_id), name,
                                 bool(msg.bitrate_switch), bool(msg.error_state_indicator), bool(msg.is_error_frame),
                                 bool(msg.is_remote_frame))
-            w.add(cid, log_ns, t, ms.to_mcap_json(frame))
+            w.add_timed(cid, log_ns, t, ms.to_mcap_json(frame))
             self._count(topic)
+            if sample is not None:
+                topic = imu_topic(name)
+                cid = chans.get(topic)
+                if cid is None:
+                    cid = chans[topic] = w.channel(topic, "qhil.ImuSample", {
+                        "can_bus": name, "source_topic": can_topic(name), "frame": "body FRD (x forward, y right, "
+                        "z down)", "dt_s": repr(self._imu_dt_s)})
+                w.add_timed(cid, log_ns, t, ms.to_imu_json(sample, self._imu_dt_s))
+                self._count(topic)
         elif kind == "z":
             self._write_zenoh(log_ns, *item[2:], chans=chans)
         elif kind == "m":
@@ -342,7 +388,7 @@ class Recorder:
             cid = chans.get(TOPIC_MAVLINK)
             if cid is None:
                 cid = chans[TOPIC_MAVLINK] = w.channel(TOPIC_MAVLINK, "qhil.MavlinkPacket")
-            w.add(cid, log_ns, t, ms.to_mcap_json(ms.MavlinkPacket(t, raw)))
+            w.add_timed(cid, log_ns, t, ms.to_mcap_json(ms.MavlinkPacket(t, raw)))
             self._count(TOPIC_MAVLINK)
 
     def _write_zenoh(self, log_ns, key, payload, encoding, sample_kind, chans) -> None:
@@ -363,8 +409,10 @@ class Recorder:
             if cid is None:
                 cid = chans[topic] = w.channel(topic, "qhil.ZenohSample", meta)
             t = self._source_ns
-            w.add(cid, log_ns, t, ms.zenoh_sample_json(t, key, encoding, payload, sample_kind))
+            w.add_timed(cid, log_ns, t, ms.zenoh_sample_json(t, key, encoding, payload, sample_kind))
             self._count(topic)
+            if sample_kind == "put":
+                self._log_lines(log_ns, self._status_log.other(key, payload), chans)
             return
         t = msg.t1_ns if isinstance(msg, zm.ColdAtomMeasurement) else msg.t_ns
         if t > self._source_ns:
@@ -372,15 +420,35 @@ class Recorder:
         cid = chans.get(key)
         if cid is None:
             cid = chans[key] = w.channel(key, ms.schema_name_of(msg), meta)
-        w.add(cid, log_ns, t, ms.to_mcap_json(msg))
+        w.add_timed(cid, log_ns, t, ms.to_mcap_json(msg))
         self._count(key)
         if isinstance(msg, (zm.NavSolution, zm.TruthSample)):
             topic = TOPIC_NAV_LOCATION if isinstance(msg, zm.NavSolution) else TOPIC_TRUTH_LOCATION
             cid = chans.get(topic)
             if cid is None:
                 cid = chans[topic] = w.channel(topic, "foxglove.LocationFix", {"source_key": key})
-            w.add(cid, log_ns, t, ms.to_location_fix(msg, "nav" if topic == TOPIC_NAV_LOCATION else "truth"))
+            w.add_timed(cid, log_ns, t, ms.to_location_fix(msg, "nav" if topic == TOPIC_NAV_LOCATION else "truth"))
             self._count(topic)
+            errors = (self._nav_error.solution(msg) if isinstance(msg, zm.NavSolution)
+                      else self._nav_error.truth(msg))
+            for t_err, doc in errors:
+                cid = chans.get(TOPIC_NAV_ERROR)
+                if cid is None:
+                    cid = chans[TOPIC_NAV_ERROR] = w.channel(TOPIC_NAV_ERROR, "qhil.NavError")
+                w.add_timed(cid, log_ns, t_err, doc)
+                self._count(TOPIC_NAV_ERROR)
+        elif isinstance(msg, zm.NavStatus):
+            self._log_lines(log_ns, self._status_log.status(msg), chans)
+
+    def _log_lines(self, log_ns: int, lines, chans) -> None:
+        """``foxglove.Log`` messages on :data:`TOPIC_LOG` (a line without a time: the latest source time)."""
+        for t, level, message, name in lines:
+            t = self._source_ns if t is None else t
+            cid = chans.get(TOPIC_LOG)
+            if cid is None:
+                cid = chans[TOPIC_LOG] = self._w.channel(TOPIC_LOG, "foxglove.Log")
+            self._w.add_timed(cid, log_ns, t, ms.to_log(t, level, message, name))
+            self._count(TOPIC_LOG)
 
     def _mavlink_time(self, raw: bytes) -> int:
         """Source time of a MAVLink packet from its own time field, else the last one seen (ns)."""

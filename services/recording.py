@@ -11,10 +11,22 @@ A qhil recording is one MCAP file (zstd chunks) with these channels (all
     /mavlink                   qhil.MavlinkPacket       the navigator's MAVLink packets
     /nav/location              foxglove.LocationFix     each NavSolution, for Foxglove's map
     /truth/location            foxglove.LocationFix     each TruthSample, if truth is published
+    /imu/<bus>                 qhil.ImuSample           each IMU sample decoded from that bus's frames
+                                                        (rates rad/s, specific force m/s^2, body FRD)
+    /log                       foxglove.Log             the navigator's status lines and warnings
+    /nav/error                 qhil.NavError            horizontal error of the solution against the
+                                                        truth, beside its 1-sigma, if truth is published
 
-Times: ``log_time`` is when the recorder received the message (wall clock,
-ns since the Unix epoch); ``publish_time`` is its source time, scenario ns
-(see :mod:`services.recorder` for how each bus's source time is found).
+Times: every message has two, its source time (scenario ns: the message's
+own time tag, see :mod:`services.recorder` for how each bus's is found) and
+its receipt time (wall clock at the recorder, ns since the Unix epoch).  The
+``qhil`` metadata's ``log_time`` says which is the MCAP log time:
+``scenario`` (the default since issue 13: Foxglove and PlotJuggler play by log
+time, so a 120 s flight spans 120 s however fast it ran; publish time is then
+the receipt wall clock) or ``receipt`` (``--log-time receipt``, and every
+recording made before, which has no ``log_time`` entry: log time the receipt
+wall clock, publish time the source time).  :attr:`Recording.source_at` and
+:attr:`Recording.receipt_at` index the message tuples accordingly.
 Channel metadata holds ``zenoh_key``/``zenoh_encoding`` for Zenoh channels
 and ``can_bus`` for CAN channels, so a replayer can put each message back.
 
@@ -54,7 +66,29 @@ _log = logging.getLogger("qhil.recording")
 TOPIC_NAV_LOCATION = "/nav/location"
 TOPIC_TRUTH_LOCATION = "/truth/location"
 TOPIC_MAVLINK = "/mavlink"
+TOPIC_LOG = "/log"
+"""``foxglove.Log``: status lines and warnings (the live view's topic, :data:`services.foxglove_view.TOPIC_LOG`)."""
+TOPIC_NAV_ERROR = "/nav/error"
+"""``qhil.NavError``: the solution's horizontal error against the truth (live view and recordings)."""
 RAW_ZENOH_PREFIX = "/zenoh/raw/"
+LOG_TIMES = ("scenario", "receipt")
+"""What a recording's MCAP log time is (metadata ``qhil``/``log_time``); the publish time is the other."""
+DEFAULT_LOG_TIME = "scenario"
+LEGACY_LOG_TIME = "receipt"
+"""The convention of a recording whose metadata does not say (every recording made before issue 13)."""
+
+
+def imu_topic(bus: str) -> str:
+    """``/imu/<bus>``: the decoded IMU samples of a CAN bus."""
+    return f"/imu/{bus}"
+
+
+def log_time_of(meta: dict[str, str] | None) -> str:
+    """The log-time convention named by a recording's ``qhil`` metadata (absent: :data:`LEGACY_LOG_TIME`)."""
+    value = (meta or {}).get("log_time", LEGACY_LOG_TIME)
+    if value not in LOG_TIMES:
+        raise ValueError(f"recording metadata log_time={value!r}: expected one of {', '.join(LOG_TIMES)}")
+    return value
 
 
 def can_topic(bus: str) -> str:
@@ -70,9 +104,14 @@ class RecordingWriter:
         chunk_size: bytes of messages per chunk before it is closed (also
             closed by :meth:`flush`).
         compression: "zstd", "lz4" or "none".
+        log_time: what :meth:`add_timed` makes the MCAP log time, "scenario" or "receipt".
     """
 
-    def __init__(self, stream, chunk_size: int = 512 * 1024, compression: str = "zstd"):
+    def __init__(self, stream, chunk_size: int = 512 * 1024, compression: str = "zstd",
+                 log_time: str = DEFAULT_LOG_TIME):
+        if log_time not in LOG_TIMES:
+            raise ValueError(f"--log-time must be one of {', '.join(LOG_TIMES)}, not {log_time!r}")
+        self.log_time = log_time
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self.stream = stream
         self.writer = Writer(stream, chunk_size=chunk_size, compression=comp)
@@ -96,11 +135,20 @@ class RecordingWriter:
         return cid
 
     def add(self, channel_id: int, log_ns: int, publish_ns: int, data: bytes) -> None:
-        """One message: receipt time and source time in ns."""
+        """One message: MCAP log time and publish time in ns (see :meth:`add_timed`)."""
         seq = self._seq[channel_id]
         self._seq[channel_id] = seq + 1
         self.writer.add_message(channel_id, log_time=log_ns, data=data, publish_time=publish_ns, sequence=seq)
         self.count += 1
+
+    def add_timed(self, channel_id: int, receipt_ns: int, source_ns: int, data: bytes) -> None:
+        """One message by its receipt time (wall clock, ns) and source time (scenario ns), stored as
+        :attr:`log_time` says ("scenario": log time = source time, publish time = receipt time;
+        "receipt": the other way round)."""
+        if self.log_time == "scenario":
+            self.add(channel_id, source_ns, receipt_ns, data)
+        else:
+            self.add(channel_id, receipt_ns, source_ns, data)
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self.writer.add_metadata(name, data)
@@ -392,7 +440,8 @@ class ChannelInfo:
 class Recording:
     """A recording read into memory: metadata and messages in file (receipt) order.
 
-    ``messages`` holds (channel id, log_time ns, publish_time ns, data bytes).
+    ``messages`` holds (channel id, log_time ns, publish_time ns, data bytes), as in the file; which of
+    the two times is the source time: :attr:`source_at`.
     """
     path: str
     first_log_ns: int | None = None
@@ -401,6 +450,22 @@ class Recording:
     messages: list[tuple[int, int, int, bytes]] = field(default_factory=list)
     damaged: list[Damage] = field(default_factory=list)
     """Chunks skipped because their data fail the CRC, and where reading stopped if the file ends early."""
+
+    @property
+    def log_time(self) -> str:
+        """What the MCAP log time is: "scenario" or "receipt" (metadata ``qhil``/``log_time``; see the module
+        docstring)."""
+        return log_time_of(self.metadata.get("qhil"))
+
+    @property
+    def source_at(self) -> int:
+        """Index of the source time (scenario ns) in a message tuple: 1 (log time) or 2 (publish time)."""
+        return 1 if self.log_time == "scenario" else 2
+
+    @property
+    def receipt_at(self) -> int:
+        """Index of the receipt time (wall-clock ns at the recorder) in a message tuple: 2 or 1."""
+        return 3 - self.source_at
 
     @property
     def skipped(self) -> int:
@@ -434,6 +499,12 @@ class Recording:
         """(channel, log_time, publish_time, data) of every message whose channel has ``schema``."""
         ids = {c.id for c in self.channels.values() if c.schema == schema}
         return [(self.channels[c], lt, pt, d) for c, lt, pt, d in self.in_file_order(ids)]
+
+    def timed(self, topic: str) -> list[tuple[int, int, bytes]]:
+        """(source time ns, receipt time ns, data) of every message on ``topic``, whichever is the log time."""
+        if self.log_time == "scenario":
+            return self.of_topic(topic)
+        return [(pt, lt, d) for lt, pt, d in self.of_topic(topic)]
 
     def of_topic(self, topic: str) -> list[tuple[int, int, bytes]]:
         """(log_time, publish_time, data) of every message on ``topic``."""

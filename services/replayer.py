@@ -21,7 +21,9 @@ Bless (:func:`bless`): rewrite a recording's solution stream (and its
 change, printing what changed; MAVLink packets stay as recorded.
 
 Bus replay (:func:`replay_to_buses`): every recorded message in receipt
-order, paced by its source time at ``speed`` (1.0 = the scenario's own pace):
+order (the derived channels excepted: LocationFix, Log, decoded IMU, error
+against truth), paced by its source time (the publish time, or the log time
+of a recording whose metadata says ``log_time = scenario``) at ``speed`` (1.0 = the scenario's own pace):
 CAN frames on a python-can bus, Zenoh samples on their keys with their
 encodings, MAVLink packets on a pymavlink link.  ``as_emulators`` instead
 stands in for the emulators in front of a live navigator: their liveliness
@@ -52,8 +54,8 @@ from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from services.gate_io import CanImuDecoder, Collector
 from services.input_gate import InputGate
-from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_LOCATION, Recording, copy_records, json_field,
-                                qhil_metadata, read)
+from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, Recording, copy_records,
+                                json_field, qhil_metadata, read)
 
 MALFORMED = "recording.malformed"
 """Counter of input records that do not parse (an edited or damaged recording): skipped, not fatal."""
@@ -421,7 +423,7 @@ def bless(path: str | Path, out: str | Path | None = None, result: CheckResult |
 
     The recorded NavSolution stream and its ``/nav/location`` fixes get the
     replayed position, velocity, attitude and bias estimates (accuracy and
-    flags kept); with ``config_changes`` the scenario metadata gets them too,
+    flags kept), and ``/nav/error`` the error of the new solutions against the recorded truth; with ``config_changes`` the scenario metadata gets them too,
     so the next check uses them.  A ``blessed`` metadata record says when, by
     which version and by how much the solutions moved.  ``out`` defaults to
     rewriting ``path`` in place.
@@ -446,12 +448,21 @@ def bless(path: str | Path, out: str | Path | None = None, result: CheckResult |
                                    gyro_bias_est=tuple(map(float, r[kn.O_BIAS:kn.O_BIAS + 3])),
                                    accel_bias_est=tuple(map(float, r[kn.O_BIAS + 3:kn.O_BIAS + 6])))
     last_solution: list[zm.NavSolution] = []
+    from services.derived import NavErrorTracker
+    tracker, errors = NavErrorTracker(), {}  # the error against truth, again from the new solutions
+    truth_key = zm.key_truth(info.vehicle)
 
     def transform(topic, schema, log_ns, pub_ns, data):
         if topic == key and schema == "qhil.NavSolution":
             s = new_solution(data)
             last_solution[:] = [s]
+            errors.update(tracker.solution(s))
             return ms.to_mcap_json(s)
+        if topic == truth_key and schema == "qhil.TruthSample":
+            errors.update(tracker.truth(ms.from_mcap_json(schema, data)))
+            return data
+        if topic == TOPIC_NAV_ERROR and schema == "qhil.NavError":
+            return errors.pop(json.loads(data)["t_ns"], data)
         if topic == TOPIC_NAV_LOCATION:
             t = json.loads(data)["timestamp"]
             t_ns = t["sec"] * 1_000_000_000 + t["nsec"]
@@ -483,6 +494,8 @@ class ReplayStats:
 
 
 _INPUT_SCHEMAS = {"qhil.CanFrame", "qhil.ColdAtomMeasurement", "qhil.AltimeterSample", "qhil.TruthSample"}
+_DERIVED_SCHEMAS = {"foxglove.LocationFix", "foxglove.Log", "qhil.ImuSample", "qhil.NavError"}
+"""Channels the recorder derives from the buses' messages (:mod:`services.recorder`): not replayed."""
 
 
 def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, mav=None,
@@ -516,18 +529,20 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
             return stats
         pacer = Pacer(pacer.epoch_wall_ns, speed)
     else:
-        first = min((m[2] for m in rec.messages), default=0)
+        first = min((m[rec.source_at] for m in rec.messages), default=0)
         pacer = Pacer(time.time_ns() - int(first / speed), speed)
     encodings: dict[int, object] = {}
     due = 0
+    src = rec.source_at  # the source (scenario) time of each message: its publish or its log time
     try:
-        for cid, _, pub_ns, data in rec.messages:
+        for m in rec.messages:
+            cid, data = m[0], m[3]
             if stop.is_set():
                 break
             ch = rec.channels[cid]
             if inputs_only and ch.schema not in _INPUT_SCHEMAS:
                 continue
-            due = max(due, pub_ns)
+            due = max(due, m[src])
             if not pacer.wait_until(due, stop):
                 break
             if ch.schema == "qhil.CanFrame":
@@ -545,8 +560,8 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
                 if mav is None:
                     continue
                 mav.write(ms.from_mcap_json(ch.schema, data).raw)
-            elif ch.schema == "foxglove.LocationFix":
-                continue
+            elif ch.schema in _DERIVED_SCHEMAS:
+                continue  # written by the recorder from other messages, never on a bus
             else:
                 if session is None or "zenoh_key" not in ch.metadata:
                     continue
@@ -571,30 +586,114 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
     return stats
 
 
-def export_can(rec: Recording, out: str | Path, clock: str = "source", topic: str | None = None) -> int:
-    """Write a recording's CAN frames with python-can's ``can.Logger`` (format from the suffix:
-    ``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``).  ``clock`` "source": timestamps are scenario
-    seconds; "log": wall-clock receipt seconds.  Returns the number of frames written."""
-    import can
+CAN_ERR_FLAG = 0x20000000
+"""Linux SocketCAN's error-frame flag in a CAN id (``linux/can.h``), as candump writes error frames."""
+CANFD_BRS, CANFD_ESI = 0x01, 0x02
+"""CAN FD flags in a candump ``ID##F...`` line (``linux/can.h``)."""
+
+
+def candump_line(t_ns: int, channel: str, f: ms.CanFrame) -> str:
+    """One frame as ``candump -L`` writes it (can-utils ``lib.c``), which ``canplayer`` reads:
+    ``(SSSSSSSSSS.UUUUUU) IFACE ID#DATA``, ``ID##FDATA`` for CAN FD (F: one hex digit of flags, 1 = bit
+    rate switch, 2 = error state indicator), ``ID#R`` for a remote frame; ID is 3 hex digits, 8 for an
+    extended id or an error frame (the id with :data:`CAN_ERR_FLAG`); data in upper-case hex.
+    ``t_ns`` >= 0: seconds zero-padded to 10 digits and microseconds to 6, from integer ns (no rounding
+    through a float)."""
+    sec, rest = divmod(int(t_ns), 1_000_000_000)
+    if f.is_error_frame:
+        head = f"{(f.arbitration_id & 0x1FFFFFFF) | CAN_ERR_FLAG:08X}#"
+    elif f.is_extended:
+        head = f"{f.arbitration_id:08X}#"
+    else:
+        head = f"{f.arbitration_id:03X}#"
+    if f.is_remote_frame and not f.is_error_frame:
+        body = "R"
+    elif f.is_fd and not f.is_error_frame:
+        body = f"#{(CANFD_BRS if f.bitrate_switch else 0) | (CANFD_ESI if f.error_state_indicator else 0):X}" \
+               + bytes(f.data).hex().upper()
+    else:
+        body = bytes(f.data).hex().upper()
+    return f"({sec:010d}.{rest // 1000:06d}) {channel} {head}{body}\n"
+
+
+def export_can(rec: Recording, out: str | Path, clock: str = "source", topic: str | None = None,
+               channel: str | None = None, relative: bool = False) -> int:
+    """Write a recording's CAN frames: ``.log`` as ``candump -L`` (:func:`candump_line`, for ``canplayer``
+    and ``cantools decode``), other suffixes with python-can's ``can.Logger`` (``.asc``, ``.blf``,
+    ``.csv``, ``.trc``).  ``clock`` "source": timestamps are scenario seconds; "log": the wall-clock
+    receipt time (the MCAP log time of a ``--log-time receipt`` recording, the publish time of a
+    ``--log-time scenario`` one: :attr:`services.recording.Recording.receipt_at`).  ``relative``: from 0 at the earliest exported
+    frame.  ``channel``: the interface name on each ``.log`` line (e.g. ``vcan0``; default the recorded
+    bus name).  Returns the number of frames written."""
     if clock not in ("source", "log"):
         raise ValueError(f"--clock must be source or log, not {clock!r}")
-    n = 0
+    candump = Path(out).suffix.lower() == ".log"
+    if channel is not None and not candump:
+        raise ValueError(f"--channel names the interface in a candump .log; {Path(out).name} is not one")
+    if channel is not None and (not channel or any(c.isspace() for c in channel)):
+        raise ValueError(f"--channel {channel!r}: an interface name, e.g. vcan0 (no spaces)")
+    frames = []
+    at = rec.source_at if clock == "source" else rec.receipt_at
+    for ch, *times, data in rec.of_schema("qhil.CanFrame"):
+        if topic is not None and ch.topic != topic:
+            continue
+        frames.append((times[at - 1], ms.from_mcap_json(ch.schema, data)))
+    t0 = min((t for t, _ in frames), default=0) if relative else 0
+    if candump:
+        with open(out, "w", encoding="ascii", newline="\n") as f:
+            for t, fr in frames:
+                f.write(candump_line(max(t - t0, 0), channel or fr.channel or "can0", fr))
+        return len(frames)
+    import can
     logger = can.Logger(str(out))
     try:
-        for ch, log_ns, pub_ns, data in rec.of_schema("qhil.CanFrame"):
-            if topic is not None and ch.topic != topic:
-                continue
-            f = ms.from_mcap_json(ch.schema, data)
-            t = (pub_ns if clock == "source" else log_ns) * 1e-9
+        for t, f in frames:
             logger.on_message_received(can.Message(
-                timestamp=t, arbitration_id=f.arbitration_id, data=f.data, is_fd=f.is_fd, is_extended_id=f.is_extended,
-                bitrate_switch=f.bitrate_switch, error_state_indicator=f.error_state_indicator,
-                is_error_frame=f.is_error_frame, is_remote_frame=f.is_remote_frame, channel=f.channel or None))
-            n += 1
+                timestamp=(t - t0) * 1e-9, arbitration_id=f.arbitration_id, data=f.data, is_fd=f.is_fd,
+                is_extended_id=f.is_extended, bitrate_switch=f.bitrate_switch,
+                error_state_indicator=f.error_state_indicator, is_error_frame=f.is_error_frame,
+                is_remote_frame=f.is_remote_frame, channel=f.channel or None))
     finally:
         logger.stop()
-    return n
+    return len(frames)
+
+
+def export_mavlink(rec: Recording, out: str | Path, clock: str = "log", topic: str | None = None) -> tuple[int, int]:
+    """Write a recording's MAVLink packets (every ``qhil.MavlinkPacket`` channel, or ``topic``) as a tlog:
+    per packet an 8-byte big-endian timestamp in microseconds, then the packet's bytes exactly as recorded,
+    in recorded order (what MAVProxy's ``--logfile`` writes; mavlogdump and MAVExplorer read it).
+    ``clock`` "log": the wall-clock receipt time (which the tlog readers show as dates; the MCAP log time of a
+    ``--log-time receipt`` recording, the publish time of a ``--log-time scenario`` one); "source": scenario time.  Returns (packets written, how many of them do not
+    parse as MAVLink 2 common: written all the same, as on the link).  A record whose JSON does not fit
+    its schema is skipped and counted in the second number too."""
+    import struct
+    from pymavlink.dialects.v20 import common as mavlink
+    if clock not in ("source", "log"):
+        raise ValueError(f"--clock must be source or log, not {clock!r}")
+    n = bad = 0
+    pack = struct.Struct(">Q").pack
+    with open(out, "wb") as f:
+        at = rec.source_at if clock == "source" else rec.receipt_at
+        for ch, *times, data in rec.of_schema("qhil.MavlinkPacket"):
+            if topic is not None and ch.topic != topic:
+                continue
+            try:
+                raw = ms.from_mcap_json(ch.schema, data).raw
+            except ProtocolError:
+                bad += 1
+                continue
+            parser = mavlink.MAVLink(None)
+            parser.robust_parsing = True
+            try:
+                ok = any(m.get_type() != "BAD_DATA" for m in (parser.parse_buffer(raw) or []))
+            except Exception:
+                ok = False
+            bad += not ok
+            f.write(pack(max(times[at - 1], 0) // 1000) + raw)
+            n += 1
+    return n, bad
 
 
 __all__ = ["RunInfo", "run_info", "NavInputs", "decode_inputs", "navigate", "recorded_solutions", "compare",
-           "CheckResult", "check", "bless", "replay_to_buses", "export_can", "quat_angle", "RAW_ZENOH_PREFIX"]
+           "CheckResult", "check", "bless", "replay_to_buses", "export_can", "export_mavlink", "candump_line",
+           "quat_angle", "RAW_ZENOH_PREFIX"]

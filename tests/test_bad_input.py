@@ -110,6 +110,26 @@ def test_a_scenario_value_out_of_range_is_one_line(tmp_path, name):
     assert not (tmp_path / "out").exists()
 
 
+def test_the_scenario_output_rate_is_not_taken_silently_by_the_services(tmp_path):
+    """A scenario's ``[navigator] output_rate_hz`` sets the batch navigator's rows; ``qhil run`` publishes at
+    ``--rate``.  A scenario that changes it gets one line saying which rate the run uses, and the run's
+    solutions come at ``--rate`` (10 Hz by default: 2 s of flight are 20 rows, the count derived from the rate,
+    not read from a run); the shipped scenario, at the default 1 Hz, gets no such line."""
+    (tmp_path / "fast.toml").write_text(ROUTE + "[navigator]\noutput_rate_hz = 50.0\n")
+    p = qhil(["run", "--scenario", "fast.toml", "--duration", "2", "--mavlink", "", "--out", "out"], tmp_path,
+             timeout=120)
+    assert p.returncode == 0, p.stderr
+    notes = [ln for ln in p.stderr.splitlines() if "output_rate_hz" in ln]
+    assert len(notes) == 1 and "50 Hz" in notes[0] and "--rate 10 Hz" in notes[0] and "--rate 50" in notes[0], p.stderr
+    assert len(np.load(tmp_path / "out" / "run_solutions.npz")["t_ns"]) == 2 * 10
+    p = qhil(["run", "--scenario", "fast.toml", "--duration", "2", "--rate", "50", "--mavlink", "", "--out", "o50"],
+             tmp_path, timeout=120)
+    assert p.returncode == 0 and "output_rate_hz" not in p.stderr, p.stderr  # the rates agree: nothing to say
+    assert len(np.load(tmp_path / "o50" / "run_solutions.npz")["t_ns"]) == 2 * 50
+    p = qhil(["run", "--duration", "2", "--mavlink", "", "--out", "o1"], tmp_path, timeout=120)
+    assert p.returncode == 0 and "output_rate_hz" not in p.stderr, p.stderr
+
+
 # -- command-line values, fault files, output paths ----------------------------------------------------------------
 @pytest.mark.parametrize("args, words", [
     (["run", "--checkpoint-period", "-1"], ["--checkpoint-period"]),
@@ -338,7 +358,9 @@ def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its
     """A 100000 s flight (allowed: under the time tag's 78 h) takes minutes to compute before the services start;
     a signal then ends the command at once, cleanly (exit 0, as the README promises) with one line."""
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "--duration", "100000", "--out", "out"],
-                         cwd=tmp_path, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                         cwd=tmp_path, stderr=subprocess.PIPE, text=True,
+                         # a crash in native code is shown with its Python stack (seen once: SIGSEGV on SIGINT)
+                         env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"})
     try:
         time.sleep(4.0)
         assert p.poll() is None
@@ -347,9 +369,9 @@ def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its
         p.wait(10)
         assert time.monotonic() - t0 < 2.0
         err = p.stderr.read()
-        assert "Traceback" not in err
+        assert "Traceback" not in err, err
         assert p.returncode == 0 and err.strip().splitlines() == [
-            "qhil: stopped while computing the flight; nothing was started"]
+            "qhil: stopped while computing the flight; nothing was started"], (p.returncode, err[-3000:])
     finally:
         if p.poll() is None:
             p.kill()

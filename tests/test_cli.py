@@ -80,7 +80,8 @@ SUBCOMMANDS = {"reproduce": "--no-matrix", "benchmark": "--full-study", "sweep":
                "run": "--imu-drop-every", "faults": "--only", "imu": "--framing", "cold-atom": "--fault",
                "altimeter": "--zenoh-listen",
                "router": "--max-wall", "navigator": "--system-id", "record": "--until-done", "recover": "broken",
-               "replay": "--tol-position", "export-can": "--clock"}
+               "replay": "--tol-position", "export-can": "--timestamps",
+               "export-mavlink": "--topic", "view": "--foxglove-allow-remote"}
 
 
 def test_the_entry_point_offers_every_command_and_its_docstring_lists_them():

@@ -49,7 +49,8 @@ COMMANDS = [["navigator", "--can", "virtual:x"], ["navigator", "--can", "virtual
             ["imu", "--can", "virtual:x"], ["imu", "--can", "virtual:x", "--zenoh-listen"],
             ["cold-atom"], ["cold-atom", "--zenoh-listen"], ["altimeter"], ["altimeter", "--zenoh-listen"],
             ["record", "x.mcap"], ["record", "x.mcap", "--zenoh-listen"],
-            ["replay", "x.mcap", "--zenoh", "tcp/127.0.0.1:7447", "--zenoh-listen"], ["router"]]
+            ["replay", "x.mcap", "--zenoh", "tcp/127.0.0.1:7447", "--zenoh-listen"], ["router"],
+            ["view"], ["view", "--zenoh-listen"]]
 
 
 @pytest.mark.parametrize("argv", COMMANDS, ids=[" ".join(a) for a in COMMANDS])

@@ -121,7 +121,7 @@ def test_cantools_decodes_classic_frames_like_qhil(c: ic.ImuCounts) -> None:
 @given(counts_st)
 def test_frames_encoded_by_cantools_decode_in_qhil(c: ic.ImuCounts) -> None:
     db = cantools.database.load_file(str(DBC_PATH))
-    values = {"Seq": c.seq, "TimeTag": c.t_ns, "StatusSpare": c.status >> 8, "Crc32": 0}
+    values = {"Seq": c.seq, "TimeTag": c.t_ns, "StatusSpare": c.status >> 8, "Crc32": 0, "AuthProfile": 0, "Mac": 0}
     values.update({n: (c.status >> b) & 1 for b, n in enumerate(FLAG_NAMES)})
     values.update(zip(("DeltaThetaX", "DeltaThetaY", "DeltaThetaZ"), c.dtheta))
     values.update(zip(("DeltaVelX", "DeltaVelY", "DeltaVelZ"), c.dv))

@@ -2,6 +2,7 @@
 every frame and sample kept as it was, source times, and crash safety under SIGKILL."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -41,7 +42,8 @@ def _wait(pred, timeout=60.0, what="the condition"):
     raise AssertionError(f"waited {timeout} s for {what}; it did not happen")
 
 
-def test_records_every_bus_as_it_was(tmp_path) -> None:
+@pytest.mark.parametrize("log_time", ["scenario", "receipt"])
+def test_records_every_bus_as_it_was(tmp_path, log_time) -> None:
     path = tmp_path / "r.mcap"
     channel = f"virtual:rec-{os.getpid()}-{id(path)}"
     counts = imu_can.ImuCounts(7, 35_000_000, (1, -2, 3), (4, 5, -6), int(imu_can.NOMINAL_STATUS))
@@ -60,7 +62,7 @@ def test_records_every_bus_as_it_was(tmp_path) -> None:
     mav_port = _free_port(socket.SOCK_DGRAM)
     with open_zenoh(None, True) as session, open_can(channel) as tx:
         rec = Recorder(path, session, [("bus0", open_can(channel))], RunOptions(vehicle="t1"), None,
-                       mavlink=f"udpin:127.0.0.1:{mav_port}").start()
+                       mavlink=f"udpin:127.0.0.1:{mav_port}", log_time=log_time).start()
         for m in sent:
             tx.send(m)
         session.put("qhil/t1/altimeter", zm.encode(alt))
@@ -75,23 +77,34 @@ def test_records_every_bus_as_it_was(tmp_path) -> None:
         _wait(lambda: rec.received >= len(sent) + 6, what=f"{len(sent) + 6} messages at the recorder")
         rec.stop()
     r = recording.read(path)
-    frames = [(pt, ms.from_mcap_json("qhil.CanFrame", d)) for _, pt, d in r.of_topic("/can/bus0")]
+    assert r.log_time == log_time == r.metadata["qhil"]["log_time"]
+    assert r.metadata["qhil"]["publish_time"] == ("receipt" if log_time == "scenario" else "scenario")
+    frames = [(pt, ms.from_mcap_json("qhil.CanFrame", d)) for pt, _, d in r.timed("/can/bus0")]
+    # the receipt time is the wall clock, whichever MCAP field holds it
+    assert all(abs(rt - time.time_ns()) < 600e9 for _, rt, _ in r.timed("/can/bus0"))
     assert [(f.arbitration_id, f.data, f.is_fd, f.is_extended) for _, f in frames] == \
         [(m.arbitration_id, bytes(m.data), m.is_fd, m.is_extended_id) for m in sent]
     assert frames[0][1].bitrate_switch and not frames[1][1].bitrate_switch
     # source time: the FD frame's own tag; classic frames 0..4 the previous sample's, frame 5 its own
     assert [pt for pt, _ in frames[:7]] == [35_000_000] * 6 + [40_000_000]
-    alts = r.of_topic("qhil/t1/altimeter")
-    assert len(alts) == 1 and alts[0][1] == 50_000_000
+    alts = r.timed("qhil/t1/altimeter")
+    assert len(alts) == 1 and alts[0][0] == 50_000_000
     assert ms.from_mcap_json("qhil.AltimeterSample", alts[0][2]) == alt
     raw = [ms.from_mcap_json("qhil.ZenohSample", d) for _, _, d in r.of_topic("/zenoh/raw/qhil/t1/altimeter")]
     assert [x["payload"] for x in raw] == [bytes(bad)]
     assert len(r.of_topic("/zenoh/raw/qhil/t1/clock/start")) == 1
     assert not any("elsewhere" in c.topic for c in r.channels.values())
-    assert [pt for _, pt, _ in r.of_topic("/nav/location")] == [60_000_000]
+    assert [pt for pt, _, _ in r.timed("/nav/location")] == [60_000_000]
     pkts = [ms.from_mcap_json("qhil.MavlinkPacket", d) for _, _, d in r.of_topic("/mavlink")]
     assert pkts[0].raw == packet
-    assert r.of_topic("/mavlink")[0][1] == mm.time_boot_ms(sol.t_ns) * 1_000_000
+    assert r.timed("/mavlink")[0][0] == mm.time_boot_ms(sol.t_ns) * 1_000_000
+    # the decoded IMU channel: the FD sample and the classic one (the corrupted FD frame decodes to nothing)
+    imu = [json.loads(d) for _, _, d in r.timed("/imu/bus0")]
+    assert [(d["seq"], d["t_ns"]) for d in imu] == [(7, 35_000_000), (8, 40_000_000)]
+    assert imu[0]["rate"] == [c * imu_can.LSB_DTHETA_RAD / 0.005 for c in (1, -2, 3)]
+    assert imu[0]["specific_force"] == [c * imu_can.LSB_DV_MPS / 0.005 for c in (4, 5, -6)]
+    assert imu[1]["rate"] == [9 * imu_can.LSB_DTHETA_RAD / 0.005] * 3 and imu[0]["dt_s"] == 0.005
+    assert [pt for pt, _, _ in r.timed("/imu/bus0")] == [35_000_000, 40_000_000]
     assert r.metadata["qhil"]["vehicle"] == "t1"
 
 

@@ -329,13 +329,70 @@ echo $? > {out}/nocap.rc
 """
 
 
+CANPLAYER = {"recording": "imu-faults", "gap_ms": 2, "timeout_s": 600}
+"""The can-utils check of :func:`run_checks`: ``qhil export-can recordings/RECORDING.mcap --channel
+vcan0`` on the host (11,877 FD frames for imu-faults), replayed onto the guest's vcan0 by
+``canplayer -t -g GAP_MS`` as is (no interface assignment), received by a python-can listener there.
+Needs ``canplayer`` on the host's root filesystem, which the guest sees (``apt-get install
+can-utils``; absent: the body says so, rc 77)."""
+
+_CAN_LISTENER = """
+import socket, sys, can
+out, n, ready = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+bus = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+bus.socket.setsockopt(socket.SOL_SOCKET, 33, 8 << 20)  # SO_RCVBUFFORCE (root): canplayer outruns a slow guest
+open(ready, "w").close()
+got = []
+while len(got) < n:
+    m = bus.recv(30.0)
+    if m is None:
+        break
+    body = ("#%X" % (m.bitrate_switch | m.error_state_indicator << 1) if m.is_fd else "") + m.data.hex().upper()
+    got.append(("%08X" if m.is_extended_id else "%03X") % m.arbitration_id + "#" + body)
+bus.shutdown()
+open(out, "w").write("".join(x + chr(10) for x in got))
+"""
+
+
+def canplayer_body(out: Path, log: Path, gap_ms: int = CANPLAYER["gap_ms"],
+                   timeout_s: int = CANPLAYER["timeout_s"]) -> str:
+    """Guest commands: a python-can listener on vcan0, then ``canplayer -I LOG -t -g GAP_MS``.
+
+    ``log``: a candump .log exported on the host with ``--channel vcan0``.  Writes into ``out``:
+    ``received.txt`` (one ``ID#DATA`` / ``ID##FDATA`` line per frame received, in order: a test compares
+    it with the log's lines without their timestamp and interface), ``canplayer.rc`` (77: canplayer
+    absent), ``listener.rc``."""
+    listener = out / "listener.py"
+    return f"""cat > {listener} <<'QHIL_EOF'
+{_CAN_LISTENER}
+QHIL_EOF
+if ! command -v canplayer >/dev/null; then echo "SKIP: canplayer not installed (apt-get install can-utils)"; \\
+    echo 77 > {out}/canplayer.rc; else
+n=$(grep -c '^(' {log})
+{_limit(f"{PYTHON} {listener} {out}/received.txt $n {out}/listener.ready", timeout_s)} &
+lpid=$!
+{_wait_for(f"[ -e {out}/listener.ready ]", "CAN listener", 300)}
+{_limit(f"canplayer -I {log} -t -g {gap_ms}", timeout_s)}; echo $? > {out}/canplayer.rc
+wait $lpid; echo $? > {out}/listener.rc
+fi"""
+
+
 GUEST_TIMEOUT_S = 2400
 """Wall seconds one boot running every guest check may take (about 21 minutes on an idle 2-core host
 without KVM, measured: staging 2 min, the equality run 8, the fault run 11)."""
 
 
+def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
+    """``qhil export-can`` of a golden recording into ``log`` as candump text for vcan0, on the host."""
+    r = subprocess.run([sys.executable, "-m", "services.cli", "export-can", str(ROOT / "recordings" / f"{recording}.mcap"),
+                        str(log), "--channel", "vcan0"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        raise RuntimeError(f"export-can for the canplayer check failed: {r.stderr}")
+    return log
+
+
 def run_checks(base: Path, checks: list[str]) -> dict:
-    """Boot one guest that runs ``checks`` (of "vcan", "faults") one after the other, each into
+    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer") one after the other, each into
     ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
     NAME: output directory}.  One boot and one staging for every check of a test session."""
     stage = base / "stage"
@@ -348,8 +405,12 @@ def run_checks(base: Path, checks: list[str]) -> dict:
         d = base / name
         d.mkdir(parents=True, exist_ok=True)
         result[name] = d
-        body = (pipeline_body(d, VCAN["speed"], VCAN["duration_s"], VCAN["seed"]) if name == "vcan"
-                else faults_body(d, **FAULTS))
+        if name == "vcan":
+            body = pipeline_body(d, VCAN["speed"], VCAN["duration_s"], VCAN["seed"])
+        elif name == "canplayer":
+            body = canplayer_body(d, export_candump(d / "in.log"))
+        else:
+            body = faults_body(d, **FAULTS)
         parts.append(f'echo "== check {name} at $(( $(date +%s) - t0 )) s"\n{body}\ntouch {d}/done')
     script = write_script(out, "\n".join(parts) + "\ntrue", stage)
     boot_result = boot(script, base, timeout_s=GUEST_TIMEOUT_S)
