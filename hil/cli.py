@@ -33,17 +33,22 @@ def _benchmark(args) -> int:
     return benchmark.main(args)
 
 
+CALIBRATIONS = ("running", "window", "both")
+"""``--calibration``: :data:`hil.kernel.CAL_MODES` but "none", named here so that the parser imports no numba
+(tests/test_cli.py holds the two equal)."""
+MECHANISATIONS = ("euler", "quaternion")
+"""``--mechanisation``: the keys of :data:`hil.strapdown.MECHANISATIONS`, named here for the same reason."""
+
+
 def _add_reproduce(p: argparse.ArgumentParser) -> None:
-    from hil.kernel import CAL_MODES
-    from hil.strapdown import MECHANISATIONS
     p.add_argument("--out", required=True, help="output directory for results.json, REPORT.md and figures")
     p.add_argument("--realisations", type=int, default=50, help="realisations per case (default 50)")
     p.add_argument("--duration", type=float, default=None, help="flight duration in s (default: to the destination)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--scenario", default=None, help="scenario TOML file or shipped name (default brighton-edinburgh)")
     p.add_argument("--noise-convention", choices=("density", "per-sample"), default="density")
-    p.add_argument("--calibration", choices=[m for m in CAL_MODES if m != "none"], default="both")
-    p.add_argument("--mechanisation", choices=list(MECHANISATIONS), default="euler")
+    p.add_argument("--calibration", choices=CALIBRATIONS, default="both")
+    p.add_argument("--mechanisation", choices=MECHANISATIONS, default="euler")
     p.add_argument("--no-matrix", action="store_true", help="skip the noise-convention x calibration-mode matrix")
     p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     p.set_defaults(func=_reproduce)

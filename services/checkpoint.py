@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.defaults import CHECKPOINT_PERIOD_S
+
 
 MAGIC = b"QHCKPT01"
 VERSION = 4
@@ -52,7 +54,7 @@ VERSION = 4
 STATE_MAX_ABS = (299_792_458.0 * ((1 << 48) - 1) * 1e-9) ** 2
 """Physics: no state value of a run may exceed (speed of light x the 48-bit time tag's 78.19 h)^2 (about 7e27,
 in m^2 for a variance, loosely above any position or velocity): larger, or NaN/inf, is not a state."""
-DEFAULT_PERIOD_S = 1.0
+DEFAULT_PERIOD_S = CHECKPOINT_PERIOD_S
 """Seconds of wall time between checkpoints (``--checkpoint-period``): the most a SIGKILL loses."""
 
 

@@ -676,7 +676,7 @@ def _precheck_checkpoint(args, scn) -> None:
 
 
 def _checkpoint_options(p: argparse.ArgumentParser) -> None:
-    from services.checkpoint import DEFAULT_PERIOD_S
+    from services.defaults import CHECKPOINT_PERIOD_S as DEFAULT_PERIOD_S
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="navigator state file: resume from it if it exists (same scenario and options), and "
                         "rewrite it atomically every --checkpoint-period s; a corrupt or foreign file is an error")
@@ -803,7 +803,8 @@ def _add_router(ro: argparse.ArgumentParser) -> None:
 
 
 def _add_navigator(n: argparse.ArgumentParser) -> None:
-    from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
+    from services.defaults import MAVLINK_COMPONENT_ID as DEFAULT_COMPONENT_ID
+    from services.defaults import MAVLINK_SYSTEM_ID as DEFAULT_SYSTEM_ID
     _common(n)
     n.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     n.add_argument("--mavlink", default=None, help="MAVLink output, e.g. udpout:127.0.0.1:14550")
@@ -850,7 +851,9 @@ def _add_recover(rv: argparse.ArgumentParser) -> None:
 
 
 def _add_replay(rp: argparse.ArgumentParser) -> None:
-    from services.replayer import DEFAULT_TOL_ATTITUDE_RAD, DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS
+    from services.defaults import TOL_ATTITUDE_RAD as DEFAULT_TOL_ATTITUDE_RAD
+    from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
+    from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
     rp.add_argument("file", help="MCAP recording")
     rp.add_argument("--check", action="store_true",
                     help="run the current navigator core over the recorded inputs and compare with the recorded "

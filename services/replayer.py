@@ -52,6 +52,9 @@ from hil.navigator import InitialState, Navigator, Solutions
 from hil.scenario import Scenario, dumps, parse
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
+from services.defaults import TOL_ATTITUDE_RAD as DEFAULT_TOL_ATTITUDE_RAD
+from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
+from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
 from services.gate_io import CanImuDecoder, Collector
 from services.input_gate import InputGate
 from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, Recording, copy_records,
@@ -59,9 +62,6 @@ from services.recording import (RAW_ZENOH_PREFIX, TOPIC_NAV_ERROR, TOPIC_NAV_LOC
 
 MALFORMED = "recording.malformed"
 """Counter of input records that do not parse (an edited or damaged recording): skipped, not fatal."""
-DEFAULT_TOL_POSITION_M = 1e-4
-DEFAULT_TOL_VELOCITY_MPS = 1e-6
-DEFAULT_TOL_ATTITUDE_RAD = 1e-8
 
 
 # ---------------------------------------------------------------------------

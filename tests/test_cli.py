@@ -12,6 +12,7 @@ CASES = ["uncalibrated", "calibrated_perfect", "gyro_only", "accel_only", "misal
          "misalign_0.02deg", "gyro_noise_0.05urad", "gyro_noise_0.10urad", "gyro_noise_0.20urad", "duty_0.3",
          "duty_0.4", "duty_0.5", "freq_0.5hz", "freq_1hz", "freq_2hz", "freq_4hz", "freq_5hz"]
 QHIL = [sys.executable, "-m", "services.cli"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_reproduce_small_run_writes_results_report_and_figures(tmp_path):
@@ -104,6 +105,34 @@ def test_each_command_builds_its_own_options(name, capsys):
     # built as a name only (for ``qhil --help``), a command has no options of its own
     stub = next(a for a in cli.build_parser("")._actions if a.dest == "command").choices[name]
     assert [a.dest for a in stub._actions] == ["help"]
+
+
+HEAVY = ("numba", "scipy", "numpy", "matplotlib", "pymavlink", "zenoh", "foxglove", "can", "cryptography", "pyarrow")
+
+
+@pytest.mark.parametrize("name", [""] + sorted(SUBCOMMANDS))
+def test_help_imports_nothing_heavy(name):
+    """``qhil --help`` and ``qhil COMMAND --help`` build their parser without the heavy packages (what makes
+    start-up slow; the wall time itself is measured by benchmarks/bench_cli_startup.py, not here)."""
+    argv = [name, "--help"] if name else ["--help"]
+    code = ("import sys; from services import cli\n"
+            "try:\n    cli.main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+            f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]", (argv, r.stdout[-300:])
+
+
+def test_option_tables_restated_for_a_fast_parser_equal_their_sources():
+    """The parser's copies of defaults and choices (kept out of heavy modules) equal what they restate."""
+    from hil import cli as core_cli
+    from hil.kernel import CAL_MODES
+    from hil.strapdown import MECHANISATIONS
+    from protocols import mavlink_mapping as mm
+    from services import defaults
+    assert core_cli.CALIBRATIONS == tuple(m for m in CAL_MODES if m != "none")
+    assert core_cli.MECHANISATIONS == tuple(MECHANISATIONS)
+    assert (defaults.MAVLINK_SYSTEM_ID, defaults.MAVLINK_COMPONENT_ID) == (mm.DEFAULT_SYSTEM_ID, mm.DEFAULT_COMPONENT_ID)
 
 
 def test_run_fault_options_are_one_fault_config(tmp_path):

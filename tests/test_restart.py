@@ -327,10 +327,18 @@ def _start(target, *args):
     return t
 
 
+KILLED_SPEED = 5.0
+"""The killed-navigator test's speed factor: 60 s of flight in 12 s of wall."""
+
+
 def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, scn, flight):
     from services.connections import open_can, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
-    options = RunOptions(speed=SPEED, duration_s=DURATION_S)
+    # 5x, not SPEED: the emulators must still be streaming when the second navigator starts, however far
+    # the first lags them on a busy machine (at 20x the 60 s flight ended 3 s of wall in, and a lag of
+    # 2 s at data time 20 s, seen in a full run beside other work, left no emulator alive to resume on)
+    speed = KILLED_SPEED
+    options = RunOptions(speed=speed, duration_s=DURATION_S)
     path = tmp_path / "nav.ckpt"
     channel = f"virtual:restart-{os.getpid()}"
     stop_emu = threading.Event()
@@ -351,7 +359,7 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
             th1.join(10)
             bus1.shutdown()
             arrays, meta = ckpt.read(path)
-            time.sleep(0.5)  # the navigator is down; the emulators stream on (10 s of data)
+            time.sleep(0.5)  # the navigator is down; the emulators stream on (2.5 s of data at 5x)
             assert all(t.is_alive() for t in threads)
             bus2 = open_can(channel)
             nav2 = NavigatorService(scn, options, bus2, session, None, rate_hz=10.0, checkpoint=str(path),
@@ -370,7 +378,7 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
     assert len(set(col.epochs)) == 1  # the restarted navigator re-published the run's own epoch
     assert nav2.restarts == 1 and nav2.counters.c["navigator.restarts"] == 1
     t_gap0, t_gap1 = meta["gate"]["last_imu_t"], nav2.gate.resync_until_ns
-    assert (t_gap1 - t_gap0) > 5e9  # half a second of wall at 20x, less start-up
+    assert (t_gap1 - t_gap0) > 0.5 * speed * 1e9  # the half second of wall the navigator was down, as data time
     assert nav2.counters.c["imu.bridged"] == (t_gap1 - t_gap0) // 5_000_000 - 1
     restarted = [s for s in col.status if s.flags & NavFlags.RESTARTED_FROM_CHECKPOINT]
     assert restarted and "restarted from checkpoint" in restarted[-1].text and "bridged" in restarted[-1].text
