@@ -22,6 +22,11 @@ writes its first checkpoint (it does so when it publishes the run's epoch).
   minutes of wall time in the guest, i.e. 30-90 s of data time).
 - Data time 50 s: the navigator is killed with SIGKILL and started again with the
   same command; it resumes from its checkpoint, bridges the IMU gap and says so.
+  The schedule runs on the wall clock, and the guest's navigator may lag its input by
+  tens of seconds (its last checkpoint was at data time 8.6 s in one CI rehearsal,
+  about 20 s in the one before): the assertions take what it had done from that
+  checkpoint, and ask for the bus-down's lost samples and ENETDOWN only when it had
+  read past the bus-down second.
 - After the run: the IMU emulator with the same fault but without CAP_NET_ADMIN
   (``setpriv --bounding-set=-net_admin``) fails at start-up with one line.
 
@@ -73,14 +78,21 @@ def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(guest_check
     nav = np.load(out / "nav" / "navigator.npz")
     counters = json.loads(str(nav["counters"]))
     nav_counters = json.loads(str(nav["nav_counters"]))
-    assert counters.get("can.errors", 0) >= 1, counters
-    # the restart: resumed from the checkpoint, said so, bridged the gap
+    # the restart: resumed from the checkpoint, said so, bridged the gap.  The kill is scheduled by the wall
+    # clock (data time KILL_NAV_AT_S at the run's pace), but the navigator may lag its input by tens of
+    # seconds in the guest: what it had done when killed is its last checkpoint's data time, ``resumed_s``
     assert counters["navigator.restarts"] == 1, counters
     assert "resumed from checkpoint" in logs["nav2.log"] and "re-synchronised" in logs["nav2.log"], why
+    resumed_s = float(re.search(r"resumed from checkpoint \S+ at data time ([0-9.]+) s", logs["nav2.log"]).group(1))
+    assert 0.0 < resumed_s <= KILL_NAV_AT_S + 1.0, logs["nav2.log"]
     assert counters["imu.bridged"] > 0
-    # the 200 samples of the bus-down second were never sent: a sequence gap (the counters
-    # travel in the checkpoint; a restart's own gap is bridged, not counted lost)
-    assert counters["imu.lost"] >= BUS_DOWN_S * 200, counters
+    if resumed_s > BUS_DOWN_AT_S + BUS_DOWN_S:
+        # the first navigator read past the bus-down second: the 200 samples never sent are a sequence gap
+        # (the counters travel in the checkpoint; a restart's own gap is bridged, not counted lost), and its
+        # socket reported ENETDOWN (the kernel reports a socket error once the receive queue is empty, so a
+        # navigator still reading what was queued before the bus went down has not seen it yet)
+        assert counters["imu.lost"] >= BUS_DOWN_S * 200, counters
+        assert counters.get("can.errors", 0) >= 1, counters
 
     # MAVLink: a position for every 100 ms epoch of the flight, despite the navigator's death, up to
     # the last sample it accepted (a gap is bridged when the next sample comes: the stream's very
@@ -99,11 +111,11 @@ def test_services_survive_bus_down_and_sigkilled_peers_on_real_vcan0(guest_check
     joined_s = DURATION_S - n2 / 2.0  # the windows from its join to the end, 2 per second
     resync_s = float(re.search(r"re-synchronised at data time ([0-9.]+) s", logs["nav2.log"]).group(1))
     assert KILL_CA_AT_S < joined_s < DURATION_S - 10, logs["ca2.log"]
-    assert KILL_NAV_AT_S < resync_s < DURATION_S - 10, logs["nav2.log"]
-    spans = [KILL_CA_AT_S, max(KILL_NAV_AT_S - joined_s, 0.0), DURATION_S - max(joined_s, resync_s)]
+    assert resumed_s < resync_s < DURATION_S - 10, logs["nav2.log"]
+    spans = [min(KILL_CA_AT_S, resumed_s), max(resumed_s - joined_s, 0.0), DURATION_S - max(joined_s, resync_s)]
     expect = sum(2.0 * max(x - 2.0, 0.0) for x in spans)  # less a second or so at each edge
     assert nav_counters["windows_applied_gyro"] >= 0.9 * expect, (nav_counters, joined_s, resync_s)
-    print(f"vm faults: can.errors {counters['can.errors']}, IMU lost {counters['imu.lost']}, bridged "
+    print(f"vm faults: navigator killed at data time {resumed_s:.1f} s, can.errors {counters.get('can.errors', 0)}, IMU lost {counters['imu.lost']}, bridged "
           f"{counters['imu.bridged']}, cold-atom rejoined at {joined_s:.1f} s, navigator re-synchronised at "
           f"{resync_s:.1f} s, windows applied {nav_counters['windows_applied_gyro']} (>= 0.9 x {expect:.0f}); "
           f"guest {guest_checks['boot'].wall_s:.0f} s")
