@@ -95,12 +95,7 @@ def drain_receiver(proc) -> None:
     try:
         _, err = proc.communicate(timeout=RX_DRAIN_S)
     except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.communicate(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+        stop_receiver(proc)
         pytest.fail(f"TIMEOUT: the MAVLink receiver still reading {RX_DRAIN_S:.0f} s after the navigator finished")
     assert proc.returncode == 0, err
 
