@@ -140,12 +140,12 @@ def _check_paths(args) -> None:
         elif args.command == "replay":
             check_output_file(args.out, "--out")
     if get("record") is not None:
-        check_output_file(args.record, "--record")
+        check_output_file(args.record, "--record", make_parents=True)  # the recorder makes its directory
         _check_not_there(args.record, "--record", args)
     if get("checkpoint") is not None:
         check_output_file(args.checkpoint, "--checkpoint")
     if args.command == "record":
-        check_output_file(args.file, "record: file")
+        check_output_file(args.file, "record: file", make_parents=True)
         _check_not_there(args.file, "record: file", args)
 
 

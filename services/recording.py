@@ -184,9 +184,11 @@ def check_readable(path: str | Path, what: str = "recording") -> Path:
     return p
 
 
-def check_output_file(path: str | Path, option: str) -> Path:
+def check_output_file(path: str | Path, option: str, make_parents: bool = False) -> Path:
     """``path`` can be written as a file: not a directory or a special file, in an existing directory where a
-    file can be created (probed, so /proc and read-only places are refused); else one-line ValueError."""
+    file can be created (probed, so /proc and read-only places are refused); else one-line ValueError.
+    ``make_parents``: the writer creates missing directories (the recorder does), so a missing parent is
+    fine when it can be made (:func:`check_output_dir`'s rule; nothing is created here)."""
     p = Path(path)
     if not str(path):
         raise ValueError(f"{option} '': give a file name")
@@ -196,6 +198,9 @@ def check_output_file(path: str | Path, option: str) -> Path:
         raise ValueError(f"{option} {p}: exists and is not a regular file")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
+        if make_parents and not parent.exists():
+            check_output_dir(parent, option)
+            return p
         raise ValueError(f"{option} {p}: directory {parent} does not exist")
     _probe_writable(parent, f".{p.name}.{os.getpid()}.probe", option, p)
     return p

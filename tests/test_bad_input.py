@@ -110,6 +110,17 @@ def test_a_scenario_value_out_of_range_is_one_line(tmp_path, name):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_recording_into_a_directory_not_yet_made_is_made_there(tmp_path):
+    """The README's main command on a fresh clone records into out/run/, which does not exist yet: the
+    recorder makes it (it is probed first, so an impossible one is still a one-line error)."""
+    p = qhil(["run", "--duration", "2", "--mavlink", "", "--record", "new/sub/run.mcap", "--out", "o"], tmp_path,
+             timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "new" / "sub" / "run.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n"  # the MCAP magic
+    one_line_error(qhil(["run", "--duration", "2", "--record", "/proc/qhil-no/run.mcap", "--out", "o2"], tmp_path),
+                   "--record", "/proc")
+
+
 def test_the_scenario_output_rate_is_not_taken_silently_by_the_services(tmp_path):
     """A scenario's ``[navigator] output_rate_hz`` sets the batch navigator's rows; ``qhil run`` publishes at
     ``--rate``.  A scenario that changes it gets one line saying which rate the run uses, and the run's
