@@ -24,6 +24,11 @@ using the samples, selected by bits of ``cal_mode``:
   equals the cold-atom one (the toolbox's ConceptQuantumFusion).
 - RUNNING | WINDOW ("both"): re-integration inside windows, the running
   estimate in the dead time.
+- EKF | WINDOW ("ekf", and "bound" = the same told the true errors): the Kalman
+  filter of :mod:`hil.estimator` (biases, the cold-atom sensor's misalignment,
+  scale factors and non-orthogonalities) updated from each window, the window
+  re-integrated onto the cold-atom integral turned into body axes with the
+  estimated misalignment, and A (raw - b dt) applied in the dead time.
 
 Arrays (all float64 unless stated):
     nav   strapdown state (see :mod:`hil.strapdown`), updated in place
@@ -32,7 +37,9 @@ Arrays (all float64 unless stated):
           [NEXT_OUT_NS] the next solution epoch (ns)
     cal   calibration state [BIAS 0..5] estimates (rad/s x3, m/s^2 x3),
           [PVAR 6..11] their variances, [T_LAST] time of the last update (s),
-          [LAST_ALT_H] height of the last fix (m), counters from [N_APPLIED]
+          [LAST_ALT_H] height of the last fix (m), counters from [N_APPLIED],
+          the EKF modes' filter from [EKF0] (:mod:`hil.estimator`'s ``ekf`` array;
+          [BIAS] and [PVAR] then mirror its biases and their variances)
     calp  calibration parameters: [MODE], [SENSORS], [VAR_INC 2..7] noise
           variance of one increment at dt_nom (rad^2, (m/s)^2), [Q 8..13]
           process noise (units^2/s)
@@ -49,11 +56,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hil import estimator as est
 from hil import strapdown as sd
 
 RUNNING = 1
 WINDOW = 2
-CAL_MODES = {"none": 0, "running": RUNNING, "window": WINDOW, "both": RUNNING | WINDOW}
+EKF = 4
+CAL_MODES = {"none": 0, "running": RUNNING, "window": WINDOW, "both": RUNNING | WINDOW,
+             "ekf": EKF | WINDOW, "bound": EKF | WINDOW}
 GYRO = 1
 ACCEL = 2
 CAL_SENSORS = {"none": 0, "gyro": GYRO, "accel": ACCEL, "both": GYRO | ACCEL}
@@ -63,7 +73,8 @@ CLOCK_SIZE = 4
 
 BIAS, PVAR, T_LAST, LAST_ALT_H = 0, 6, 12, 13
 N_APPLIED_G, N_APPLIED_A, N_NULL_G, N_NULL_A, N_MISSED, N_ALT = 14, 15, 16, 17, 18, 19
-CAL_SIZE = 20
+EKF0 = 20
+CAL_SIZE = EKF0 + est.SIZE
 
 P_MODE, P_SENSORS, P_VAR_INC, P_Q = 0, 1, 2, 8
 CALP_SIZE = 14
@@ -170,6 +181,47 @@ def _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
     return any_used
 
 
+@njit(cache=True)
+def _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
+    """As :func:`_update_filter`, for the EKF modes (:mod:`hil.estimator`): the filter's update from
+    the window's valid instruments, then ``zk`` = (classical - R(delta)^-1 cold-atom) / T on their
+    axes (rad/s, m/s^2), the per-axis correction that re-integrates the window onto the cold-atom
+    integral seen in the body axes.  ``cal[BIAS]``/``cal[PVAR]`` mirror the filter's biases and
+    their variances."""
+    tw = (t1 - t0) * 1e-9
+    y = np.zeros(6)
+    var = np.zeros(6)
+    any_used = False
+    for s in range(2):
+        if not sensors & (GYRO if s == 0 else ACCEL):
+            continue
+        if win[k, W_VALID_G + s] < 0.5:
+            cal[N_NULL_G + s] += 1.0
+            continue
+        cal[N_APPLIED_G + s] += 1.0
+        any_used = True
+        for a in range(3):
+            j = 3 * s + a
+            use[j] = 1.0
+            y[j] = win[k, W_GYRO + j]
+            sig = win[k, W_SIG_G + j] * tw
+            var[j] = var_cls[j] + sig * sig
+    if not any_used:
+        return False
+    ekf = cal[EKF0:]
+    est.predict(ekf, calp[P_Q:P_Q + 6], max(t1 * 1e-9 - cal[T_LAST], 0.0))
+    est.update(ekf, zk, y, var, tw, use)
+    cal[T_LAST] = t1 * 1e-9
+    body = np.zeros(6)
+    est.body_integral(ekf, y, body)
+    for j in range(6):
+        if use[j] > 0.0:
+            zk[j] = (zk[j] - body[j]) / tw
+        cal[BIAS + j] = ekf[est.X + j]
+        cal[PVAR + j] = ekf[est.P + j * est.NX + j]
+    return True
+
+
 @njit(cache=True, inline="always")
 def late_window_ok(mode, t0, t1, hist_t):
     """Whether a window [t0, t1] that starts before the state's time can still be applied exactly.
@@ -215,6 +267,10 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     var_cls = np.zeros(6)
     use = np.zeros(6)
     bias_used = np.zeros(6)
+    applied_used = np.zeros(est.APPLIED_SIZE)
+    run_th = np.zeros(3)
+    run_dv = np.zeros(3)
+    ekf_applied = EKF0 + est.APPLIED
     # Windows that started before this block, applied from the history where it holds them.
     while k < len(win_t0) and win_t0[k] < clock[T_NS]:
         if not late_window_ok(mode, win_t0[k], win_t1[k], hist_t):
@@ -251,9 +307,12 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
             snap_o = o
             zk[:] = 0.0
             var_cls[:] = 0.0
-        for j in range(3):
-            dth[j] = imu[i, j] - _correction(mode, sensors, j, cal[BIAS + j], dt)
-            dvv[j] = imu[i, 3 + j] - _correction(mode, sensors, 3 + j, cal[BIAS + 3 + j], dt)
+        if mode & EKF:
+            est.correct(cal, ekf_applied, imu, i, dt, dth, dvv)
+        else:
+            for j in range(3):
+                dth[j] = imu[i, j] - _correction(mode, sensors, j, cal[BIAS + j], dt)
+                dvv[j] = imu[i, 3 + j] - _correction(mode, sensors, 3 + j, cal[BIAS + 3 + j], dt)
         ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, t_end, dth, dvv, dt,
                          out_period_ns, out_t, out, o)
         if not (in_window and t_end >= win_t1[k]):
@@ -264,7 +323,11 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
             use[j] = 0.0
             bias_used[j] = cal[BIAS + j]
         _accumulate(zk, var_cls, calp, t0, t1, snap_clock[T_NS], imu_t, imu, first, i + 1)
-        any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
+        if mode & EKF:
+            applied_used[:] = cal[ekf_applied:ekf_applied + est.APPLIED_SIZE]
+            any_used = _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
+        else:
+            any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
         if any_used and mode & WINDOW:
             # Re-integrate the window from its start with its own bias sample removed.
             nav[:] = snap_nav
@@ -279,6 +342,22 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
                 if dtq <= 0.0:
                     continue
                 ov = max(min(te, t1) - max(ts, t0), 0) * 1e-9
+                if mode & EKF:
+                    # the dead-time model on the part outside the window, the window's own
+                    # correction inside it
+                    est.correct(applied_used, 0, imu, q, dtq, run_th, run_dv)
+                    out_frac = (dtq - ov) / dtq
+                    for j in range(6):
+                        raw = imu[q, j]
+                        run = run_th[j] if j < 3 else run_dv[j - 3]
+                        c = raw - run if use[j] <= 0.0 else zk[j] * ov + (raw - run) * out_frac
+                        if j < 3:
+                            dth[j] = raw - c
+                        else:
+                            dvv[j - 3] = raw - c
+                    ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, te, dth, dvv, dtq,
+                                     out_period_ns, out_t, out, o)
+                    continue
                 for j in range(6):
                     if use[j] > 0.0:
                         c = zk[j] * ov + _correction(mode, sensors, j, bias_used[j], dtq - ov)

@@ -28,7 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from hil import earth
+from hil import estimator as est
 from hil.cold_atom import ColdAtomConfig, observe
+from hil.imu_model import ImuErrors, grade
 from hil.flight import STREAMS, Flight, altitude, initial_state, realisation_rngs  # noqa: F401 (re-exported)
 from hil.navigator import Navigator, NavigatorConfig
 from hil.scenario import Scenario
@@ -62,22 +64,45 @@ class CaseResult:
 
 def navigate(flight: Flight, case: Case, imu: np.ndarray, alt_h: np.ndarray, rngs_factory):
     """Run one realisation of one case; returns (solutions, navigator)."""
+    nav, cam = prepare(flight, case, rngs_factory)
+    return nav.run(flight.imu_t, imu, cam, flight.alt_t, alt_h), nav
+
+
+def prepare(flight: Flight, case: Case, rngs_factory):
+    """The navigator of one realisation of one case and its cold-atom measurements (None when
+    uncalibrated).  A ``bound`` case's navigator is told the realisation's true IMU errors and
+    misalignment (redrawn from the same streams the IMU and the cold-atom sensor drew them from)."""
     nav = Navigator(case.navigator, flight.initial)
     cam = None
     if case.cold_atom is not None and case.navigator.calibration != "none":
         rngs = rngs_factory()
         misalignment = case.cold_atom.draw_misalignment(rngs["misalignment"])
         cam = observe(case.cold_atom, flight.windows(case.cold_atom), misalignment, rngs["cold_atom_noise"])
-    return nav.run(flight.imu_t, imu, cam, flight.alt_t, alt_h), nav
+        if case.navigator.calibration == "bound":
+            nav.know_errors(true_state(case, rngs_factory))
+    return nav, cam
+
+
+def true_state(case: Case, rngs_factory) -> np.ndarray:
+    """The realisation's true errors as the ``ekf`` filter's state (:func:`hil.estimator.state_of_errors`):
+    the classical IMU's (the draw of :meth:`hil.flight.Flight.measured_imu`) and the cold-atom sensor's
+    misalignment (that of :func:`prepare`), from fresh copies of the realisation's streams."""
+    rngs = rngs_factory()
+    errors = ImuErrors.draw(grade(case.navigator.imu_grade), rngs["imu_errors"])
+    misalignment = case.cold_atom.draw_misalignment(rngs["misalignment"]) if case.cold_atom else np.eye(3)
+    return est.state_of_errors(errors.gyro_bias, errors.accel_bias, misalignment, errors.gyro_matrix,
+                               errors.accel_matrix)
 
 
 def run_key(case: Case) -> tuple:
     """What a case's navigation run depends on besides the flight and the seed: cases with equal keys
     give the same result and are navigated once.  Uncalibrated runs ignore the cold-atom sensor, the
-    sensors to calibrate and the bias filter's process noise, so all of them share one key."""
+    sensors to calibrate, the bias filter's process noise and the misalignment prior, so all of them
+    share one key."""
     nav = case.navigator
     if nav.calibration == "none":
-        nav = dataclasses.replace(nav, calibrate="both", gyro_bias_walk=0.0, accel_bias_walk=0.0)
+        nav = dataclasses.replace(nav, calibrate="both", gyro_bias_walk=0.0, accel_bias_walk=0.0,
+                                  misalignment_sigma_deg=None)
         return (nav, None, case.altimeter_noise_m)
     return (nav, case.cold_atom, case.altimeter_noise_m)
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hil import estimator as est
 from hil import kernel as kn
 from hil import strapdown as sd
 from hil.imu_model import NOISE_CONVENTIONS, grade, increment_sigma
@@ -31,13 +32,20 @@ class NavigatorConfig:
     """How the navigator integrates and calibrates.
 
     mechanisation: "quaternion" (default, coning/sculling) or "euler" (the paper's eqs. 5-11);
-    calibration: "none", "running", "window" or "both" (see :mod:`hil.kernel`);
+    calibration: "none", "running", "window" or "both" (see :mod:`hil.kernel`), "ekf" (the
+    Kalman filter of the IMU's errors and the cold-atom sensor's misalignment, :mod:`hil.estimator`)
+    or "bound" (the same filter told the realisation's true errors, :meth:`Navigator.know_errors`:
+    the bound no estimator beats but by noise);
     calibrate: which sensors the cold-atom data calibrate: "gyro", "accel" or "both";
     imu_grade / noise_convention: the classical IMU's datasheet, which sets the
     filter's prior (bias sigma^2) and the noise it expects in a window;
     imu_rate_hz: nominal increment rate; gyro_bias_walk rad/s/sqrt(s) and
     accel_bias_walk m/s^2/sqrt(s): random-walk process noise of the bias filter
-    (0 = constant biases, the paper's model); output_rate_hz: solution rows per second.
+    (0 = constant biases, the paper's model); output_rate_hz: solution rows per second;
+    misalignment_sigma_deg: the ``ekf`` filter's prior 1-sigma of each angle of the cold-atom
+    sensor's misalignment (deg: the installation's tolerance; 0 = known to be aligned; None = the
+    scenario's ``cold_atom.misalignment_deg``, the tolerance its realisations are drawn with, which
+    :meth:`hil.scenario.Scenario.navigator_config` fills in; 0 where no scenario does).
     """
     mechanisation: str = "quaternion"
     calibration: str = "running"
@@ -48,6 +56,7 @@ class NavigatorConfig:
     gyro_bias_walk: float = 0.0
     accel_bias_walk: float = 0.0
     output_rate_hz: float = 1.0
+    misalignment_sigma_deg: float | None = None
 
     def __post_init__(self):
         checks = (("mechanisation", sd.MECHANISATIONS), ("calibration", kn.CAL_MODES),
@@ -58,6 +67,14 @@ class NavigatorConfig:
         grade(self.imu_grade)
         if not self.output_rate_hz > 0 or not self.imu_rate_hz > 0:
             raise ValueError("navigator.output_rate_hz and imu_rate_hz must be > 0")
+        m = self.misalignment_sigma_deg
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float)) or not m >= 0):
+            raise ValueError(f"navigator.misalignment_sigma_deg must be >= 0; got {self.misalignment_sigma_deg!r}")
+
+    @property
+    def uses_estimator(self) -> bool:
+        """Whether the calibration is the Kalman filter of :mod:`hil.estimator` (``ekf``, ``bound``)."""
+        return bool(kn.CAL_MODES[self.calibration] & kn.EKF)
 
 
 @dataclass
@@ -137,6 +154,10 @@ class Navigator:
         self.cal[kn.PVAR:kn.PVAR + 3] = g.gyro_bias ** 2
         self.cal[kn.PVAR + 3:kn.PVAR + 6] = g.accel_bias ** 2
         self.cal[kn.T_LAST] = initial.t_ns * 1e-9
+        if config.uses_estimator:
+            sigma = est.prior_sigma(g.gyro_bias, g.accel_bias, np.radians(config.misalignment_sigma_deg or 0.0),
+                                    g.gyro_scale, g.gyro_nonorthogonality, g.accel_scale, g.accel_nonorthogonality)
+            self.cal[kn.EKF0:] = est.new_state(np.zeros(est.NX), sigma)
         self.calp = np.zeros(kn.CALP_SIZE)
         self.calp[kn.P_MODE] = kn.CAL_MODES[config.calibration]
         self.calp[kn.P_SENSORS] = kn.CAL_SENSORS[config.calibrate]
@@ -166,6 +187,36 @@ class Navigator:
     def bias_variance(self) -> np.ndarray:
         """Variances of the bias estimates: gyro ((rad/s)^2) x3, accel ((m/s^2)^2) x3."""
         return self.cal[kn.PVAR:kn.PVAR + 6].copy()
+
+    @property
+    def estimator_state(self) -> np.ndarray:
+        """The ``ekf`` filter's state (27,; :mod:`hil.estimator`: biases, misalignment rad, M)."""
+        return self.cal[kn.EKF0 + est.X:kn.EKF0 + est.X + est.NX].copy()
+
+    @property
+    def estimator_covariance(self) -> np.ndarray:
+        """The ``ekf`` filter's covariance (27, 27), in the state's units squared."""
+        return self.cal[kn.EKF0 + est.P:kn.EKF0 + est.P + est.NX * est.NX].reshape(est.NX, est.NX).copy()
+
+    @property
+    def misalignment_estimate(self) -> np.ndarray:
+        """Estimated misalignment of the cold-atom sensor (roll, pitch, yaw of eq. 14, rad); zeros
+        unless the calibration is ``ekf`` or ``bound``."""
+        return self.estimator_state[est.MIS:est.MIS + 3]
+
+    @property
+    def misalignment_variance(self) -> np.ndarray:
+        """Variances (rad^2) of :attr:`misalignment_estimate`."""
+        return np.diag(self.estimator_covariance)[est.MIS:est.MIS + 3].copy()
+
+    def know_errors(self, truth: np.ndarray) -> None:
+        """Give the ``ekf``/``bound`` filter a realisation's true errors (27,: :func:`hil.estimator.state_of_errors`)
+        with no uncertainty: it then only removes them, so the result is limited by noise alone."""
+        if not self.config.uses_estimator:
+            raise ValueError("know_errors needs calibration 'ekf' or 'bound'")
+        self.cal[kn.EKF0:] = est.new_state(np.asarray(truth, float), np.zeros(est.NX))
+        self.cal[kn.BIAS:kn.BIAS + 6] = truth[:6]
+        self.cal[kn.PVAR:kn.PVAR + 6] = 0.0
 
     @property
     def counters(self) -> dict[str, int]:

@@ -78,6 +78,8 @@ class Scenario:
         """The navigator configuration with the IMU's datasheet filled in, plus ``changes``."""
         fill = {"imu_grade": self.imu.grade, "noise_convention": self.imu.noise_convention,
                 "imu_rate_hz": self.imu.rate_hz}
+        if self.navigator.misalignment_sigma_deg is None:
+            fill["misalignment_sigma_deg"] = self.cold_atom.misalignment_deg
         return dataclasses.replace(self.navigator, **{**fill, **changes})
 
 
@@ -171,7 +173,8 @@ def _toml_value(v) -> str:
 
 
 def dumps(s: Scenario) -> str:
-    """TOML text of a scenario, every field written, such that ``parse(tomllib.loads(dumps(s))) == s``.
+    """TOML text of a scenario, every field written (but those left unset, None, which TOML cannot
+    hold and the parser takes as unset), such that ``parse(tomllib.loads(dumps(s))) == s``.
 
     Floats are written with ``repr`` (shortest round-trip form), so no value
     changes on the way.  Recordings store this text in their metadata.
@@ -183,7 +186,7 @@ def dumps(s: Scenario) -> str:
         part = getattr(s, name)
         lines += ["", f"[{name}]"]
         lines += [f"{f.name} = {_toml_value(getattr(part, f.name))}" for f in dataclasses.fields(part)
-                  if f.name != "manoeuvres"]
+                  if f.name != "manoeuvres" and getattr(part, f.name) is not None]
         for m in getattr(part, "manoeuvres", ()):
             lines += ["", "[[route.manoeuvres]]"]
             lines += [f"{f.name} = {_toml_value(getattr(m, f.name))}" for f in dataclasses.fields(m)]

@@ -30,15 +30,17 @@ point.  A key is ``SECTION.FIELD`` of a scenario file (:mod:`hil.scenario`):
 ``route.*`` (not manoeuvres: give them in a scenario file and sweep
 ``scenario``), ``imu.*`` (grade, rate_hz, noise_convention: the navigator is
 told the IMU's datasheet), ``cold_atom.*``, ``altimeter.*``, ``navigator.*``
-(mechanisation, calibration: "none" is the uncalibrated case, calibrate,
-gyro_bias_walk, accel_bias_walk, output_rate_hz); plus ``scenario`` (the base
+(mechanisation, calibration: "none" is the uncalibrated case, "ekf" the Kalman filter of
+:mod:`hil.estimator` and "bound" that filter told each realisation's true errors, calibrate,
+gyro_bias_walk, accel_bias_walk, output_rate_hz, misalignment_sigma_deg); plus ``scenario`` (the base
 scenario, e.g. to sweep the route) and ``duration_s`` (s; 0 = to the
 destination).  Keys may be written as TOML dotted keys or quoted.
 
 An unknown section or key, a value of the wrong type, an empty axis or a value
 the scenario refuses is a :class:`SweepError` whose one line names the file, the
 place and the key.  Shipped sweeps live in ``hil/scenarios/NAME.sweep.toml``
-(``paper-study``: Wright et al. 2022, Sections 5.1-5.4 and the convention matrix).
+(``paper-study``: Wright et al. 2022, Sections 5.1-5.4 and the convention matrix;
+``estimator-study``: issue 12's misalignment study, with every case's ratio to its bound).
 """
 from __future__ import annotations
 

@@ -36,7 +36,24 @@ def _case_stats(sweep, rows, curves) -> list[dict]:
                       "final_std": float(std[-1]), "max_mean": float(mean.max()),
                       "mean_of_max": float(rows["max_error_m"][sel].mean()), "n": int(sel.sum()),
                       "params": {k: sweep_mod.value_of(sc, k) for k in sweep.swept}})
+    _add_bound_ratios(stats)
     return stats
+
+
+BOUND_KEY = "navigator.calibration"
+
+
+def _add_bound_ratios(stats: list[dict]) -> None:
+    """Where the calibration is swept and ``bound`` is among its values (the filter told each
+    realisation's true errors: :mod:`hil.estimator`), each case's final and largest mean error as a
+    ratio to the bound case with the same other parameters (``final_ratio``, ``max_ratio``)."""
+    def others(s):
+        return tuple(sorted((k, repr(v)) for k, v in s["params"].items() if k != BOUND_KEY))
+    bounds = {others(s): s for s in stats if s["params"].get(BOUND_KEY) == "bound"}
+    for s in stats:
+        b = bounds.get(others(s)) if BOUND_KEY in s["params"] else None
+        if b is not None and b["final_mean"] > 0 and b["max_mean"] > 0:
+            s["final_ratio"], s["max_ratio"] = s["final_mean"] / b["final_mean"], s["max_mean"] / b["max_mean"]
 
 
 def _axes(sweep) -> dict:
@@ -127,12 +144,16 @@ def summary_md(sweep, stats, figs: list[str]) -> str:
               "(mean and std of the horizontal error against time per case)", "",
               "## Cases", ""]
     keys = list(sweep.swept)
+    ratios = any("final_ratio" in s for s in stats)
     head = ["case", *keys, "final mean error (m)", "std (m)", "largest mean error (m)", "mean of largest (m)"]
+    head += ["final / bound", "largest / bound"] if ratios else []
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in stats:
-        lines.append("| " + " | ".join([s["name"], *(_fmt(s["params"][k]) for k in keys),
-                                         f"{s['final_mean']:.1f}", f"{s['final_std']:.1f}",
-                                         f"{s['max_mean']:.1f}", f"{s['mean_of_max']:.1f}"]) + " |")
+        cells = [s["name"], *(_fmt(s["params"][k]) for k in keys), f"{s['final_mean']:.1f}", f"{s['final_std']:.1f}",
+                 f"{s['max_mean']:.1f}", f"{s['mean_of_max']:.1f}"]
+        if ratios:
+            cells += [f"{s['final_ratio']:.3f}", f"{s['max_ratio']:.3f}"] if "final_ratio" in s else ["", ""]
+        lines.append("| " + " | ".join(cells) + " |")
     grid = [k for k, v in sweep.axes.items() if len(v) >= 2]
     if len(grid) >= 2:
         a, b = grid[0], grid[1]

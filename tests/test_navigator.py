@@ -17,12 +17,12 @@ def _sensors(short_flight, rng):
     return imu, cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 60.0, np.eye(3), rng)
 
 
-@pytest.mark.parametrize("mode", ["running", "window", "both"])
+@pytest.mark.parametrize("mode", ["running", "window", "both", "ekf"])
 def test_streaming_in_random_blocks_equals_batch(short_flight, mode):
     rng = np.random.default_rng(21)
     imu, cam = _sensors(short_flight, rng)
     n = 12_000  # the first 60 s
-    conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0)
+    conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0, misalignment_sigma_deg=0.02)
     alt_t, alt_h = short_flight.alt_t[:600], short_flight.alt_h[:600]
     batch = Navigator(conf, short_flight.initial).run(short_flight.imu_t[:n], imu[:n], cam, alt_t, alt_h)
 
