@@ -1,7 +1,7 @@
 """The navigation core's subcommands of ``qhil``: ``reproduce``, ``benchmark`` and ``sweep``.
 
     qhil reproduce --out DIR [--realisations N] [--duration SECONDS] [--seed N]
-                   [--noise-convention density|per-sample] [--calibration running|window|both]
+                   [--noise-convention density|per-sample] [--calibration running|window|both|ekf|bound]
                    [--mechanisation euler|quaternion] [--scenario FILE] [--no-matrix] [--workers N]
     qhil benchmark [--realisations N] [--full-study]
     qhil sweep ...   a sweep file of cases x realisations (options: hil/sweep_cli.py)
@@ -33,7 +33,7 @@ def _benchmark(args) -> int:
     return benchmark.main(args)
 
 
-CALIBRATIONS = ("running", "window", "both")
+CALIBRATIONS = ("running", "window", "both", "ekf", "bound")
 """``--calibration``: :data:`hil.kernel.CAL_MODES` but "none", named here so that the parser imports no numba
 (tests/test_cli.py holds the two equal)."""
 MECHANISATIONS = ("euler", "quaternion")

@@ -41,14 +41,21 @@ class HorizontalErrorModel:
         f[2, 1], f[2, 4] = 1.0 / r, 1.0
         q = np.zeros((5, 5))
         q[1, 1], q[2, 2] = vrw ** 2, arw ** 2
-        vl = np.zeros((10, 10))
-        vl[:5, :5], vl[:5, 5:], vl[5:, 5:] = -f, q, f.T
-        e = expm(vl * step_s)
-        self.phi = e[5:, 5:].T
-        self.qd = self.phi @ e[:5, 5:]
+        self._f, self._q = f, q
+        self.phi, self.qd = self._discrete(step_s)
+        self._partial: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.step_s = step_s
         self.p = np.diag([0.0, 0.0, 0.0, accel_bias ** 2, gyro_bias ** 2])
         self.t_s = 0.0
+        self._p_at = self.p
+
+    def _discrete(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """Transition matrix and noise covariance over ``tau`` s (Van Loan)."""
+        vl = np.zeros((10, 10))
+        vl[:5, :5], vl[:5, 5:], vl[5:, 5:] = -self._f, self._q, self._f.T
+        e = expm(vl * tau)
+        phi = e[5:, 5:].T
+        return phi, phi @ e[:5, 5:]
 
     def set_bias_variances(self, accel_var: float, gyro_var: float) -> None:
         """Replace the bias variances (m^2/s^4, rad^2/s^2) by the calibration filter's."""
@@ -58,16 +65,28 @@ class HorizontalErrorModel:
         self.p[:, 3:] *= scale[None, :]
 
     def advance(self, t_s: float) -> float:
-        """Propagate to time ``t_s`` (s) in whole steps; returns the horizontal 1-sigma (m)."""
+        """Propagate to time ``t_s`` (s): in whole steps, then the covariance at ``t_s`` itself from the
+        last whole step (the part step's matrices cached by its length in ns); returns the horizontal
+        1-sigma (m) at ``t_s``."""
         while self.t_s + self.step_s <= t_s + 1e-9:
             self.p = self.phi @ self.p @ self.phi.T + self.qd
             self.t_s += self.step_s
+        tau_ns = int(round((t_s - self.t_s) * 1e9))
+        if tau_ns <= 0:
+            self._p_at = self.p
+        else:
+            if tau_ns not in self._partial:
+                if len(self._partial) > 1000:
+                    self._partial.clear()
+                self._partial[tau_ns] = self._discrete(tau_ns * 1e-9)
+            phi, qd = self._partial[tau_ns]
+            self._p_at = phi @ self.p @ phi.T + qd
         return self.horizontal_sigma()
 
     def horizontal_sigma(self) -> float:
-        """sqrt(sigma_N^2 + sigma_E^2) of position (m)."""
-        return float(np.sqrt(2.0 * self.p[0, 0]))
+        """sqrt(sigma_N^2 + sigma_E^2) of position (m), at the time of the last :meth:`advance`."""
+        return float(np.sqrt(2.0 * self._p_at[0, 0]))
 
     def horizontal_speed_sigma(self) -> float:
         """sqrt(sigma_vN^2 + sigma_vE^2) of velocity (m/s), at the time of the last :meth:`advance`."""
-        return float(np.sqrt(2.0 * self.p[1, 1]))
+        return float(np.sqrt(2.0 * self._p_at[1, 1]))

@@ -113,6 +113,34 @@ def state_of_errors(gyro_bias, accel_bias, misalignment_dcm, gyro_matrix, accel_
     return x
 
 
+def horizontal_error_variances(x, p, duty, f_body, w_body) -> tuple[float, float]:
+    """What is left of the IMU's errors after calibration, as the navigator's error model wants it:
+    the variance of the time-averaged accelerometer (m/s^2)^2 and gyro (rad/s)^2 error on a
+    horizontal body axis (mean of x and y), from state ``x`` (27) and covariance ``p`` (27, 27), for a
+    cold-atom duty cycle ``duty`` and body specific force ``f_body`` (m/s^2) and rate ``w_body`` (rad/s).
+
+    In the dead time (1 - duty of the time) the increments carry b~ + M~ v (the estimation errors);
+    in the windows, re-integrated onto R(delta^)^-1 y, they carry v x delta~ (eq. 14).  The averaged
+    error J x~ has variance J P J'.  On a level leg the filter knows b - f x delta (what the
+    comparison sees) far better than b or delta, and this sum is not the navigation error's
+    combination, so an unobserved misalignment shows here as ~g sigma(delta)."""
+    out = []
+    for base_b, base_m, v in ((BA, MA, np.asarray(f_body, float)), (BG, MG, np.asarray(w_body, float))):
+        var = 0.0
+        for a in (0, 1):
+            j = np.zeros(NX)
+            j[base_b + a] = 1.0 - duty
+            j[base_m + 3 * a:base_m + 3 * a + 3] = (1.0 - duty) * v
+            # (v x delta)_a: a = 0 -> v1 d2 - v2 d1; a = 1 -> v2 d0 - v0 d2
+            if a == 0:
+                j[MIS + 2], j[MIS + 1] = duty * v[1], -duty * v[2]
+            else:
+                j[MIS], j[MIS + 2] = duty * v[2], -duty * v[0]
+            var += float(j @ p @ j) / 2.0
+        out.append(var)
+    return out[0], out[1]
+
+
 @njit(cache=True, inline="always")
 def _inv3(m, out):
     """out = m^-1 for a 3x3 matrix (cofactors); both as 9 floats, row-major."""

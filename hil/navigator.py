@@ -209,6 +209,17 @@ class Navigator:
         """Variances (rad^2) of :attr:`misalignment_estimate`."""
         return np.diag(self.estimator_covariance)[est.MIS:est.MIS + 3].copy()
 
+    def residual_error_variances(self, duty: float, f_body=(0.0, 0.0, -9.81), w_body=(0.0, 0.0, 0.0)):
+        """(accelerometer (m/s^2)^2, gyro (rad/s)^2) variance of what calibration leaves of the IMU's
+        error on a horizontal axis: the ``ekf`` filter's joint covariance through
+        :func:`hil.estimator.horizontal_error_variances` (cold-atom ``duty`` cycle, body specific force
+        m/s^2 and rate rad/s, level flight by default); other modes: the mean bias variance."""
+        if self.config.uses_estimator:
+            return est.horizontal_error_variances(self.estimator_state, self.estimator_covariance, duty,
+                                                  f_body, w_body)
+        var = self.bias_variance
+        return float(np.mean(var[3:])), float(np.mean(var[:3]))
+
     def know_errors(self, truth: np.ndarray) -> None:
         """Give the ``ekf``/``bound`` filter a realisation's true errors (27,: :func:`hil.estimator.state_of_errors`)
         with no uncertainty: it then only removes them, so the result is limited by noise alone."""

@@ -35,7 +35,11 @@ rad/s; ESTIMATOR_STATUS accuracies in m; SYS_STATUS drop rate in c%.
 Sensor bits in SYS_STATUS: IMU -> ``3D_GYRO`` and ``3D_ACCEL``; the
 cold-atom gyro and accelerometer, a second inertial sensor set, ->
 ``3D_GYRO2`` and ``3D_ACCEL2``; the altimeter -> ``ABSOLUTE_PRESSURE``; the
-navigator's own solution -> ``AHRS``.
+navigator's own solution -> ``AHRS``.  While the authenticated IMU profile's collision alarm holds
+(NavFlags ``IMU_AUTH_ALARM``: genuine and forged frames for one sequence, a forger on the IMU's CAN
+bus), the IMU's bits (``3D_GYRO``, ``3D_ACCEL``) stay present and enabled but are cleared from
+``onboard_control_sensors_health``, and the navigator sends one STATUSTEXT at severity CRITICAL when
+the alarm is raised (:func:`auth_alarm_statustext`), so a ground station shows both.
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ __all__ = [
     "sys_status", "solution_messages", "estimator_flags", "system_state", "sensor_bits",
     "parse_signing_key", "configure_signing", "MavlinkPacker",
     "VEHICLE_COMPONENT_ID", "GPS_EPOCH_UNIX_S", "LEAP_SECONDS", "gps_utc_offset_s", "gps_week_ms",
-    "gps_fix_type", "gps_input_ignore_flags", "gps_input",
+    "gps_fix_type", "gps_input_ignore_flags", "gps_input", "AUTH_ALARM_TEXT", "auth_alarm_statustext",
 ]
 
 DEFAULT_SYSTEM_ID = 1
@@ -199,7 +203,10 @@ def estimator_status(sol: NavSolution) -> mavlink.MAVLink_estimator_status_messa
 
 
 def sensor_bits(flags: int, present: Iterable[str] = STREAMS) -> tuple[int, int, int]:
-    """(present, enabled, health) SYS_STATUS sensor bitmasks for the configured input ``present`` streams."""
+    """(present, enabled, health) SYS_STATUS sensor bitmasks for the configured input ``present`` streams.
+
+    A stream's bits are healthy while its NavFlags bit is set (IMU_OK, COLD_ATOM_*_OK, ALTIMETER_OK); the
+    IMU's not while IMU_AUTH_ALARM is set (forged frames on its bus); AHRS while SOLUTION_VALID and not DEGRADED."""
     streams = tuple(present)
     unknown = set(streams) - set(_SENSOR_OF_STREAM)
     if unknown:
@@ -208,7 +215,7 @@ def sensor_bits(flags: int, present: Iterable[str] = STREAMS) -> tuple[int, int,
     healthy = 0
     for s in streams:
         have |= _SENSOR_OF_STREAM[s]
-        if flags & _HEALTH_FLAG_OF_STREAM[s]:
+        if flags & _HEALTH_FLAG_OF_STREAM[s] and not (s == "imu" and flags & NavFlags.IMU_AUTH_ALARM):
             healthy |= _SENSOR_OF_STREAM[s]
     if flags & NavFlags.SOLUTION_VALID and not flags & NavFlags.DEGRADED:
         healthy |= mavlink.MAV_SYS_STATUS_AHRS
@@ -246,6 +253,18 @@ def sys_status(status: NavStatus, previous: NavStatus | None = None,
         onboard_control_sensors_health=healthy, load=0, voltage_battery=UINT16_MAX, current_battery=-1,
         battery_remaining=-1, drop_rate_comm=drop, errors_comm=rejected, errors_count1=errors[0],
         errors_count2=errors[1], errors_count3=errors[2], errors_count4=errors[3])
+
+
+AUTH_ALARM_TEXT = "IMU CAN forgery alarm: forged frames on the bus"
+"""STATUSTEXT text when the authenticated IMU profile's collision alarm is raised (at most 50 characters)."""
+
+
+def auth_alarm_statustext() -> mavlink.MAVLink_statustext_message:
+    """STATUSTEXT for the raising of NavFlags IMU_AUTH_ALARM: severity ``MAV_SEVERITY_CRITICAL`` (the primary
+    inertial sensor's bus has a forger on it; the navigator believes only frames whose MAC verifies),
+    :data:`AUTH_ALARM_TEXT`, one chunk (``id`` 0)."""
+    return mavlink.MAVLink_statustext_message(severity=mavlink.MAV_SEVERITY_CRITICAL,
+                                              text=AUTH_ALARM_TEXT.encode("ascii"), id=0, chunk_seq=0)
 
 
 def solution_messages(sol: NavSolution, body_rates: Sequence[float] = _NAN3, home_alt_m: float = 0.0,

@@ -13,4 +13,6 @@ OUT="${OUT:-out/golden}"
     --out "$OUT/turn-out-of-range" --overwrite --record recordings/turn-out-of-range.mcap
 "$QHIL" run --scenario recordings/scenarios/calibration.toml --seed 11 --framing classic \
     --out "$OUT/calibration" --overwrite --record recordings/calibration.mcap
+"$QHIL" run --scenario recordings/scenarios/estimator.toml --seed 5 \
+    --out "$OUT/estimator" --overwrite --record recordings/estimator.mcap
 for f in recordings/*.mcap; do "$QHIL" replay "$f" --check; done

@@ -19,7 +19,8 @@ Every command takes the same options where they apply:
                           --checkpoint-period s (services/checkpoint.py)
     --mavlink-signing-key FILE   sign MAVLink 2 output with this 32-byte key (navigator, run)
     --can-auth-key FILE   imu, navigator, run: the authenticated IMU CAN profile's 16-byte key (the
-                          IMU signs every sample, the navigator believes only verified ones)
+                          IMU signs every sample, the navigator believes only verified ones); replay
+                          --check/--bless: verify the recorded frames with it, as the live navigator did
     --mavlink-vehicle     navigator, run: appear to a ground station as a vehicle (HEARTBEAT
                           MAV_TYPE_FIXED_WING / MAV_AUTOPILOT_GENERIC from component 1)
     --gps-input           navigator, run: also send GPS_INPUT (an autopilot's external position
@@ -438,7 +439,7 @@ def _cmd_run(args) -> int:
         if foxglove is not None:  # in this process, a client of the run's router like the services
             from services.foxglove_view import start_beside
             close_view = start_beside(zenoh, args.zenoh_config, args.zenoh_allow_remote, options.vehicle, *foxglove,
-                                      allow_remote=args.foxglove_allow_remote)
+                                      allow_remote=args.foxglove_allow_remote, can=args.can)
         try:
             rc = pipeline.run_processes(args.scenario, options, args.can, zenoh, args.mavlink, args.framing,
                                         args.rate, out, args.record, stop, checkpoint=args.checkpoint,
@@ -462,10 +463,16 @@ def _cmd_run(args) -> int:
 def _cmd_view(args) -> int:
     import time
     from services.foxglove_view import FoxgloveView
+    from services.connections import check_can_interface, open_can
+    from services.foxglove_view import can_bus_name
     host, port = _foxglove(args)
+    for spec in args.can or []:
+        check_can_interface(spec)
     stop = _stop_event()
     with _session(args, args.zenoh_listen) as session, \
-            FoxgloveView(session, args.vehicle, host, port, allow_remote=args.foxglove_allow_remote) as view:
+            FoxgloveView(session, args.vehicle, host, port, allow_remote=args.foxglove_allow_remote,
+                         buses=[(can_bus_name(spec), open_can(spec, receiver=True)) for spec in args.can or []],
+                         imu_rate_hz=args.imu_rate) as view:
         print(f"qhil view: Foxglove WebSocket on ws://{host}:{view.port} for qhil/{args.vehicle}/** on "
               f"{zenoh_endpoint(args) or args.zenoh_config} (Foxglove: Open connection, Foxglove WebSocket; "
               "layout services/foxglove-layout.json); Ctrl-C to stop", file=sys.stderr, flush=True)
@@ -576,19 +583,23 @@ def _check_nav_changes(changes: dict) -> None:
 def _cmd_replay(args) -> int:
     from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
     from services import recording, replayer
-    from services.connections import check_mavlink, open_can, open_mavlink
+    from services.connections import check_mavlink, load_can_auth_key, open_can, open_mavlink
+    can_key = load_can_auth_key(args.can_auth_key)  # a bad key file: one line, before the recording is read
     changes = _nav_changes(args.nav_set)
     if args.check or args.bless:
         tol = (args.tol_position, args.tol_velocity, args.tol_attitude)
-        result = replayer.check(args.file, tol, **changes)
+        result = replayer.check(args.file, tol, can_auth_key=can_key, **changes)
         print(result.text())
         if args.bless:
-            replayer.bless(args.file, args.out, result, **changes)
+            replayer.bless(args.file, args.out, result, can_auth_key=can_key, **changes)
             print(f"blessed: {args.out or args.file} now holds the current navigator's solutions "
                   f"(they moved by up to {result.max_position_m:.3e} m, {result.max_velocity_mps:.3e} m/s, "
                   f"{result.max_attitude_rad:.3e} rad)")
             return 0
         return 0 if result.passed else 1
+    if can_key is not None:
+        raise ValueError("replay: --can-auth-key verifies the recorded frames with --check or --bless; onto the "
+                         "buses the frames go as recorded (the navigator there needs the key itself)")
     if not (args.can or args.zenoh or args.zenoh_config or args.mavlink):
         raise ValueError("replay: nothing to replay onto; give --can, --zenoh and/or --mavlink (or --check)")
     rec = recording.read(args.file)
@@ -869,6 +880,9 @@ def _add_replay(rp: argparse.ArgumentParser) -> None:
                     help=f"attitude tolerance in rad (default {DEFAULT_TOL_ATTITUDE_RAD:g})")
     rp.add_argument("--nav-set", action="append", default=None, metavar="KEY=VALUE",
                     help="override a navigator setting for the check, e.g. gyro_bias_walk=1e-7 (repeatable)")
+    rp.add_argument("--can-auth-key", default=None, metavar="FILE",
+                    help="with --check/--bless: the run's authenticated IMU CAN profile key (protocols/IMU_CAN_ICD.md "
+                         "section 6): the recorded frames are verified as the live navigator given it did")
     rp.add_argument("--speed", type=float, default=1.0, help="replay pace, 1.0 = the scenario's own (default 1)")
     rp.add_argument("--can", default=None, help="INTERFACE:CHANNEL to send the CAN frames on")
     rp.add_argument("--zenoh", default=None, help="Zenoh endpoint to put the samples on, e.g. tcp/127.0.0.1:7447")
@@ -952,6 +966,9 @@ def _add_view(v: argparse.ArgumentParser) -> None:
     v.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
     _zenoh_listen(v)
     _foxglove_options(v, optional=False)
+    v.add_argument("--can", action="append", default=None, metavar="INTERFACE:CHANNEL",
+                   help="a CAN bus carrying the IMU, read for the /imu/<channel> channel (repeatable)")
+    v.add_argument("--imu-rate", type=float, default=200.0, help="the IMU's sample rate in Hz (default 200, the ICD's)")
     v.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
     v.set_defaults(func=_cmd_view, zenoh_default=DEFAULT_ZENOH)
 

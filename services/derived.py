@@ -1,5 +1,6 @@
 """What the live view and the recorder derive from the bus, the same way in both: status lines for
-``foxglove.Log`` and the solution's error against the truth for ``qhil.NavError``.
+``foxglove.Log``, the solution's error against the truth for ``qhil.NavError`` and the bias
+estimates with their 1-sigma for ``qhil.NavBias``.
 
 - :class:`StatusLog`: from each ``NavStatus``, a line when its flags or text change (level
   ``warning`` when the solution is degraded or not valid, else ``info``) and a warning naming every
@@ -11,6 +12,12 @@
   same formula as :func:`hil.earth.horizontal_error`), beside the solution's own 1-sigma
   horizontal accuracy.  Truth arrives before the solution of its epoch (the navigator needs the
   IMU data up to it first): it waits, at most :data:`PENDING` samples.
+- :func:`nav_bias_message`: the navigator's calibration state as it publishes it on
+  ``qhil/<vehicle>/nav/bias`` (:func:`nav_bias_doc`, JSON, 1 Hz of data time with NavStatus:
+  ``NavSolution`` carries the bias estimates but not their variances, and ``NavStatus`` neither)
+  turned into the ``qhil.NavBias`` message of :data:`TOPIC_NAV_BIAS`: the estimates beside their
+  1-sigma, the square roots of the filter's variances; the cold-atom sensor's misalignment and its
+  1-sigma where the navigator estimates it (the ``ekf`` calibration), else null.
 
 Neither decides anything for the navigator: truth never reaches its input gate (it subscribes to
 the sensor keys alone), these only describe the run for a person.
@@ -23,6 +30,14 @@ import math
 
 from protocols import mcap_schemas as ms, zenoh_messages as zm
 from protocols.nav_flags import NavFlags
+
+TOPIC_NAV_BIAS = "/nav/bias"
+"""The ``qhil.NavBias`` topic of the live view and the recordings: bias (and misalignment) estimates with 1-sigma."""
+SCHEMA_NAV_BIAS = "qhil.NavBias"
+NAV_BIAS_SUFFIX = "nav/bias"
+"""``qhil/<vehicle>/nav/bias``: the key the navigator publishes :func:`nav_bias_doc` on."""
+NAV_BIAS_ENCODING = ("application/json", "qhil.NavBias/1")
+"""(MIME type, schema) the navigator declares on :data:`NAV_BIAS_SUFFIX`."""
 
 PENDING = 64
 """Truth samples kept waiting for a solution at or after their epoch."""
@@ -136,3 +151,87 @@ def error_json(tr: zm.TruthSample, lat: float, lon: float, alt: float, horiz_acc
     north = (lat - tr.lat_rad) * (rn + tr.alt_m)
     east = dlon * (re + tr.alt_m) * math.cos(tr.lat_rad)
     return ms.to_nav_error(tr.t_ns, float(north), float(east), float(alt - tr.alt_m), float(horiz_accuracy_m))
+
+
+# -- the bias estimates with their sigma ----------------------------------------------------------
+
+def key_nav_bias(vehicle: str) -> str:
+    """``qhil/<vehicle>/nav/bias``: where the navigator publishes its calibration state (:func:`nav_bias_doc`)."""
+    return f"qhil/{vehicle}/{NAV_BIAS_SUFFIX}"
+
+
+def nav_bias_doc(t_ns: int, estimate, variance, misalignment=None, misalignment_variance=None) -> dict:
+    """The navigator's calibration state at data time ``t_ns`` (ns), as published on :func:`key_nav_bias`
+    (JSON): ``estimate`` gyro x, y, z (rad/s) then accelerometer x, y, z (m/s^2), body axes (x forward,
+    y right, z down); ``variance`` their variances ((rad/s)^2, (m/s^2)^2); ``misalignment`` (roll,
+    pitch, yaw of the cold-atom sensor against the IMU, rad, eq. 14 of Wright et al. 2022) and its
+    variances (rad^2), or None where the navigator does not estimate it."""
+    est, var = [float(x) for x in estimate], [float(x) for x in variance]
+    doc = {"t_ns": int(t_ns), "gyro_bias_est": est[:3], "accel_bias_est": est[3:6],
+           "gyro_bias_var": var[:3], "accel_bias_var": var[3:6]}
+    if misalignment is not None and misalignment_variance is not None:
+        doc["misalignment_est"] = [float(x) for x in misalignment]
+        doc["misalignment_var"] = [float(x) for x in misalignment_variance]
+    return doc
+
+
+def _vec3(doc: dict, name: str, variance: bool = False) -> list[float]:
+    v = doc[name]
+    if not isinstance(v, list) or len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+        raise ValueError(f"{name}: expected 3 finite numbers, got {v!r}")
+    if variance and min(v) < 0:
+        raise ValueError(f"{name}: a variance is negative: {v!r}")
+    return [float(x) for x in v]
+
+
+def nav_bias_message(payload: bytes) -> tuple[int, bytes]:
+    """(t_ns, ``qhil.NavBias`` JSON) of one :func:`key_nav_bias` payload: each sigma is the square root
+    of the navigator's variance (rad/s, m/s^2, rad).  ValueError when the payload is not such a document."""
+    try:
+        doc = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"not JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ValueError("not a JSON object")
+    try:
+        t = doc["t_ns"]
+        if not isinstance(t, int) or t < 0:
+            raise ValueError(f"t_ns: expected an integer >= 0, got {t!r}")
+        out = {"timestamp": ms.timestamp_json(t), "t_ns": t,
+               "gyro_bias_est": _vec3(doc, "gyro_bias_est"),
+               "gyro_bias_sigma": [math.sqrt(v) for v in _vec3(doc, "gyro_bias_var", True)],
+               "accel_bias_est": _vec3(doc, "accel_bias_est"),
+               "accel_bias_sigma": [math.sqrt(v) for v in _vec3(doc, "accel_bias_var", True)],
+               "misalignment_est": None, "misalignment_sigma": None}
+        if "misalignment_est" in doc:
+            out["misalignment_est"] = _vec3(doc, "misalignment_est")
+            out["misalignment_sigma"] = [math.sqrt(v) for v in _vec3(doc, "misalignment_var", True)]
+    except KeyError as exc:
+        raise ValueError(f"no {exc.args[0]}") from None
+    return t, json.dumps(out).encode()
+
+
+def _nav_bias_schema() -> dict:
+    def vec(desc: str, nullable: bool = False) -> dict:
+        return {"type": ["array", "null"] if nullable else "array", "items": {"type": "number"},
+                "minItems": 3, "maxItems": 3, "description": desc}
+    props = {
+        "t_ns": {"type": "integer", "minimum": 0, "description": "data time of the filter state, scenario ns"},
+        "gyro_bias_est": vec("gyro bias estimate, rad/s, body x fwd, y right, z down"),
+        "gyro_bias_sigma": vec("1-sigma of the gyro bias estimate (sqrt of the filter's variance), rad/s"),
+        "accel_bias_est": vec("accelerometer bias estimate, m/s^2, body axes"),
+        "accel_bias_sigma": vec("1-sigma of the accelerometer bias estimate, m/s^2"),
+        "misalignment_est": vec("cold-atom sensor misalignment estimate (roll, pitch, yaw of eq. 14), rad; "
+                                "null where the navigator does not estimate it", True),
+        "misalignment_sigma": vec("1-sigma of the misalignment estimate, rad; null where not estimated", True),
+    }
+    time_doc = json.loads(ms.SCHEMAS["qhil.NavError"][1])["properties"]["timestamp"]
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": SCHEMA_NAV_BIAS,
+            "description": "the navigator's bias (and misalignment) estimates with their 1-sigma",
+            "type": "object", "properties": {"timestamp": time_doc, **props},
+            "required": ["timestamp", *props], "additionalProperties": False}
+
+
+# The schema sits here, beside the only code that writes it, and is registered with the recordings'
+# schemas so the recorder's writer and the live view advertise it like any other.
+ms.SCHEMAS.setdefault(SCHEMA_NAV_BIAS, (ms.SCHEMA_ENCODING, json.dumps(_nav_bias_schema(), indent=1).encode("utf-8")))

@@ -36,6 +36,15 @@ topic                           schema                   from
 ``qhil/<v>/cold_atom/accel``                             (accel) over the window, body axes, 1-sigma of
                                                          the window-mean rate, validity
 ``qhil/<v>/altimeter``          ``qhil.AltimeterSample`` ellipsoidal height m and its 1-sigma m
+``/imu/<bus>``                  ``qhil.ImuSample``       the IMU read from CAN (``--can``, below): mean
+                                                         ``rate`` rad/s and ``specific_force`` m/s^2,
+                                                         body x forward, y right, z down, over
+                                                         ``dt_s``; decimated to 20 Hz (below)
+``/nav/bias``                   ``qhil.NavBias``         ``nav/bias`` (:mod:`services.derived`): gyro
+                                                         (rad/s) and accelerometer (m/s^2) bias
+                                                         estimates, body axes, with their 1-sigma; the
+                                                         cold-atom sensor's misalignment (rad) and its
+                                                         1-sigma, null unless the navigator estimates it
 ``/log``                        ``foxglove.Log``         status and warnings: the navigator's flags and
                                                          text when they change, inputs rejected or lost,
                                                          emulators' start and end of stream, payloads the
@@ -43,13 +52,38 @@ topic                           schema                   from
 ==============================  =======================  ==============================================
 
 Log time (what Foxglove plays and plots by) is the message's own scenario
-time in ns (a cold-atom window: its end ``t1_ns``), as in the message's
-``timestamp``; the view adds no wall clock.  The bias estimates' sigma is not
-on the bus (``NavSolution`` carries the estimates only), so the view shows none.
+time in ns (a cold-atom window: its end ``t1_ns``; a decimated IMU message: its
+last sample's ``t_ns``), as in the message's ``timestamp``; the view adds no wall clock.
+
+The IMU: its samples exist only on CAN (the IMU is a CAN device; nothing puts
+them on Zenoh), so the view reads CAN itself, given the bus the other commands
+are given (``qhil view --can socketcan:can0``, as ``qhil record --can``), and
+decodes each frame with the navigator's own decoder
+(:class:`services.gate_io.CanImuDecoder`).  That is what a user with real
+hardware expects: the IMU is watched as it is on the wire, also when the
+navigator is down, lagging or rejecting it, which is when one looks; a
+navigator that re-published 200 Hz of samples on Zenoh would double the bus
+traffic for a view and show only what it had accepted.  A CAN socket is
+read-only here (nothing is sent) and a vcan or real CAN interface is local to
+the machine.  The 200 Hz stream is decimated for the WebSocket (a browser
+plotting 200 JSON messages per second, times the run's speed, falls behind):
+each message is the mean over :data:`IMU_DECIMATE_NS` of scenario time (the
+sum of the increments received in it over their nominal span, ``dt_s`` =
+count x the IMU period, so a lost sample leaves the mean unbiased), on the
+same ``/imu/<bus>`` topic and ``qhil.ImuSample`` schema as a recording's
+per-sample channel.  A CAN reader more than :data:`IMU_MAX_LAG_S` behind the
+bus drops frames (counted in ``imu_dropped``) rather than queue without bound.
+
+The bias sigma: neither ``NavSolution`` (estimates only) nor ``NavStatus``
+carries the filter's variances, so the navigator publishes its calibration
+state on ``qhil/<v>/nav/bias`` (:func:`services.derived.nav_bias_doc`) and the
+view shows it as ``qhil.NavBias`` (:func:`services.derived.nav_bias_message`,
+the recorder's ``/nav/bias`` too).
 
 Network: the WebSocket server binds 127.0.0.1 (any loopback address; another
 host only with ``allow_remote``); the Zenoh session is the caller's (the
-project's loopback-only configuration, :func:`services.connections.open_zenoh`).
+project's loopback-only configuration, :func:`services.connections.open_zenoh`);
+CAN is a local interface, no network socket.
 
 Zenoh callbacks only queue the sample (``queue_size`` deep; a full queue drops
 the sample and counts it in ``dropped``): one thread decodes and logs, so a
@@ -60,6 +94,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 
 from protocols import mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
@@ -77,6 +112,12 @@ POLL_S = 0.1
 """Seconds the view's thread waits on an empty queue before it checks whether it should stop."""
 NAME = "foxglove-view"
 """The view's own name in the Log messages it writes about itself."""
+IMU_DECIMATE_NS = 50_000_000
+"""Scenario time (ns) each IMU message of the view averages: 20 Hz out of the IMU's 200 Hz."""
+IMU_MAX_LAG_S = 1.0
+"""Wall seconds a CAN frame may wait in the view's socket before the view drops frames to catch up."""
+ICD_IMU_RATE_HZ = 200.0
+"""The IMU's sample rate (Hz) per protocols/IMU_CAN_ICD.md: the nominal period of the decoded increments."""
 
 
 class FoxgloveView:
@@ -88,13 +129,18 @@ class FoxgloveView:
         host, port: where the WebSocket server listens (port 0: a free one, see :attr:`port`).
         allow_remote: allow a host other than a loopback address.
         queue_size: samples queued ahead of the decoding thread before they are dropped.
+        buses: CAN buses carrying the IMU, python-can buses as ``(name, bus)`` pairs (``name``: the
+            topic ``/imu/<name>``); the view owns them and shuts them down in :meth:`close`.
+        imu_rate_hz: the IMU's sample rate (Hz), whose period is each decoded increment's span.
+        base_id: the IMU's CAN base identifier (protocols/IMU_CAN_ICD.md).
 
     Use as a context manager, or call :meth:`close`: it undeclares the subscriber, ends the
-    thread and stops the server.
+    threads, shuts the buses down and stops the server.
     """
 
     def __init__(self, session, vehicle: str = "qhil1", host: str = "127.0.0.1", port: int = 8765,
-                 allow_remote: bool = False, queue_size: int = QUEUE_SIZE) -> None:
+                 allow_remote: bool = False, queue_size: int = QUEUE_SIZE, buses=(),
+                 imu_rate_hz: float = ICD_IMU_RATE_HZ, base_id: int | None = None) -> None:
         import foxglove
         from services.recorder import message_type_of_key
         from services.connections import check_foxglove
@@ -112,15 +158,29 @@ class FoxgloveView:
         self.undecodable = 0
         """Samples on a qhil message key whose payload did not decode (each key said once in ``/log``)."""
         self._bad_keys: set[str] = set()
-        from services.derived import NavErrorTracker, StatusLog
+        self.imu_dropped = 0
+        """CAN frames dropped unread because the view's CAN reader was more than IMU_MAX_LAG_S behind."""
+        from services.derived import (SCHEMA_NAV_BIAS, TOPIC_NAV_BIAS, NavErrorTracker, StatusLog, key_nav_bias,
+                                      nav_bias_message)
+        from protocols import imu_can
         self._status_log = StatusLog(self.keys)
         self._nav_error = NavErrorTracker()
+        self._bias_key, self._bias_message = key_nav_bias(vehicle), nav_bias_message
+        self._buses = list(buses)
+        self._imu_dt_s = 1.0 / float(imu_rate_hz)
+        self._base_id = imu_can.DEFAULT_BASE_ID if base_id is None else base_id
+        self._lock = threading.Lock()
         self._t_ns = 0  # latest scenario time seen (ns): the log time of messages that carry none
         self._ctx = foxglove.Context()
         self._channels: dict[str, object] = {}
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
-        self.server = foxglove.start_server(name="qhil", host=host, port=port, context=self._ctx)
+        self._threads: list[threading.Thread] = []
+        try:
+            self.server = foxglove.start_server(name="qhil", host=host, port=port, context=self._ctx)
+        except BaseException:
+            self._shutdown_buses()  # they were given to the view: it closes them, also when it cannot start
+            raise
         try:
             # advertised from the start, so a client (and the layout) sees every topic before data flows
             self._channel(TOPIC_NAV_LOCATION, "foxglove.LocationFix", vehicle)
@@ -132,11 +192,21 @@ class FoxgloveView:
             self._channel(TOPIC_LOG, "foxglove.Log", vehicle)
             self._channel(TOPIC_TRUTH_LOCATION, "foxglove.LocationFix", vehicle)
             self._channel(TOPIC_NAV_ERROR, "qhil.NavError", vehicle)
+            self._channel(TOPIC_NAV_BIAS, SCHEMA_NAV_BIAS, self._bias_key)
+            for name, _ in self._buses:
+                self._imu_channel(name)
             self._thread = threading.Thread(target=self._run, name=NAME, daemon=True)
             self._thread.start()
+            for name, bus in self._buses:
+                t = threading.Thread(target=self._can_loop, args=(name, bus), name=f"{NAME}-can-{name}", daemon=True)
+                t.start()
+                self._threads.append(t)
             self._sub = session.declare_subscriber(f"qhil/{self.keys.vehicle}/**", self._on_sample)
         except BaseException:
             self._stop.set()
+            for t in self._threads:
+                t.join(2.0)
+            self._shutdown_buses()
             self.server.stop()
             raise
 
@@ -160,10 +230,60 @@ class FoxgloveView:
         finally:
             self._stop.set()
             self._thread.join(5.0)
+            for t in self._threads:
+                t.join(2.0)
+            self._shutdown_buses()
             self.server.stop()
             if self.dropped:
                 log.warning("foxglove view: %d samples dropped: the view fell behind the bus (a live view "
                             "drops rather than hold up the services)", self.dropped)
+            if self.imu_dropped:
+                log.warning("foxglove view: %d CAN frames dropped: the view's CAN reader fell more than %g s "
+                            "behind the bus", self.imu_dropped, IMU_MAX_LAG_S)
+
+    def _shutdown_buses(self) -> None:
+        for _, bus in self._buses:
+            try:
+                bus.shutdown()
+            except Exception as exc:  # a bus already gone
+                log.debug("foxglove view: CAN shutdown: %s", exc)
+
+    # -- CAN side ---------------------------------------------------------
+    def _imu_channel(self, name: str):
+        from services.recording import imu_topic
+        return self._channel(imu_topic(name), "qhil.ImuSample", name, {
+            "can_bus": name, "frame": "body FRD (x forward, y right, z down)",
+            "decimated_ns": str(IMU_DECIMATE_NS), "imu_dt_s": repr(self._imu_dt_s)})
+
+    def _can_loop(self, name: str, bus) -> None:
+        """One bus: decode every frame as the navigator does, log the decimated means on ``/imu/<name>``."""
+        from services.gate_io import CanImuDecoder
+        from services.recording import imu_topic
+        topic, rejects = imu_topic(name), _Rejects()
+        decoder, mean = CanImuDecoder(rejects, self._base_id), ImuDecimator(self._imu_dt_s)
+        min_lag = None  # the smallest (wall clock - frame timestamp) seen: the clocks' offset, whatever the adapter's
+        failed = False
+        while not self._stop.is_set():
+            try:
+                msg = bus.recv(POLL_S)
+            except Exception as exc:  # a bus that goes away must not end the view
+                if not failed:
+                    log.warning("foxglove view: CAN %s: %s; retrying", name, exc)
+                failed = True
+                self._stop.wait(POLL_S)
+                continue
+            if msg is None:
+                continue
+            lag = time.time() - msg.timestamp
+            min_lag = lag if min_lag is None else min(min_lag, lag)
+            if lag - min_lag > IMU_MAX_LAG_S:
+                self.imu_dropped += 1
+                continue
+            sample = decoder.frame(msg.arbitration_id, bytes(msg.data), bool(msg.is_error_frame))
+            if sample is None:
+                continue
+            for t, doc in mean.add(sample):
+                self._log(topic, "qhil.ImuSample", name, t, doc)
 
     # -- Zenoh side -----------------------------------------------------
     def _on_sample(self, sample) -> None:
@@ -188,19 +308,22 @@ class FoxgloveView:
                 log.warning("foxglove view: %s on %s", exc, item[0])
 
     # -- decoding and logging ---------------------------------------------
-    def _channel(self, topic: str, schema_name: str, source: str):
-        ch = self._channels.get(topic)
-        if ch is None:
-            fg = self._foxglove
-            encoding, data = ms.SCHEMAS[schema_name]
-            ch = self._channels[topic] = fg.Channel(
-                topic, schema=fg.Schema(name=schema_name, encoding=encoding, data=data),
-                message_encoding=ms.MESSAGE_ENCODING, context=self._ctx, metadata={"source": source})
+    def _channel(self, topic: str, schema_name: str, source: str, metadata: dict | None = None):
+        with self._lock:
+            ch = self._channels.get(topic)
+            if ch is None:
+                fg = self._foxglove
+                encoding, data = ms.SCHEMAS[schema_name]
+                ch = self._channels[topic] = fg.Channel(
+                    topic, schema=fg.Schema(name=schema_name, encoding=encoding, data=data),
+                    message_encoding=ms.MESSAGE_ENCODING, context=self._ctx,
+                    metadata={"source": source, **(metadata or {})})
         return ch
 
     def _log(self, topic: str, schema_name: str, source: str, t_ns: int, data: bytes) -> None:
         self._channel(topic, schema_name, source).log(data, log_time=int(t_ns))
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        with self._lock:
+            self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def say(self, level: str, message: str, name: str = NAME, t_ns: int | None = None) -> None:
         """One ``foxglove.Log`` line on :data:`TOPIC_LOG` (``t_ns``: scenario time, default the latest seen)."""
@@ -211,6 +334,9 @@ class FoxgloveView:
         """Decode one sample of the key space and log it on its channels (the view's thread)."""
         if kind != "put":
             return
+        if key == self._bias_key:
+            self._bias(key, payload)
+            return
         cls = self._type_of_key(key)
         if cls is None:
             self._other(key, payload)
@@ -218,10 +344,7 @@ class FoxgloveView:
         try:
             msg = zm.decode(cls, payload)
         except ProtocolError as exc:
-            self.undecodable += 1
-            if key not in self._bad_keys:
-                self._bad_keys.add(key)
-                self.say("warning", f"{key}: payload does not decode ({exc}); further ones are counted only")
+            self._undecodable(key, exc)
             return
         t = msg.t1_ns if isinstance(msg, zm.ColdAtomMeasurement) else msg.t_ns
         self._t_ns = max(self._t_ns, t)
@@ -234,6 +357,23 @@ class FoxgloveView:
                 self._log(TOPIC_NAV_ERROR, "qhil.NavError", key, t_err, doc)
         elif isinstance(msg, zm.NavStatus):
             self._status(msg)
+
+    def _undecodable(self, key: str, exc: Exception) -> None:
+        self.undecodable += 1
+        if key not in self._bad_keys:
+            self._bad_keys.add(key)
+            self.say("warning", f"{key}: payload does not decode ({exc}); further ones are counted only")
+
+    def _bias(self, key: str, payload: bytes) -> None:
+        """The navigator's calibration state as ``qhil.NavBias`` (:func:`services.derived.nav_bias_message`)."""
+        from services.derived import SCHEMA_NAV_BIAS, TOPIC_NAV_BIAS
+        try:
+            t, doc = self._bias_message(payload)
+        except ValueError as exc:
+            self._undecodable(key, exc)
+            return
+        self._t_ns = max(self._t_ns, t)
+        self._log(TOPIC_NAV_BIAS, SCHEMA_NAV_BIAS, key, t, doc)
 
     def _status(self, st: zm.NavStatus) -> None:
         """Log lines from a NavStatus: its flags or text changed; inputs rejected or lost since the last one
@@ -252,13 +392,82 @@ _SCHEMA_NAMES = {zm.NavSolution: "qhil.NavSolution", zm.NavStatus: "qhil.NavStat
 """The MCAP schema of each channel the view advertises before its first message (keys of ``ms.SCHEMAS``)."""
 
 
+class _Rejects:
+    """The gate side of the view's :class:`services.gate_io.CanImuDecoder`: a frame that does not decode
+    is counted by reason and not shown (the navigator's own counters, in NavStatus, report it)."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def reject(self, stream: str, reason: str, detail: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+
+    def auth_unverified(self, detail: str) -> None:
+        pass  # the view holds no key: authenticated samples are shown, their MACs not checked
+
+
+_VALID_BITS = 0x3
+"""ImuStatus.GYRO_VALID | ImuStatus.ACCEL_VALID (protocols/imu_can.py): positive logic, ANDed over a window."""
+
+
+class ImuDecimator:
+    """Decoded IMU samples averaged over fixed windows of scenario time, as ``qhil.ImuSample`` JSON.
+
+    A sample's ``t_ns`` is the end of its interval; window k holds the samples with ``t_ns`` in
+    (k P, (k+1) P], P = ``period_ns``.  Its message (:meth:`add` returns it, as (t_ns, JSON bytes), once
+    the window's last sample is in, or once a sample of a later window shows it is over) carries the sum of
+    the window's increments over ``dt_s`` = count x ``dt_s`` of one sample: the mean ``rate`` (rad/s)
+    and ``specific_force`` (m/s^2), body FRD, over the samples received; ``seq`` and ``t_ns`` of the
+    last of them; ``status``: the validity bits (positive logic, :class:`protocols.imu_can.ImuStatus`)
+    set only where every sample of the window sets them, every other bit where any sample does.
+    """
+
+    def __init__(self, dt_s: float, period_ns: int = IMU_DECIMATE_NS) -> None:
+        self.dt_s, self.period_ns = float(dt_s), int(period_ns)
+        self._window: int | None = None
+        self._n = 0
+        self._sum = [0.0] * 6
+        self._any, self._all = 0, 0xFFFF
+        self._last = None
+
+    def add(self, sample) -> list[tuple[int, bytes]]:
+        """Take one sample; the messages of the windows it completes (none, one, or two after a gap)."""
+        w = (sample.t_ns - 1) // self.period_ns
+        out = []
+        if self._window is not None and w != self._window and self._n:
+            out.append(self._flush())
+        self._window = w
+        s = self._sum
+        for j in range(3):
+            s[j] += sample.dtheta[j]
+            s[3 + j] += sample.dv[j]
+        self._n += 1
+        self._any |= sample.status
+        self._all &= sample.status
+        self._last = sample
+        if sample.t_ns % self.period_ns == 0:  # the window's last sample: out now, not at the next one
+            out.append(self._flush())
+        return out
+
+    def _flush(self) -> tuple[int, bytes]:
+        from protocols.imu_can import ImuSample
+        last, s = self._last, self._sum
+        status = (self._all & _VALID_BITS) | (self._any & ~_VALID_BITS & 0xFFFF)
+        mean = ImuSample(last.seq, last.t_ns, (s[0], s[1], s[2]), (s[3], s[4], s[5]), status)
+        out = (last.t_ns, ms.to_imu_json(mean, self._n * self.dt_s))
+        self._n, self._sum, self._any, self._all = 0, [0.0] * 6, 0, 0xFFFF
+        return out
+
+
 
 def start_beside(endpoint: str | None, config_file: str | None, zenoh_allow_remote: bool, vehicle: str, host: str,
-                 port: int, allow_remote: bool = False, join_s: float = 40.0):
+                 port: int, allow_remote: bool = False, join_s: float = 40.0, can: str | None = None):
     """A view in a thread of its own, on its own Zenoh session connecting to ``endpoint`` (or as
     ``config_file`` says), for ``qhil run --can``, whose router starts after it: the connection is
-    retried for up to :data:`services.connections.CLIENT_CONNECT_TIMEOUT_MS`.  A failure (the port
-    taken, no router) is logged and leaves the run alone.
+    retried for up to :data:`services.connections.CLIENT_CONNECT_TIMEOUT_MS`.  ``can``: the run's
+    ``INTERFACE:CHANNEL``, read for the IMU channel (a socketcan interface is shared by every reader on
+    the machine; python-can's ``virtual`` bus is per process, so there it stays empty).  A failure (the
+    port taken, no router) is logged and leaves the run alone.
 
     Returns a function that stops the view and waits for it (at most ``join_s`` s) to close its session.
     """
@@ -266,12 +475,13 @@ def start_beside(endpoint: str | None, config_file: str | None, zenoh_allow_remo
 
     def run() -> None:
         import sys
-        from services.connections import open_zenoh
+        from services.connections import open_can, open_zenoh
         try:
-            with open_zenoh(endpoint, False, config_file, zenoh_allow_remote) as session, \
-                    FoxgloveView(session, vehicle, host, port, allow_remote) as view:
-                print(f"qhil run: Foxglove live view on ws://{host}:{view.port}", file=sys.stderr, flush=True)
-                stop.wait()
+            with open_zenoh(endpoint, False, config_file, zenoh_allow_remote) as session:
+                buses = [] if can is None else [(can_bus_name(can), open_can(can, receiver=True))]
+                with FoxgloveView(session, vehicle, host, port, allow_remote, buses=buses) as view:
+                    print(f"qhil run: Foxglove live view on ws://{host}:{view.port}", file=sys.stderr, flush=True)
+                    stop.wait()
         except Exception as exc:  # the run goes on without its view
             log.error("foxglove view: %s", exc)
 
@@ -282,3 +492,8 @@ def start_beside(endpoint: str | None, config_file: str | None, zenoh_allow_remo
         stop.set()
         thread.join(join_s)
     return close
+
+
+def can_bus_name(spec: str) -> str:
+    """The bus name of ``INTERFACE:CHANNEL`` in topics (``/imu/vcan0``), as ``qhil record`` names it."""
+    return spec.split(":", 1)[1].replace("/", "_")

@@ -389,9 +389,9 @@ class InputGate:
         a0, a1 = self.auth_alarm_ns
         return a0 <= t_ns < a1
 
-    def auth_unverified(self, detail: str) -> None:
-        """Without the key: a frame carrying an authenticator was accepted unverified (counted; said once)."""
-        if self.counters.add_first("imu.auth.unverified"):
+    def auth_unverified(self, detail: str, n: int = 1) -> None:
+        """Without the key: ``n`` frames carrying an authenticator were accepted unverified (counted; said once)."""
+        if self.counters.add_first("imu.auth.unverified", n):
             log.warning("imu: authenticated IMU frames seen (%s) but no --can-auth-key was given: they are accepted "
                         "UNVERIFIED, so a forged frame cannot be told from a genuine one (imu.auth.unverified)",
                         detail)

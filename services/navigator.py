@@ -20,7 +20,8 @@ A thin loop around :class:`hil.navigator.Navigator`:
   in one process, across processes on vcan0, and in replay.
 - Each solution goes out as MAVLink (GLOBAL_POSITION_INT, ATTITUDE_QUATERNION,
   ATTITUDE, ESTIMATOR_STATUS, and GPS_INPUT with ``gps_input``; HEARTBEAT and SYS_STATUS
-  once per second of data time) and on Zenoh (NavSolution, NavStatus).
+  once per second of data time; a STATUSTEXT when the IMU_AUTH_ALARM flag rises) and on Zenoh
+  (NavSolution, NavStatus; with each NavStatus the bias estimates and their variances on nav/bias).
   ``mavlink_vehicle``: the HEARTBEAT presents a vehicle (the caller opens the link as
   component 1, :data:`protocols.mavlink_mapping.VEHICLE_COMPONENT_ID`).  GPS_INPUT's GPS time
   is ``gps_time_origin_ns`` (UTC ns of scenario time 0) + the solution's scenario time; by
@@ -29,6 +30,7 @@ A thin loop around :class:`hil.navigator.Navigator`:
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import queue
@@ -136,7 +138,9 @@ class NavigatorService:
         self._last_can_rx = time.monotonic()
         self._status_prev: zm.NavStatus | None = None
         self._next_status_ns = 0
+        self._bias_t_ns = -1  # data time (ns) of the filter state last published on nav/bias
         self.flags = int(NavFlags.SOLUTION_VALID)
+        self._auth_alarm_on = False  # IMU_AUTH_ALARM in the last solution emitted (a STATUSTEXT when it rises)
         self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
         self._init_checkpoint(checkpoint, checkpoint_period_s)
 
@@ -347,11 +351,14 @@ class NavigatorService:
         self.solutions.append(sol)
         for i in range(len(sol.t_ns)):
             t = int(sol.t_ns[i])
-            if self.use_cold_atom:
-                var = self.nav.bias_variance
-                self.errors.set_bias_variances(float(np.mean(var[3:])), float(np.mean(var[:3])))
+            if self.use_cold_atom:  # the calibration filter's covariance feeds the reported accuracy
+                self.errors.set_bias_variances(*self.nav.residual_error_variances(self.scenario.cold_atom.duty_cycle))
             acc = self.errors.advance(t * 1e-9)
             flags = self._solution_flags(t)
+            alarm = bool(flags & NavFlags.IMU_AUTH_ALARM)
+            if alarm and not self._auth_alarm_on and self.mav is not None:  # raised: say it once, at CRITICAL
+                self.mav.mav.send(mm.auth_alarm_statustext())
+            self._auth_alarm_on = alarm
             r = sol.rows[i]
             ns = zm.NavSolution(t, float(r[kn.O_LAT]), float(r[kn.O_LON]), float(r[kn.O_H]),
                                 tuple(map(float, r[kn.O_VEL:kn.O_VEL + 3])),
@@ -376,10 +383,29 @@ class NavigatorService:
         h = self.errors.horizontal_speed_sigma()
         return math.hypot(h, self._vd_sigma) if flags & NavFlags.ALTIMETER_OK else h
 
+    def _publish_bias(self) -> None:
+        """The calibration filter's state on ``qhil/<v>/nav/bias`` (JSON, :func:`services.derived.nav_bias_doc`):
+        bias estimates and their variances at the core's data time (NavSolution carries the estimates
+        alone), with the cold-atom misalignment and its variances when the calibration estimates it.
+        Once per state: a batch that emits several seconds of solutions holds one filter state, its end's."""
+        import zenoh
+        from services.derived import NAV_BIAS_ENCODING, key_nav_bias, nav_bias_doc
+        nav = self.nav
+        if nav.t_ns <= self._bias_t_ns:
+            return
+        self._bias_t_ns = nav.t_ns
+        mis = var = None
+        if getattr(nav.config, "uses_estimator", False):
+            mis, var = getattr(nav, "misalignment_estimate", None), getattr(nav, "misalignment_variance", None)
+        doc = nav_bias_doc(nav.t_ns, nav.bias_estimate, nav.bias_variance, mis, var)
+        self.session.put(key_nav_bias(self.options.vehicle), json.dumps(doc).encode(),
+                         encoding=zenoh.Encoding(NAV_BIAS_ENCODING[0]).with_schema(NAV_BIAS_ENCODING[1]))
+
     def _status(self, t: int, flags: int) -> None:
         counters = self.counters.snapshot()
         st = zm.NavStatus(t, {k: v for k, v in counters.items() if v >= 0}, flags, self._status_text)
         self.session.put(self.keys.nav_status, zm.encode(st), encoding=self._encodings[zm.NavStatus])
+        self._publish_bias()
         if self.mav is not None:
             self.mav.mav.send(mm.heartbeat(flags, self.mavlink_vehicle))
             present = ["imu", "altimeter"] + (["cold_atom_gyro", "cold_atom_accel"] if self.use_cold_atom else [])

@@ -70,7 +70,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                  signing_key: bytes | None = None, overwrite: bool = False,
                  mavlink_out: dict | None = None, foxglove: tuple[str, int] | None = None,
                  foxglove_allow_remote: bool = False, can_auth_key: bytes | None = None,
-                 log_time: str = "scenario") -> RunResult:
+                 log_time: str = "scenario", can_channel: str | None = None) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
@@ -86,6 +86,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     ``foxglove_allow_remote``).  ``can_auth_key``: the authenticated IMU CAN profile's 16-byte key
     (protocols/IMU_CAN_ICD.md section 6), given to the IMU emulator (signs) and the navigator (verifies).
     ``log_time``: the recording's MCAP log time, "scenario" or "receipt" (:mod:`services.recording`).
+    ``can_channel``: the python-can virtual bus, ``virtual:NAME`` (default: a name of this run's own); another
+    node opened on it in this process (a test's hostile node) is on the run's CAN bus.
     """
     from services.connections import CanLink, open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
@@ -95,7 +97,7 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     from services.navigator import NavigatorService
     stop = stop or threading.Event()
     flight = flight or Flight(scenario, options.duration_s)
-    channel = f"virtual:qhil-{os.getpid()}-{id(stop)}"
+    channel = can_channel or f"virtual:qhil-{os.getpid()}-{id(stop)}"
     t_start = time.monotonic()
     with open_zenoh(None, True) as session, CanLink(channel) as link_tx, open_can(channel) as bus_rx:
         mavlink_out = dict(mavlink_out or {})
@@ -127,7 +129,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
         view = None
         if foxglove is not None:
             from services.foxglove_view import FoxgloveView
-            view = FoxgloveView(session, options.vehicle, *foxglove, allow_remote=foxglove_allow_remote)
+            view = FoxgloveView(session, options.vehicle, *foxglove, allow_remote=foxglove_allow_remote,
+                                buses=[("virtual", open_can(channel))], imu_rate_hz=scenario.imu.rate_hz)
             print(f"qhil run: Foxglove live view on ws://{foxglove[0]}:{view.port}", file=sys.stderr, flush=True)
         threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
         for t in threads:

@@ -22,8 +22,9 @@ own decode path) as ``qhil.ImuSample`` on ``/imu/<bus>`` with its mean rate
 (rad/s) and specific force (m/s^2) over the IMU's nominal interval, body FRD;
 the navigator's status lines and warnings and the emulators' start and end as
 ``foxglove.Log`` on ``/log``; the solution's error against the truth (when truth
-is published) as ``qhil.NavError`` on ``/nav/error`` (both
-:mod:`services.derived`, as in the live view).
+is published) as ``qhil.NavError`` on ``/nav/error``; the navigator's bias
+estimates with their 1-sigma (from ``nav/bias``) as ``qhil.NavBias`` on
+``/nav/bias`` (all :mod:`services.derived`, as in the live view).
 
 Times: each message has a receipt time (wall-clock ns at receipt) and a
 source time, scenario ns; ``log_time`` (``"scenario"``, the default, or
@@ -53,7 +54,8 @@ from pathlib import Path
 
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
-from services.derived import NavErrorTracker, StatusLog
+from services.derived import (NAV_BIAS_SUFFIX, SCHEMA_NAV_BIAS, TOPIC_NAV_BIAS, NavErrorTracker, StatusLog,
+                              nav_bias_message)
 from services.recording import (DEFAULT_LOG_TIME, LOG_TIMES, RAW_ZENOH_PREFIX, TOPIC_LOG, TOPIC_MAVLINK,
                                 TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, TOPIC_TRUTH_LOCATION, RecordingWriter,
                                 can_topic, copy_records, imu_topic)
@@ -413,6 +415,8 @@ class Recorder:
             self._count(topic)
             if sample_kind == "put":
                 self._log_lines(log_ns, self._status_log.other(key, payload), chans)
+                if key.endswith("/" + NAV_BIAS_SUFFIX):
+                    self._nav_bias(log_ns, key, payload, chans)
             return
         t = msg.t1_ns if isinstance(msg, zm.ColdAtomMeasurement) else msg.t_ns
         if t > self._source_ns:
@@ -439,6 +443,20 @@ class Recorder:
                 self._count(TOPIC_NAV_ERROR)
         elif isinstance(msg, zm.NavStatus):
             self._log_lines(log_ns, self._status_log.status(msg), chans)
+
+    def _nav_bias(self, log_ns: int, key: str, payload: bytes, chans) -> None:
+        """The navigator's calibration state (kept raw above) also as ``qhil.NavBias`` on ``/nav/bias``, with
+        each variance's square root as its 1-sigma (:func:`services.derived.nav_bias_message`, as in the live view)."""
+        try:
+            t, doc = nav_bias_message(payload)
+        except ValueError as exc:
+            self._error("nav/bias", exc)
+            return
+        cid = chans.get(TOPIC_NAV_BIAS)
+        if cid is None:
+            cid = chans[TOPIC_NAV_BIAS] = self._w.channel(TOPIC_NAV_BIAS, SCHEMA_NAV_BIAS, {"source_key": key})
+        self._w.add_timed(cid, log_ns, t, doc)
+        self._count(TOPIC_NAV_BIAS)
 
     def _log_lines(self, log_ns: int, lines, chans) -> None:
         """``foxglove.Log`` messages on :data:`TOPIC_LOG` (a line without a time: the latest source time)."""

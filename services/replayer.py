@@ -5,7 +5,10 @@ from the recording by the service's own rules: every recorded CAN frame is
 decoded as the service decodes it and every decoded message goes through
 :class:`services.input_gate.InputGate` (reordering, CRC, invalid, saturated,
 duplicate, out-of-order and stuck samples rejected, gaps bridged, cold-atom
-repeats and misreported sigma rejected), with the same counters by reason.
+repeats and misreported sigma rejected), with the same counters by reason.  A
+recording made on an authenticated IMU bus (``protocols/IMU_CAN_ICD.md`` section 6)
+is verified with the run's key when it is given (``can_auth_key``), as by the
+keyed live navigator; without it, its frames are accepted unverified and said so.
 The accepted data go through
 :class:`hil.navigator.Navigator` at full speed with the scenario's
 ``navigator_config(output_rate_hz=rate)`` (scenario and rate from the
@@ -50,7 +53,7 @@ from hil.earth import geodetic_to_ecef
 from hil.flight import initial_state as flight_initial_state
 from hil.navigator import InitialState, Navigator, Solutions
 from hil.scenario import Scenario, dumps, parse
-from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
+from protocols import imu_can, imu_can_auth, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from services.defaults import TOL_ATTITUDE_RAD as DEFAULT_TOL_ATTITUDE_RAD
 from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
@@ -190,13 +193,23 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
             more_order.append(i)
             more.append(payload)
             continue
-        smp = decoder.frame(a, payload) if (a == fd_id or a in classic) else None
+        # the classic authenticator frame too: without the key the decoder says it saw one (auth_unverified)
+        smp = decoder.frame(a, payload) if (a == fd_id or a in classic or a == decoder.auth_id) else None
         if smp is not None:
             cl.append((i, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
     fd_order = np.concatenate(fd_order + [np.array(more_order, np.int64)])
-    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(payloads[ok].tobytes() + b"".join(more))
+    blob = payloads[ok].tobytes() + b"".join(more)
+    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(blob)
     for _ in range(int((~crc_ok).sum())):
         reject("imu", "crc", "FD frame CRC-32 mismatch")
+    # frames of the authenticated profile (AuthProfile byte != 0), decoded without the key: accepted
+    # unverified and said so, as the live navigator without the key does (CanImuDecoder.frame)
+    profile = np.frombuffer(blob, np.uint8)[imu_can_auth.FD_PROFILE_AT::imu_can.FD_LENGTH]
+    signed = np.flatnonzero(crc_ok & (profile != 0))
+    if len(signed):
+        first = int(signed[0])
+        decoder.gate.auth_unverified(f"FD frame seq={int(fd_seq[first])} has AuthProfile {int(profile[first])}",
+                                     len(signed))
     c = np.array(cl, float).reshape(-1, 10)
     idx = np.concatenate([fd_order[crc_ok], c[:, 0].astype(np.int64)])
     t = np.concatenate([fd_t[crc_ok], np.array([x[1] for x in cl], np.int64)])
@@ -234,7 +247,31 @@ def _parse_each(docs: list[bytes], decoder: CanImuDecoder) -> tuple[np.ndarray, 
     return np.array(arb, np.int64), texts
 
 
-def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID, fast: bool = True) -> NavInputs:
+def _imu_samples_keyed(rec: Recording, decoder: CanImuDecoder) -> list:
+    """Every IMU sample the recorded CAN frames carry, in bus order, each frame through
+    :meth:`services.gate_io.CanImuDecoder.frame` with the key, as the live service's CAN reader hands
+    them to the gate: :class:`services.gate_io.AuthenticatedSample` with its MAC verdict and the digest
+    of its frame (a classic sample once its authenticator frame, or the next frame 0, has come).  As in
+    the live service, a classic sample still waiting for its authenticator at the end is not released."""
+    can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
+    arb, texts = _parse_each([m[3] for m in rec.in_file_order(can_ids)], decoder)
+    frame, out = decoder.frame, []
+    for a, text in zip(arb.tolist(), texts):
+        if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
+            continue
+        try:
+            payload = binascii.a2b_base64(text)
+        except (binascii.Error, TypeError, ValueError):
+            decoder.gate.counters.add(MALFORMED)
+            continue
+        s = frame(a, payload)
+        if s is not None:
+            out.append(s)
+    return out
+
+
+def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID, fast: bool = True,
+                  can_auth_key: bytes | None = None) -> NavInputs:
     """The inputs the navigator service accepted, from the recorded CAN frames and Zenoh samples.
 
     Every decoded message goes through :class:`services.input_gate.InputGate`, the service's own
@@ -244,6 +281,13 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     order across streams cannot change what is accepted.  (What depends on the live timing,
     windows that arrived behind the solution, is reported by :func:`_live_notes`.)  ``fast``: the IMU
     samples through :meth:`services.input_gate.InputGate.imu_batch`, else one by one (the same result).
+
+    ``can_auth_key`` (16 bytes, the run's ``--can-auth-key``; ``protocols/IMU_CAN_ICD.md`` section 6): the
+    gate of a navigator given the key, every frame's MAC checked by the service's decoder
+    (:func:`_imu_samples_keyed`, one frame at a time: ``fast`` does not apply), so the accepted samples and
+    the counters by reason (``imu.rejected.mac``, ``.unauthenticated``, ``.stale``, ``imu.auth.collisions``)
+    are the keyed live run's.  Without it, authenticated frames are decoded unverified and counted
+    ``imu.auth.unverified`` (said once), as by a live navigator without the key.
     """
     cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
     use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
@@ -251,13 +295,17 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     sink = Collector(initial.t_ns)
     gate = InputGate(sink, round(1e9 / cfg.imu_rate_hz), use_cold_atom,
                      {"gyro": info.scenario.cold_atom.gyro_noise, "accel": info.scenario.cold_atom.accel_noise},
-                     keep_log=True)
-    t, seq, status, inc = _imu_samples(rec, CanImuDecoder(gate, base_id))
-    if fast:
-        gate.imu_batch(seq, t, status, inc)
+                     keep_log=True, authenticated=can_auth_key is not None)
+    if can_auth_key is not None:
+        for s in _imu_samples_keyed(rec, CanImuDecoder(gate, base_id, imu_can_auth.CanAuthKey(can_auth_key))):
+            gate.sample(s)
     else:
-        for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
-            gate.imu(k, tk, sk, tuple(row))
+        t, seq, status, inc = _imu_samples(rec, CanImuDecoder(gate, base_id))
+        if fast:
+            gate.imu_batch(seq, t, status, inc)
+        else:
+            for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
+                gate.imu(k, tk, sk, tuple(row))
     gate.flush()
     for schema, take in (("qhil.ColdAtomMeasurement", gate.cold_atom), ("qhil.AltimeterSample", gate.altimeter)):
         for _, _, _, data in rec.of_schema(schema):
@@ -338,7 +386,7 @@ class CheckResult:
         lines = [f"replay check: {self.n_compared} solutions compared (recorded {self.n_recorded}, "
                  f"replayed {self.n_replayed})",
                  f"  inputs: IMU {c.get('imu.received', 0)} accepted, "
-                 f"{sum(v for k, v in c.items() if k.startswith('imu.rejected'))} rejected, {c.get('imu.lost', 0)} lost; "
+                 f"{c.get('imu.rejected', 0)} rejected, {c.get('imu.lost', 0)} lost; "
                  f"cold-atom {c.get('cold_atom_gyro.received', 0)} gyro + {c.get('cold_atom_accel.received', 0)} accel; "
                  f"altimeter {c.get('altimeter.received', 0)}",
                  f"  max position difference {self.max_position_m:.3e} m   (tolerance {tp:g})",
@@ -380,9 +428,46 @@ def compare(recorded: list[zm.NavSolution], replayed: Solutions,
                        float(da.max()), float(common[worst]) * 1e-9, tuple(tolerances), inputs or {}, notes, replayed)
 
 
-def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs) -> list[str]:
+AUTH_COUNTERS = ("imu.rejected.unauthenticated", "imu.rejected.mac", "imu.rejected.stale", "imu.auth.collisions",
+                 "imu.auth.unverified")
+"""The counters of the authenticated IMU profile (protocols/IMU_CAN_ICD.md section 6; services/input_gate.py)."""
+
+
+def _auth_notes(inputs: NavInputs, keyed: bool, live: dict | None) -> list[str]:
+    """What replay saw of the authenticated IMU profile, as the live navigator says it (``keyed``: replayed with
+    ``--can-auth-key``), and whether the live navigator (its last status's counters ``live``) saw the same."""
+    c, notes = inputs.counters, []
+    n_unverified = c.get("imu.auth.unverified", 0)
+    if n_unverified:
+        notes.append(f"{n_unverified} IMU frames carry the authenticated profile but no --can-auth-key was given: "
+                     "replayed UNVERIFIED (a forged frame cannot be told from a genuine one); give the run's key "
+                     "to verify them")
+    if keyed:
+        rej = ", ".join(f"{k.rsplit('.', 1)[1]} {c[k]}" for k in AUTH_COUNTERS[:3] if c.get(k))
+        coll = c.get("imu.auth.collisions", 0)
+        notes.append(f"IMU frames verified with --can-auth-key: {c.get('imu.received', 0)} accepted; rejected "
+                     f"{rej or 'none'}; {coll} collisions of different frames for one sequence"
+                     + (" (forgery alarm)" if coll else ""))
+        if not c.get("imu.received") and c.get("imu.rejected.unauthenticated"):
+            notes.append("the recording's IMU frames carry no authenticator: it was made without --can-auth-key")
+    if live is not None:
+        got = {k: c.get(k, 0) for k in AUTH_COUNTERS if c.get(k) or live.get(k)}
+        was = {k: live.get(k, 0) for k in got}
+        if got != was:
+            hint = ""
+            if not keyed and any(was.get(k) for k in AUTH_COUNTERS[:2] + AUTH_COUNTERS[3:4]):
+                hint = ": the live navigator had the key; replay with --can-auth-key and the run's key"
+            elif keyed and was.get("imu.auth.unverified"):
+                hint = ": the live navigator had no key"
+            notes.append(f"IMU authentication counters differ from the live navigator's (replay {got}, "
+                         f"live {was}){hint}")
+    return notes
+
+
+def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs, keyed: bool = False) -> list[str]:
     """Things the live navigator reported that replay cannot reproduce (stale windows depend on timing),
-    and records of the recording that could not be read."""
+    records of the recording that could not be read, and what replay saw of the authenticated IMU profile
+    (``keyed``: replayed with the key; :func:`_auth_notes`)."""
     notes = []
     for d in rec.damaged:  # what could not be read is not compared: say so, with where it was
         notes.append(f"damaged recording: {d.text(rec.first_log_ns)}; the check compares what remains")
@@ -393,32 +478,35 @@ def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs) -> list[str]:
     for _, _, d in rec.of_topic(key):
         last = ms.from_mcap_json("qhil.NavStatus", d)
     if last is not None:
-        stale = {k: v for k, v in last.counters.items() if k.endswith(".rejected.stale") and v}
+        stale = {k: v for k, v in last.counters.items()
+                 if k.endswith(".rejected.stale") and not k.startswith("imu.") and v}  # imu's: replays (keyed)
         if stale:
             notes.append(f"the live navigator rejected late cold-atom windows {stale}; replay uses every window")
         live_imu = last.counters.get("imu.received")
         if live_imu is not None and live_imu != inputs.counters.get("imu.received"):
             notes.append(f"the live navigator accepted {live_imu} IMU samples (last status), the recording "
                          f"holds {inputs.counters.get('imu.received')}")
-    return notes
+    return notes + _auth_notes(inputs, keyed, None if last is None else last.counters)
 
 
 def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS, DEFAULT_TOL_ATTITUDE_RAD),
-          rec: Recording | None = None, **config_changes) -> CheckResult:
+          rec: Recording | None = None, can_auth_key: bytes | None = None, **config_changes) -> CheckResult:
     """Replay a recording's inputs through the current navigator core and compare with its recorded output.
 
-    ``config_changes`` override :class:`hil.navigator.NavigatorConfig` fields (e.g. ``gyro_bias_walk``).
+    ``can_auth_key``: the run's 16-byte authenticated-profile key (``--can-auth-key``), to verify the recorded
+    IMU frames as the live navigator given it did (:func:`decode_inputs`).  ``config_changes`` override
+    :class:`hil.navigator.NavigatorConfig` fields (e.g. ``gyro_bias_walk``).
     """
     rec = rec or read(path)
     info = run_info(rec)
-    inputs = decode_inputs(rec, info)
+    inputs = decode_inputs(rec, info, can_auth_key=can_auth_key)
     replayed = navigate(inputs, info, **config_changes)
     return compare(recorded_solutions(rec, info), replayed, tolerances, inputs.counters,
-                   _live_notes(rec, info, inputs))
+                   _live_notes(rec, info, inputs, can_auth_key is not None))
 
 
 def bless(path: str | Path, out: str | Path | None = None, result: CheckResult | None = None,
-          **config_changes) -> CheckResult:
+          can_auth_key: bytes | None = None, **config_changes) -> CheckResult:
     """Rewrite a recording's solutions with the current core's output (after an intended change).
 
     The recorded NavSolution stream and its ``/nav/location`` fixes get the
@@ -426,12 +514,12 @@ def bless(path: str | Path, out: str | Path | None = None, result: CheckResult |
     flags kept), and ``/nav/error`` the error of the new solutions against the recorded truth; with ``config_changes`` the scenario metadata gets them too,
     so the next check uses them.  A ``blessed`` metadata record says when, by
     which version and by how much the solutions moved.  ``out`` defaults to
-    rewriting ``path`` in place.
+    rewriting ``path`` in place.  ``can_auth_key``: as for :func:`check`.
     """
     rec = read(path)
     info = run_info(rec)
     if result is None:
-        result = check(path, rec=rec, **config_changes)
+        result = check(path, rec=rec, can_auth_key=can_auth_key, **config_changes)
     rep = result.replayed
     if result.n_compared != result.n_recorded or result.n_replayed != result.n_recorded:
         raise ValueError(f"{path}: replay gives different solution epochs ({result.n_replayed} vs "

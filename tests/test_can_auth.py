@@ -7,13 +7,21 @@ genuine FD frame, one for the same (next) sequence number and time tag, prepared
 genuine frame, with a valid CRC and the increments plus a tilt.  Without the key it wins (the test
 shows the threat, and the error it causes against a bound from the physics); with the key it never
 does, and the solution is bit for bit the clean run's.  No guest (QEMU) test here.
+
+Then real runs: an embedded ``qhil run`` with the key and a hostile node on its CAN bus (forged, unauthenticated
+and repeated frames), recorded, its MAVLink read by pymavlink on udpin:127.0.0.1 as a ground station would:
+every hostile frame rejected by its reason, the alarm in SYS_STATUS and one STATUSTEXT, and the recording
+replayed with the key to the live run's counters and solutions bit for bit (without it: unverified, and said).
 """
 from __future__ import annotations
 
 import logging
 import os
+import socket
 import subprocess
 import sys
+import threading
+import time
 import zlib
 from pathlib import Path
 
@@ -504,6 +512,45 @@ def test_the_keyed_run_on_a_faulty_bus_equals_the_unkeyed_one_and_raises_no_alar
     assert np.array_equal(plain.calibrated.rows, keyed.calibrated.rows)
 
 
+@pytest.mark.parametrize("framing", ["fd", "classic"])
+def test_a_live_navigator_without_the_key_on_an_authenticated_bus_says_so_in_its_status(framing, caplog):
+    """The real IMU emulator with the key and the navigator service without it, on one python-can virtual bus and an
+    in-process Zenoh session (the navigator expecting the IMU alone), in lockstep: every sample is accepted, but
+    unverified, and the navigator says so: one warning, and ``imu.auth.unverified`` (one per authenticated FD frame,
+    or per classic authenticator frame: one per sample) in the NavStatus it publishes on Zenoh."""
+    from protocols import zenoh_messages as zm
+    from services.connections import open_can, open_zenoh
+    from services.emulators import ImuEmulator
+    from services.navigator import NavigatorService
+    duration = 5.0
+    n = int(duration * 200)
+    scn, opts = scenario.load(), RunOptions(speed=LOCKSTEP, duration_s=duration)
+    flight = Flight(scn, duration)
+    channel = f"virtual:qhil-nokey-{os.getpid()}-{framing}"
+    statuses: list = []
+    stop = threading.Event()
+    with open_zenoh(None, True) as session, open_can(channel) as tx, open_can(channel, receiver=True) as rx:
+        sub = session.declare_subscriber(zm.VehicleKeys(opts.vehicle).nav_status, lambda smp: statuses.append(
+            zm.decode(zm.NavStatus, bytes(smp.payload.to_bytes()))))
+        imu = ImuEmulator(flight, opts, tx, session, framing, can_auth_key=KEY)
+        nav = NavigatorService(scn, opts, rx, session, None, expect=("imu-emulator",))
+        imu.backlog = nav.backlog
+        sender = threading.Thread(target=imu.run, args=(stop,), daemon=True)
+        try:
+            with caplog.at_level(logging.WARNING, logger="qhil.input_gate"):
+                sender.start()
+                nav.run(stop)
+        finally:
+            stop.set()
+            sender.join(5)
+            sub.undeclare()
+    said = [r.getMessage() for r in caplog.records if "no --can-auth-key" in r.getMessage()]
+    assert len(said) == 1 and "UNVERIFIED" in said[0]
+    last = statuses[-1].counters
+    assert last["imu.received"] == n and last["imu.auth.unverified"] == n and last["imu.rejected"] == 0
+    assert np.array_equal(nav.received_imu()[0], flight.imu_t)  # it navigates on them: it cannot tell
+
+
 # -- key files --------------------------------------------------------------------------------------------------
 def test_key_files_hex_or_raw():
     assert auth.parse_can_auth_key(KEY.hex() + "\n") == KEY
@@ -538,3 +585,289 @@ def test_bad_key_files_are_one_line_errors(tmp_path, command, content, words):
     for w in words:
         assert w in lines[0], (w, lines[0])
     assert not (tmp_path / "out").exists()
+
+
+# -- real runs with the key: a hostile node on the CAN bus, MAVLink as a ground station sees it, replay -----------
+RUN_S = 30.0
+HOSTILE_FROM, HOSTILE_TO = 1000, 2400  # the hostile node answers the genuine frames of samples 1000..2399 (5 s to 12 s)
+RUN_SPEED = 4.0  # paced: in lockstep the IMU sends in bursts of up to 2000 frames, too fast for any node to answer
+# common.xml: MAV_SYS_STATUS_SENSOR_3D_GYRO 1, MAV_SYS_STATUS_SENSOR_3D_ACCEL 2; MAV_SEVERITY_CRITICAL 2
+IMU_SENSOR_BITS, SEVERITY_CRITICAL = 1 | 2, 2
+
+
+class HostileNode(threading.Thread):
+    """A node on the run's CAN bus without the key.  It answers the newest genuine FD frame it has received, of
+    sample k in [HOSTILE_FROM, HOSTILE_TO) (frames that came in a burst before it are remembered, not answered),
+    at once, by k % 3: 0, the next sample's frame forged (:func:`forged_for`, the genuine MAC copied), rejected
+    ``mac``; 1, the same without authenticator (profile 0), ``unauthenticated``; 2, the genuine frame of sample
+    k - 41 again, verbatim, ``stale``.  A forged frame and the genuine one for sample k + 1 collide whichever
+    comes first; the repeat does not (it is the genuine frame itself, and k - 41 = 0 mod 3 is a sequence no forged
+    frame claims: those are k + 1 for k = 0 or 1 mod 3).  Answering the newest frame only keeps
+    each forged frame within a frame or two of the genuine one on the bus, well inside the gate's memory of
+    claims (``CLAIM_WINDOW`` sequence numbers), whatever this machine's load."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(name="hostile-node", daemon=True)
+        self.bus = can.Bus(interface="virtual", channel=channel, fd=True)
+        self.stop = threading.Event()
+        self.sent = {"mac": 0, "unauthenticated": 0, "stale": 0}
+        self.seen: dict[int, bytes] = {}
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            msg = self.bus.recv(0.05)
+            k = None
+            while msg is not None:  # every frame waiting, the newest last
+                if msg.arbitration_id == IDS.fd:
+                    data = bytes(msg.data)
+                    k = ic.decode_fd_counts(data).seq  # every genuine frame passes its CRC: no faults in this run
+                    self.seen[k] = data
+                msg = self.bus.recv(0)
+            if k is None or not HOSTILE_FROM <= k < HOSTILE_TO:
+                continue
+            if k % 3 == 2:
+                out, why = self.seen[k - 41], "stale"
+            else:
+                out, why = forged_for(data, copy_mac=k % 3 == 0), ("mac" if k % 3 == 0 else "unauthenticated")
+            self.bus.send(can.Message(arbitration_id=IDS.fd, data=out, is_fd=True, bitrate_switch=True,
+                                      is_extended_id=False))
+            self.sent[why] += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.join(5)
+        self.bus.shutdown()
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def hostile_run(tmp_path_factory):
+    """``qhil run`` embedded with the key, paced, recorded, MAVLink to a ground station on udpin:127.0.0.1 (pymavlink),
+    the hostile node on its CAN bus: (run result, hostile node, recording path, MAVLink messages in receipt order)."""
+    from pymavlink import mavutil
+    from services.pipeline import run_embedded
+    os.environ.setdefault("MAVLINK20", "1")
+    path = tmp_path_factory.mktemp("hostile") / "hostile.mcap"
+    port = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
+    gcs.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    got: list = []
+    rx_stop = threading.Event()
+
+    def receive():
+        while not rx_stop.is_set():
+            m = gcs.recv_match(blocking=True, timeout=0.1)
+            if m is not None and m.get_type() in ("STATUSTEXT", "SYS_STATUS", "HEARTBEAT", "GLOBAL_POSITION_INT"):
+                got.append(m)
+    rx = threading.Thread(target=receive, daemon=True)
+    rx.start()
+    channel = f"qhil-hostile-{os.getpid()}"
+    node = HostileNode(channel)
+    node.start()
+    try:
+        res = run_embedded(scenario.load(), RunOptions(speed=RUN_SPEED, duration_s=RUN_S), f"udpout:127.0.0.1:{port}",
+                           record=str(path), can_auth_key=KEY, can_channel=f"virtual:{channel}")
+        deadline = time.monotonic() + 10
+        while sum(m.get_type() == "GLOBAL_POSITION_INT" for m in got) < RUN_S * 10 and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        node.close()
+        rx_stop.set()
+        rx.join(2)
+        gcs.close()
+    return res, node, path, got
+
+
+def test_the_keyed_run_rejects_every_frame_of_a_hostile_node_by_its_reason(hostile_run):
+    res, node, _, _ = hostile_run
+    n = int(RUN_S * 200)
+    assert min(node.sent.values()) > 0 and sum(node.sent.values()) <= HOSTILE_TO - HOSTILE_FROM
+    c = {k: v for k, v in res.counters.items() if k.startswith("imu") and v}
+    forged = node.sent["mac"] + node.sent["unauthenticated"]
+    assert {k: v for k, v in c.items() if k != "imu.auth.collisions"} == {
+        "imu.received": n, "imu.rejected": sum(node.sent.values()), "imu.rejected.mac": node.sent["mac"],
+        "imu.rejected.unauthenticated": node.sent["unauthenticated"], "imu.rejected.stale": node.sent["stale"]}
+    # each forged frame collides with the genuine one for its sequence (one collision each), the repeats do not
+    assert c["imu.auth.collisions"] == forged
+    a0, a1 = res.services["navigator"].gate.auth_alarm_ns
+    t = lambda k: 5_000_000 * (k + 1)  # noqa: E731  the end of sample k's interval
+    # from the first collision (the pair for sample HOSTILE_FROM + 1, once sample HOSTILE_FROM is in) to 10 s after the
+    # last (at most HOSTILE_TO, seen within the gate's memory of CLAIM_WINDOW = 64 sequence numbers)
+    assert t(HOSTILE_FROM) <= a0 <= t(HOSTILE_TO)
+    assert a0 + AUTH_ALARM_HOLD_NS <= a1 <= t(HOSTILE_TO + 64) + AUTH_ALARM_HOLD_NS
+    assert a1 < RUN_S * 1e9  # the alarm ended before the flight did
+
+
+def test_the_alarm_shows_in_mavlink_as_a_ground_station_sees_it(hostile_run):
+    """SYS_STATUS: the IMU (3D_GYRO | 3D_ACCEL) present and enabled, but unhealthy exactly while the alarm holds
+    ([a0, a1): from the first collision to 10 s after the last); one STATUSTEXT at CRITICAL when it is raised,
+    right before the first solution at or after a0; HEARTBEAT custom_mode carries bit 11 as long."""
+    import json
+    from services import recording
+    res, _, path, got = hostile_run
+    a0, a1 = res.services["navigator"].gate.auth_alarm_ns
+    rec = recording.read(path)
+    flags = {s["t_ns"]: s["flags"] for s in (json.loads(d) for _, _, d in rec.of_topic("qhil/qhil1/nav/solution"))}
+    alarmed = {t for t, f in flags.items() if f & NavFlags.IMU_AUTH_ALARM}
+    # the solutions' flag is the rule's interval (a solution at exactly a0 may have gone out before the collision)
+    assert {t for t in flags if a0 < t < a1} <= alarmed <= {t for t in flags if a0 <= t < a1}
+    texts = [m for m in got if m.get_type() == "STATUSTEXT"]
+    assert len(texts) == 1 and texts[0].severity == SEVERITY_CRITICAL and "forg" in texts[0].text.lower()
+    i = got.index(texts[0])
+    positions = [m for m in got if m.get_type() == "GLOBAL_POSITION_INT"]
+    assert len(positions) == RUN_S * 10  # a ground station on loopback gets every solution
+    first = next(m for m in got[i:] if m.get_type() == "GLOBAL_POSITION_INT")
+    assert first.time_boot_ms * 1_000_000 == min(alarmed)  # said with the first alarmed solution
+    assert all(m.time_boot_ms * 1_000_000 < min(alarmed) for m in got[:i] if m.get_type() == "GLOBAL_POSITION_INT")
+    # SYS_STATUS and HEARTBEAT follow the solution of each whole second of data time
+    t_ns, seen = None, []
+    for m in got:
+        if m.get_type() == "GLOBAL_POSITION_INT":
+            t_ns = m.time_boot_ms * 1_000_000
+        elif m.get_type() == "SYS_STATUS":
+            seen.append((t_ns, m))
+        elif m.get_type() == "HEARTBEAT" and t_ns is not None:
+            assert bool(m.custom_mode & NavFlags.IMU_AUTH_ALARM) == (t_ns in alarmed)
+    assert len(seen) >= RUN_S
+    n_alarmed = sum(t in alarmed for t, _ in seen)
+    assert n_alarmed >= 10 and len(seen) - n_alarmed >= 4  # both sides of the alarm are seen
+    for t, m in seen:
+        assert m.onboard_control_sensors_present & IMU_SENSOR_BITS == IMU_SENSOR_BITS
+        assert m.onboard_control_sensors_enabled & IMU_SENSOR_BITS == IMU_SENSOR_BITS
+        assert m.onboard_control_sensors_health & IMU_SENSOR_BITS == (0 if t in alarmed else IMU_SENSOR_BITS), t
+    # the recording holds the same one STATUSTEXT (the navigator's own stream, tapped)
+    names = [json.loads(d)["name"] for _, _, d in rec.of_topic("/mavlink")]
+    assert names.count("STATUSTEXT") == 1
+
+
+def test_the_sys_status_mapping_of_the_alarm():
+    ok = int(NavFlags.SOLUTION_VALID | NavFlags.IMU_OK | NavFlags.ALTIMETER_OK)
+    from protocols import mavlink_mapping as mm
+    for flags, imu_healthy in ((ok, True), (ok | NavFlags.IMU_AUTH_ALARM, False), (ok & ~NavFlags.IMU_OK, False)):
+        have, enabled, health = mm.sensor_bits(flags, ["imu", "altimeter"])
+        assert have & IMU_SENSOR_BITS == enabled & IMU_SENSOR_BITS == IMU_SENSOR_BITS
+        assert health & IMU_SENSOR_BITS == (IMU_SENSOR_BITS if imu_healthy else 0)
+        assert health & 8 == 8  # ABSOLUTE_PRESSURE (common.xml 8): the altimeter's health is its own
+    m = mm.auth_alarm_statustext()
+    assert m.severity == SEVERITY_CRITICAL and len(mm.AUTH_ALARM_TEXT) <= 50
+
+
+def test_a_keyed_recording_replays_with_the_key_as_the_live_run(hostile_run):
+    """The recording, replayed with the key: the live run's accepted samples, counters by reason and solutions,
+    to the last bit (the MAC of every recorded frame checked as the live navigator checked it)."""
+    from services import replayer
+    res, _, path, _ = hostile_run
+    nav = res.services["navigator"]
+    rec = replayer.read(path)
+    info = replayer.run_info(rec)
+    inputs = replayer.decode_inputs(rec, info, can_auth_key=KEY)
+    assert inputs.counters == nav.gate.counters.stream_counters()
+    t_live, rows_live = nav.received_imu()
+    assert np.array_equal(inputs.accepted_t, t_live) and np.array_equal(inputs.accepted, rows_live)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        result = replayer.check(path, tolerances=(0.0, 0.0, 0.0), rec=rec, can_auth_key=KEY)
+    assert result.passed, result.text()
+    assert np.array_equal(result.replayed.t_ns, res.calibrated.t_ns) and np.array_equal(result.replayed.rows,
+                                                                                        res.calibrated.rows)
+    assert not any("differ from the live" in n or "cold-atom" in n for n in result.notes), result.notes
+    assert any("verified with --can-auth-key" in n and "(forgery alarm)" in n for n in result.notes), result.notes
+
+
+def test_a_keyed_recording_replayed_without_the_key_says_what_it_sees(hostile_run, caplog):
+    """Without the key, replay decodes the frames as a live navigator without the key would: every frame that
+    carries an authenticator (the genuine ones, the forgeries with a copied MAC, the repeats; not those of
+    profile 0) counted ``imu.auth.unverified``, said once, and noted against the live navigator's counters."""
+    from services import replayer
+    res, node, path, _ = hostile_run
+    rec = replayer.read(path)
+    with caplog.at_level(logging.WARNING, logger="qhil.input_gate"):
+        inputs = replayer.decode_inputs(rec, replayer.run_info(rec))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            result = replayer.check(path, tolerances=(0.0, 0.0, 0.0), rec=rec)
+    assert inputs.counters["imu.auth.unverified"] == RUN_S * 200 + node.sent["mac"] + node.sent["stale"]
+    assert "imu.rejected.mac" not in inputs.counters and "imu.rejected.unauthenticated" not in inputs.counters
+    said = [r.getMessage() for r in caplog.records if "no --can-auth-key" in r.getMessage()]
+    assert len(said) == 2 and all("UNVERIFIED" in s for s in said)  # once per replay: decode_inputs, then check
+    assert any("UNVERIFIED" in n and "give the run's key" in n for n in result.notes), result.notes
+    assert any("differ from the live navigator's" in n and "had the key" in n for n in result.notes), result.notes
+
+
+def test_a_classic_keyed_recording_on_a_faulty_bus_replays_as_the_live_run(tmp_path):
+    """Classic framing (six frames and the authenticator frame per sample), lockstep, lost, bit-flipped,
+    duplicated and reordered frames: replay with the key gives the live counters by reason and its solutions;
+    without the key, one ``imu.auth.unverified`` per authenticator frame the IMU sent (one per transmission)."""
+    from services import replayer
+    from services.faults import FaultConfig
+    from services.pipeline import run_embedded
+    path = tmp_path / "classic.mcap"
+    faults = FaultConfig(imu_duplicate_rate=0.01, imu_reorder_rate=0.01, imu_flip_rate=0.01, imu_loss_rate=0.01)
+    res = run_embedded(scenario.load(), RunOptions(speed=LOCKSTEP, duration_s=20.0, seed=2), None, framing="classic",
+                       record=str(path), faults=faults, can_auth_key=KEY)
+    nav = res.services["navigator"]
+    live = nav.gate.counters.stream_counters()
+    for k in ("imu.rejected.crc", "imu.rejected.duplicate", "imu.reordered", "imu.lost", "imu.bridged"):
+        assert live.get(k, 0) > 0, f"{k}: the fault did not reach the gate, so the test shows nothing"
+    rec = replayer.read(path)
+    info = replayer.run_info(rec)
+    inputs = replayer.decode_inputs(rec, info, can_auth_key=KEY)
+    assert inputs.counters == live
+    assert inputs.gaps == nav.gate.gap_log
+    with np.errstate(divide="ignore", invalid="ignore"):
+        result = replayer.check(path, tolerances=(0.0, 0.0, 0.0), rec=rec, can_auth_key=KEY)
+    assert result.passed, result.text()
+    assert np.array_equal(result.replayed.rows, res.calibrated.rows)
+    plain = replayer.decode_inputs(rec, info)
+    assert plain.counters["imu.auth.unverified"] == res.services["imu-emulator"].sent
+    assert np.array_equal(replayer.navigate(plain, info).rows, res.calibrated.rows)  # no forger: the same samples
+
+
+def test_qhil_replay_check_with_and_without_the_key(hostile_run, tmp_path):
+    """The command line: ``qhil replay REC --check --can-auth-key FILE`` passes at zero tolerance and says what it
+    verified; without the key it says, in one warning line on stderr and in a note, that the frames are unverified
+    (and the forged frames accepted then move the solution: it fails); the key is refused for bus replay."""
+    _, node, path, _ = hostile_run
+    key = tmp_path / "imu.key"
+    key.write_text(KEY.hex() + "\n")
+    zero = ["--tol-position", "0", "--tol-velocity", "0", "--tol-attitude", "0"]
+    p = qhil(["replay", path, "--check", "--can-auth-key", key, *zero], tmp_path, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "PASS" in p.stdout and "verified with --can-auth-key" in p.stdout
+    assert f"IMU {int(RUN_S * 200)} accepted, {sum(node.sent.values())} rejected, 0 lost" in p.stdout
+    assert "UNVERIFIED" not in p.stdout + p.stderr
+    p = qhil(["replay", path, "--check", *zero], tmp_path, timeout=300)
+    warned = [line for line in p.stderr.splitlines() if "no --can-auth-key" in line]
+    assert len(warned) == 1 and "UNVERIFIED" in warned[0] and "Traceback" not in p.stderr
+    assert "UNVERIFIED" in p.stdout
+    p = qhil(["replay", path, "--can-auth-key", key, "--can", "virtual:qhil-replay-key"], tmp_path)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "--check" in p.stderr, p.stderr
+
+
+GOLDEN_NOMINAL = ROOT / "recordings" / "nominal.mcap"
+
+
+@pytest.mark.parametrize("command, content, words", [
+    (["replay", GOLDEN_NOMINAL, "--check"], b"0123\n", ["--can-auth-key", "4 hexadecimal digits"]),
+    (["replay", GOLDEN_NOMINAL, "--check"], b"00" * 16, ["--can-auth-key", "all zeros"]),
+    (["navigator", "--can", "virtual:qhil-bad-key", "--duration", "1"], "a directory",
+     ["--can-auth-key", "cannot read"]),
+    (["run", "--mavlink", "", "--duration", "1"], bytes(range(15)), ["--can-auth-key", "15 bytes"]),
+])
+def test_bad_key_files_are_one_line_errors_in_replay_and_beyond(tmp_path, command, content, words):
+    """More bad key files: replay's (checked before the recording is read), a directory, 15 raw bytes."""
+    key = tmp_path / "imu.key"
+    if content == "a directory":
+        key.mkdir()
+    else:
+        key.write_bytes(content)
+    p = qhil([*command, "--can-auth-key", key], tmp_path)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr and len(lines) == 1, p.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert not (tmp_path / "out").exists() and not p.stdout

@@ -202,3 +202,33 @@ def test_a_scenario_with_an_unset_misalignment_prior_round_trips_through_toml():
 def test_a_bad_misalignment_prior_is_refused(value):
     with pytest.raises(ValueError, match="misalignment_sigma_deg"):
         dataclasses.replace(scenario.load().navigator, misalignment_sigma_deg=value)
+
+
+def test_the_reported_accuracy_takes_the_error_left_after_calibration_from_the_joint_covariance():
+    """horizontal_error_variances against a Monte Carlo of the errors themselves: true states drawn
+    about an estimate with covariance P; the dead time's increments corrected as the navigator does,
+    (I + M^)^-1 ((I + M) v + b - b^), the windows' as R(delta^)^-1 R(delta) v (eq. 14, exact
+    matrices); the variance of the duty-weighted mean error on body x and y."""
+    from hil.rotation import small_angle_dcm
+    rng = np.random.default_rng(8)
+    sigma = est.prior_sigma(5e-8, 3e-4, 3.5e-4, 1e-5, 1e-5, 1e-5, 1e-5)
+    root = rng.normal(size=(est.NX, est.NX)) * sigma[:, None] / np.sqrt(est.NX)
+    p = root @ root.T + np.diag((0.3 * sigma) ** 2)  # correlated, as after manoeuvres
+    x_hat = rng.normal(0.0, sigma)
+    duty, f, w = 0.4, np.array([0.3, -0.2, -9.81]), np.array([1e-3, 2e-4, 6e-3])
+    acc_var, gyro_var = est.horizontal_error_variances(x_hat, p, duty, f, w)
+    draws = rng.multivariate_normal(x_hat, p, 20000)
+    r_hat_inv = np.linalg.inv(small_angle_dcm(*x_hat[est.MIS:est.MIS + 3]))
+    errs = {0: [], 1: []}
+    for x in draws:
+        r = small_angle_dcm(*x[est.MIS:est.MIS + 3])
+        for s, (b0, m0, v) in enumerate(((est.BA, est.MA, f), (est.BG, est.MG, w))):
+            m_true = np.eye(3) + x[m0:m0 + 9].reshape(3, 3)
+            m_hat = np.eye(3) + x_hat[m0:m0 + 9].reshape(3, 3)
+            dead = np.linalg.solve(m_hat, m_true @ v + x[b0:b0 + 3] - x_hat[b0:b0 + 3]) - v
+            window = r_hat_inv @ r @ v - v
+            errs[s].append(((1 - duty) * dead + duty * window)[:2])
+    for s, got in ((0, acc_var), (1, gyro_var)):
+        e = np.array(errs[s])
+        want = float(np.mean(e.var(axis=0)))
+        assert got == pytest.approx(want, rel=0.05)  # 20000 draws: ~1 % sampling error on a variance

@@ -146,7 +146,8 @@ def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(horizontal position 1-sigma m, horizontal velocity 1-sigma m/s) at each time, of the error model in
     hil/error_budget.py's docstring (per axis: dr' = dv, dv' = -g phi + b_a + w_a, phi' = dv/R + eps + w_g,
     biases constant at the aviation grade's 1-sigma, no calibration), propagated here by RK4 on
-    P' = F P + P F^T + Q at 1 ms, and sampled as the service samples it: at the last whole second."""
+    P' = F P + P F^T + Q at 1 ms and sampled at each time itself (the times fall on the ms grid): an
+    honest accuracy, never 0 after the start."""
     from hil.imu_model import grade
     g_ = grade("aviation")
     vrw, arw = g_.accel_noise, g_.gyro_noise  # density convention: the figures are the densities
@@ -160,17 +161,18 @@ def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = np.diag([0.0, vrw ** 2, arw ** 2, 0.0, 0.0])
     p = np.diag([0.0, 0.0, 0.0, g_.accel_bias ** 2, g_.gyro_bias ** 2])
     dot = lambda m: f @ m + m @ f.T + q  # noqa: E731
-    dt_s, out = 1e-3, {}
-    for k in range(int(DURATION_S) + 1):
-        out[k] = (math.sqrt(2 * p[0, 0]), math.sqrt(2 * p[1, 1]))
-        for _ in range(1000):
-            k1 = dot(p)
-            k2 = dot(p + 0.5 * dt_s * k1)
-            k3 = dot(p + 0.5 * dt_s * k2)
-            k4 = dot(p + dt_s * k3)
-            p = p + dt_s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    whole = np.floor(times_s + 1e-9).astype(int)
-    return np.array([out[k][0] for k in whole]), np.array([out[k][1] for k in whole])
+    dt_s = 1e-3
+    want_ms = np.round(np.asarray(times_s) * 1000).astype(int)
+    out, wanted = {}, set(want_ms.tolist())
+    for k in range(int(want_ms.max()) + 1):
+        if k in wanted:
+            out[k] = (math.sqrt(2 * p[0, 0]), math.sqrt(2 * p[1, 1]))
+        k1 = dot(p)
+        k2 = dot(p + 0.5 * dt_s * k1)
+        k3 = dot(p + 0.5 * dt_s * k2)
+        k4 = dot(p + dt_s * k3)
+        p = p + dt_s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return np.array([out[k][0] for k in want_ms]), np.array([out[k][1] for k in want_ms])
 
 
 @pytest.fixture(scope="module")
@@ -228,6 +230,7 @@ def test_gps_input_carries_the_navigators_position_and_accuracies(vehicle_run) -
     assert np.array([m.speed_accuracy for m in gps]) == pytest.approx(np.hypot(v_exp, vd_sigma), rel=1e-4)
     assert all(m.vert_accuracy == 1.0 for m in gps)  # the altimeter-held channel's (services/navigator.py)
     assert h_exp[-1] > 5 * h_exp[20]  # the accuracy grows with time: not a constant that happens to fit
+    assert min(m.horiz_accuracy for m in gps) > 0 and min(m.speed_accuracy for m in gps) > 0  # never "perfect"
     # an aided, valid solution with the altimeter: a 3D fix, only the DOPs ignored
     assert {m.fix_type for m in gps} == {3} and {m.ignore_flags for m in gps} == {IGN_HDOP | IGN_VDOP}
     origin = dt.datetime.fromisoformat(ORIGIN)

@@ -35,6 +35,7 @@ GOLDENS = {
     "imu-faults": (60.0, "fd", 97, 89),
     "turn-out-of-range": (80.0, "fd", 0, 0),
     "calibration": (60.0, "classic", 0, 0),
+    "estimator": (90.0, "fd", 0, 0),
 }
 IMU_HZ, COLD_ATOM_HZ, ALT_HZ, SOLUTION_HZ = 200, 2, 10, 10
 
@@ -87,7 +88,9 @@ def test_golden_holds_what_its_scenario_implies(name, recordings) -> None:
     assert inputs.counters["imu.received"] == n - dropped - corrupted
     assert inputs.counters.get("imu.lost", 0) == dropped + corrupted
     assert inputs.counters.get("imu.rejected.crc", 0) == corrupted
-    assert json.loads(rec.metadata["qhil"]["faults"]) == {"drop_every": drop, "corrupt_every": corrupt}
+    faults = json.loads(rec.metadata["qhil"]["faults"])  # newer recordings: every fault kind, imu_ prefixed
+    assert (faults.get("drop_every", faults.get("imu_drop_every")),
+            faults.get("corrupt_every", faults.get("imu_corrupt_every"))) == (drop, corrupt)
 
 
 def test_turn_makes_null_windows(recordings) -> None:
@@ -262,3 +265,22 @@ def test_replay_drives_a_live_navigator_to_the_recorded_output(recordings) -> No
     assert result.passed, result.text()
     assert result.max_position_m == 0.0 and result.max_attitude_rad == 0.0
     assert result.n_compared == 60 * SOLUTION_HZ
+
+
+def test_the_estimator_golden_learnt_the_cold_atom_sensors_misalignment_on_the_buses() -> None:
+    """recordings/estimator.mcap: the navigator service ran the ekf calibration (hil/estimator.py)
+    through a 10 deg S-turn.  Its last published calibration state (/nav/bias, derived from nav/bias)
+    holds the misalignment that the cold-atom emulator drew (realisation 0 of seed 5, 0.02 deg per
+    axis, eq. 14's angles read back from delta-R) to within 3 of its own sigma, with the turn having
+    taken roll and pitch's sigma below a quarter of the 0.02 deg prior (3.5e-4 rad)."""
+    from hil.cold_atom import ColdAtomConfig
+    from hil.flight import realisation_rngs
+    with open(GOLDEN / "estimator.mcap", "rb") as f:
+        docs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/nav/bias"])]
+    assert docs, "the navigator published its calibration state"
+    last = docs[-1]
+    d = ColdAtomConfig(misalignment_deg=0.02).draw_misalignment(realisation_rngs(5, 0)["misalignment"])
+    truth = np.array([d[1, 2], d[2, 0], d[0, 1]])
+    est, sig = np.array(last["misalignment_est"]), np.array(last["misalignment_sigma"])
+    assert np.all(np.abs(est - truth) < 3 * sig)
+    assert np.all(sig[:2] < 0.25 * math.radians(0.02))
