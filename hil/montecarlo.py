@@ -207,4 +207,7 @@ def paper_cases(scenario: Scenario, calibration: str, mechanisation: str, conven
         cases.append(Case(f"duty_{d}", nav, dataclasses.replace(perfect, duty_cycle=float(d)), f"duty cycle {d}"))
     for f, name in ((0.5, "0.5hz"), (1.0, "1hz"), (2.0, "2hz"), (4.0, "4hz"), (5.0, "5hz")):
         cases.append(Case(f"freq_{name}", nav, dataclasses.replace(perfect, frequency_hz=f), f"{f:g} Hz"))
-    return cases
+    # the ekf calibration's misalignment prior: the sigma each case draws with (Scenario.navigator_config)
+    return [c if c.cold_atom is None else dataclasses.replace(
+        c, navigator=dataclasses.replace(c.navigator, misalignment_sigma_deg=c.cold_atom.misalignment_deg))
+        for c in cases]

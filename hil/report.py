@@ -187,6 +187,71 @@ def claims(results: dict[str, CaseResult]) -> list[tuple[str, str, str, str]]:
     return rows
 
 
+EST = "estimator/"
+
+
+def estimator_rows(results: dict[str, CaseResult]) -> list[tuple[str, str, str, str]]:
+    """(claim, measured, rule, verdict): Section 5.2's misalignment against the ``ekf`` calibration
+    (:mod:`hil.estimator`) and issue 12's goals; empty when the run has no estimator cases."""
+    if not any(n.startswith(EST) for n in results):
+        return []
+    f = lambda n: _final(results, EST + n)  # noqa: E731
+    mx = lambda n: float(results[EST + n].mean.max()) if EST + n in results else float("nan")  # noqa: E731
+    rows = []
+    a_f, a_m = f("manoeuvre/ekf/aligned"), mx("manoeuvre/ekf/aligned")
+    m_f, m_m = f("manoeuvre/ekf/misalign_0.02deg"), mx("manoeuvre/ekf/misalign_0.02deg")
+    b_m = mx("manoeuvre/both/misalign_0.02deg")
+    ok = m_f <= 1.25 * a_f and m_m <= 1.25 * a_m
+    rows.append(("5.2 beyond the paper: with a calibration manoeuvre, the estimator at 0.02 deg is within 25 % of the "
+                 "aligned case (final and largest mean error)",
+                 f"ekf 0.02 deg: final {m_f:.0f} m, largest {m_m:.0f} m; aligned {a_f:.0f} / {a_m:.0f} m "
+                 f"(ratios {m_f / a_f:.2f}, {m_m / a_m:.2f}); the paper's both at 0.02 deg: largest {b_m:.0f} m",
+                 "both ratios at most 1.25", "met" if ok else "not met"))
+    t_m, u_m = mx("manoeuvre/ekf/misalign_0.1deg"), mx("manoeuvre/none/uncalibrated")
+    rows.append(("5.2 beyond the paper: at 0.1 deg the estimator stays below the uncalibrated navigator",
+                 f"ekf 0.1 deg: largest {t_m:.0f} m; uncalibrated {u_m:.0f} m", "largest mean error below uncalibrated",
+                 "met" if t_m < u_m else "not met"))
+    s_e, s_u = mx("straight/ekf/misalign_0.02deg"), float(results["uncalibrated"].mean.max())
+    paper = results.get("misalign_0.02deg")
+    s_p = float(paper.mean.max()) if paper is not None else float("nan")
+    mode = paper.case.navigator.calibration if paper is not None else "?"
+    rows.append(("5.2 beyond the paper: without the manoeuvre the estimator does not learn g x delta as a bias",
+                 f"straight, 0.02 deg: ekf largest {s_e:.0f} m; the paper's scheme ({mode}) {s_p:.0f} m; "
+                 f"uncalibrated {s_u:.0f} m", "ekf's largest mean error at most the uncalibrated one",
+                 "met" if s_e <= s_u else "not met"))
+    return rows
+
+
+def estimator_table(results: dict[str, CaseResult]) -> list[str]:
+    """Markdown lines: every estimator case's final and largest mean error and its ratio to the bound
+    of its route (the filter told the true errors: only noise remains)."""
+    lines = ["| case | final mean error (m) | largest mean error (m) | final / bound | largest / bound |",
+             "|---|---|---|---|---|"]
+    for name, r in results.items():
+        if not name.startswith(EST):
+            continue
+        route = name.split("/")[1]
+        b = results.get(f"{EST}{route}/bound/misalign_0.02deg")
+        fr = r.mean[-1] / b.mean[-1] if b is not None else float("nan")
+        mr = r.mean.max() / b.mean.max() if b is not None else float("nan")
+        lines.append(f"| {name[len(EST):]} | {r.mean[-1]:.0f} | {r.mean.max():.0f} | {fr:.2f} | {mr:.2f} |")
+    return lines
+
+
+ESTIMATOR_NOTE = """The estimator (`--calibration ekf`, `hil/estimator.py`) is a Kalman filter of the gyro and
+accelerometer biases, scale factors and non-orthogonalities and the cold-atom sensor's misalignment
+(eq. 14's one rotation), updated from every window and re-integrating it onto the cold-atom integral
+turned into the body axes with the estimated misalignment.  On a straight, level leg the
+misalignment's roll and pitch are confounded with the horizontal accelerometer biases (both give
+g x delta); a turn makes the gyro comparison see r x delta, a hundred times the gyro bias, and since
+one rotation serves both instruments the accelerometer biases then separate.  The bound is the same
+filter told each realisation's true errors: no estimator beats it but by noise.  What separates the
+aligned estimator from its bound is not the misalignment: it is the navigation error accumulated
+before the biases are learnt (under the density reading one window's classical gyro noise, 1e-6
+rad, is a hundred times the bias's contribution b T), which a filter of the sensor errors alone cannot
+take back; that needs the INS error states (attitude, velocity, position) in the filter."""
+
+
 def why_they_differ(results: dict[str, CaseResult]) -> dict[str, str]:
     """For claims by their opening words, the physical reason a measured difference is expected.
 
@@ -253,6 +318,12 @@ def report_md(results: dict[str, CaseResult], meta: dict, figures: list[str], fl
                 text = (f"This run flew {meta['duration_s']:.0f} s, less than one Schuler period ({ts:.0f} s): the "
                         "bias-driven errors the paper compares have not yet grown out of the noise.")
             lines.append(f"- **{c[0]}** {text or 'No physical argument for the difference is offered here.'}")
+    est_rows = estimator_rows(results)
+    if est_rows:
+        lines += ["", "## Section 5.2 beyond the paper: the estimator, with its bound", "",
+                  "| claim | measured here | rule | verdict |", "|---|---|---|---|"]
+        lines += ["| " + " | ".join(c) + " |" for c in est_rows]
+        lines += [""] + estimator_table(results) + ["", ESTIMATOR_NOTE]
     lines += ["", f"Schuler period at mid-route: {ts / 60:.1f} min (2 pi sqrt(R/g)); the paper quotes 87 min "
               "(Section 5.1), about 3 % longer than the physical value.", ""]
     lines += ["## Every case", "", "| case | final mean error (m) | max mean error (m) | std of final error (m) |",

@@ -38,6 +38,8 @@ def test_reproduce_small_run_writes_results_report_and_figures(tmp_path):
     assert any(n.startswith("matrix/density/running/") for n in by_name)
     report = (out / "REPORT.md").read_text()
     assert "| claim | measured here | rule | verdict |" in report
+    assert "## Section 5.2 beyond the paper: the estimator, with its bound" in report  # issue 12's cases
+    assert by_name["estimator/manoeuvre/ekf/misalign_0.02deg"]["config"]["navigator"]["calibration"] == "ekf"
     for png in ("fig1_trajectory.png", "fig2_calibration.png", "fig3_misalignment.png", "fig4_gyro_noise.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "uncalibrated" in r.stdout and "factor" in r.stdout

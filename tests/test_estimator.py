@@ -232,3 +232,17 @@ def test_the_reported_accuracy_takes_the_error_left_after_calibration_from_the_j
         e = np.array(errs[s])
         want = float(np.mean(e.var(axis=0)))
         assert got == pytest.approx(want, rel=0.05)  # 20000 draws: ~1 % sampling error on a variance
+
+
+def test_on_a_level_leg_the_gyro_bias_sigma_is_the_information_the_windows_carry(straight_flight):
+    """The Cramer-Rao bound, independently: each 0.25 s window measures b_g T against the classical
+    gyro's noise over it, variance ARW^2 T (density reading), so N windows carry N T / ARW^2 of
+    information on each gyro bias; with the grade's prior, sigma = (1/s0^2 + N T / ARW^2)^-1/2.  On a
+    level leg the rate (Earth and transport, ~7e-5 rad/s) makes the scale-factor and misalignment
+    terms negligible, so an efficient filter sits on this bound."""
+    nav, _, _, cam = _noise_free_run(straight_flight)
+    g = grade("aviation")
+    n, tw = len(cam.t0), (cam.t1[0] - cam.t0[0]) * 1e-9
+    want = (1 / g.gyro_bias ** 2 + n * tw / g.gyro_noise ** 2) ** -0.5
+    sig = np.sqrt(np.diag(nav.estimator_covariance))[est.BG:est.BG + 3]
+    np.testing.assert_allclose(sig, want, rtol=0.02)

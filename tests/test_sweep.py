@@ -120,12 +120,21 @@ def test_the_shipped_paper_sweep_is_the_papers_cases_and_the_matrix():
             nav = dataclasses.replace(base.navigator, noise_convention=conv, calibration=mode)
             name = "uncalibrated" if mode == "none" else "calibrated_perfect"
             cases.append(mc.Case(f"matrix/{conv}/{mode}/{name}", nav, base.cold_atom, f"{conv}, {mode}"))
-    assert sw.realisations == 50 and sw.seed == 1 and len(sw.cases) == 26
-    assert [c.name for c in sw.cases] == [c.name for c in cases]
+    assert sw.realisations == 50 and sw.seed == 1 and len(sw.cases) == 26 + 8
+    assert [c.name for c in sw.cases[:26]] == [c.name for c in cases]
     for got, want in zip(sw.cases, cases):
         assert (got.case.navigator, got.case.cold_atom, got.case.label) == (want.navigator, want.cold_atom, want.label)
         assert mc.run_key(got.case) == mc.run_key(dataclasses.replace(want, altimeter_noise_m=0.0))
-    assert mc.unique_runs([c.case for c in sw.cases]) == 22  # 1100 flights at 50 realisations
+    assert mc.unique_runs([c.case for c in sw.cases[:26]]) == 22  # 1100 flights at 50 realisations
+    # issue 12's cases: ekf and its bound on the straight route and on the manoeuvre route, the latter
+    # with its own uncalibrated run and the paper's scheme
+    est = {c.name: c for c in sw.cases[26:]}
+    assert all(n.startswith("estimator/") for n in est)
+    man = [c for n, c in est.items() if "/manoeuvre/" in n]
+    assert {c.scenario.name for c in man} == {"brighton-edinburgh-calibration"} and len(man) == 6
+    for c in est.values():
+        assert c.case.navigator.misalignment_sigma_deg == c.scenario.cold_atom.misalignment_deg
+    assert {c.case.navigator.calibration for c in est.values()} == {"ekf", "bound", "none", "both"}
 
 
 # -- a local run ----------------------------------------------------------------------------------
