@@ -191,26 +191,33 @@ def correct(arr, off, imu, i, dt, dth, dv):
         dv[r] = sa
 
 
+@njit(cache=True, inline="always")
+def _instrument(x, c, tw, s, a, u):
+    """For instrument ``s`` (0 gyro, 1 accelerometer): ``a`` = A = (I + M)^-1 (9, row-major) and
+    ``u`` = A (c - b T) (3), the window's true integral as the state explains it."""
+    base = MG if s == 0 else MA
+    m = np.empty(9)
+    for q in range(9):
+        m[q] = x[base + q] + (1.0 if q % 4 == 0 else 0.0)
+    _inv3(m, a)
+    for r in range(3):
+        acc = 0.0
+        for k in range(3):
+            acc += a[3 * r + k] * (c[3 * s + k] - x[3 * s + k] * tw)
+        u[r] = acc
+
+
 @njit(cache=True)
 def model(x, c, tw, out):
     """The full measurement model: ``out`` (6) = R(delta) A (c - b T) per instrument, the predicted
     cold-atom integrals (rad, m/s; sensor axes) for the classical raw integrals ``c`` (6; body axes)
     over a window of ``tw`` s, at state ``x`` (27)."""
-    m = np.empty(9)
     a = np.empty(9)
     rm = np.empty(9)
-    _misalignment_dcm(x, rm)
     u = np.empty(3)
+    _misalignment_dcm(x, rm)
     for s in range(2):
-        base = MG if s == 0 else MA
-        for q in range(9):
-            m[q] = x[base + q] + (1.0 if q % 4 == 0 else 0.0)
-        _inv3(m, a)
-        for r in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += a[3 * r + k] * (c[3 * s + k] - x[3 * s + k] * tw)
-            u[r] = acc
+        _instrument(x, c, tw, s, a, u)
         for r in range(3):
             out[3 * s + r] = rm[3 * r] * u[0] + rm[3 * r + 1] * u[1] + rm[3 * r + 2] * u[2]
 
@@ -218,7 +225,6 @@ def model(x, c, tw, out):
 @njit(cache=True)
 def jacobian(x, c, tw, h):
     """``h`` (6, 27) = d model / d x at ``x`` (see the module docstring for its three blocks)."""
-    m = np.empty(9)
     a = np.empty(9)
     rm = np.empty(9)
     ra = np.empty(9)
@@ -227,14 +233,7 @@ def jacobian(x, c, tw, h):
     h[:, :] = 0.0
     for s in range(2):
         base = MG if s == 0 else MA
-        for q in range(9):
-            m[q] = x[base + q] + (1.0 if q % 4 == 0 else 0.0)
-        _inv3(m, a)
-        for r in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += a[3 * r + k] * (c[3 * s + k] - x[3 * s + k] * tw)
-            u[r] = acc
+        _instrument(x, c, tw, s, a, u)
         for r in range(3):
             for k in range(3):
                 ra[3 * r + k] = rm[3 * r] * a[k] + rm[3 * r + 1] * a[3 + k] + rm[3 * r + 2] * a[6 + k]

@@ -150,12 +150,10 @@ def _accumulate(zk, var_cls, calp, t0, t1, ts, imu_t, imu, lo, hi):
 
 
 @njit(cache=True, inline="always")
-def _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
-    """The window [t0, t1] (row ``k`` of ``win``) is complete and ``zk`` holds the classical integral:
-    one bias sample per calibrated sensor with a valid measurement (left in ``zk``, rad/s or m/s^2,
-    ``use`` = 1 on its axes) and the bias filter's update.  Returns whether any sensor was used."""
-    tw = (t1 - t0) * 1e-9
-    any_used = False
+def _count_window(cal, sensors, win, k):
+    """Count window ``k``'s calibrated instruments as applied or null (``cal`` counters); returns the
+    bits (1 gyro, 2 accelerometer) of those with a valid measurement."""
+    used = 0
     for s in range(2):
         if not sensors & (GYRO if s == 0 else ACCEL):
             continue
@@ -163,7 +161,21 @@ def _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
             cal[N_NULL_G + s] += 1.0
             continue
         cal[N_APPLIED_G + s] += 1.0
-        any_used = True
+        used |= 1 << s
+    return used
+
+
+@njit(cache=True, inline="always")
+def _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
+    """The window [t0, t1] (row ``k`` of ``win``) is complete and ``zk`` holds the classical integral:
+    one bias sample per calibrated sensor with a valid measurement (left in ``zk``, rad/s or m/s^2,
+    ``use`` = 1 on its axes) and the bias filter's update.  Returns whether any sensor was used."""
+    tw = (t1 - t0) * 1e-9
+    used = _count_window(cal, sensors, win, k)
+    any_used = used != 0
+    for s in range(2):
+        if not used & (1 << s):
+            continue
         elapsed = max(t1 * 1e-9 - cal[T_LAST], 0.0)
         for a in range(3):
             j = 3 * s + a
@@ -191,22 +203,17 @@ def _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
     tw = (t1 - t0) * 1e-9
     y = np.zeros(6)
     var = np.zeros(6)
-    any_used = False
+    used = _count_window(cal, sensors, win, k)
     for s in range(2):
-        if not sensors & (GYRO if s == 0 else ACCEL):
+        if not used & (1 << s):
             continue
-        if win[k, W_VALID_G + s] < 0.5:
-            cal[N_NULL_G + s] += 1.0
-            continue
-        cal[N_APPLIED_G + s] += 1.0
-        any_used = True
         for a in range(3):
             j = 3 * s + a
             use[j] = 1.0
             y[j] = win[k, W_GYRO + j]
             sig = win[k, W_SIG_G + j] * tw
             var[j] = var_cls[j] + sig * sig
-    if not any_used:
+    if not used:
         return False
     ekf = cal[EKF0:]
     est.predict(ekf, calp[P_Q:P_Q + 6], max(t1 * 1e-9 - cal[T_LAST], 0.0))
