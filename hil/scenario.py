@@ -10,9 +10,11 @@ Sections and keys (SI units throughout, names as in the dataclasses they fill):
     [cold_atom]  frequency_hz, duty_cycle, gyro_noise (rad/s), accel_noise (m/s^2),
                  misalignment_deg, gyro_range (rad/s), accel_range (m/s^2), offset_s
     [altimeter]  rate_hz, noise_m
-    [navigator]  mechanisation, calibration, calibrate, gyro_bias_walk, accel_bias_walk,
+    [navigator]  mechanisation, calibration ("none" | "running" | "window" | "both" | "ekf" |
+                 "bound"), calibrate, gyro_bias_walk, accel_bias_walk,
                  output_rate_hz (the batch navigator's solution rows per second: qhil reproduce,
-                 qhil sweep; the navigator service publishes at its --rate instead)
+                 qhil sweep; the navigator service publishes at its --rate instead),
+                 misalignment_sigma_deg (the ekf filter's prior, deg; unset: cold_atom.misalignment_deg)
 
 Any unknown section or key, a value of the wrong type, or one outside its physical
 range (:func:`hil.validation.check_scenario`), fails with one line naming the file,
