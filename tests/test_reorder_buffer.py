@@ -4,6 +4,7 @@ Expected orders follow from the buffer's rule alone: samples are 5 ms apart with
 sequence numbers; a sample overtaken by fewer than REORDER_NS / 5 ms = 4 samples must come out
 in time order; a lost sample must not stall the stream longer than REORDER_NS of data time.
 """
+import json
 import numpy as np
 import pytest
 
@@ -67,3 +68,23 @@ def test_sequence_wraps():
     for k in arrival:
         out += buf.push(k & 0xFFFF, k * P, k)
     assert out == sorted(arrival)
+
+
+def test_a_restored_buffer_goes_on_exactly_as_the_original_while_it_waits_for_a_late_sample():
+    """A checkpoint taken while sample 2 is missing and 3 is held: both buffers must keep waiting for
+    2 (3 is next-but-one after the last released, 1, and only 5 ms old against REORDER_NS), release
+    2 and 3 when 2 comes, then carry on; a restore that forgot the last released sample would let 3
+    and 4 out before 2 (mutation testing found no test saying so)."""
+    def sample(seq):
+        return (seq, 5_000_000 * (seq + 1), 0, (0.0,) * 6)
+    a = ReorderBuffer()
+    out = []
+    for seq in (0, 1, 3):
+        out += a.push(seq, sample(seq)[1], sample(seq))
+    assert [s[0] for s in out] == [0, 1] and len(a) == 1
+    b = ReorderBuffer()
+    b.restore(json.loads(json.dumps(a.state())))
+    for seq, released in ((4, []), (2, [2, 3, 4]), (5, [5])):
+        got_a, got_b = a.push(seq, sample(seq)[1], sample(seq)), b.push(seq, sample(seq)[1], sample(seq))
+        assert [s[0] for s in got_a] == released and got_b == got_a
+    assert [s[0] for s in a.flush()] == [s[0] for s in b.flush()] == []
