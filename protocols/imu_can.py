@@ -79,6 +79,8 @@ ACCEL_RANGE_MPS2 = 50.0 * 9.80665
 """The sensor's measurement range per axis, m/s^2 (+-50 g)."""
 DEFAULT_BASE_ID = 0x100
 """Default 11-bit base CAN identifier."""
+SAMPLE_RATE_HZ = 200.0
+"""The ICD's sample rate (Hz): one sample every 5 ms, the nominal span of its increments."""
 TIME_TAG_MAX_NS = (1 << 48) - 1
 """Largest time tag in ns (281 474.976710655 s, 78.19 h of scenario time)."""
 INT32_MIN = -(1 << 31)

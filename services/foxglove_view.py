@@ -96,7 +96,7 @@ import queue
 import threading
 import time
 
-from protocols import mcap_schemas as ms, zenoh_messages as zm
+from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
 from services import recording
 
@@ -116,8 +116,6 @@ IMU_DECIMATE_NS = 50_000_000
 """Scenario time (ns) each IMU message of the view averages: 20 Hz out of the IMU's 200 Hz."""
 IMU_MAX_LAG_S = 1.0
 """Wall seconds a CAN frame may wait in the view's socket before the view drops frames to catch up."""
-ICD_IMU_RATE_HZ = 200.0
-"""The IMU's sample rate (Hz) per protocols/IMU_CAN_ICD.md: the nominal period of the decoded increments."""
 
 
 class FoxgloveView:
@@ -140,7 +138,7 @@ class FoxgloveView:
 
     def __init__(self, session, vehicle: str = "qhil1", host: str = "127.0.0.1", port: int = 8765,
                  allow_remote: bool = False, queue_size: int = QUEUE_SIZE, buses=(),
-                 imu_rate_hz: float = ICD_IMU_RATE_HZ, base_id: int | None = None) -> None:
+                 imu_rate_hz: float = imu_can.SAMPLE_RATE_HZ, base_id: int | None = None) -> None:
         import foxglove
         from services.recorder import message_type_of_key
         from services.connections import check_foxglove
@@ -162,7 +160,6 @@ class FoxgloveView:
         """CAN frames dropped unread because the view's CAN reader was more than IMU_MAX_LAG_S behind."""
         from services.derived import (SCHEMA_NAV_BIAS, TOPIC_NAV_BIAS, NavErrorTracker, StatusLog, key_nav_bias,
                                       nav_bias_message)
-        from protocols import imu_can
         self._status_log = StatusLog(self.keys)
         self._nav_error = NavErrorTracker()
         self._bias_key, self._bias_message = key_nav_bias(vehicle), nav_bias_message
@@ -257,9 +254,10 @@ class FoxgloveView:
 
     def _can_loop(self, name: str, bus) -> None:
         """One bus: decode every frame as the navigator does, log the decimated means on ``/imu/<name>``."""
-        from services.gate_io import CanImuDecoder
+        from services.gate_io import CanImuDecoder, RejectCounter
         from services.recording import imu_topic
-        topic, rejects = imu_topic(name), _Rejects()
+        # a frame that does not decode is not shown (the navigator's own counters, in NavStatus, report it)
+        topic, rejects = imu_topic(name), RejectCounter()
         decoder, mean = CanImuDecoder(rejects, self._base_id), ImuDecimator(self._imu_dt_s)
         min_lag = None  # the smallest (wall clock - frame timestamp) seen: the clocks' offset, whatever the adapter's
         failed = False
@@ -390,20 +388,6 @@ class FoxgloveView:
 _SCHEMA_NAMES = {zm.NavSolution: "qhil.NavSolution", zm.NavStatus: "qhil.NavStatus",
                  zm.ColdAtomMeasurement: "qhil.ColdAtomMeasurement", zm.AltimeterSample: "qhil.AltimeterSample"}
 """The MCAP schema of each channel the view advertises before its first message (keys of ``ms.SCHEMAS``)."""
-
-
-class _Rejects:
-    """The gate side of the view's :class:`services.gate_io.CanImuDecoder`: a frame that does not decode
-    is counted by reason and not shown (the navigator's own counters, in NavStatus, report it)."""
-
-    def __init__(self) -> None:
-        self.counts: dict[str, int] = {}
-
-    def reject(self, stream: str, reason: str, detail: str) -> None:
-        self.counts[reason] = self.counts.get(reason, 0) + 1
-
-    def auth_unverified(self, detail: str) -> None:
-        pass  # the view holds no key: authenticated samples are shown, their MACs not checked
 
 
 _VALID_BITS = 0x3

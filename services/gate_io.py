@@ -125,6 +125,21 @@ def _digest(data: bytes) -> bytes:
     return hashlib.blake2b(data, digest_size=8).digest()
 
 
+class RejectCounter:
+    """The gate side of a :class:`CanImuDecoder` for a reader that only watches the bus (the recorder,
+    the live view): a frame that does not decode is counted by reason in ``counts``, never acted on;
+    it holds no key, so authenticated samples are decoded and their MACs not checked."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def reject(self, stream: str, reason: str, detail: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+
+    def auth_unverified(self, detail: str) -> None:
+        pass
+
+
 class CanImuDecoder:
     """IMU samples from received CAN frames (FD frame or the six classic frames), every failure
     counted through ``gate.reject`` by its :class:`protocols.errors.Reason` (``imu.rejected.crc``,

@@ -63,8 +63,6 @@ from services.recording import (DEFAULT_LOG_TIME, LOG_TIMES, RAW_ZENOH_PREFIX, T
 log = logging.getLogger("qhil.recorder")
 
 KEY_SPACE = "qhil/**"
-ICD_IMU_RATE_HZ = 200.0
-"""The IMU's sample rate (Hz) per protocols/IMU_CAN_ICD.md, for the decoded rates when no scenario says."""
 _SUFFIX_TYPES = {"cold_atom/gyro": zm.ColdAtomMeasurement, "cold_atom/accel": zm.ColdAtomMeasurement,
                  "altimeter": zm.AltimeterSample, "truth": zm.TruthSample, "nav/solution": zm.NavSolution,
                  "nav/status": zm.NavStatus}
@@ -101,27 +99,13 @@ def run_metadata(options=None, scenario=None, **extra) -> dict[str, dict[str, st
     return out
 
 
-class _Rejects:
-    """The gate side of a :class:`services.gate_io.CanImuDecoder` for the recorder: frames that do
-    not decode are counted (they are recorded raw all the same), never acted on."""
-
-    def __init__(self) -> None:
-        self.counts: dict[str, int] = {}
-
-    def reject(self, stream: str, reason: str, detail: str) -> None:
-        self.counts[reason] = self.counts.get(reason, 0) + 1
-
-    def auth_unverified(self, detail: str) -> None:
-        pass  # the recorder holds no key: authenticated samples are decoded, their MACs not checked
-
-
 class _CanClock:
     """Source time of CAN frames on one bus from the IMU's own time tags (see the module docstring),
     and the samples they complete, decoded as the navigator decodes them."""
 
     def __init__(self, base_id: int):
-        from services.gate_io import CanImuDecoder
-        self.rejects = _Rejects()
+        from services.gate_io import CanImuDecoder, RejectCounter
+        self.rejects = RejectCounter()  # frames that do not decode are recorded raw all the same
         self.decoder = CanImuDecoder(self.rejects, base_id)
         self.t_ns = 0
 
@@ -177,7 +161,7 @@ class Recorder:
         self.log_time = log_time
         self._meta = run_metadata(options, scenario, **(metadata or {}))
         self._meta["qhil"].update(log_time=log_time, publish_time="receipt" if log_time == "scenario" else "scenario")
-        self._imu_dt_s = 1.0 / (scenario.imu.rate_hz if scenario is not None else ICD_IMU_RATE_HZ)
+        self._imu_dt_s = 1.0 / (scenario.imu.rate_hz if scenario is not None else imu_can.SAMPLE_RATE_HZ)
         self._meta["qhil"]["imu_dt_s"] = repr(self._imu_dt_s)
         vehicle = self._meta["qhil"].get("vehicle") or "qhil1"
         self._status_log = StatusLog(zm.VehicleKeys(vehicle))
