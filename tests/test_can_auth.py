@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import logging
 import os
-import socket
 import subprocess
 import sys
 import threading
-import time
 import zlib
 from pathlib import Path
 
@@ -40,6 +38,8 @@ from protocols.nav_flags import NavFlags
 from services.common import LOCKSTEP, RunOptions
 from services.gate_io import CanImuDecoder, Collector
 from services.input_gate import AUTH_ALARM_HOLD_NS, InputGate
+
+from ground_station import GroundStation
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC_PATH = ROOT / "protocols" / "qhil_imu.dbc"
@@ -639,47 +639,24 @@ class HostileNode(threading.Thread):
         self.bus.shutdown()
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def hostile_run(tmp_path_factory):
     """``qhil run`` embedded with the key, paced, recorded, MAVLink to a ground station on udpin:127.0.0.1 (pymavlink),
     the hostile node on its CAN bus: (run result, hostile node, recording path, MAVLink messages in receipt order)."""
-    from pymavlink import mavutil
     from services.pipeline import run_embedded
-    os.environ.setdefault("MAVLINK20", "1")
     path = tmp_path_factory.mktemp("hostile") / "hostile.mcap"
-    port = free_udp_port()
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
-    gcs.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-    got: list = []
-    rx_stop = threading.Event()
-
-    def receive():
-        while not rx_stop.is_set():
-            m = gcs.recv_match(blocking=True, timeout=0.1)
-            if m is not None and m.get_type() in ("STATUSTEXT", "SYS_STATUS", "HEARTBEAT", "GLOBAL_POSITION_INT"):
-                got.append(m)
-    rx = threading.Thread(target=receive, daemon=True)
-    rx.start()
     channel = f"qhil-hostile-{os.getpid()}"
     node = HostileNode(channel)
-    node.start()
-    try:
-        res = run_embedded(scenario.load(), RunOptions(speed=RUN_SPEED, duration_s=RUN_S), f"udpout:127.0.0.1:{port}",
-                           record=str(path), can_auth_key=KEY, can_channel=f"virtual:{channel}")
-        deadline = time.monotonic() + 10
-        while sum(m.get_type() == "GLOBAL_POSITION_INT" for m in got) < RUN_S * 10 and time.monotonic() < deadline:
-            time.sleep(0.1)
-    finally:
-        node.close()
-        rx_stop.set()
-        rx.join(2)
-        gcs.close()
+    with GroundStation(("STATUSTEXT", "SYS_STATUS", "HEARTBEAT", "GLOBAL_POSITION_INT")) as gcs:
+        node.start()
+        try:
+            res = run_embedded(scenario.load(), RunOptions(speed=RUN_SPEED, duration_s=RUN_S),
+                               f"udpout:127.0.0.1:{gcs.port}", record=str(path), can_auth_key=KEY,
+                               can_channel=f"virtual:{channel}")
+            gcs.wait_for("GLOBAL_POSITION_INT", int(RUN_S * 10))
+        finally:
+            node.close()
+    got = gcs.got
     return res, node, path, got
 
 

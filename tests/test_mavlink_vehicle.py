@@ -11,12 +11,8 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-import os
-import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +22,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from protocols import mavlink_mapping as mm
 from protocols.nav_flags import NavFlags
 from protocols.zenoh_messages import NavSolution
+
+from ground_station import GroundStation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,12 +134,6 @@ SCENARIO = (ROOT / "hil" / "scenarios" / "brighton-edinburgh.toml").read_text() 
 WANTED = ("GPS_INPUT", "HEARTBEAT", "GLOBAL_POSITION_INT")
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(horizontal position 1-sigma m, horizontal velocity 1-sigma m/s) at each time, of the error model in
     hil/error_budget.py's docstring (per axis: dr' = dv, dv' = -g phi + b_a + w_a, phi' = dv/R + eps + w_g,
@@ -179,34 +171,14 @@ def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def vehicle_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("gps_input")
     (d / "scn.toml").write_text(SCENARIO)
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-    port = free_udp_port()
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
-    gcs.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-    got: list = []
-    stop = threading.Event()
-
-    def receive():
-        while not stop.is_set():
-            m = gcs.recv_match(blocking=True, timeout=0.1)
-            if m is not None and m.get_type() in WANTED:
-                got.append(m)
-    rx = threading.Thread(target=receive, daemon=True)
-    rx.start()
-    try:
+    with GroundStation(WANTED) as gcs:
         r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--scenario", str(d / "scn.toml"),
-                            "--duration", str(DURATION_S), "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{port}",
+                            "--duration", str(DURATION_S), "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{gcs.port}",
                             "--gps-input", "--mavlink-vehicle", "--gps-time-origin", ORIGIN, "--out", str(d / "run")],
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
-        deadline = time.monotonic() + 10
-        while sum(m.get_type() == "GPS_INPUT" for m in got) < DURATION_S * 10 and time.monotonic() < deadline:
-            time.sleep(0.1)
-    finally:
-        stop.set()
-        rx.join(2)
-        gcs.close()
+        gcs.wait_for("GPS_INPUT", int(DURATION_S * 10))
+    got = gcs.got
     return d, got
 
 

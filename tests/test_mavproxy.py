@@ -22,18 +22,13 @@ import numpy as np
 import pytest
 
 import mavlink_expect
+from ground_station import free_udp_port
 
 MAVPROXY = shutil.which("mavproxy.py", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
 pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy)")
 
 DURATION_S = 60.0
 TLOG_WAIT_S = 60.0  # for MAVProxy to write the last message it was sent
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def udp_port_taken(port: int) -> bool:
