@@ -12,7 +12,7 @@ What is saved (everything the solution depends on, nothing it can recompute):
   for reordering, bridged gaps and IMU health, windows half received, the
   streams' last windows and fixes (horizon prediction), counters by reason;
 - the service's outputs: the next status time (ns), flags, the error model's
-  covariance and time (s);
+  covariance and time (s), the vertical accuracy model's fixes (ns) and bias variance;
 - the run: the epoch (wall-clock ns of scenario time 0) and speed factor, so a
   restarted navigator re-publishes the same epoch and the emulators' pacing is
   untouched; how many restarts so far; the wall time (ns) it was written.
@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil import kernel as kn
 from services.defaults import CHECKPOINT_PERIOD_S
 
 
@@ -78,7 +79,7 @@ def capture(service, epoch: dict, restarts: int, finished: bool = False) -> tupl
         "version": VERSION, "fingerprint": fingerprint(service), "written_wall_ns": time.time_ns(),
         "t_ns": service.nav.t_ns, "epoch": epoch, "restarts": restarts, "finished": finished,
         "gate": service.gate.state(), "next_status_ns": service._next_status_ns, "flags": int(service.flags),
-        "err_t_s": service.errors.t_s,
+        "err_t_s": service.errors.t_s, "vertical": service.vertical.state(),
     }
     return arrays, meta
 
@@ -164,6 +165,19 @@ def precheck(path, scenario: str, vehicle: str, seed: int) -> None:
                               "delete it or give another file")
 
 
+def _seed_vertical(service) -> None:
+    """The vertical accuracy model of a checkpoint that has none (hil/error_budget.py): the channel as the
+    restored core holds it, at the last fix it applied (the fix before taken a nominal period earlier),
+    and the fixes it holds queued."""
+    clock = service.nav.clock
+    if clock[kn.HAVE_ALT]:
+        last_s, period_s = clock[kn.LAST_ALT_NS] * 1e-9, 1.0 / service.scenario.altimeter.rate_hz
+        service.vertical.fix(last_s - period_s)
+        service.vertical.fix(last_s)
+    for t in service.nav.state()["alt_t"]:  # queued, not yet applied
+        service.vertical.fix(int(t) * 1e-9)
+
+
 def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
     """Put a checkpoint's state into a freshly built ``service`` (same scenario and options).
 
@@ -184,6 +198,10 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
         service.gate.restore(meta["gate"])
         service.errors.p[:] = arrays["err_p"]
         service.errors.t_s = float(meta["err_t_s"])
+        if "vertical" in meta:
+            service.vertical.restore(meta["vertical"])
+        else:  # written before the vertical model: the kernel's last fix, and one a nominal period before it
+            _seed_vertical(service)
         service._next_status_ns = int(meta["next_status_ns"])
         service.flags = int(meta["flags"])
     except KeyError as exc:

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.error_budget import HorizontalErrorModel
+from hil.error_budget import HorizontalErrorModel, VerticalErrorModel
 from hil.imu_model import grade, increment_sigma
 from hil.flight import initial_state
 from hil.navigator import Navigator, Solutions
@@ -73,8 +73,6 @@ START_REPUBLISH_S = 0.5
 """Wall seconds between re-publications of the start document (for a peer that joins or restarts)."""
 CAN_QUIET_S = 0.3
 """Once every emulator is done, the run ends when nothing has come over CAN for this many wall seconds."""
-VERTICAL_ACCURACY_M = 1.0
-"""The 1-sigma vertical accuracy (m) reported with each solution: the altimeter-aided channel's (hil/kernel.py)."""
 CALIBRATING_FRACTION = 0.5
 """CALIBRATING is set while the gyro bias estimate's sigma is above this fraction of the datasheet bias."""
 PACE_CHECK_NS = 2_000_000_000
@@ -105,9 +103,6 @@ class NavigatorService:
         self.scenario, self.options, self.bus, self.session, self.mav = scenario, options, bus, session, mavlink
         self.mavlink_vehicle, self.gps_input = bool(mavlink_vehicle), bool(gps_input)
         self.gps_time_origin_ns = gps_time_origin_ns
-        alt = scenario.altimeter
-        # 1-sigma of the vertical velocity, the difference of two altimeter fixes one period apart (m/s)
-        self._vd_sigma = math.sqrt(2.0) * alt.noise_m * alt.rate_hz
         self.expect = tuple(expect)
         cfg = scenario.navigator_config(output_rate_hz=rate_hz)
         self.initial = initial_state(scenario.route, options.duration_s or scenario.duration_s)
@@ -120,6 +115,9 @@ class NavigatorService:
         self._gyro_bias_sigma = g.gyro_bias
         self.errors = HorizontalErrorModel(self.initial.lat, self.initial.h, s_dv * rate, s_th * rate,
                                            g.accel_bias, g.gyro_bias)
+        # the vertical accuracy: the altimeter-held channel's (hil/error_budget.py), told each accepted fix
+        self.vertical = VerticalErrorModel(self.initial.lat, self.initial.h, scenario.altimeter.noise_m,
+                                           s_dv * rate, g.accel_bias, self.initial.t_ns * 1e-9)
         self.gate = InputGate(self.nav, int(round(1e9 / cfg.imu_rate_hz)), self.use_cold_atom,
                               {"gyro": scenario.cold_atom.gyro_noise, "accel": scenario.cold_atom.accel_noise},
                               keep_log=True, authenticated=can_auth_key is not None)
@@ -237,6 +235,8 @@ class NavigatorService:
             self.gate.sample(msg)
             return
         outcome = self.gate.cold_atom(msg) if kind != "altimeter" else self.gate.altimeter(msg)
+        if kind == "altimeter" and outcome == "accepted":
+            self.vertical.fix(msg.t_ns * 1e-9)
         peer = _PEER_OF_STREAM[kind]
         if outcome == "behind":
             self._rejoining(peer)
@@ -352,8 +352,11 @@ class NavigatorService:
         for i in range(len(sol.t_ns)):
             t = int(sol.t_ns[i])
             if self.use_cold_atom:  # the calibration filter's covariance feeds the reported accuracy
-                self.errors.set_bias_variances(*self.nav.residual_error_variances(self.scenario.cold_atom.duty_cycle))
+                accel_var, gyro_var = self.nav.residual_error_variances(self.scenario.cold_atom.duty_cycle)
+                self.errors.set_bias_variances(accel_var, gyro_var)
+                self.vertical.set_bias_variance(accel_var)
             acc = self.errors.advance(t * 1e-9)
+            vert_acc, vd_sigma = self.vertical.at(t * 1e-9)
             flags = self._solution_flags(t)
             alarm = bool(flags & NavFlags.IMU_AUTH_ALARM)
             if alarm and not self._auth_alarm_on and self.mav is not None:  # raised: say it once, at CRITICAL
@@ -362,7 +365,7 @@ class NavigatorService:
             r = sol.rows[i]
             ns = zm.NavSolution(t, float(r[kn.O_LAT]), float(r[kn.O_LON]), float(r[kn.O_H]),
                                 tuple(map(float, r[kn.O_VEL:kn.O_VEL + 3])),
-                                tuple(map(float, r[kn.O_QUAT:kn.O_QUAT + 4])), acc, VERTICAL_ACCURACY_M,
+                                tuple(map(float, r[kn.O_QUAT:kn.O_QUAT + 4])), acc, vert_acc,
                                 tuple(map(float, r[kn.O_BIAS:kn.O_BIAS + 3])), tuple(map(float, r[kn.O_BIAS + 3:kn.O_BIAS + 6])),
                                 flags)
             self.session.put(self.keys.nav_solution, zm.encode(ns), encoding=self._encodings[zm.NavSolution])
@@ -370,18 +373,18 @@ class NavigatorService:
                 for m in mm.solution_messages(ns, home_alt_m=self.initial.h):
                     self.mav.mav.send(m)
                 if self.gps_input:
-                    self.mav.mav.send(mm.gps_input(ns, (self.gps_time_origin_ns or 0) + t, self._speed_sigma(flags)))
+                    self.mav.mav.send(mm.gps_input(ns, (self.gps_time_origin_ns or 0) + t, self._speed_sigma(flags, vd_sigma)))
             if self.trace is not None:
                 self.trace.solution_sent(t)
             if t >= self._next_status_ns:
                 self._next_status_ns = (t // 1_000_000_000 + 1) * 1_000_000_000
                 self._status(t, flags)
 
-    def _speed_sigma(self, flags: int) -> float:
+    def _speed_sigma(self, flags: int, vd_sigma: float) -> float:
         """GPS_INPUT's speed accuracy (m/s): the horizontal velocity 1-sigma of the error model, with the
-        altimeter-derived vertical velocity's when that is sent (ALTIMETER_OK)."""
+        vertical model's ``vd_sigma`` (m/s) when the vertical velocity is sent (ALTIMETER_OK)."""
         h = self.errors.horizontal_speed_sigma()
-        return math.hypot(h, self._vd_sigma) if flags & NavFlags.ALTIMETER_OK else h
+        return math.hypot(h, vd_sigma) if flags & NavFlags.ALTIMETER_OK else h
 
     def _publish_bias(self) -> None:
         """The calibration filter's state on ``qhil/<v>/nav/bias`` (JSON, :func:`services.derived.nav_bias_doc`):

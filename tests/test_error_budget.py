@@ -1,4 +1,5 @@
-"""The navigator's own horizontal-accuracy model against closed-form solutions of the Schuler loop.
+"""The navigator's own accuracy models against closed-form solutions: the Schuler loop (horizontal)
+and the altimeter-held vertical channel.
 
 With the vertical held, one horizontal axis obeys dv' = -g phi + b_a, phi' = dv / R + eps
 (Titterton & Weston 2004, Section 12.3).  Solving by hand with dr(0) = dv(0) = phi(0) = 0 and
@@ -7,12 +8,22 @@ omega_s^2 = g / R:
   accel bias b_a:  dr(t) = (b_a / omega_s^2) (1 - cos(omega_s t))
 A constant bias with 1-sigma s gives a position 1-sigma |dr(t)| for s, per axis; the model
 reports the horizontal sigma sqrt(2) times the axis one.
+
+The vertical channel, de/dt = v, dv/dt = omega_v^2 e + b_a + w_a with omega_v^2 = 2 g / R (the
+free-inertial instability), solved by hand:
+  from e(0) = v(0) = 0, bias b_a:  e(t) = (b_a / omega_v^2) (cosh(omega_v t) - 1),  v(t) = (b_a / omega_v) sinh(omega_v t)
+  white noise of density q, t << 1/omega_v:  var e(t) = q^2 t^3 / 3
+and the altimeter's resets (hil/kernel.py `_advance`: height to the fix, vertical velocity to the
+difference of the last two fixes over their interval T), with fix noises n_k of 1-sigma s: a time tau
+after fix k, e = n_k + (n_k - n_{k-1}) tau / T, so var e = s^2 ((1 + tau/T)^2 + (tau/T)^2), and the
+height-rate error (n_k - n_{k-1}) / T has variance 2 s^2 / T^2 (the b_a, w_a and omega_v terms vanish
+with them set to 0).
 """
 import numpy as np
 import pytest
 
 from hil import earth
-from hil.error_budget import HorizontalErrorModel
+from hil.error_budget import HorizontalErrorModel, VerticalErrorModel
 
 LAT = np.radians(52.0)
 H = 3000.0
@@ -57,3 +68,69 @@ def test_calibrated_bias_variance_tightens_the_estimate():
     tight = HorizontalErrorModel(LAT, H, 0.0, 0.0, 0.0, eps)
     tight.set_bias_variances(0.0, (eps / 10.0) ** 2)
     assert tight.advance(3000.0) == pytest.approx(loose.advance(3000.0) / 10.0, rel=1e-9)
+
+
+# -- the vertical channel ----------------------------------------------------
+
+@pytest.mark.parametrize("tau_s", [0.0, 0.03, 0.1, 0.25])
+def test_vertical_after_two_fixes_is_the_differenced_altimeters(tau_s):
+    s, period = 0.5, 0.25  # altimeter 1-sigma (m), fix interval (s)
+    m = VerticalErrorModel(LAT, H, s, 0.0, 0.0, 0.0)
+    for k in range(1, 5):
+        m.fix(k * period)
+    r = tau_s / period
+    sigma_h, sigma_v = m.at(4 * period + tau_s)
+    # omega_v^2 tau^2 / 2 < 1e-7 over a period: the closed form without it holds to far below 1e-6
+    assert sigma_h == pytest.approx(s * np.sqrt((1 + r) ** 2 + r ** 2), rel=1e-6)
+    assert sigma_v == pytest.approx(np.sqrt(2.0) * s / period, rel=1e-6)
+
+
+def test_vertical_fixes_told_ahead_of_the_solutions_count_only_from_their_time():
+    """The navigator hears of fixes before it emits the solutions they precede: a solution is held by
+    the last two fixes at or before its own time, never by a later one."""
+    s, period = 0.5, 0.25
+    m = VerticalErrorModel(LAT, H, s, 0.0, 0.0, 0.0)
+    for k in range(1, 9):
+        m.fix(k * period)
+    for t, tau in ((0.6, 0.1), (0.75, 0.0), (1.9, 0.15), (2.0, 0.0)):
+        r = tau / period
+        assert m.at(t)[0] == pytest.approx(s * np.sqrt((1 + r) ** 2 + r ** 2), rel=1e-6)
+
+
+@pytest.mark.parametrize("t_s", [60.0, 600.0, 1800.0])
+def test_vertical_without_altimeter_is_the_free_inertial_channel(t_s):
+    b = 30e-6 * 9.80665
+    m = VerticalErrorModel(LAT, H, 1.0, 0.0, b, 0.0)
+    r, g = _radius_gravity()
+    w = np.sqrt(2.0 * g / r)
+    sigma_h, sigma_v = m.at(t_s)
+    assert sigma_h == pytest.approx(b / w ** 2 * (np.cosh(w * t_s) - 1.0), rel=1e-6)
+    assert sigma_v == pytest.approx(b / w * np.sinh(w * t_s), rel=1e-6)
+    assert sigma_h > b * t_s ** 2 / 2  # unstable: faster than the stable channel's b t^2 / 2
+
+
+def test_vertical_velocity_random_walk_short_time():
+    q = 1e-4
+    m = VerticalErrorModel(LAT, H, 0.0, q, 0.0, 0.0)
+    assert m.at(5.0)[0] == pytest.approx(q * np.sqrt(5.0 ** 3 / 3.0), rel=1e-4)  # omega_v^2 t^2 = 8e-5
+
+
+def test_vertical_one_fix_resets_the_height_but_not_the_velocity():
+    """A single fix sets the height (the kernel differences only from the second fix on): the height
+    1-sigma becomes the altimeter's, the velocity's stays the free-inertial b sinh(omega_v t) / omega_v."""
+    b, s, t1 = 30e-6 * 9.80665, 0.5, 300.0
+    m = VerticalErrorModel(LAT, H, s, 0.0, b, 0.0)
+    m.fix(t1)
+    r, g = _radius_gravity()
+    w = np.sqrt(2.0 * g / r)
+    sigma_h, sigma_v = m.at(t1)
+    assert sigma_h == pytest.approx(s, rel=1e-9)
+    assert sigma_v == pytest.approx(b / w * np.sinh(w * t1), rel=1e-6)
+
+
+def test_vertical_calibrated_bias_variance_tightens_the_free_channel():
+    b = 30e-6 * 9.80665
+    loose = VerticalErrorModel(LAT, H, 1.0, 0.0, b, 0.0)
+    tight = VerticalErrorModel(LAT, H, 1.0, 0.0, b, 0.0)
+    tight.set_bias_variance((b / 10.0) ** 2)
+    assert tight.at(600.0)[0] == pytest.approx(loose.at(600.0)[0] / 10.0, rel=1e-9)

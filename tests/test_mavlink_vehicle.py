@@ -129,8 +129,10 @@ def test_gps_input_fix_type_and_ignore_flags_follow_the_navigator_state() -> Non
 DURATION_S = 20.0
 ORIGIN = "2026-06-01T12:00:00+00:00"
 ALT_NOISE_M = 0.001
+ALT_RATE_HZ = 15.0  # not a divisor of the 10 Hz solutions: each solution is a different time after its fix
 SCENARIO = (ROOT / "hil" / "scenarios" / "brighton-edinburgh.toml").read_text() \
-    .replace('calibration = "running"', 'calibration = "none"').replace("noise_m = 0.0", f"noise_m = {ALT_NOISE_M}")
+    .replace('calibration = "running"', 'calibration = "none"').replace("noise_m = 0.0", f"noise_m = {ALT_NOISE_M}") \
+    .replace("rate_hz = 10.0\nnoise_m", f"rate_hz = {ALT_RATE_HZ}\nnoise_m")
 WANTED = ("GPS_INPUT", "HEARTBEAT", "GLOBAL_POSITION_INT")
 
 
@@ -167,6 +169,37 @@ def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array([out[k][0] for k in want_ms]), np.array([out[k][1] for k in want_ms])
 
 
+def expected_vertical_sigmas(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(height 1-sigma m, vertical velocity 1-sigma m/s) at each solution time, solved by hand for the
+    vertical channel of hil/kernel.py's ``_advance`` (each altimeter fix sets the height; from the second
+    on, the vertical velocity is the difference of the last two over their interval T).  The altimeter
+    emits at k * round(1e9 / rate) ns, k >= 1 (hil/flight.py), with white noise n_k of 1-sigma s; the
+    accelerometer adds its bias b (the aviation grade's 1-sigma, uncalibrated) and white noise of density
+    q.  A time tau after fix k (the 2 g / R feedback, below 1e-8 over these tau, left out):
+      two or more fixes:  e = n_k + (n_k - n_{k-1}) tau / T + b tau^2 / 2 + noise,
+                          var e = s^2 ((1 + tau/T)^2 + (tau/T)^2) + b^2 tau^4 / 4 + q^2 tau^3 / 3,
+                          var v = 2 s^2 / T^2 + b^2 tau^2 + q^2 tau
+      one fix, at t1:     v(t1) = b t1 + noise, so var e = s^2 + b^2 (t1 tau + tau^2 / 2)^2 + q^2 (t1 tau^2 + tau^3 / 3),
+                          var v = b^2 (t1 + tau)^2 + q^2 (t1 + tau)."""
+    from hil.imu_model import grade
+    g_ = grade("aviation")
+    b, q, s = g_.accel_bias, g_.accel_noise, ALT_NOISE_M
+    period_ns = int(round(1e9 / ALT_RATE_HZ))
+    eh, ev = [], []
+    for t in np.asarray(t_ns).tolist():
+        k = t // period_ns
+        assert k >= 1, "every solution here follows a fix"
+        tau, tk = (t - k * period_ns) * 1e-9, k * period_ns * 1e-9
+        if k >= 2:
+            r = tau / (period_ns * 1e-9)
+            eh.append(s * s * ((1 + r) ** 2 + r * r) + b * b * tau ** 4 / 4 + q * q * tau ** 3 / 3)
+            ev.append(2 * s * s / (period_ns * 1e-9) ** 2 + b * b * tau ** 2 + q * q * tau)
+        else:
+            eh.append(s * s + b * b * (tk * tau + tau ** 2 / 2) ** 2 + q * q * (tk * tau ** 2 + tau ** 3 / 3))
+            ev.append(b * b * (tk + tau) ** 2 + q * q * (tk + tau))
+    return np.sqrt(eh), np.sqrt(ev)
+
+
 @pytest.fixture(scope="module")
 def vehicle_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("gps_input")
@@ -197,10 +230,13 @@ def test_gps_input_carries_the_navigators_position_and_accuracies(vehicle_run) -
     assert vel == pytest.approx(rows[:, 3:6].astype(np.float32), abs=0)
     # accuracies: the error model's, propagated independently here
     h_exp, v_exp = expected_sigmas(t_ns * 1e-9)
-    vd_sigma = math.sqrt(2) * ALT_NOISE_M * 10.0  # two 10 Hz altimeter fixes differenced
+    vert_exp, vd_exp = expected_vertical_sigmas(t_ns)
     assert np.array([m.horiz_accuracy for m in gps]) == pytest.approx(h_exp, rel=1e-4, abs=1e-9)
-    assert np.array([m.speed_accuracy for m in gps]) == pytest.approx(np.hypot(v_exp, vd_sigma), rel=1e-4)
-    assert all(m.vert_accuracy == 1.0 for m in gps)  # the altimeter-held channel's (services/navigator.py)
+    assert np.array([m.speed_accuracy for m in gps]) == pytest.approx(np.hypot(v_exp, vd_exp), rel=1e-4)
+    assert np.array([m.vert_accuracy for m in gps]) == pytest.approx(vert_exp, rel=1e-4)
+    # the 10 Hz solutions fall half a period and (within ns) a whole period after a 15 Hz fix: s sqrt(2.5)
+    # and s sqrt(5), not the s of a solution at its fix
+    assert vert_exp[1:].min() > 1.5 * ALT_NOISE_M and vert_exp.max() > 2.2 * ALT_NOISE_M
     assert h_exp[-1] > 5 * h_exp[20]  # the accuracy grows with time: not a constant that happens to fit
     assert min(m.horiz_accuracy for m in gps) > 0 and min(m.speed_accuracy for m in gps) > 0  # never "perfect"
     # an aided, valid solution with the altimeter: a 3D fix, only the DOPs ignored

@@ -153,8 +153,11 @@ def _with_faults(events, seed=5):
     return out
 
 
-@pytest.mark.parametrize("faults", [False, True], ids=["clean", "faults"])
-def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight, faults):
+@pytest.mark.parametrize("faults, without_vertical", [(False, False), (True, False), (False, True)],
+                         ids=["clean", "faults", "clean-checkpoint-without-vertical"])
+def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight, faults, without_vertical):
+    """... and a checkpoint written before the vertical accuracy model (no ``vertical`` entry) restores it
+    from the core's last fix and queued fixes: the altimeter here is periodic, so the same accuracies."""
     events = _events(scn, flight)
     step = 37
     split = len(events) * 11 // 20 // step * step + 20  # mid-flight, with inputs queued and not yet integrated
@@ -179,6 +182,10 @@ def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight, fault
         assert all(c.get(f"imu.rejected.{r}") for r in ("duplicate", "stuck", "saturated")) and c["imu.bridged"]
     b.save_checkpoint({"epoch_wall_ns": 123, "speed": 1.0})
     t_ck = b.nav.t_ns
+    if without_vertical:
+        arrays, meta = ckpt.read(path)
+        del meta["vertical"]
+        ckpt.write_atomic(path, ckpt.encode(arrays, meta))
 
     rest = _Session()
     c = _service(scn, rest, str(path))
