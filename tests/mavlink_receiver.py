@@ -7,7 +7,8 @@ the navigator's MAVLink stream (a separate process, as a ground station would be
         [--ready FILE] [--idle-exit SECONDS] [--signing-key FILE] [--rcvbuf BYTES]
 
 Each line is one message: ``{"rx_mono_ns": <CLOCK_MONOTONIC ns at receipt>,
-"type": "GLOBAL_POSITION_INT", ...fields as pymavlink's to_dict()}`` (units as
+"type": "GLOBAL_POSITION_INT", "src_system": 1, "src_component": 191, ...fields as pymavlink's
+to_dict()}``, a HEARTBEAT's own ``type`` field as ``mav_type`` (units as
 on the wire: lat/lon degE7, alt mm, vx/vy/vz cm/s, hdg cdeg).  Messages are kept
 in memory and written once at exit (SIGINT, SIGTERM, or ``--idle-exit`` seconds
 after the last message; after SIGUSR1, "drain": once the socket has been quiet
@@ -31,7 +32,8 @@ import sys
 import threading
 import time
 
-KEEP = ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "ATTITUDE", "ESTIMATOR_STATUS", "HEARTBEAT", "SYS_STATUS")
+KEEP = ("GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION", "ATTITUDE", "ESTIMATOR_STATUS", "HEARTBEAT", "SYS_STATUS",
+        "GPS_INPUT")
 
 
 DRAIN_IDLE_S = 2.0  # after SIGUSR1: exit once this long has passed with no packet
@@ -88,7 +90,10 @@ def main(argv=None) -> int:
         for now, msg in got:
             d = msg.to_dict()
             d["rx_mono_ns"] = now
+            if "type" in d:  # HEARTBEAT's own field (MAV_TYPE), not to be lost under the message type
+                d["mav_type"] = d.pop("type")
             d["type"] = d.pop("mavpackettype")
+            d["src_system"], d["src_component"] = msg.get_srcSystem(), msg.get_srcComponent()
             if a.signing_key:
                 d["signed"] = bool(msg.get_signed())
             f.write(json.dumps(d) + "\n")

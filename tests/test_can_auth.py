@@ -40,6 +40,7 @@ from services.gate_io import CanImuDecoder, Collector
 from services.input_gate import AUTH_ALARM_HOLD_NS, InputGate
 
 from ground_station import GroundStation
+from hostile_can_node import TILT_COUNTS, HostileNode, forged_for
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC_PATH = ROOT / "protocols" / "qhil_imu.dbc"
@@ -50,7 +51,6 @@ BASE = ic.DEFAULT_BASE_ID
 IDS = ic.ImuCanIds.from_base(BASE)
 DURATION_S = 30.0
 FORGE_FROM, FORGE_TO = 1000, 5000  # the forger is active for samples 1000..4999 (5 s to 25 s)
-TILT_COUNTS = int(2e-6 / ic.LSB_DTHETA_RAD)  # 2 urad per 5 ms sample about body x: a 0.4 mrad/s roll rate
 
 
 # -- an AES-CMAC of our own, from RFC 4493 section 2.4 on AES-ECB -------------------------------------------
@@ -257,19 +257,6 @@ def flight_data():
 def genuine_frames(counts, key: auth.CanAuthKey | None) -> list[bytes]:
     out = [ic.encode_fd_counts(c) for c in counts]
     return [auth.sign_fd(key, IDS.fd, f) for f in out] if key is not None else out
-
-
-def forged_for(genuine_prev: bytes, copy_mac: bool) -> bytes:
-    """The forger's frame for the next sample, prepared from the last genuine one: next sequence, time tag
-    one period on, the same increments with a tilt added about body x, a valid CRC-32; ``copy_mac``: with
-    the genuine frame's profile byte and MAC copied (it has no key to make its own)."""
-    c = ic.decode_fd_counts(genuine_prev)
-    f = ic.encode_fd_counts(ic.ImuCounts((c.seq + 1) & 0xFFFF, c.t_ns + 5_000_000,
-                                         (c.dtheta[0] + TILT_COUNTS, c.dtheta[1], c.dtheta[2]), c.dv, c.status))
-    if copy_mac:
-        body = f[:36] + genuine_prev[36:48] + f[48:60]
-        f = body + zlib.crc32(body).to_bytes(4, "little")
-    return f
 
 
 def attacked(frames: list[bytes]) -> tuple[list[bytes], int]:
@@ -595,50 +582,6 @@ RUN_SPEED = 4.0  # paced: in lockstep the IMU sends in bursts of up to 2000 fram
 IMU_SENSOR_BITS, SEVERITY_CRITICAL = 1 | 2, 2
 
 
-class HostileNode(threading.Thread):
-    """A node on the run's CAN bus without the key.  It answers the newest genuine FD frame it has received, of
-    sample k in [HOSTILE_FROM, HOSTILE_TO) (frames that came in a burst before it are remembered, not answered),
-    at once, by k % 3: 0, the next sample's frame forged (:func:`forged_for`, the genuine MAC copied), rejected
-    ``mac``; 1, the same without authenticator (profile 0), ``unauthenticated``; 2, the genuine frame of sample
-    k - 41 again, verbatim, ``stale``.  A forged frame and the genuine one for sample k + 1 collide whichever
-    comes first; the repeat does not (it is the genuine frame itself, and k - 41 = 0 mod 3 is a sequence no forged
-    frame claims: those are k + 1 for k = 0 or 1 mod 3).  Answering the newest frame only keeps
-    each forged frame within a frame or two of the genuine one on the bus, well inside the gate's memory of
-    claims (``CLAIM_WINDOW`` sequence numbers), whatever this machine's load."""
-
-    def __init__(self, channel: str) -> None:
-        super().__init__(name="hostile-node", daemon=True)
-        self.bus = can.Bus(interface="virtual", channel=channel, fd=True)
-        self.stop = threading.Event()
-        self.sent = {"mac": 0, "unauthenticated": 0, "stale": 0}
-        self.seen: dict[int, bytes] = {}
-
-    def run(self) -> None:
-        while not self.stop.is_set():
-            msg = self.bus.recv(0.05)
-            k = None
-            while msg is not None:  # every frame waiting, the newest last
-                if msg.arbitration_id == IDS.fd:
-                    data = bytes(msg.data)
-                    k = ic.decode_fd_counts(data).seq  # every genuine frame passes its CRC: no faults in this run
-                    self.seen[k] = data
-                msg = self.bus.recv(0)
-            if k is None or not HOSTILE_FROM <= k < HOSTILE_TO:
-                continue
-            if k % 3 == 2:
-                out, why = self.seen[k - 41], "stale"
-            else:
-                out, why = forged_for(data, copy_mac=k % 3 == 0), ("mac" if k % 3 == 0 else "unauthenticated")
-            self.bus.send(can.Message(arbitration_id=IDS.fd, data=out, is_fd=True, bitrate_switch=True,
-                                      is_extended_id=False))
-            self.sent[why] += 1
-
-    def close(self) -> None:
-        self.stop.set()
-        self.join(5)
-        self.bus.shutdown()
-
-
 @pytest.fixture(scope="module")
 def hostile_run(tmp_path_factory):
     """``qhil run`` embedded with the key, paced, recorded, MAVLink to a ground station on udpin:127.0.0.1 (pymavlink),
@@ -646,7 +589,8 @@ def hostile_run(tmp_path_factory):
     from services.pipeline import run_embedded
     path = tmp_path_factory.mktemp("hostile") / "hostile.mcap"
     channel = f"qhil-hostile-{os.getpid()}"
-    node = HostileNode(channel)
+    # the node of tests/hostile_can_node.py, mode keyed: forged (MAC copied), unauthenticated and repeated frames
+    node = HostileNode(can.Bus(interface="virtual", channel=channel, fd=True), HOSTILE_FROM, HOSTILE_TO)
     with GroundStation(("STATUSTEXT", "SYS_STATUS", "HEARTBEAT", "GLOBAL_POSITION_INT")) as gcs:
         node.start()
         try:

@@ -120,7 +120,7 @@ def _collect(listing: str, warm: str) -> None:
     for m in ("services.navigator", "services.emulators", "services.pipeline", "services.commands",
               "services.connections", "pymavlink.mavutil", "pymavlink.dialects.v20.common",
               "pymavlink.dialects.v20.ardupilotmega", "can.interfaces.socketcan", "can.interfaces.virtual",
-              "matplotlib.pyplot", "zenoh", "json", "runpy", "tomllib"):
+              "matplotlib.pyplot", "zenoh", "json", "runpy", "tomllib", "services.recorder", "mcap.writer"):
         importlib.import_module(m)
     from services import cli
     try:
@@ -249,16 +249,18 @@ def _wait_for(test: str, what: str, limit_s: int) -> str:
 
 
 def pipeline_body(out: Path, speed: float, duration_s: float, seed: int = 1, mav_port: int = 14561,
-                  zenoh_port: int = 7447, extra: str = "") -> str:
-    """Guest commands: a MAVLink receiver process, then ``qhil run --can socketcan:vcan0`` (services as processes).
+                  zenoh_port: int = 7447, extra: str = "", run_args: str = "", limit_s: int = RUN_TIMEOUT_S,
+                  after: str = "") -> str:
+    """Guest commands: a MAVLink receiver process, ``extra``, then ``qhil run --can socketcan:vcan0`` (services as
+    processes) with ``run_args`` added, then ``after``.
 
     Writes into ``out``: ``mavlink.jsonl`` (receiver), ``run/navigator.npz`` and
     ``run/run_solutions.npz`` (the run), ``run.log``, ``run.rc`` (124: it did not end within
-    :data:`RUN_TIMEOUT_S`), ``receiver.rc``.
+    ``limit_s``), ``receiver.rc``.
     """
     run = _limit(f"{PYTHON} -m services.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} "
                  f"--mavlink udpout:127.0.0.1:{mav_port} --speed {speed} --duration {duration_s} --seed {seed} "
-                 f"--out {out}/run")
+                 f"--out {out}/run {run_args}".rstrip(), limit_s)
     return f"""
 rm -f /tmp/receiver.ready
 {PYTHON} {ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:{mav_port} --out {out}/mavlink.jsonl \\
@@ -270,6 +272,7 @@ RX=$!
 echo $? > {out}/run.rc
 sleep 1
 kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc
+{after}
 """
 
 
@@ -327,6 +330,33 @@ ip -s link show vcan0
     > {out}/nocap.log 2>&1
 echo $? > {out}/nocap.rc
 """
+
+
+FORGERY = {"duration_s": 10.0, "speed": 0.5, "seed": 5, "first": 400, "last": 1600,
+           "key_hex": "8f2b61d4a7c03e95b1e6d2a4f07c9b33", "gps_time_origin": "2026-06-01T12:00:00+00:00",
+           "timeout_s": 600}
+"""The forgery check of :func:`run_checks` (``tests/test_vm_forgery.py``, ``tests/test_vm_run_options.py``): one
+run of ``qhil run --can socketcan:vcan0 --can-auth-key`` with the hostile node of ``tests/hostile_can_node.py``
+(keyed mode) on vcan0 answering genuine samples [first, last), recorded; the run also carries the
+process-mode options: a recorder process with ``--log-time receipt``, the navigator's ``--gps-input
+--mavlink-vehicle``.  (The same bus without the key is its recording replayed, on the host.)"""
+
+
+def forgery_body(d: Path) -> str:
+    """Guest commands of the forgery check (:data:`FORGERY`) into ``d``: the run's files as :func:`pipeline_body`
+    writes them, its recording ``run.mcap``, and the node's ``sent.json`` (frames sent by reason),
+    ``hostile.log``, ``hostile.rc``.  The key file ``d/imu.key`` (hex) is written here, on the host."""
+    f = FORGERY
+    key = d / "imu.key"
+    key.write_text(f["key_hex"] + "\n")
+    node = (f"rm -f /tmp/hostile.ready\n{PYTHON} {ROOT}/tests/hostile_can_node.py --channel vcan0 --mode keyed "
+            f"--first {f['first']} --last {f['last']} --out {d}/sent.json --ready /tmp/hostile.ready "
+            f"> {d}/hostile.log 2>&1 &\nHOSTILE=$!\n" + _wait_for("[ -e /tmp/hostile.ready ]", "hostile node ready", 120))
+    args = (f"--can-auth-key {key} --record {d}/run.mcap --log-time receipt --gps-input --mavlink-vehicle "
+            f"--gps-time-origin {f['gps_time_origin']}")
+    return pipeline_body(d, f["speed"], f["duration_s"], f["seed"], mav_port=14563, zenoh_port=7448, extra=node,
+                         run_args=args, limit_s=f["timeout_s"],
+                         after=f"kill -INT $HOSTILE; wait $HOSTILE; echo $? > {d}/hostile.rc")
 
 
 CANPLAYER = {"recording": "imu-faults", "gap_ms": 2, "timeout_s": 600}
@@ -392,7 +422,7 @@ def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
 
 
 def run_checks(base: Path, checks: list[str]) -> dict:
-    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer") one after the other, each into
+    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer", "forgery") one after the other, each into
     ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
     NAME: output directory}.  One boot and one staging for every check of a test session."""
     stage = base / "stage"
@@ -409,6 +439,8 @@ def run_checks(base: Path, checks: list[str]) -> dict:
             body = pipeline_body(d, VCAN["speed"], VCAN["duration_s"], VCAN["seed"])
         elif name == "canplayer":
             body = canplayer_body(d, export_candump(d / "in.log"))
+        elif name == "forgery":
+            body = forgery_body(d)
         else:
             body = faults_body(d, **FAULTS)
         parts.append(f'echo "== check {name} at $(( $(date +%s) - t0 )) s"\n{body}\ntouch {d}/done')
@@ -418,6 +450,20 @@ def run_checks(base: Path, checks: list[str]) -> dict:
     log = out / "guest.log"
     result["log"] = log.read_text() if log.exists() else boot_result.stdout[-3000:]
     return result
+
+
+def finished_run(run: dict, name: str, sub: str = "") -> Path:
+    """The output directory of a :func:`pipeline_body` run of check ``name`` (in its ``sub`` directory),
+    asserted to have finished: the check done, ``qhil run`` and the MAVLink receiver exited 0."""
+    unfinished = check_finished(run, name)
+    assert unfinished is None, unfinished
+    out = run[name] / sub if sub else run[name]
+    run_log = (out / "run.log").read_text()
+    rc = (out / "run.rc").read_text().strip()
+    assert rc != "124", f"qhil run ({name} {sub}) did not end in time in the guest:\n{run_log}"
+    assert rc == "0", run_log
+    assert (out / "receiver.rc").read_text().strip() == "0", (out / "receiver.log").read_text()
+    return out
 
 
 def check_finished(run: dict, name: str) -> str | None:
