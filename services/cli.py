@@ -35,7 +35,7 @@ import logging
 import sys
 
 from hil import cli as core_cli
-from services import commands
+from services import command_common, commands
 
 LOG_FORMAT = "%(name)s %(levelname)s: %(message)s"
 
@@ -69,8 +69,8 @@ def main(argv=None) -> int:
     configure_logging()
     parser = build_parser(core_cli.command_of(argv))
     try:
-        # every option's bounds (services.commands.check_options) before the command imports anything heavy
-        commands.check_options(parser.parse_args(argv))
+        # every option's bounds (services.command_common.check_options) before the command imports anything heavy
+        command_common.check_options(parser.parse_args(argv))
         return core_cli.run_parsed(parser, argv)
     except ValueError as exc:
         print(f"qhil: {exc}", file=sys.stderr)

@@ -1,0 +1,301 @@
+"""The recording subcommands of ``qhil``: record, recover, replay, export-can, export-mavlink; each command's
+parser (``_add_*``, registered by :data:`services.commands.COMMANDS`) and handler (``_cmd_*``).  What a
+recording holds is :mod:`services.recording`; what replay checks is :mod:`services.replayer`.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from services.command_common import (POLL_S, _common, _fault_options, _faults, _log_time, _options, _overwrite,
+                                     _rate, _scenario, _session, _stop_event, _without, _zenoh_listen,
+                                     zenoh_endpoint)
+
+
+QUIET_S = 1.0
+"""``qhil record --until-done``: wall seconds without a new message, after every emulator is done, before it stops."""
+
+
+DEFAULT_FLUSH_PERIOD_S = 0.5
+"""``qhil record``: wall seconds between chunk flushes (the most a SIGKILL can lose)."""
+
+
+def _cmd_record(args) -> int:
+    import time
+    from services.common import EMULATORS, PeerWatch
+    from services.connections import check_mavlink, open_can
+    from services.recorder import Recorder
+    options, scn = _options(args), _scenario(args)
+    if args.mavlink:
+        check_mavlink(args.mavlink)
+    stop = _stop_event()
+    expect = [e for e in EMULATORS if e not in (args.without or [])]
+    buses = [(spec.split(":", 1)[1].replace("/", "_"), open_can(spec, receiver=True)) for spec in (args.can or [])]
+    meta = {"mode": "record", "rate_hz": args.rate, "expect": expect, "can": args.can or [],
+            "zenoh": zenoh_endpoint(args)}
+    if args.fault or args.faults:  # the emulators' fault configuration, as they were given it
+        meta["faults"] = {**_faults(args).as_dict(), "seed": options.seed}
+    with _session(args, args.zenoh_listen) as session:
+        rec = Recorder(args.file, session, buses, options, scn, args.mavlink, metadata=meta,
+                       flush_period_s=args.flush_period, overwrite=args.overwrite, log_time=args.log_time)
+        watch = PeerWatch(session, options.vehicle) if args.until_done else None
+        rec.start()
+        print(f"qhil record: recording to {args.file} (Ctrl-C to stop)", file=sys.stderr)
+        t0 = time.monotonic()
+        last_n, last_change = 0, time.monotonic()
+        try:
+            while not stop.wait(POLL_S):
+                now = time.monotonic()
+                if args.max_wall and now - t0 >= args.max_wall:
+                    break
+                if rec.received != last_n:
+                    last_n, last_change = rec.received, now
+                if watch is not None and watch.finished(expect) and now - last_change > QUIET_S:
+                    break
+        finally:
+            if watch is not None:
+                watch.close()
+            counts = rec.stop()
+    total = sum(counts.values())
+    print(f"qhil record: {total} messages on {len(counts)} channels in {args.file}", file=sys.stderr)
+    for topic, n in sorted(counts.items()):
+        print(f"  {n:9d}  {topic}", file=sys.stderr)
+    return 0
+
+
+def _cmd_recover(args) -> int:
+    from services.recorder import recover
+    counts = recover(args.broken, args.fixed)
+    kept, skipped = counts["messages"], counts["skipped"]
+    chunks = [d for d in counts["damage"] if d.kind == "chunk"]
+    tail = [d for d in counts["damage"] if d.kind == "tail"]
+    print(f"qhil recover: wrote {args.fixed}: kept {kept} messages"
+          + (f" of at least {kept + skipped}" if skipped else "")
+          + f", {counts['channels']} channels, {counts['metadata']} metadata records"
+          + (f"; skipped {len(chunks)} damaged chunk(s) holding {skipped} messages" if chunks else "")
+          + (f"; {tail[0].text()}" if tail else "") + f"; {args.broken} left as it was")
+    return 0
+
+
+def _nav_changes(items) -> dict:
+    from services.connections import ConfigError
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--nav-set {item!r}: expected KEY=VALUE, e.g. gyro_bias_walk=1e-7")
+        k, v = (x.strip() for x in item.split("=", 1))
+        try:
+            out[k] = float(v) if any(ch in v for ch in ".eE") or v.lstrip("-").isdigit() else v
+        except ValueError:
+            out[k] = v
+    if out:
+        _check_nav_changes(out)
+    return out
+
+
+def _check_nav_changes(changes: dict) -> None:
+    """--nav-set keys are NavigatorConfig fields, of its types, within hil.validation's bounds."""
+    import dataclasses
+    from hil import validation
+    from hil.navigator import NavigatorConfig
+    from services.connections import ConfigError
+    fields = {f.name: f.default for f in dataclasses.fields(NavigatorConfig)}
+    for k, v in changes.items():
+        if k not in fields:
+            raise ConfigError(f"--nav-set {k}: no such navigator setting; known: {', '.join(fields)}")
+        if isinstance(fields[k], float) and not isinstance(v, float):
+            raise ConfigError(f"--nav-set {k}={v}: expected a number")
+        if isinstance(fields[k], str) and not isinstance(v, str):
+            raise ConfigError(f"--nav-set {k}={v!r}: expected a name, not a number")
+    try:
+        cfg = NavigatorConfig(**{**fields, **changes})
+        validation.check_navigator(cfg, prefix="--nav-set ")
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"--nav-set: {exc}") from None
+
+
+def _cmd_replay(args) -> int:
+    from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
+    from services import recording, replayer
+    from services.connections import check_mavlink, load_can_auth_key, open_can, open_mavlink
+    can_key = load_can_auth_key(args.can_auth_key)  # a bad key file: one line, before the recording is read
+    changes = _nav_changes(args.nav_set)
+    if args.check or args.bless:
+        tol = (args.tol_position, args.tol_velocity, args.tol_attitude)
+        result = replayer.check(args.file, tol, can_auth_key=can_key, **changes)
+        print(result.text())
+        if args.bless:
+            replayer.bless(args.file, args.out, result, can_auth_key=can_key, **changes)
+            print(f"blessed: {args.out or args.file} now holds the current navigator's solutions "
+                  f"(they moved by up to {result.max_position_m:.3e} m, {result.max_velocity_mps:.3e} m/s, "
+                  f"{result.max_attitude_rad:.3e} rad)")
+            return 0
+        return 0 if result.passed else 1
+    if can_key is not None:
+        raise ValueError("replay: --can-auth-key verifies the recorded frames with --check or --bless; onto the "
+                         "buses the frames go as recorded (the navigator there needs the key itself)")
+    if not (args.can or args.zenoh or args.zenoh_config or args.mavlink):
+        raise ValueError("replay: nothing to replay onto; give --can, --zenoh and/or --mavlink (or --check)")
+    rec = recording.read(args.file)
+    stop = _stop_event()
+    if args.mavlink:
+        check_mavlink(args.mavlink)
+    bus = open_can(args.can) if args.can else None
+    mav = open_mavlink(args.mavlink, DEFAULT_SYSTEM_ID, DEFAULT_COMPONENT_ID) if args.mavlink else None
+    try:
+        if args.zenoh or args.zenoh_config:
+            with _session(args, args.zenoh_listen) as session:
+                stats = replayer.replay_to_buses(rec, args.speed, bus, session, mav, args.inputs_only,
+                                                 args.as_emulators, stop)
+        else:
+            stats = replayer.replay_to_buses(rec, args.speed, bus, None, mav, args.inputs_only, False, stop)
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        if mav is not None:
+            mav.close()
+    print(f"qhil replay: {sum(stats.sent.values())} messages in {stats.wall_s:.1f} s, send errors {stats.send_errors}",
+          file=sys.stderr)
+    for topic, n in sorted(stats.sent.items()):
+        print(f"  {n:9d}  {topic}", file=sys.stderr)
+    return 0
+
+
+def _export(args, command: str, tmp_name: str, write) -> int:
+    """An export of recording ``args.file`` to ``args.out``: never onto its input, written as ``tmp_name``
+    beside it and renamed when complete; ``write(rec, tmp)`` writes it and returns the line to print."""
+    import os
+    from services import recording
+    rec = recording.read(args.file)
+    out = Path(args.out)
+    if out.exists() and os.path.samefile(out, args.file):
+        raise ValueError(f"{command} {args.file} {out}: the output is the input; give another file")
+    recording.check_output_file(out, f"{command}: output")
+    tmp = out.with_name(tmp_name)
+    try:
+        line = write(rec, tmp)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    print(f"qhil {command}: {line}")
+    return _damage_status(command, rec)
+
+
+def _cmd_export_can(args) -> int:
+    from services import replayer
+    topic = f"/can/{args.bus}" if args.bus else None
+    out = Path(args.out)
+
+    def write(rec, tmp):
+        n = replayer.export_can(rec, str(tmp), args.clock, topic, channel=args.channel,
+                                relative=args.timestamps == "relative")
+        return f"{n} frames to {args.out}"
+    # the suffix picks the format, so the temporary name keeps it
+    return _export(args, "export-can", f".{out.stem}.partial{out.suffix}", write)
+
+
+def _cmd_export_mavlink(args) -> int:
+    from services import replayer
+
+    def write(rec, tmp):
+        n, bad = replayer.export_mavlink(rec, tmp, args.clock, args.topic)
+        return f"{n} packets to {args.out}" + (f"; {bad} recorded packets do not parse as MAVLink 2" if bad else "")
+    return _export(args, "export-mavlink", f".{Path(args.out).name}.partial", write)
+
+
+def _damage_status(command: str, rec) -> int:
+    """Exit code 1, and one line on stderr, when a recording had damaged chunks (each already named by a
+    qhil.recording warning): the output holds everything readable, but not everything recorded."""
+    chunks = [d for d in rec.damaged if d.kind == "chunk"]
+    if not chunks:
+        return 0
+    print(f"qhil {command}: {rec.path}: {len(chunks)} damaged chunk(s) skipped, {rec.skipped} messages lost; "
+          "the rest was used", file=sys.stderr)
+    return 1
+
+
+def _add_record(rc: argparse.ArgumentParser) -> None:
+    _common(rc)
+    rc.add_argument("file", help="MCAP file to write (a new file, or --overwrite)")
+    _overwrite(rc)
+    _log_time(rc)
+    rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
+    _zenoh_listen(rc)
+    rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
+    _rate(rc, "the navigator's solution rate in Hz, for replay")
+    _without(rc, "an emulator the navigator runs without (for replay)")
+    rc.add_argument("--until-done", action="store_true",
+                    help=f"stop once every emulator reported done and the buses were quiet for {QUIET_S:g} s")
+    rc.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
+    rc.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S,
+                    help="seconds between chunk flushes: the most a SIGKILL can lose "
+                         f"(default {DEFAULT_FLUSH_PERIOD_S:g})")
+    _fault_options(rc)  # the emulators' fault configuration, for the recording's metadata
+    rc.set_defaults(func=_cmd_record)
+
+
+def _add_recover(rv: argparse.ArgumentParser) -> None:
+    rv.add_argument("broken")
+    rv.add_argument("fixed")
+    rv.set_defaults(func=_cmd_recover)
+
+
+def _add_replay(rp: argparse.ArgumentParser) -> None:
+    from services.defaults import TOL_ATTITUDE_RAD as DEFAULT_TOL_ATTITUDE_RAD
+    from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
+    from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
+    rp.add_argument("file", help="MCAP recording")
+    rp.add_argument("--check", action="store_true",
+                    help="run the current navigator core over the recorded inputs and compare with the recorded "
+                         "solutions; exit 1 beyond tolerance")
+    rp.add_argument("--bless", action="store_true",
+                    help="with --check: rewrite the recording's solutions with the current core's output")
+    rp.add_argument("--out", default=None, help="with --bless: write here instead of in place")
+    rp.add_argument("--tol-position", type=float, default=DEFAULT_TOL_POSITION_M,
+                    help=f"position tolerance in m (default {DEFAULT_TOL_POSITION_M:g})")
+    rp.add_argument("--tol-velocity", type=float, default=DEFAULT_TOL_VELOCITY_MPS,
+                    help=f"velocity tolerance in m/s (default {DEFAULT_TOL_VELOCITY_MPS:g})")
+    rp.add_argument("--tol-attitude", type=float, default=DEFAULT_TOL_ATTITUDE_RAD,
+                    help=f"attitude tolerance in rad (default {DEFAULT_TOL_ATTITUDE_RAD:g})")
+    rp.add_argument("--nav-set", action="append", default=None, metavar="KEY=VALUE",
+                    help="override a navigator setting for the check, e.g. gyro_bias_walk=1e-7 (repeatable)")
+    rp.add_argument("--can-auth-key", default=None, metavar="FILE",
+                    help="with --check/--bless: the run's authenticated IMU CAN profile key (protocols/IMU_CAN_ICD.md "
+                         "section 6): the recorded frames are verified as the live navigator given it did")
+    rp.add_argument("--speed", type=float, default=1.0, help="replay pace, 1.0 = the scenario's own (default 1)")
+    rp.add_argument("--can", default=None, help="INTERFACE:CHANNEL to send the CAN frames on")
+    rp.add_argument("--zenoh", default=None, help="Zenoh endpoint to put the samples on, e.g. tcp/127.0.0.1:7447")
+    _zenoh_listen(rp)
+    rp.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
+    rp.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
+    rp.add_argument("--mavlink", default=None, help="MAVLink link to send the recorded packets on")
+    rp.add_argument("--inputs-only", action="store_true", help="only the sensors' streams, not the navigator's output")
+    rp.add_argument("--as-emulators", action="store_true",
+                    help="stand in for the emulators before a live navigator (tokens, its start epoch, done)")
+    rp.set_defaults(func=_cmd_replay)
+
+
+def _add_export_can(ex: argparse.ArgumentParser) -> None:
+    ex.add_argument("file", help="MCAP recording")
+    ex.add_argument("out", help="output file; the suffix picks the format")
+    ex.add_argument("--clock", choices=("source", "log"), default="source",
+                    help="timestamps: scenario time (source, default) or the receipt wall clock (log; whichever "
+                         "of the recording's MCAP times holds it, see --log-time)")
+    ex.add_argument("--bus", default=None, help="only this bus (the NAME of /can/NAME)")
+    ex.add_argument("--channel", default=None, metavar="IFACE",
+                    help="candump .log: the interface name written on each line, e.g. vcan0 for canplayer "
+                         "(default: the recorded bus name)")
+    ex.add_argument("--timestamps", choices=("absolute", "relative"), default="absolute",
+                    help="absolute: the --clock's own times (default); relative: from 0 at the first frame")
+    ex.set_defaults(func=_cmd_export_can)
+
+
+def _add_export_mavlink(ex: argparse.ArgumentParser) -> None:
+    ex.add_argument("file", help="MCAP recording")
+    ex.add_argument("out", help="tlog to write (8-byte big-endian microseconds + the raw packet, as MAVProxy writes)")
+    ex.add_argument("--clock", choices=("log", "source"), default="log",
+                    help="timestamps: the receipt wall clock (log, default, as a ground station's tlog has; "
+                         "whichever of the recording's MCAP times holds it, see --log-time) or scenario time (source)")
+    ex.add_argument("--topic", default=None, help="only this MAVLink channel (default: every qhil.MavlinkPacket one)")
+    ex.set_defaults(func=_cmd_export_mavlink)
