@@ -19,9 +19,9 @@ py=${PYTHON:-$root/.venv/bin/python}
 declare -A TESTS=(
   [services/input_gate.py]="tests/test_input_gate.py tests/test_reorder_buffer.py"
   [services/imu_reorder.py]="tests/test_reorder_buffer.py tests/test_input_gate.py"
-  [services/gate_io.py]="tests/test_input_gate.py tests/test_protocols_imu_can.py"
+  [services/gate_io.py]="tests/test_input_gate.py tests/test_protocols_imu_can.py tests/test_can_auth.py tests/test_recorder.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
-  [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
+  [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
 )
 mods=("$@")
 [ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py

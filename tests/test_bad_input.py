@@ -373,7 +373,14 @@ def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its
                          # a crash in native code is shown with its Python stack (seen once: SIGSEGV on SIGINT)
                          env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"})
     try:
-        time.sleep(4.0)
+        # qhil run makes its --out directory after its imports and checks, just before it computes the flight
+        # (services/commands.py _cmd_run): waited for, not a fixed sleep, so a busy machine still signals it there
+        deadline = time.monotonic() + 120.0
+        while not (tmp_path / "out").is_dir():
+            assert p.poll() is None, p.stderr.read()
+            assert time.monotonic() < deadline, "qhil run did not make its --out directory within 120 s"
+            time.sleep(0.05)
+        time.sleep(1.0)  # well inside the flight's minutes of computing
         assert p.poll() is None
         t0 = time.monotonic()
         p.send_signal(sig)
