@@ -494,11 +494,11 @@ def test_a_gate_that_has_seen_nothing_checkpoints_and_restores():
 
 
 def test_fd_payloads_by_table_equal_binascii_and_refuse_what_it_would_not_read_the_same():
-    """Replay's vectorised base64 (services.replayer._fd_payloads) against the standard library's
+    """Replay's vectorised base64 (services.recorded_inputs._fd_payloads) against the standard library's
     decoder on random 64-byte payloads; texts of another length, with a character outside the
     alphabet or without the "==" padding are not ok (they go through binascii one by one)."""
     import base64
-    from services.replayer import _fd_payloads
+    from services.recorded_inputs import _fd_payloads
     rng = np.random.default_rng(7)
     raw = [rng.integers(0, 256, 64, dtype=np.uint8).tobytes() for _ in range(500)]
     texts = [base64.b64encode(r) for r in raw]

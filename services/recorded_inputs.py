@@ -1,0 +1,304 @@
+"""What the navigator service accepted, rebuilt from a recording: the inputs of a replay check.
+
+Every recorded CAN frame is decoded as the service decodes it (:class:`services.gate_io.CanImuDecoder`;
+FD frames in the recorder's own form in one vectorised pass, its fast path) and every decoded message
+goes through :class:`services.input_gate.InputGate`, the service's own rules (reordering, CRC, invalid,
+saturated, duplicate, out-of-order and stuck samples rejected, gaps bridged, cold-atom repeats and
+misreported sigma rejected), with the same counters by reason.  A recording made on an authenticated
+IMU bus (``protocols/IMU_CAN_ICD.md`` section 6) is verified with the run's key when it is given, as by
+the keyed live navigator; without it, its frames are accepted unverified and said so.  What the
+recording's metadata says about the run (scenario, rate, expected emulators) is :func:`run_info`.
+:mod:`services.replayer` navigates these inputs and compares the result with the recorded solutions.
+"""
+from __future__ import annotations
+
+import binascii
+import itertools
+import json
+import re
+import tomllib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hil.flight import initial_state as flight_initial_state
+from hil.navigator import InitialState
+from hil.scenario import Scenario, parse
+from protocols import imu_can, imu_can_auth, mcap_schemas as ms
+from protocols.errors import ProtocolError
+from services.gate_io import CanImuDecoder, Collector
+from services.input_gate import InputGate
+from services.recording import Recording, json_field, qhil_metadata
+
+MALFORMED = "recording.malformed"
+"""Counter of input records that do not parse (an edited or damaged recording): skipped, not fatal."""
+
+
+# ---------------------------------------------------------------------------
+# What the recording says about the run.
+
+@dataclass(frozen=True)
+class RunInfo:
+    """The run a recording came from: scenario, solution rate (Hz), flight duration (s or None),
+    the emulators the navigator expected, the vehicle id."""
+    scenario: Scenario
+    rate_hz: float
+    duration_s: float | None
+    expect: tuple[str, ...]
+    vehicle: str
+
+
+def run_info(rec: Recording) -> RunInfo:
+    meta = qhil_metadata(rec)
+    if "scenario" not in rec.metadata or "toml" not in rec.metadata["scenario"]:
+        raise ValueError(f"{rec.path}: no scenario metadata; cannot rebuild the navigator")
+    scn = parse(tomllib.loads(rec.metadata["scenario"]["toml"]), f"{rec.path} [scenario metadata]")
+    from services.common import EMULATORS
+    return RunInfo(scn, float(meta.get("rate_hz", "10.0")), json_field(meta, "duration_s"),
+                   tuple(json_field(meta, "expect", list(EMULATORS))), meta.get("vehicle", "qhil1"))
+
+
+# ---------------------------------------------------------------------------
+# The navigator's inputs, rebuilt.
+
+@dataclass
+class NavInputs:
+    """What the navigator core gets: IMU end times (int64 ns) and increments (n, 6: rad x3, m/s x3),
+    accepted and bridged, in the core's order; cold-atom window rows keyed (t0, t1) as
+    :func:`hil.navigator.set_window_row` builds them; altimeter fixes (ns, m); the gate's counters by
+    stream and reason; the accepted IMU samples alone (ns, (n, 6)); the bridged gaps (ns before,
+    ns after, rows)."""
+    imu_t: np.ndarray
+    imu: np.ndarray
+    windows: dict
+    alt_t: np.ndarray
+    alt_h: np.ndarray
+    counters: dict = field(default_factory=dict)
+    accepted_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    accepted: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    gaps: list = field(default_factory=list)
+
+
+_CAN_FAST = re.compile(rb'^\{"timestamp":\{"sec":\d+,"nsec":\d+\},"arbitration_id":(\d+),"is_fd":(?:true|false),'
+                       rb'"is_extended":(?:true|false),"dlc":\d+,"data":"([A-Za-z0-9+/=]*)","channel":"[^"\\\n]*"'
+                       rb'(?:,"bitrate_switch":true)?\}$', re.MULTILINE)
+"""A qhil.CanFrame document of a data frame exactly as the recorder writes it (no error/remote flag), one
+per line: the two fields replay needs, found in all the documents at once (``findall`` over the documents
+joined by newlines, which JSON text never holds); anything else goes through ``json.loads``."""
+
+
+_LSB = np.array(imu_can.LSB_AXES)
+
+
+_B64 = np.full(256, 255, np.uint8)
+_B64[np.frombuffer(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/", np.uint8)] = np.arange(64)
+
+
+_FD_B64 = 4 * -(-imu_can.FD_LENGTH // 3)  # 88 characters, the last two "=" padding
+
+
+def _fd_payloads(texts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """Base64 of many 64-byte FD payloads decoded at once: ((n, 64) uint8, ok (n,) bool).  A text that is
+    not 86 base64 characters and "==" is not ok (its row is zeros): it goes through ``binascii`` alone.
+
+    Each text's first 84 characters (63 bytes, no padding) are decoded together in one strict
+    ``binascii`` call; the 64th byte comes from characters 85 and 86 by table."""
+    n, full = len(texts), imu_can.FD_LENGTH // 3 * 4
+    out = np.zeros((n, imu_can.FD_LENGTH), np.uint8)
+    ok = np.fromiter(map(len, texts), np.int64, n) == _FD_B64
+    if not ok.any():
+        return out, ok
+    chars = np.frombuffer(b"".join(itertools.compress(texts, ok.tolist())), np.uint8).reshape(-1, _FD_B64)
+    tail = _B64[chars[:, full:full + 2]]
+    good = (tail != 255).all(axis=1) & (chars[:, full + 2:] == ord("=")).all(axis=1)
+    head = chars[:, :full]
+    try:
+        decoded = binascii.a2b_base64(head.tobytes(), strict_mode=True)
+    except binascii.Error:  # a character outside the alphabet (or "=") somewhere: find the rows
+        good &= (_B64[head] != 255).all(axis=1)
+        head = head[good]
+        decoded = binascii.a2b_base64(head.tobytes(), strict_mode=True)
+    rows = out[np.flatnonzero(ok)]
+    rows_head = np.frombuffer(decoded, np.uint8).reshape(-1, full // 4 * 3)
+    if len(rows_head) == len(rows):
+        rows[:, :-1] = rows_head
+    else:
+        rows[good, :-1] = rows_head
+    rows[:, -1] = (tail[:, 0].astype(np.uint16) << 2 | tail[:, 1] >> 4).astype(np.uint8)
+    rows[~good] = 0
+    out[np.flatnonzero(ok)] = rows
+    ok[np.flatnonzero(ok)] = good
+    return out, ok
+
+
+def _imu_samples(rec: Recording, decoder: CanImuDecoder):
+    """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
+    (n, 6); frames that fail to decode are counted by reason through ``decoder`` and skipped.
+
+    FD frames in the recorder's own form are decoded in one vectorised pass (base64 by table,
+    :func:`protocols.imu_can.decode_fd_batch`: the fast path of
+    :meth:`services.gate_io.CanImuDecoder.frame`, which every other frame goes through)."""
+    fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
+    can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
+    docs = [m[3] for m in rec.in_file_order(can_ids)]
+    blob = b"\n".join(docs)
+    found = _CAN_FAST.findall(blob) if docs else []
+    if len(found) == len(docs) and blob.count(b"\n") == len(docs) - 1:  # all in the recorder's form (usual)
+        arb = np.array([a for a, _ in found]).astype(np.int64) if found else np.zeros(0, np.int64)
+        texts = [t for _, t in found]
+    else:
+        arb, texts = _parse_each(docs, decoder)
+    is_fd = arb == fd_id
+    fd_idx = np.flatnonzero(is_fd)
+    payloads, ok = _fd_payloads([texts[i] for i in fd_idx.tolist()])
+    fd_order, more_order, more = [fd_idx[ok]], [], []
+    cl = []
+    for i in np.sort(np.concatenate([fd_idx[~ok], np.flatnonzero(~is_fd)])).tolist():  # the rest, in bus order
+        a = int(arb[i])
+        if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
+            continue
+        try:
+            payload = binascii.a2b_base64(texts[i])
+        except (binascii.Error, TypeError, ValueError):
+            decoder.gate.counters.add(MALFORMED)
+            continue
+        if a == fd_id and len(payload) == imu_can.FD_LENGTH:  # not in the table's form, but a frame
+            more_order.append(i)
+            more.append(payload)
+            continue
+        # the classic authenticator frame too: without the key the decoder says it saw one (auth_unverified)
+        smp = decoder.frame(a, payload) if (a == fd_id or a in classic or a == decoder.auth_id) else None
+        if smp is not None:
+            cl.append((i, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
+    fd_order = np.concatenate(fd_order + [np.array(more_order, np.int64)])
+    blob = payloads[ok].tobytes() + b"".join(more)
+    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(blob)
+    for _ in range(int((~crc_ok).sum())):
+        reject("imu", "crc", "FD frame CRC-32 mismatch")
+    # frames of the authenticated profile (AuthProfile byte != 0), decoded without the key: accepted
+    # unverified and said so, as the live navigator without the key does (CanImuDecoder.frame)
+    profile = np.frombuffer(blob, np.uint8)[imu_can_auth.FD_PROFILE_AT::imu_can.FD_LENGTH]
+    signed = np.flatnonzero(crc_ok & (profile != 0))
+    if len(signed):
+        first = int(signed[0])
+        decoder.gate.auth_unverified(f"FD frame seq={int(fd_seq[first])} has AuthProfile {int(profile[first])}",
+                                     len(signed))
+    c = np.array(cl, float).reshape(-1, 10)
+    idx = np.concatenate([fd_order[crc_ok], c[:, 0].astype(np.int64)])
+    t = np.concatenate([fd_t[crc_ok], np.array([x[1] for x in cl], np.int64)])
+    seq = np.concatenate([fd_seq[crc_ok], c[:, 2].astype(np.int64)])
+    status = np.concatenate([fd_status[crc_ok], c[:, 3].astype(np.int64)])
+    inc = np.concatenate([fd_counts[crc_ok] * _LSB, c[:, 4:]])
+    o = np.argsort(idx, kind="stable")
+    return t[o], seq[o], status[o], inc[o]
+
+
+def _parse_each(docs: list[bytes], decoder: CanImuDecoder) -> tuple[np.ndarray, list]:
+    """(arbitration ids, base64 texts) document by document, when some are not in the recorder's form.
+    An error frame is handed to ``decoder`` (counted as the service counts it) and a document that does
+    not parse is counted (``recording.malformed``); both get id -1 and are skipped."""
+    fast, loads = _CAN_FAST.fullmatch, json.loads
+    arb, texts = [], []
+    for data in docs:
+        m = fast(data)
+        if m is not None:
+            a, text = int(m.group(1)), m.group(2)
+        else:
+            try:
+                d = loads(data)
+                a = int(d["arbitration_id"])
+                if d.get("is_error_frame"):
+                    decoder.frame(a, b"", True)
+                    a, text = -1, b""
+                else:
+                    text = d["data"]
+            except (ValueError, KeyError, TypeError, AttributeError):
+                decoder.gate.counters.add(MALFORMED)
+                a, text = -1, b""
+        arb.append(a)
+        texts.append(text)
+    return np.array(arb, np.int64), texts
+
+
+def _imu_samples_keyed(rec: Recording, decoder: CanImuDecoder) -> list:
+    """Every IMU sample the recorded CAN frames carry, in bus order, each frame through
+    :meth:`services.gate_io.CanImuDecoder.frame` with the key, as the live service's CAN reader hands
+    them to the gate: :class:`services.gate_io.AuthenticatedSample` with its MAC verdict and the digest
+    of its frame (a classic sample once its authenticator frame, or the next frame 0, has come).  As in
+    the live service, a classic sample still waiting for its authenticator at the end is not released."""
+    can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
+    arb, texts = _parse_each([m[3] for m in rec.in_file_order(can_ids)], decoder)
+    frame, out = decoder.frame, []
+    for a, text in zip(arb.tolist(), texts):
+        if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
+            continue
+        try:
+            payload = binascii.a2b_base64(text)
+        except (binascii.Error, TypeError, ValueError):
+            decoder.gate.counters.add(MALFORMED)
+            continue
+        s = frame(a, payload)
+        if s is not None:
+            out.append(s)
+    return out
+
+
+def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID, fast: bool = True,
+                  can_auth_key: bytes | None = None) -> NavInputs:
+    """The inputs the navigator service accepted, from the recorded CAN frames and Zenoh samples.
+
+    Every decoded message goes through :class:`services.input_gate.InputGate`, the service's own
+    rules, into a :class:`services.input_gate.Collector`: IMU samples in bus order, then the
+    cold-atom windows and the altimeter fixes in recorded order.  The streams do not interact
+    in the gate except through the sink's time, which a batch run holds at the start, so the
+    order across streams cannot change what is accepted.  (What depends on the live timing,
+    windows that arrived behind the solution, is reported by :func:`_live_notes`.)  ``fast``: the IMU
+    samples through :meth:`services.input_gate.InputGate.imu_batch`, else one by one (the same result).
+
+    ``can_auth_key`` (16 bytes, the run's ``--can-auth-key``; ``protocols/IMU_CAN_ICD.md`` section 6): the
+    gate of a navigator given the key, every frame's MAC checked by the service's decoder
+    (:func:`_imu_samples_keyed`, one frame at a time: ``fast`` does not apply), so the accepted samples and
+    the counters by reason (``imu.rejected.mac``, ``.unauthenticated``, ``.stale``, ``imu.auth.collisions``)
+    are the keyed live run's.  Without it, authenticated frames are decoded unverified and counted
+    ``imu.auth.unverified`` (said once), as by a live navigator without the key.
+    """
+    cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
+    use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
+    initial = initial_state(info)
+    sink = Collector(initial.t_ns)
+    gate = InputGate(sink, round(1e9 / cfg.imu_rate_hz), use_cold_atom,
+                     {"gyro": info.scenario.cold_atom.gyro_noise, "accel": info.scenario.cold_atom.accel_noise},
+                     keep_log=True, authenticated=can_auth_key is not None)
+    if can_auth_key is not None:
+        for s in _imu_samples_keyed(rec, CanImuDecoder(gate, base_id, imu_can_auth.CanAuthKey(can_auth_key))):
+            gate.sample(s)
+    else:
+        t, seq, status, inc = _imu_samples(rec, CanImuDecoder(gate, base_id))
+        if fast:
+            gate.imu_batch(seq, t, status, inc)
+        else:
+            for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
+                gate.imu(k, tk, sk, tuple(row))
+    gate.flush()
+    for schema, take in (("qhil.ColdAtomMeasurement", gate.cold_atom), ("qhil.AltimeterSample", gate.altimeter)):
+        for _, _, _, data in rec.of_schema(schema):
+            try:
+                msg = ms.from_mcap_json(schema, data)
+            except (ValueError, KeyError, TypeError, ProtocolError):
+                gate.counters.add(MALFORMED)
+                continue
+            take(msg)
+    alts = sorted(sink.alt)  # the core integrates fixes in time order
+    acc_t, acc = gate.accepted_imu()
+    counters = gate.counters.stream_counters()
+    n_bad = gate.counters.snapshot().get(MALFORMED, 0)
+    if n_bad:
+        counters[MALFORMED] = n_bad
+    return NavInputs(sink.imu_t, sink.imu, sink.windows, np.array([a[0] for a in alts], np.int64),
+                     np.array([a[1] for a in alts], float), counters, acc_t, acc,
+                     list(gate.gap_log))
+
+
+def initial_state(info: RunInfo) -> InitialState:
+    """The navigator service's initial condition: the truth at t = 0 (:func:`hil.flight.initial_state`)."""
+    return flight_initial_state(info.scenario.route, info.duration_s or info.scenario.duration_s)
