@@ -229,10 +229,11 @@ class ClassicReassembler:
             self._fail(Reason.DUPLICATE, f"frame {k} repeats a frame of finished sample {self._seq}")
         else:
             self._fail(Reason.INCOMPLETE, f"frame {k} (counter low byte {data[0]}) arrived without its frame 0")
-            self._seq = -1
         return None
 
     def _fail(self, reason: Reason, detail: str) -> None:
+        """Reject the sample and discard its remaining frames.  While discarding, ``_seq`` is never read (a
+        frame 0 ends the state and sets it), so a failure leaves it as it was."""
         self._reject(reason, detail)
         self._state = _DISCARDING
 
@@ -261,4 +262,3 @@ class ClassicReassembler:
                 return
             self._reject(Reason.INCOMPLETE, f"sample {self._seq} ended after frame {self._max}")
         self._fail(Reason.LENGTH, detail)
-        self._seq = -1

@@ -240,6 +240,56 @@ def test_classic_sample_without_its_authenticator_frame_is_unauthenticated():
         "imu.rejected": 2, "imu.rejected.unauthenticated": 1, "imu.rejected.mac": 1}
 
 
+def test_classic_release_times_digests_and_dropped_authenticators(caplog):
+    """The keyed classic decoder, frame by frame: a sample waiting for its authenticator is released by the
+    next sample's frame 0 (that call returns it, unauthenticated), not by a later frame; each sample's digest
+    is BLAKE2b-64 of its six frames' 41 bytes and its authenticator frame as received (services/gate_io.py,
+    AuthenticatedSample), so two authenticators for one sample differ and a repeat does not; an
+    authenticator with no sample waiting is a dropped frame, counted each time."""
+    import hashlib
+    key = auth.CanAuthKey(KEY)
+    g = InputGate(Collector(), 5_000_000, False, {"gyro": 1e-7, "accel": 1e-5}, authenticated=True)
+    dec = CanImuDecoder(g, BASE, key)
+    c1, c2 = (ic.ImuCounts(k, 5_000_000 * k, (k, 2, 3), (4, 5, 6), 3) for k in (1, 2))
+    f1, f2 = icc.encode_classic_counts(c1, BASE), icc.encode_classic_counts(c2, BASE)
+    assert [dec.frame(i, d) for i, d in f1] == [None] * 6  # complete, waiting for its authenticator
+    released = dec.frame(*f2[0])
+    assert released is not None and (released.seq, released.auth) == (1, auth.AUTH_NONE)
+    raw1 = b"".join(d for _, d in f1)
+    assert released.digest == hashlib.blake2b(raw1, digest_size=8).digest()
+    assert [dec.frame(i, d) for i, d in f2[1:]] == [None] * 5
+    a2 = auth.classic_auth_frame(key, BASE, f2)
+    s2 = dec.frame(*a2)
+    assert (s2.seq, s2.auth) == (2, auth.AUTH_OK)
+    raw2 = b"".join(d for _, d in f2)
+    assert s2.digest == hashlib.blake2b(raw2 + a2[1], digest_size=8).digest() and len(s2.digest) == 8
+    other = CanImuDecoder(g, BASE, key)
+    for i, d in f2 + [(a2[0], bytes(8))]:  # the same sample with another (forged) authenticator
+        forged = other.frame(i, d)
+    assert forged.auth == auth.AUTH_BAD and forged.digest != s2.digest
+    again = CanImuDecoder(g, BASE, key)
+    for i, d in f2 + [a2]:
+        same = again.frame(i, d)
+    assert same.digest == s2.digest  # the same frames: the same digest (a repeat, not a collision)
+    assert dec.reassembler.dropped_frames == 0
+    dec.frame(*a2)
+    dec.frame(*a2)  # nothing waiting: dropped, twice
+    assert dec.reassembler.dropped_frames == 2
+    bare = CanImuDecoder(InputGate(Collector(), 5_000_000, False, {"gyro": 1e-7, "accel": 1e-5}), BASE)
+    with caplog.at_level(logging.WARNING, logger="qhil.input_gate"):
+        assert bare.frame(*a2) is None
+    assert any(f"classic authenticator frame at 0x{IDS.auth:03X}" in r.getMessage() for r in caplog.records)
+
+
+def test_the_first_of_a_counter_is_told_once():
+    from services.gate_io import Counters
+    c = Counters()
+    assert c.add_first("imu.auth.unverified") is True
+    assert c.add_first("imu.auth.unverified") is False
+    assert c.add_first("imu.auth.unverified", 3) is False
+    assert c.snapshot()["imu.auth.unverified"] == 5  # 1 + 1 + 3: one event each by default
+
+
 # -- a short flight through the navigator's decoder and gate --------------------------------------------------
 @pytest.fixture(scope="module")
 def flight_data():

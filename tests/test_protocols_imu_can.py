@@ -553,3 +553,192 @@ def test_a_non_finite_increment_is_refused_with_its_reason() -> None:
     with pytest.raises(ProtocolError) as e:
         ic.ImuSample(1, 0, (float("nan"), 0.0, 0.0), (0.0,) * 3, 0).to_counts()
     assert e.value.reason is Reason.VALUE and "finite" in e.value.detail
+
+
+# -- decode_classic_counts: a sample already grouped (the ICD's lengths and counters, its CRC-16) --------------
+
+ICD_CLASSIC_LENGTHS = (8, 8, 8, 5, 5, 7)  # IMU_CAN_ICD.md, classic framing: frames 0..5
+
+
+@given(counts_st)
+@settings(max_examples=100, deadline=None)
+def test_decode_classic_counts_equals_the_reassembler(c: ic.ImuCounts) -> None:
+    """Two decoders of one layout: the grouped-sample decoder and the live reassembler give the same sample."""
+    frames = icc.encode_classic_counts(c, BASE)
+    r = icc.ClassicReassembler(BASE)
+    assert [r.feed_counts(i, d) for i, d in frames][-1] == icc.decode_classic_counts([d for _, d in frames]) == c
+
+
+def test_decode_classic_counts_refuses_what_the_icd_does_not_allow() -> None:
+    p = [d for _, d in classic_by_hand(EXAMPLE)]
+    assert tuple(map(len, p)) == ICD_CLASSIC_LENGTHS
+
+    def reason(payloads) -> tuple[Reason, str]:
+        with pytest.raises(ProtocolError) as e:
+            icc.decode_classic_counts(payloads)
+        return e.value.reason, str(e.value)
+
+    # five frames, seven, frame 4 a byte long, frame 0 a byte short, frames 2 and 3 swapped (8 and 5 bytes)
+    for bad in (p[:5], p + [p[5]], p[:4] + [p[4] + b"\0"] + p[5:], [p[0][:7]] + p[1:], p[:2] + [p[3], p[2]] + p[4:]):
+        assert reason(bad) == (Reason.LENGTH, "length: classic IMU sample needs six frames of 8, 8, 8, 5, 5, 7 bytes")
+    for k in range(1, 6):  # any frame 1..5 whose counter byte is not frame 0's low sequence byte
+        q = list(p)
+        q[k] = bytes([q[k][0] ^ 0x01]) + q[k][1:]
+        assert reason(q) == (Reason.MIXED, "mixed: classic IMU frames carry different sample counters")
+    q = list(p)
+    q[0] = bytes([q[0][0], q[0][1] ^ 0x01]) + q[0][2:]  # the high sequence byte: only the CRC-16 sees it
+    assert reason(q) == (Reason.CRC, "crc: classic IMU sample CRC-16 mismatch")
+    assert reason(p[:3] + [p[4], p[3]] + p[5:])[0] is Reason.CRC  # frames 3 and 4: same lengths and counters
+
+
+# -- the reassembler's length rule, counters and messages --------------------------------------------------------
+
+def test_reassembler_bad_length_frame_0_while_assembling_ends_that_sample_too() -> None:
+    """A frame 0 of the wrong length while sample 1 is being assembled: sample 1 is INCOMPLETE (it stopped
+    after frame 2) and the bad frame is rejected for its LENGTH; sample 2's frames 1..5 are dropped
+    uncounted as rejections, and sample 3 decodes."""
+    a, b = _sample(1), _sample(2)
+    r = icc.ClassicReassembler()
+    out = [r.feed_counts(i, d) for i, d in a[:3] + [(b[0][0], b[0][1][:7])] + b[1:] + _sample(3)]
+    assert [o.seq for o in out if o is not None] == [3]
+    assert r.rejected[Reason.INCOMPLETE] == 1 and r.rejected[Reason.LENGTH] == 1 and r.rejected_total == 2
+    assert r.dropped_frames == 5 and r.accepted == 1
+    assert str(r.last_error) == f"length: frame 0 has 7 bytes, expected {ICD_CLASSIC_LENGTHS[0]}"
+
+
+def test_reassembler_bad_length_names_the_frame_the_sample_and_the_icd_length() -> None:
+    a = _sample(1)
+    r = icc.ClassicReassembler()
+    for i, d in a[:4] + [(a[4][0], a[4][1][:4])] + a[5:]:
+        assert r.feed_counts(i, d) is None
+    assert str(r.last_error) == f"length: sample 1: frame 4 has 4 bytes, expected {ICD_CLASSIC_LENGTHS[4]}"
+    assert r.rejected_total == 1 and r.dropped_frames == 1  # frame 5 of the broken sample
+    r = icc.ClassicReassembler()  # idle: a bad frame 0 alone
+    assert r.feed_counts(a[0][0], a[0][1] + b"\0") is None
+    assert str(r.last_error) == "length: frame 0 has 9 bytes, expected 8" and r.rejected_total == 1
+    for i, d in a[1:]:  # the rest of its sample: dropped, not rejected again
+        assert r.feed_counts(i, d) is None
+    assert r.rejected_total == 1 and r.dropped_frames == 5
+
+
+def test_reassembler_flush_names_the_sample_and_its_last_frame() -> None:
+    r = icc.ClassicReassembler()
+    for i, d in _sample(4)[:2]:
+        r.feed(i, d)
+    r.flush()
+    assert str(r.last_error) == "incomplete: sample 4 ended after frame 1"
+    r.flush()  # idle now: nothing more to reject
+    assert r.rejected_total == 1
+    assert [r.feed_counts(i, d) for i, d in _sample(5)][-1].seq == 5  # a new sample after the flush
+
+
+def test_reassembler_says_what_it_rejected_and_counts_every_rejection() -> None:
+    """Each rejection's message names the frame and sample (what an operator reads in the log), and a
+    second rejection of a kind counts twice.  Expected texts follow the ICD's frame numbering (0..5)."""
+    a, b = _sample(1), _sample(257)  # 257: the same counter low byte (1) as sample 1
+
+    def last_error(frames) -> str:
+        r = icc.ClassicReassembler()
+        for i, d in frames:
+            r.feed_counts(i, d)
+        return str(r.last_error)
+
+    assert last_error(a[:3] + _sample(2)[3:4]) == "mixed: frame 3 has counter low byte 2, sample 1 has 1"
+    assert last_error(a[:3] + a[2:3]) == "duplicate: frame 2 of sample 1 arrived twice"
+    assert last_error(a[:1] + a[:1]) == "duplicate: frame 0 of sample 1 arrived twice"
+    assert last_error(a + a[:1]) == "duplicate: sample 1 arrived twice"
+    assert last_error(a + a[4:5]) == "duplicate: frame 4 repeats a frame of finished sample 1"
+    assert last_error([a[0], a[2], a[1]]) == "out_of_order: frame 1 of sample 1 arrived after frame 2"
+    assert last_error(a[2:3]) == "incomplete: frame 2 (counter low byte 1) arrived without its frame 0"
+    assert last_error(a[:3] + b[:1]) == "incomplete: sample 1 ended after frame 2"  # 257 is another sample
+    bad = bytearray(a[3][1])
+    bad[2] ^= 0x10
+    crc_bad = a[:3] + [(a[3][0], bytes(bad))] + a[4:]
+    assert last_error(crc_bad) == "crc: sample 1: classic IMU sample CRC-16 mismatch"
+    r = icc.ClassicReassembler()
+    for i, d in crc_bad + _sample(2) + crc_bad:
+        r.feed_counts(i, d)
+    assert r.rejected[Reason.CRC] == 2 and r.accepted == 1
+
+
+def test_reassembler_after_a_crc_failure_the_sample_is_not_a_finished_one() -> None:
+    """A sample that failed its CRC was never accepted: its frames seen again are a new start (frame 0) or
+    frames without their frame 0, not repeats of a finished sample."""
+    a = _sample(1)
+    bad = bytearray(a[3][1])
+    bad[2] ^= 0x10
+    r = icc.ClassicReassembler()
+    for i, d in a[:3] + [(a[3][0], bytes(bad))] + a[4:] + a[4:5]:
+        r.feed_counts(i, d)
+    assert str(r.last_error) == "incomplete: frame 4 (counter low byte 1) arrived without its frame 0"
+    r = icc.ClassicReassembler()
+    out = [r.feed_counts(i, d) for i, d in a[:3] + [(a[3][0], bytes(bad))] + a[4:] + a]
+    assert out[-1] is not None and out[-1].seq == 1 and r.rejected_total == 1  # sent again whole: accepted
+
+
+def test_reassembler_sequence_zero_and_a_stray_frame_before_any_sample() -> None:
+    z = _sample(0)
+    r = icc.ClassicReassembler()
+    for i, d in z + z[2:3]:  # sample 0 is a finished sample like any other
+        r.feed_counts(i, d)
+    assert str(r.last_error) == "duplicate: frame 2 repeats a frame of finished sample 0"
+    s255 = _sample(255)
+    r = icc.ClassicReassembler()
+    r.feed_counts(*s255[1])  # before any sample, a frame whose counter byte is 255: no sample to repeat
+    assert str(r.last_error) == "incomplete: frame 1 (counter low byte 255) arrived without its frame 0"
+
+
+def test_reassembler_flush_after_frame_0_and_a_repeat_after_the_flush() -> None:
+    a = _sample(4)
+    r = icc.ClassicReassembler()
+    r.feed_counts(*a[0])
+    r.flush()
+    assert str(r.last_error) == "incomplete: sample 4 ended after frame 0"
+    r = icc.ClassicReassembler()
+    for i, d in a:
+        r.feed_counts(i, d)
+    r.flush()  # nothing being assembled: the finished sample stays the last one
+    assert r.rejected_total == 0
+    assert [r.feed_counts(i, d) for i, d in a][-1] is None and str(r.last_error) == "duplicate: sample 4 arrived twice"
+
+
+def test_decode_classic_counts_frame_0_counter_against_the_rest() -> None:
+    p = [d for _, d in classic_by_hand(EXAMPLE)]
+    q = [bytes([p[0][0] ^ 0x01]) + p[0][1:]] + p[1:]  # frame 0's low sequence byte alone differs
+    with pytest.raises(ProtocolError) as e:
+        icc.decode_classic_counts(q)
+    assert e.value.reason is Reason.MIXED
+
+
+def test_encode_classic_takes_counts_or_a_sample_and_the_base_identifier() -> None:
+    assert icc.encode_classic(EXAMPLE, 0x340) == icc.encode_classic_counts(EXAMPLE, 0x340)
+    frames = icc.encode_classic(ic.sample_of(*(EXAMPLE.seq, EXAMPLE.t_ns, *EXAMPLE.dtheta, *EXAMPLE.dv,
+                                                EXAMPLE.status)), 0x340)
+    assert [i for i, _ in frames] == list(ic.ImuCanIds.from_base(0x340).classic)
+    assert frames == icc.encode_classic_counts(EXAMPLE, 0x340)
+
+
+def test_classic_encoder_says_which_field_does_not_fit() -> None:
+    """The time tag has 48 bits (ICD); a count is an int32: the RANGE error says which limit was hit."""
+    with pytest.raises(ProtocolError) as e:
+        icc.encode_classic_counts(ic.ImuCounts(1, 2 ** 48, (1, 2, 3), (4, 5, 6), 0))
+    assert e.value.reason is Reason.RANGE and str(e.value).endswith("(time tag outside 0..2^48-1 ns)")
+    with pytest.raises(ProtocolError) as e:
+        icc.encode_classic_counts(ic.ImuCounts(1, 5, (2 ** 31, 2, 3), (4, 5, 6), 0))
+    assert e.value.reason is Reason.RANGE and "2147483647" in str(e.value)  # the int32 bound, from struct
+
+
+def test_reassembler_counters_by_name() -> None:
+    r = icc.ClassicReassembler()
+    assert r.last_error is None and r.counters() == {
+        "accepted": 0, **{f"rejected.{x.value}": 0 for x in icc._SAMPLE_REASONS}, "ignored_frames": 0,
+        "dropped_frames": 0}
+    a = _sample(1)
+    # frame 2 lost (3..5 still in order): sample 1 is incomplete when sample 2's frame 0 comes; then a
+    # repeat of sample 2's frame 5 rejected, and sample 3's frames after a frame 0 of the wrong length dropped
+    s2 = _sample(2)
+    for i, d in a[:2] + [(0x7FF, b"")] + a[3:] + s2 + s2[5:] + [(s2[0][0], b"\0")] + _sample(3)[1:]:
+        r.feed_counts(i, d)
+    assert r.counters() == {"accepted": 1, "rejected.length": 1, "rejected.crc": 0, "rejected.incomplete": 1,
+                            "rejected.duplicate": 1, "rejected.out_of_order": 0, "rejected.mixed": 0,
+                            "ignored_frames": 1, "dropped_frames": 5}
