@@ -651,6 +651,7 @@ def test_reassembler_says_what_it_rejected_and_counts_every_rejection() -> None:
     assert last_error([a[0], a[2], a[1]]) == "out_of_order: frame 1 of sample 1 arrived after frame 2"
     assert last_error(a[2:3]) == "incomplete: frame 2 (counter low byte 1) arrived without its frame 0"
     assert last_error(a[:3] + b[:1]) == "incomplete: sample 1 ended after frame 2"  # 257 is another sample
+    assert last_error(b[:1] + b[:1]) == "duplicate: frame 0 of sample 257 arrived twice"  # both bytes of frame 0
     bad = bytearray(a[3][1])
     bad[2] ^= 0x10
     crc_bad = a[:3] + [(a[3][0], bytes(bad))] + a[4:]
