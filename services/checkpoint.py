@@ -200,7 +200,7 @@ def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:
         service.errors.t_s = float(meta["err_t_s"])
         if "vertical" in meta:
             service.vertical.restore(meta["vertical"])
-        else:  # written before the vertical model: the kernel's last fix, and one a nominal period before it
+        else:  # written before the vertical model: seeded from the restored core
             _seed_vertical(service)
         service._next_status_ns = int(meta["next_status_ns"])
         service.flags = int(meta["flags"])

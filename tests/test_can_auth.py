@@ -245,7 +245,8 @@ def test_classic_release_times_digests_and_dropped_authenticators(caplog):
     next sample's frame 0 (that call returns it, unauthenticated), not by a later frame; each sample's digest
     is BLAKE2b-64 of its six frames' 41 bytes and its authenticator frame as received (services/gate_io.py,
     AuthenticatedSample), so two authenticators for one sample differ and a repeat does not; an
-    authenticator with no sample waiting is a dropped frame, counted each time."""
+    authenticator with no sample waiting is a dropped frame, counted each time; at the end of the stream
+    (flush) a sample still waiting is released unauthenticated."""
     import hashlib
     key = auth.CanAuthKey(KEY)
     g = InputGate(Collector(), 5_000_000, False, {"gyro": 1e-7, "accel": 1e-5}, authenticated=True)
@@ -275,6 +276,11 @@ def test_classic_release_times_digests_and_dropped_authenticators(caplog):
     dec.frame(*a2)
     dec.frame(*a2)  # nothing waiting: dropped, twice
     assert dec.reassembler.dropped_frames == 2
+    assert dec.flush() is None  # nothing waiting at the end of the stream
+    last = CanImuDecoder(g, BASE, key)
+    assert [last.frame(i, d) for i, d in f1] == [None] * 6
+    end = last.flush()  # the stream ends before its authenticator: released, unauthenticated, once
+    assert (end.seq, end.auth) == (1, auth.AUTH_NONE) and last.flush() is None
     bare = CanImuDecoder(InputGate(Collector(), 5_000_000, False, {"gyro": 1e-7, "accel": 1e-5}), BASE)
     with caplog.at_level(logging.WARNING, logger="qhil.input_gate"):
         assert bare.frame(*a2) is None
