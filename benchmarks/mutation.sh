@@ -19,9 +19,17 @@ py=${PYTHON:-$root/.venv/bin/python}
 declare -A TESTS=(
   [services/input_gate.py]="tests/test_input_gate.py tests/test_reorder_buffer.py"
   [services/imu_reorder.py]="tests/test_reorder_buffer.py tests/test_input_gate.py"
-  [services/gate_io.py]="tests/test_input_gate.py tests/test_protocols_imu_can.py tests/test_can_auth.py tests/test_recorder.py"
+  [services/gate_io.py]="tests/test_input_gate.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
   [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
+)
+# Tests of those files left out of a module's run (pytest -k): end-to-end runs that take tens of seconds a
+# mutant and reach the module only through paths the unit tests there already drive
+FAST="not embedded and not keyed_run and not live_navigator and not bad_key and not hostile and not alarm_shows"
+FAST="$FAST and not keyed_recording and not qhil_replay"
+declare -A SELECT=(
+  [services/gate_io.py]="$FAST"
+  [protocols/imu_can_classic.py]="$FAST"
 )
 mods=("$@")
 [ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py
@@ -49,6 +57,7 @@ for m in "${mods[@]}"; do
     echo "source_paths="; for d in hil services protocols; do echo "    $d"; done
     echo "only_mutate=$m"
     echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-120} --timeout-method=thread; do echo "    $a"; done
+    [ -z "${SELECT[$m]:-}" ] || { echo "    -k"; echo "    ${SELECT[$m]}"; }
     echo "pytest_add_cli_args_test_selection="; for t in ${TESTS[$m]}; do echo "    $t"; done
     echo "max_children=${MUTMUT_MAX_CHILDREN:-2}"
     echo "also_copy="; echo "    recordings"
