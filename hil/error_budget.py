@@ -51,6 +51,13 @@ def van_loan(f: np.ndarray, q: np.ndarray, tau: float) -> tuple[np.ndarray, np.n
     return phi, phi @ e[:n, n:]
 
 
+def radius_gravity(lat_rad: float, h_m: float) -> tuple[float, float]:
+    """(R m, g m/s^2) of both models: the Gaussian mean radius sqrt(R_N R_E) plus the height, and normal
+    gravity, at latitude ``lat_rad`` and height ``h_m``."""
+    rn, re = earth.radii(lat_rad)
+    return float(np.sqrt(rn * re) + h_m), float(earth.gravity(lat_rad, h_m))
+
+
 class _StepCache:
     """(Phi, Qd) of one model by step length in ns: the steps repeat (a solution grid, a fix grid)."""
 
@@ -76,9 +83,7 @@ class HorizontalErrorModel:
 
     def __init__(self, lat_rad: float, h_m: float, vrw: float, arw: float, accel_bias: float, gyro_bias: float,
                  step_s: float = 1.0):
-        rn, re = earth.radii(lat_rad)
-        r = float(np.sqrt(rn * re) + h_m)
-        g = float(earth.gravity(lat_rad, h_m))
+        r, g = radius_gravity(lat_rad, h_m)
         f = np.zeros((5, 5))
         f[0, 1] = 1.0
         f[1, 2], f[1, 3] = -g, 1.0
@@ -134,10 +139,9 @@ class VerticalErrorModel:
     """
 
     def __init__(self, lat_rad: float, h_m: float, noise_m: float, vrw: float, accel_bias: float, t0_s: float):
-        rn, re = earth.radii(lat_rad)
-        r = float(np.sqrt(rn * re) + h_m)
+        r, g = radius_gravity(lat_rad, h_m)
         f = np.zeros((3, 3))
-        f[0, 1], f[1, 0], f[1, 2] = 1.0, 2.0 * float(earth.gravity(lat_rad, h_m)) / r, 1.0
+        f[0, 1], f[1, 0], f[1, 2] = 1.0, 2.0 * g / r, 1.0
         self._step = _StepCache(f, np.diag([0.0, vrw ** 2, 0.0]))
         self.noise_var = float(noise_m) ** 2
         self.bias_var = float(accel_bias) ** 2

@@ -50,7 +50,7 @@ N = int(F["duration_s"] * 200)  # genuine samples sent
 
 @pytest.fixture(scope="module")
 def forgery_run(guest_checks):
-    out = vm.finished_run(guest_checks, "forgery")
+    out = vm.finished_run(guest_checks, "forgery", F["timeout_s"])
     assert (out / "hostile.rc").read_text().strip() == "0", (out / "hostile.log").read_text()
     sent = json.loads((out / "sent.json").read_text())
     nav = np.load(out / "run" / "navigator.npz")

@@ -39,7 +39,7 @@ OPT = vm.FORGERY
 
 @pytest.fixture(scope="module")
 def options_run(guest_checks):
-    return vm.finished_run(guest_checks, "forgery")
+    return vm.finished_run(guest_checks, "forgery", OPT["timeout_s"])
 
 
 def test_recorder_process_takes_the_log_time_option(options_run):

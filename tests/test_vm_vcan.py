@@ -49,14 +49,8 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(guest_checks, tmp_pa
                        timeout=300)
     assert r.returncode == 0, r.stderr
 
-    guest_out = guest_checks["vcan"]
-    unfinished = vm.check_finished(guest_checks, "vcan")
-    assert unfinished is None, unfinished
+    guest_out = vm.finished_run(guest_checks, "vcan")
     run_log = (guest_out / "run.log").read_text()
-    rc = (guest_out / "run.rc").read_text().strip()
-    assert rc != "124", f"qhil run did not end within {vm.RUN_TIMEOUT_S} s in the guest:\n{run_log}"
-    assert rc == "0", run_log
-    assert (guest_out / "receiver.rc").read_text().strip() == "0", (guest_out / "receiver.log").read_text()
 
     nav = np.load(guest_out / "run" / "navigator.npz")
     counters = json.loads(str(nav["counters"]))

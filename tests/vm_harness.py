@@ -452,15 +452,15 @@ def run_checks(base: Path, checks: list[str]) -> dict:
     return result
 
 
-def finished_run(run: dict, name: str, sub: str = "") -> Path:
-    """The output directory of a :func:`pipeline_body` run of check ``name`` (in its ``sub`` directory),
-    asserted to have finished: the check done, ``qhil run`` and the MAVLink receiver exited 0."""
+def finished_run(run: dict, name: str, limit_s: int = RUN_TIMEOUT_S) -> Path:
+    """The output directory of check ``name``'s :func:`pipeline_body` run, asserted to have finished: the check
+    done, ``qhil run`` (given ``limit_s`` guest seconds) and the MAVLink receiver exited 0."""
     unfinished = check_finished(run, name)
     assert unfinished is None, unfinished
-    out = run[name] / sub if sub else run[name]
+    out = run[name]
     run_log = (out / "run.log").read_text()
     rc = (out / "run.rc").read_text().strip()
-    assert rc != "124", f"qhil run ({name} {sub}) did not end in time in the guest:\n{run_log}"
+    assert rc != "124", f"qhil run ({name} check) did not end within {limit_s} s in the guest:\n{run_log}"
     assert rc == "0", run_log
     assert (out / "receiver.rc").read_text().strip() == "0", (out / "receiver.log").read_text()
     return out
