@@ -307,7 +307,10 @@ Message = Union[ColdAtomMeasurement, AltimeterSample, TruthSample, NavSolution, 
 _HEADER = struct.Struct("<2sBB")
 _CRC = struct.Struct("<I")
 _COLD_BODY = struct.Struct("<BBHIIQQ3d3d")
-_ALT_BODY = struct.Struct("<B3xIQdd")
+_ALT_BODY = struct.Struct("<B3sIQdd")
+_ALT_RESERVED = bytes(3)
+"""The altimeter body's three reserved bytes: sent zero; anything else is refused, so that a decoded
+message encodes back to the bytes it came from."""
 _TRUTH_BODY = struct.Struct("<Q3d3d4d")
 _NAV_BODY = struct.Struct("<Q3d3d4ddd3d3dI")
 
@@ -491,7 +494,7 @@ def _body_values(m: Message) -> tuple:
         return (_SENSOR_CODES[m.sensor], int(m.valid), 0, m.sensor_id, m.seq, m.t0_ns, m.t1_ns,
                 *m.integral, *m.sigma)
     if isinstance(m, AltimeterSample):
-        return (int(m.valid), m.seq, m.t_ns, m.altitude_m, m.sigma_m)
+        return (int(m.valid), _ALT_RESERVED, m.seq, m.t_ns, m.altitude_m, m.sigma_m)
     if isinstance(m, TruthSample):
         return (m.t_ns, m.lat_rad, m.lon_rad, m.alt_m, *m.vel_ned, *m.quat_nb)
     return (m.t_ns, m.lat_rad, m.lon_rad, m.alt_m, *m.vel_ned, *m.quat_nb, m.horiz_accuracy_m,
@@ -508,9 +511,9 @@ def _from_body(kind: _Kind, v: tuple) -> Message:
         return _check_cold(ColdAtomMeasurement(_SENSOR_NAMES[code], sid, seq, t0, t1, v[7:10], v[10:13],
                                                bool(valid)))
     if kind.cls is AltimeterSample:
-        valid, seq, t, alt, sig = v
-        if valid not in (0, 1):
-            raise _bad(f"altimeter valid byte {valid} is not 0 or 1")
+        valid, reserved, seq, t, alt, sig = v
+        if valid not in (0, 1) or reserved != _ALT_RESERVED:
+            raise _bad(f"altimeter valid byte {valid} / reserved {reserved.hex()} malformed (0 or 1 / 000000)")
         return _check_alt(AltimeterSample(seq, t, alt, sig, bool(valid)))
     if kind.cls is TruthSample:
         return _check_truth(TruthSample(v[0], v[1], v[2], v[3], v[4:7], v[7:11]))

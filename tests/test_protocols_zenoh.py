@@ -307,3 +307,15 @@ def test_random_body_with_valid_crc_only_protocol_error(msg, data) -> None:
     except ProtocolError:
         return
     _assert_decoded_is_canonical(type(msg), got, payload)
+
+
+@pytest.mark.parametrize("at", [5, 6, 7])
+def test_altimeter_reserved_bytes_are_zero_or_refused(at) -> None:
+    """Bytes 5-7 of an altimeter payload (after the 4-byte header and the valid byte; protocols/README.md)
+    are reserved, sent zero: a payload with one set, its CRC right, is refused and not decoded into a
+    message that encodes to other bytes (a case the random-body property above found)."""
+    good = bytearray(z.encode(z.AltimeterSample(9, 123, 2999.5, 0.5, True)))
+    assert good[at] == 0
+    good[at] = 1
+    with pytest.raises(ProtocolError, match="reserved"):
+        z.decode(z.AltimeterSample, _recrc(bytes(good)))
