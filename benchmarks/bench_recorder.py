@@ -93,7 +93,7 @@ def bench_throughput(n_imu: int) -> dict:
 
 def bench_flight(path: Path | None) -> dict:
     from hil import scenario
-    from services import recording, replayer
+    from services import replayer
     from services.pipeline import run_embedded
     made = None
     if path is None:
@@ -104,16 +104,16 @@ def bench_flight(path: Path | None) -> dict:
             run_embedded(scenario.load(), RunOptions(speed=1000.0), None, "fd", 10.0, str(path))
             made = time.perf_counter() - t
     t0 = time.perf_counter()
-    rec = recording.read(path)
+    rec = replayer.read_for_check(path)  # what replay --check reads
     t1 = time.perf_counter()
     info = replayer.run_info(rec)
     inputs = replayer.decode_inputs(rec, info)
     t2 = time.perf_counter()
     sol = replayer.navigate(inputs, info)
     t3 = time.perf_counter()
-    res = replayer.compare(replayer.recorded_solutions(rec, info), sol, inputs=inputs.counters)
+    res = replayer.compare(replayer.recorded_solutions(rec, info), sol, inputs=inputs.counters)  # its notes aside
     t4 = time.perf_counter()
-    return {"path": str(path), "bytes": path.stat().st_size, "record_s": made, "messages": len(rec.messages),
+    return {"path": str(path), "bytes": path.stat().st_size, "record_s": made, "messages": len(rec.cid),
             "imu": int(inputs.counters["imu.received"]), "read_s": t1 - t0, "decode_s": t2 - t1, "nav_s": t3 - t2,
             "compare_s": t4 - t3, "total_s": t4 - t0, "passed": res.passed, "flight_s": int(inputs.imu_t[-1]) * 1e-9}
 
@@ -135,7 +135,7 @@ def main() -> int:
             print(f"full flight recorded by the embedded pipeline in {f['record_s']:.1f} s: {f['path']} "
                   f"({f['bytes'] / 1e6:.0f} MB)")
         print(f"full-flight replay check ({f['flight_s'] / 60:.1f} min, {f['imu']} IMU samples, {f['messages']} "
-              f"messages): {f['total_s']:.2f} s (target <= 10 s) = read {f['read_s']:.2f} + decode "
+              f"messages read of the checked channels): {f['total_s']:.2f} s (target <= 10 s) = read {f['read_s']:.2f} + decode "
               f"{f['decode_s']:.2f} + navigator {f['nav_s']:.2f} + compare {f['compare_s']:.2f}; "
               f"{'PASS' if f['passed'] else 'FAIL'}")
     return 0

@@ -406,7 +406,7 @@ def decode_fd(data: bytes) -> ImuSample:
     return sample_of(*fd_fields(data))
 
 
-def decode_fd_batch(blob: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def decode_fd_batch(blob: bytes, crc32_rows=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Decode n concatenated 64-byte CAN FD payloads at once, the layout and CRC-32 of :func:`decode_fd`.
 
     Returns:
@@ -416,15 +416,21 @@ def decode_fd_batch(blob: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
         whose ``crc_ok`` is False failed its CRC-32: its fields are whatever
         its bytes say, and a receiver drops it.
 
+    ``crc32_rows``: a function giving ``zlib.crc32`` of each row of an (n, k) uint8 array (replay passes
+    the compiled :func:`services.can_scan.crc32_rows`); by default ``zlib.crc32`` frame by frame.
+
     Raises:
         ProtocolError: ``LENGTH`` unless ``len(blob)`` is a multiple of 64.
     """
     if len(blob) % FD_LENGTH:
         raise ProtocolError(Reason.LENGTH, f"IMU FD batch has {len(blob)} bytes, not a multiple of 64")
     arr = np.frombuffer(blob, FD_DTYPE)
-    crc = zlib.crc32
-    crc_ok = np.fromiter((crc(blob[i:i + _FD_CRC_AT]) for i in range(0, len(blob), FD_LENGTH)),
-                         np.uint32, len(arr)) == arr["crc"]
+    if crc32_rows is not None:
+        crc_ok = crc32_rows(np.frombuffer(blob, np.uint8).reshape(-1, FD_LENGTH)[:, :_FD_CRC_AT]) == arr["crc"]
+    else:
+        crc = zlib.crc32
+        crc_ok = np.fromiter((crc(blob[i:i + _FD_CRC_AT]) for i in range(0, len(blob), FD_LENGTH)),
+                             np.uint32, len(arr)) == arr["crc"]
     t_ns = arr["t_lo"].astype(np.int64) | arr["t_hi"].astype(np.int64) << 32
     return (arr["seq"].astype(np.int64), arr["status"].astype(np.int64), t_ns,
             arr["counts"].astype(np.int64), crc_ok)

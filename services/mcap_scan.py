@@ -17,7 +17,7 @@ MESSAGE_HEAD = 22
 """Bytes of a Message body before its data: channel id, sequence, log time, publish time."""
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _u64(buf, at):
     v = np.uint64(0)
     for k in range(8):
@@ -25,7 +25,7 @@ def _u64(buf, at):
     return v
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def scan(buf):
     """Index the records of a decompressed chunk ``buf`` (uint8 array).
 
@@ -66,3 +66,20 @@ def scan(buf):
             pub_t[i] = _u64(buf, body + 14)
         pos = body + length
     return ops, starts, lengths, cid, log_t, pub_t, pos
+
+
+@njit(cache=True, nogil=True)
+def gather(buf, starts, ends):
+    """The byte ranges ``buf[starts[i]:ends[i]]`` one after the other: (bytes uint8, offsets int64 (n + 1,):
+    range i is at ``offsets[i]:offsets[i + 1]``).  What a reader keeps of a chunk when it keeps some channels."""
+    n = len(starts)
+    offsets = np.empty(n + 1, np.int64)
+    pos = 0
+    for i in range(n):
+        offsets[i] = pos
+        pos += ends[i] - starts[i]
+    offsets[n] = pos
+    out = np.empty(pos, np.uint8)
+    for i in range(n):
+        out[offsets[i]:offsets[i + 1]] = buf[starts[i]:ends[i]]
+    return out, offsets

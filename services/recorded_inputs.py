@@ -13,9 +13,7 @@ recording's metadata says about the run (scenario, rate, expected emulators) is 
 from __future__ import annotations
 
 import binascii
-import itertools
 import json
-import re
 import tomllib
 from dataclasses import dataclass, field
 
@@ -26,6 +24,7 @@ from hil.navigator import InitialState
 from hil.scenario import Scenario, parse
 from protocols import imu_can, imu_can_auth, mcap_schemas as ms
 from protocols.errors import ProtocolError
+from services import can_scan
 from services.gate_io import CanImuDecoder, Collector
 from services.input_gate import InputGate
 from services.recording import Recording, json_field, qhil_metadata
@@ -79,86 +78,73 @@ class NavInputs:
     gaps: list = field(default_factory=list)
 
 
-_CAN_FAST = re.compile(rb'^\{"timestamp":\{"sec":\d+,"nsec":\d+\},"arbitration_id":(\d+),"is_fd":(?:true|false),'
-                       rb'"is_extended":(?:true|false),"dlc":\d+,"data":"([A-Za-z0-9+/=]*)","channel":"[^"\\\n]*"'
-                       rb'(?:,"bitrate_switch":true)?\}$', re.MULTILINE)
-"""A qhil.CanFrame document of a data frame exactly as the recorder writes it (no error/remote flag), one
-per line: the two fields replay needs, found in all the documents at once (``findall`` over the documents
-joined by newlines, which JSON text never holds); anything else goes through ``json.loads``."""
-
-
 _LSB = np.array(imu_can.LSB_AXES)
-
-
-_B64 = np.full(256, 255, np.uint8)
-_B64[np.frombuffer(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/", np.uint8)] = np.arange(64)
-
 
 _FD_B64 = 4 * -(-imu_can.FD_LENGTH // 3)  # 88 characters, the last two "=" padding
 
 
-def _fd_payloads(texts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
-    """Base64 of many 64-byte FD payloads decoded at once: ((n, 64) uint8, ok (n,) bool).  A text that is
-    not 86 base64 characters and "==" is not ok (its row is zeros): it goes through ``binascii`` alone.
+class _CanDocuments:
+    """The recorded CAN frames in bus order: :attr:`arb` (arbitration ids, int64) and where each frame's
+    base64 text is (:meth:`text`).  Documents in the recorder's own form are read in one compiled pass
+    (:func:`services.can_scan.fields`; their texts are slices of the recording's blob); any other goes
+    through ``json.loads``.  An error frame is handed to ``decoder`` (counted as the service counts it)
+    and a document that does not parse is counted (``recording.malformed``); both get id -1."""
 
-    Each text's first 84 characters (63 bytes, no padding) are decoded together in one strict
-    ``binascii`` call; the 64th byte comes from characters 85 and 86 by table."""
-    n, full = len(texts), imu_can.FD_LENGTH // 3 * 4
-    out = np.zeros((n, imu_can.FD_LENGTH), np.uint8)
-    ok = np.fromiter(map(len, texts), np.int64, n) == _FD_B64
-    if not ok.any():
-        return out, ok
-    chars = np.frombuffer(b"".join(itertools.compress(texts, ok.tolist())), np.uint8).reshape(-1, _FD_B64)
-    tail = _B64[chars[:, full:full + 2]]
-    good = (tail != 255).all(axis=1) & (chars[:, full + 2:] == ord("=")).all(axis=1)
-    head = chars[:, :full]
-    try:
-        decoded = binascii.a2b_base64(head.tobytes(), strict_mode=True)
-    except binascii.Error:  # a character outside the alphabet (or "=") somewhere: find the rows
-        good &= (_B64[head] != 255).all(axis=1)
-        head = head[good]
-        decoded = binascii.a2b_base64(head.tobytes(), strict_mode=True)
-    rows = out[np.flatnonzero(ok)]
-    rows_head = np.frombuffer(decoded, np.uint8).reshape(-1, full // 4 * 3)
-    if len(rows_head) == len(rows):
-        rows[:, :-1] = rows_head
-    else:
-        rows[good, :-1] = rows_head
-    rows[:, -1] = (tail[:, 0].astype(np.uint16) << 2 | tail[:, 1] >> 4).astype(np.uint8)
-    rows[~good] = 0
-    out[np.flatnonzero(ok)] = rows
-    ok[np.flatnonzero(ok)] = good
-    return out, ok
+    def __init__(self, rec: Recording, decoder: CanImuDecoder):
+        can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
+        _, starts, ends = rec.data_of(can_ids)
+        self.blob = rec.blob
+        self.arb, self.at, length = can_scan.fields(np.frombuffer(rec.blob, np.uint8), starts, ends)
+        self.end = self.at + length
+        self.parsed: dict[int, str] = {}
+        for i in np.flatnonzero(self.arb < 0).tolist():
+            self.arb[i] = self._parse(i, rec.blob[int(starts[i]):int(ends[i])], decoder)
+
+    def _parse(self, i: int, doc: bytes, decoder: CanImuDecoder) -> int:
+        try:
+            d = json.loads(doc)
+            a = int(d["arbitration_id"])
+            if not -2**63 <= a < 2**63:
+                raise ValueError(f"arbitration id {a} out of range")
+            if d.get("is_error_frame"):
+                decoder.frame(a, b"", True)
+                return -1
+            self.parsed[i] = d["data"]
+            return a
+        except (ValueError, KeyError, TypeError, AttributeError):
+            decoder.gate.counters.add(MALFORMED)
+            return -1
+
+    def text(self, i: int):
+        """Frame ``i``'s base64 text (bytes, or the str ``json.loads`` gave)."""
+        if i in self.parsed:
+            return self.parsed[i]
+        return self.blob[int(self.at[i]):int(self.end[i])]
 
 
 def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
     (n, 6); frames that fail to decode are counted by reason through ``decoder`` and skipped.
 
-    FD frames in the recorder's own form are decoded in one vectorised pass (base64 by table,
-    :func:`protocols.imu_can.decode_fd_batch`: the fast path of
-    :meth:`services.gate_io.CanImuDecoder.frame`, which every other frame goes through)."""
+    FD frames in the recorder's own form are decoded in compiled passes (base64 and CRC-32,
+    :mod:`services.can_scan`, then :func:`protocols.imu_can.decode_fd_batch`): the fast path of
+    :meth:`services.gate_io.CanImuDecoder.frame`, which every other frame goes through."""
     fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
-    can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
-    docs = [m[3] for m in rec.in_file_order(can_ids)]
-    blob = b"\n".join(docs)
-    found = _CAN_FAST.findall(blob) if docs else []
-    if len(found) == len(docs) and blob.count(b"\n") == len(docs) - 1:  # all in the recorder's form (usual)
-        arb = np.array([a for a, _ in found]).astype(np.int64) if found else np.zeros(0, np.int64)
-        texts = [t for _, t in found]
-    else:
-        arb, texts = _parse_each(docs, decoder)
-    is_fd = arb == fd_id
-    fd_idx = np.flatnonzero(is_fd)
-    payloads, ok = _fd_payloads([texts[i] for i in fd_idx.tolist()])
-    fd_order, more_order, more = [fd_idx[ok]], [], []
-    cl = []
-    for i in np.sort(np.concatenate([fd_idx[~ok], np.flatnonzero(~is_fd)])).tolist():  # the rest, in bus order
+    docs = _CanDocuments(rec, decoder)
+    arb = docs.arb
+    fd = (arb == fd_id) & (docs.end - docs.at == _FD_B64)
+    fd[list(docs.parsed)] = False
+    fd_idx = np.flatnonzero(fd)
+    payloads, ok = can_scan.fd_payloads(np.frombuffer(rec.blob, np.uint8), docs.at[fd_idx], imu_can.FD_LENGTH)
+    rest = np.ones(len(arb), bool)
+    rest[fd_idx[ok]] = False
+    more_order, more, cl = [], [], []
+    for i in np.flatnonzero(rest).tolist():  # the rest, in bus order
         a = int(arb[i])
-        if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
+        if a < 0:  # an error frame or a document that did not parse: counted by _CanDocuments
             continue
         try:
-            payload = binascii.a2b_base64(texts[i])
+            payload = binascii.a2b_base64(docs.text(i))
         except (binascii.Error, TypeError, ValueError):
             decoder.gate.counters.add(MALFORMED)
             continue
@@ -170,9 +156,9 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
         smp = decoder.frame(a, payload) if (a == fd_id or a in classic or a == decoder.auth_id) else None
         if smp is not None:
             cl.append((i, smp.t_ns, smp.seq, smp.status, *smp.dtheta, *smp.dv))
-    fd_order = np.concatenate(fd_order + [np.array(more_order, np.int64)])
+    fd_order = np.concatenate([fd_idx[ok], np.array(more_order, np.int64)])
     blob = payloads[ok].tobytes() + b"".join(more)
-    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(blob)
+    fd_seq, fd_status, fd_t, fd_counts, crc_ok = imu_can.decode_fd_batch(blob, can_scan.crc32_rows)
     for _ in range(int((~crc_ok).sum())):
         reject("imu", "crc", "FD frame CRC-32 mismatch")
     # frames of the authenticated profile (AuthProfile byte != 0), decoded without the key: accepted
@@ -193,47 +179,19 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     return t[o], seq[o], status[o], inc[o]
 
 
-def _parse_each(docs: list[bytes], decoder: CanImuDecoder) -> tuple[np.ndarray, list]:
-    """(arbitration ids, base64 texts) document by document, when some are not in the recorder's form.
-    An error frame is handed to ``decoder`` (counted as the service counts it) and a document that does
-    not parse is counted (``recording.malformed``); both get id -1 and are skipped."""
-    fast, loads = _CAN_FAST.fullmatch, json.loads
-    arb, texts = [], []
-    for data in docs:
-        m = fast(data)
-        if m is not None:
-            a, text = int(m.group(1)), m.group(2)
-        else:
-            try:
-                d = loads(data)
-                a = int(d["arbitration_id"])
-                if d.get("is_error_frame"):
-                    decoder.frame(a, b"", True)
-                    a, text = -1, b""
-                else:
-                    text = d["data"]
-            except (ValueError, KeyError, TypeError, AttributeError):
-                decoder.gate.counters.add(MALFORMED)
-                a, text = -1, b""
-        arb.append(a)
-        texts.append(text)
-    return np.array(arb, np.int64), texts
-
-
 def _imu_samples_keyed(rec: Recording, decoder: CanImuDecoder) -> list:
     """Every IMU sample the recorded CAN frames carry, in bus order, each frame through
     :meth:`services.gate_io.CanImuDecoder.frame` with the key, as the live service's CAN reader hands
     them to the gate: :class:`services.gate_io.AuthenticatedSample` with its MAC verdict and the digest
     of its frame (a classic sample once its authenticator frame, or the next frame 0, has come).  As in
     the live service, a classic sample still waiting for its authenticator at the end is not released."""
-    can_ids = {c.id for c in rec.channels.values() if c.schema == "qhil.CanFrame"}
-    arb, texts = _parse_each([m[3] for m in rec.in_file_order(can_ids)], decoder)
+    docs = _CanDocuments(rec, decoder)
     frame, out = decoder.frame, []
-    for a, text in zip(arb.tolist(), texts):
-        if a < 0:  # an error frame or a document that did not parse: counted in _parse_each
+    for i, a in enumerate(docs.arb.tolist()):
+        if a < 0:  # an error frame or a document that did not parse: counted by _CanDocuments
             continue
         try:
-            payload = binascii.a2b_base64(text)
+            payload = binascii.a2b_base64(docs.text(i))
         except (binascii.Error, TypeError, ValueError):
             decoder.gate.counters.add(MALFORMED)
             continue

@@ -58,7 +58,8 @@ from services.derived import (NAV_BIAS_SUFFIX, SCHEMA_NAV_BIAS, TOPIC_NAV_BIAS, 
                               nav_bias_message)
 from services.recording import (DEFAULT_LOG_TIME, LOG_TIMES, RAW_ZENOH_PREFIX, TOPIC_LOG, TOPIC_MAVLINK,
                                 TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, TOPIC_TRUTH_LOCATION, RecordingWriter,
-                                can_topic, copy_records, imu_topic)
+                                can_topic, imu_topic)
+from services.mcap_records import copy_records
 
 log = logging.getLogger("qhil.recorder")
 
@@ -475,8 +476,9 @@ def recover(broken: str | Path, fixed: str | Path) -> dict[str, int]:
     complete chunk, rewritten as a valid, indexed MCAP file, past any chunk whose data fail their CRC
     (skipped and counted).  ``fixed`` is written under a temporary name and renamed when complete;
     it may not be ``broken`` (the input is never overwritten).  Returns counts of what was kept
-    (``skipped``: messages in damaged chunks) and ``damage``, the :class:`services.recording.Damage` list."""
-    from services.recording import check_output_file, check_readable
+    (``skipped``: messages in damaged chunks) and ``damage``, the :class:`services.mcap_records.Damage` list."""
+    from services.mcap_records import check_readable
+    from services.recording import check_output_file
     broken, fixed = check_readable(broken), Path(fixed)
     if fixed.exists() and os.path.samefile(broken, fixed) or fixed.resolve() == broken.resolve():
         raise ValueError(f"recover {broken} {fixed}: the output is the input; give another file for the salvage "

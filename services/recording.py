@@ -35,31 +35,34 @@ File metadata (MCAP Metadata records, written first so a crash keeps them):
 expect, faults, started_wall_ns, ...) and ``scenario`` (``toml``: the whole
 scenario as TOML, see :func:`hil.scenario.dumps`; ``name``).
 
-Reading goes through :class:`mcap.stream_reader.StreamReader` only (no
-seeking, no summary), so a finished file and a file salvaged by
-:func:`copy_records` after a crash read the same way.
+Reading walks the file with :func:`services.mcap_records.walk` (the non-seeking
+StreamReader: a finished file and a file salvaged by
+:func:`services.mcap_records.copy_records` after a crash read the same way; damaged
+chunks are skipped and reported).  A read recording holds its messages in columns
+(:class:`Recording`): a one-hour recording has 1.7 million, and a Python tuple each
+was the larger part of reading it.
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
-import struct
 import zlib
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.exceptions import EndOfFile
-from mcap.records import Attachment, Channel, Chunk, Message, MessageIndex, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from protocols import mcap_schemas as ms
+from services.mcap_records import Damage, DamageLog, check_readable, report, walk
 
 _log = logging.getLogger("qhil.recording")
 
@@ -162,28 +165,6 @@ class RecordingWriter:
         self.stream.flush()
 
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-def check_readable(path: str | Path, what: str = "recording") -> Path:
-    """``path`` is an existing, non-empty file that starts with the MCAP magic; else one-line ValueError."""
-    p = Path(path)
-    if not p.exists():
-        raise ValueError(f"{what} {p}: no such file")
-    if p.is_dir():
-        raise ValueError(f"{what} {p}: is a directory, not an MCAP file")
-    try:
-        with open(p, "rb") as f:
-            head = f.read(len(MCAP_MAGIC))
-    except OSError as exc:
-        raise ValueError(f"{what} {p}: cannot read: {exc.strerror}") from None
-    if not head:
-        raise ValueError(f"{what} {p}: empty file, not an MCAP recording")
-    if head != MCAP_MAGIC:
-        raise ValueError(f"{what} {p}: not an MCAP file (it does not start with the MCAP magic bytes)")
-    return p
-
-
 def check_output_file(path: str | Path, option: str, make_parents: bool = False) -> Path:
     """``path`` can be written as a file: not a directory or a special file, in an existing directory where a
     file can be created (probed, so /proc and read-only places are refused); else one-line ValueError.
@@ -234,205 +215,6 @@ def check_output_dir(path: str | Path, option: str) -> Path:
 
 
 @dataclass
-class Damage:
-    """A part of a recording that could not be read.  ``kind``: "chunk" (a chunk whose data fail their CRC or
-    do not decompress: ``messages`` it held, from its message index, None if unknown; its log-time span) or
-    "tail" (the file cannot be read on from byte ``offset``: a recorder killed mid-write, or damaged framing)."""
-    kind: str
-    index: int
-    offset: int
-    start_ns: int = 0
-    end_ns: int = 0
-    messages: int | None = None
-    reason: str = ""
-
-    def text(self, first_ns: int | None = None) -> str:
-        if self.kind == "tail":
-            return f"unreadable from byte {self.offset} on ({self.reason})"
-        span = (f"log time +{(self.start_ns - first_ns) * 1e-9:.3f} s to +{(self.end_ns - first_ns) * 1e-9:.3f} s"
-                if first_ns is not None else f"log time {self.start_ns} to {self.end_ns} ns")
-        n = "an unknown number of" if self.messages is None else str(self.messages)
-        return f"chunk {self.index} at byte {self.offset} ({span}) is damaged ({self.reason}): {n} messages skipped"
-
-
-class _DamageLog:
-    """Bookkeeping while a file is walked: damaged chunks, the message index records that follow them."""
-
-    def __init__(self):
-        self.found: list[Damage] = []
-        self.chunks = 0
-        self._open: Damage | None = None
-        self.first_ns: int | None = None
-
-    def chunk(self, chunk: Chunk) -> None:
-        self.chunks += 1
-        self._open = None
-        if chunk.message_start_time and (self.first_ns is None or chunk.message_start_time < self.first_ns):
-            self.first_ns = chunk.message_start_time
-
-    def failed(self, chunk: Chunk, offset: int, exc: Exception) -> None:
-        reason = "CRC mismatch" if "crc" in str(exc).lower() else f"{type(exc).__name__}: {exc}"
-        self._open = Damage("chunk", self.chunks, offset, chunk.message_start_time, chunk.message_end_time,
-                            None, reason)
-        self.found.append(self._open)
-
-    def other(self, r) -> None:
-        """A record after a chunk: its message index records count what a damaged chunk held."""
-        if isinstance(r, (MessageIndex, _IndexCount)):
-            if self._open is not None:
-                self._open.messages = (self._open.messages or 0) + (
-                    r.entries if isinstance(r, _IndexCount) else len(r.records))
-        else:
-            self._open = None
-
-    def stopped(self, offset: int, exc: Exception, size: int) -> None:
-        if isinstance(exc, CRCValidationError) and self.found:
-            return  # the data section's CRC fails because of a chunk already reported
-        if offset >= size:
-            return
-        why = "data section CRC mismatch" if isinstance(exc, CRCValidationError) else \
-            (f"the file ends mid-record, {size - offset} bytes left" if isinstance(exc, EndOfFile)
-             else f"{type(exc).__name__}: {exc}")
-        self.found.append(Damage("tail", self.chunks, offset, reason=why))
-
-    @property
-    def skipped(self) -> int:
-        return sum(d.messages or 0 for d in self.found)
-
-
-@dataclass(frozen=True)
-class _IndexCount:
-    """A message index record, counted and not parsed: its channel and number of entries."""
-    channel_id: int
-    entries: int
-
-
-class _CountingStreamReader(StreamReader):
-    """mcap's StreamReader, except that message index records are counted, not parsed into (time, offset)
-    pairs: a one-hour recording holds a million entries, which took seconds in Python, and only their
-    number is used (what a damaged chunk held).  The bytes are read all the same (CRC and offsets kept)."""
-
-    def _read_record(self, opcode: int, length: int):
-        if opcode == Opcode.MESSAGE_INDEX and length >= 6:
-            body = self._stream.read(length)
-            return _IndexCount(int.from_bytes(body[:2], "little"), (int.from_bytes(body[2:6], "little")) // 16)
-        return super()._read_record(opcode, length)
-
-
-def _walk(path: str | Path, log: _DamageLog, count_indexes: bool = False) -> Iterator:
-    """Every record of an MCAP file (chunks as Chunk records), via the non-seeking StreamReader, with the
-    byte offset each starts at; a read error ends the walk and is logged (a truncated tail or damage).
-    ``count_indexes``: message index records come as :class:`_IndexCount` (for readers that need no more)."""
-    size = Path(path).stat().st_size
-    with open(path, "rb") as f:
-        reader = (_CountingStreamReader if count_indexes else StreamReader)(f, skip_magic=False, emit_chunks=True,
-                                                                            validate_crcs=True)
-        stream = reader._stream  # its byte count: where each record starts (for the damage report)
-        it = iter(reader.records)
-        while True:
-            at = stream.count
-            try:
-                r = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:
-                resumed = _resync(f, at, log) if at < size else []
-                if not resumed:
-                    log.stopped(at, exc, size)
-                    return
-                yield from resumed
-                return
-            yield at, r
-
-
-def _resync(f, at: int, log: _DamageLog) -> list:
-    """After the record framing broke at byte ``at`` of a finished file: the chunks from there on, found
-    through the summary's chunk index (the format's way to seek); one that cannot be read is logged as
-    damage with its time span and the message count of its message index.  [] if the file has no
-    readable summary (an unfinished recording: what follows ``at`` is lost)."""
-    from mcap.reader import SeekingReader
-    try:
-        f.seek(0)
-        summary = SeekingReader(f).get_summary()
-    except Exception:
-        return []
-    if summary is None or not summary.chunk_indexes:
-        return []
-    out = []
-    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-        if ci.chunk_start_offset + ci.chunk_length <= at:
-            continue  # read before the break
-        try:
-            f.seek(ci.chunk_start_offset)
-            head = f.read(9)
-            if head[0] != Opcode.CHUNK:
-                raise ValueError("no chunk record where the chunk index points")
-            chunk = Chunk.read(ReadDataStream(BytesIO(f.read(struct.unpack_from("<Q", head, 1)[0]))))
-            if chunk.compression and chunk.compression not in ("zstd", "lz4"):
-                raise ValueError(f"compression {chunk.compression!r}")
-            out.append((ci.chunk_start_offset, chunk))
-        except Exception as exc:
-            n = 0
-            try:
-                for off in ci.message_index_offsets.values():
-                    f.seek(off)
-                    head = f.read(9)
-                    n += len(MessageIndex.read(ReadDataStream(BytesIO(f.read(struct.unpack_from("<Q", head, 1)[0]))))
-                             .records)
-            except Exception:
-                n = None
-            log.chunks += 1
-            log.found.append(Damage("chunk", log.chunks, ci.chunk_start_offset, ci.message_start_time,
-                                    ci.message_end_time, n, f"record framing damaged ({type(exc).__name__})"))
-    for mi in summary.metadata_indexes or []:  # metadata written after the break (e.g. a blessing's record)
-        if mi.offset > at:
-            try:
-                f.seek(mi.offset)
-                head = f.read(9)
-                out.append((mi.offset, Metadata.read(ReadDataStream(BytesIO(f.read(struct.unpack_from("<Q", head,
-                                                                                                     1)[0]))))))
-            except Exception:
-                pass
-    return sorted(out, key=lambda x: x[0])
-
-
-def _report(path, log: _DamageLog) -> None:
-    for d in log.found:
-        if d.kind == "chunk":
-            _log.warning("%s: %s", path, d.text(log.first_ns))
-
-
-def iter_records(path: str | Path, tolerate_truncation: bool = True, damage: list | None = None) -> Iterator:
-    """Every record of an MCAP file in order, chunks opened, via the non-seeking StreamReader.
-
-    With ``tolerate_truncation`` a file that ends mid-record (a recorder killed
-    before ``finish``) yields everything up to its last complete record;
-    records inside a chunk come only once the whole chunk is on disk.  A chunk
-    whose data fail their CRC (or do not decompress) is skipped and the walk
-    goes on past it (the record framing is intact): each is appended to
-    ``damage`` as a :class:`Damage` and logged as a warning.
-    """
-    log = _DamageLog()
-    for at, r in _walk(path, log):
-        if isinstance(r, Chunk):
-            log.chunk(r)
-            try:
-                inner = breakup_chunk(r, validate_crc=True)
-            except Exception as exc:
-                log.failed(r, at, exc)
-                continue
-            yield from inner
-        else:
-            log.other(r)
-            yield r
-    if damage is not None:
-        damage.extend(log.found)
-    _report(path, log)
-    if not tolerate_truncation and any(d.kind == "tail" for d in log.found):
-        raise ValueError(f"{path}: {[d for d in log.found if d.kind == 'tail'][0].text()}")
-
-
-@dataclass
 class ChannelInfo:
     """A channel as read back: topic, schema name, metadata."""
     id: int
@@ -443,18 +225,29 @@ class ChannelInfo:
 
 @dataclass
 class Recording:
-    """A recording read into memory: metadata and messages in file (receipt) order.
+    """A recording read into memory: metadata, channels, and the messages in file (receipt) order.
 
-    ``messages`` holds (channel id, log_time ns, publish_time ns, data bytes), as in the file; which of
-    the two times is the source time: :attr:`source_at`.
+    The messages are held in columns, one entry a message: :attr:`cid` (channel id), :attr:`log_t` and
+    :attr:`pub_t` (MCAP log and publish time, ns, uint64), and the message data as the slice
+    ``blob[start[i]:end[i]]`` of :attr:`blob` (every message's data, one after the other).  Which of the
+    two times is the source time: :attr:`source_at`.  :attr:`messages` gives them as tuples (channel id,
+    log_time ns, publish_time ns, data bytes), made on first use; :meth:`in_file_order` makes tuples of
+    the channels asked for only, and :meth:`data_of` hands vectorised readers the columns themselves.
     """
     path: str
     first_log_ns: int | None = None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     channels: dict[int, ChannelInfo] = field(default_factory=dict)
-    messages: list[tuple[int, int, int, bytes]] = field(default_factory=list)
     damaged: list[Damage] = field(default_factory=list)
     """Chunks skipped because their data fail the CRC, and where reading stopped if the file ends early."""
+    kept: str = "all"
+    """Which messages were read: "all", or "some channels" (:func:`read`'s ``keep``)."""
+    blob: bytes = b""
+    cid: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    log_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))
+    pub_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))
+    start: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    end: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def log_time(self) -> str:
@@ -477,28 +270,39 @@ class Recording:
         """Messages in damaged chunks (per their message indexes)."""
         return sum(d.messages or 0 for d in self.damaged if d.kind == "chunk")
 
+    @property
+    def messages(self) -> list[tuple[int, int, int, bytes]]:
+        """Every message as (channel id, log_time ns, publish_time ns, data bytes), in file order."""
+        if getattr(self, "_messages", None) is None:
+            self._messages = self._tuples(np.arange(len(self.cid)))
+        return self._messages
+
+    def _tuples(self, at: np.ndarray) -> list[tuple[int, int, int, bytes]]:
+        data = map(self.blob.__getitem__, map(slice, self.start[at].tolist(), self.end[at].tolist()))
+        return list(zip(self.cid[at].tolist(), self.log_t[at].tolist(), self.pub_t[at].tolist(), data))
+
     def topics(self) -> dict[str, int]:
         """Message count per topic."""
+        ids, counts = np.unique(self.cid, return_counts=True)
         out: dict[str, int] = {}
-        for cid, *_ in self.messages:
-            t = self.channels[cid].topic
-            out[t] = out.get(t, 0) + 1
+        for c, n in zip(ids.tolist(), counts.tolist()):
+            t = self.channels[c].topic
+            out[t] = out.get(t, 0) + n
         return out
 
+    def where(self, ids) -> np.ndarray:
+        """Positions (int64, file order) of the messages on the channels ``ids``."""
+        return np.flatnonzero(np.isin(self.cid, np.fromiter(ids, np.int64)))
+
+    def data_of(self, ids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The messages on the channels ``ids`` as columns: (positions in file order, data starts, data
+        ends), each data being ``blob[start:end]``."""
+        at = self.where(ids)
+        return at, self.start[at], self.end[at]
+
     def in_file_order(self, ids) -> list[tuple[int, int, int, bytes]]:
-        """The messages of the channels ``ids``, in file order (a one-hour recording holds a million
-        messages: the messages' positions by channel are found once and kept, not searched per call)."""
-        if getattr(self, "_index_len", -1) != len(self.messages):
-            cids = np.fromiter((m[0] for m in self.messages), np.int64, len(self.messages))
-            order = np.argsort(cids, kind="stable")
-            bounds = np.flatnonzero(np.diff(cids[order])) + 1
-            self._index = {int(cids[g[0]]): g for g in np.split(order, bounds) if len(g)}
-            self._index_len = len(self.messages)
-        groups = [self._index[c] for c in ids if c in self._index]
-        if not groups:
-            return []
-        at = np.sort(np.concatenate(groups)) if len(groups) > 1 else groups[0]
-        return list(map(self.messages.__getitem__, at.tolist()))
+        """The messages of the channels ``ids`` as tuples (see :attr:`messages`), in file order."""
+        return self._tuples(self.where(ids))
 
     def of_schema(self, schema: str) -> list[tuple[ChannelInfo, int, int, bytes]]:
         """(channel, log_time, publish_time, data) of every message whose channel has ``schema``."""
@@ -533,143 +337,137 @@ def _chunk_bytes(chunk: Chunk) -> bytes:
     return data
 
 
-def read(path: str | Path) -> Recording:
+class _Columns:
+    """The message columns of a recording being read: per chunk (or per loose message), its buffer and
+    the index arrays of its messages; joined into one blob and whole-file arrays at the end."""
+
+    def __init__(self):
+        self.bufs: list = []  # bytes, or uint8 arrays
+        self.parts: list[tuple[np.ndarray, ...]] = []
+        self.size = 0
+
+    def add(self, buf: bytes, cid, log_t, pub_t, start, end) -> None:
+        if len(cid):
+            self.parts.append((cid.astype(np.int64), log_t.astype(np.uint64), pub_t.astype(np.uint64),
+                               start + self.size, end + self.size))
+        self.bufs.append(buf)
+        self.size += len(buf)
+
+    def message(self, r: Message) -> None:
+        one = lambda v, t: np.array([v], t)  # noqa: E731
+        self.add(r.data, one(r.channel_id, np.int64), one(r.log_time, np.uint64), one(r.publish_time, np.uint64),
+                 one(0, np.int64), one(len(r.data), np.int64))
+
+    def into(self, rec: Recording) -> None:
+        rec.blob = b"".join(self.bufs)
+        if self.parts:
+            rec.cid, rec.log_t, rec.pub_t, rec.start, rec.end = (np.concatenate(c) for c in zip(*self.parts))
+
+
+_READ_THREADS = 2
+"""Worker threads that decompress and index chunks while the reader walks the file."""
+_READ_AHEAD_CHUNKS = 6
+"""Chunks decompressed and indexed ahead of the one being taken in (memory: that many chunks' bytes)."""
+
+
+def _open_chunk(chunk: Chunk):
+    """A chunk's decompressed bytes and record index (:func:`services.mcap_scan.scan`), or the exception
+    that stops it; run on the reader's worker threads (zstandard, zlib and the scan release the GIL)."""
+    from services.mcap_scan import scan
+    try:
+        buf = _chunk_bytes(chunk)
+        index = scan(np.frombuffer(buf, np.uint8))
+        if index[-1] + 9 <= len(buf):
+            raise ValueError(f"MCAP record at chunk offset {index[-1]} overruns the chunk")
+        return buf, index, None
+    except Exception as exc:  # noqa: BLE001 - handed to the reader, which skips the chunk and reports it
+        return None, None, exc
+
+
+def read(path: str | Path, keep: Callable[[ChannelInfo], bool] | None = None) -> Recording:
     """Read a recording (finished or salvaged) with the non-seeking StreamReader.
 
-    The StreamReader walks the file and hands over whole chunks; the records
-    inside a chunk are indexed in one compiled pass (:func:`services.mcap_scan.scan`)
-    and each message becomes one tuple, with no record object per message.
+    The StreamReader walks the file and hands over whole chunks; each is decompressed and its records
+    indexed in one compiled pass (:func:`services.mcap_scan.scan`) on worker threads while the walk
+    goes on, and taken into the message columns of :class:`Recording` in file order, with no Python
+    object per message.  A chunk that fails (CRC, decompression, framing) is skipped and reported.
+
+    ``keep``: only the messages of the channels it says yes to are kept (:attr:`Recording.kept` says
+    so): a reader that needs a few channels of a long recording holds a fraction of its bytes.
+    Metadata, every channel and the damage report are read all the same.
     """
     check_readable(path)
-    rec = Recording(str(path))
+    rec = Recording(str(path), kept="some channels" if keep is not None else "all")
     schemas: dict[int, str] = {}
-    from services.mcap_scan import MESSAGE_HEAD, scan
-    msgs = rec.messages
-    append = msgs.append
+    from services.mcap_scan import MESSAGE_HEAD, gather
+    cols = _Columns()
+    kept_channel = np.zeros(1 << 16, bool)  # by channel id (uint16): whether ``keep`` keeps its messages
 
     def other(r) -> None:
         if isinstance(r, Channel):
             rec.channels[r.id] = ChannelInfo(r.id, r.topic, schemas.get(r.schema_id, ""), dict(r.metadata))
+            if keep is not None:
+                kept_channel[r.id] = bool(keep(rec.channels[r.id]))
         elif isinstance(r, Schema):
             schemas[r.id] = r.name
         elif isinstance(r, Metadata):
             rec.metadata[r.name] = dict(r.metadata)
         elif isinstance(r, Message):
-            append((r.channel_id, r.log_time, r.publish_time, r.data))
+            if keep is None or kept_channel[r.channel_id]:
+                cols.message(r)
 
-    log = _DamageLog()
-    for at, r in _walk(path, log, count_indexes=True):
-        if not isinstance(r, Chunk):
+    log = DamageLog()
+
+    def take(at: int, r, opened) -> None:
+        """One record of the walk, in file order (a chunk with what its worker made of it)."""
+        if opened is None:
             log.other(r)
             other(r)
-            continue
+            return
         log.chunk(r)
-        keep = len(msgs)
-        try:
-            buf = _chunk_bytes(r)
-            ops, starts, lengths, cid, log_t, pub_t, stop = scan(np.frombuffer(buf, np.uint8))
-            if stop + 9 <= len(buf):
-                raise ValueError(f"MCAP record at chunk offset {stop} overruns the chunk")
+        buf, index, exc = opened.result()
+        if exc is None:
+            ops, starts, lengths, cid, log_t, pub_t, _ = index
             is_msg = ops == Opcode.MESSAGE
-            if is_msg.all():
-                data_at = (starts + MESSAGE_HEAD).tolist()
-                msgs.extend(zip(cid.tolist(), log_t.tolist(), pub_t.tolist(),
-                                map(buf.__getitem__, map(slice, data_at, (starts + lengths).tolist()))))
-            else:  # channels and schemas inside the chunk: in order, one by one
-                for i in range(len(ops)):
+            try:
+                for i in np.flatnonzero(~is_msg).tolist():  # channels and schemas inside the chunk, in order
                     body, length = int(starts[i]), int(lengths[i])
-                    if is_msg[i]:
-                        append((int(cid[i]), int(log_t[i]), int(pub_t[i]), buf[body + MESSAGE_HEAD:body + length]))
-                    elif ops[i] == Opcode.CHANNEL:
+                    if ops[i] == Opcode.CHANNEL:
                         other(Channel.read(ReadDataStream(BytesIO(buf[body:body + length]))))
                     elif ops[i] == Opcode.SCHEMA:
                         other(Schema.read(ReadDataStream(BytesIO(buf[body:body + length]))))
-        except Exception as exc:  # this chunk only: what it held is dropped, the walk goes on past it
-            del msgs[keep:]
+            except Exception as e:  # noqa: BLE001
+                exc = e
+        if exc is not None:  # this chunk only: what it held is dropped, the walk goes on past it
             log.failed(r, at, exc)
+            return
+        if keep is not None:
+            is_msg &= kept_channel[cid]  # a message on a channel not (yet) defined is not kept
+            data, offsets = gather(np.frombuffer(buf, np.uint8), starts[is_msg] + MESSAGE_HEAD,
+                                   starts[is_msg] + lengths[is_msg])
+            cols.add(data, cid[is_msg], log_t[is_msg], pub_t[is_msg], offsets[:-1], offsets[1:])
+            return
+        cols.add(buf, cid[is_msg], log_t[is_msg], pub_t[is_msg], starts[is_msg] + MESSAGE_HEAD,
+                 starts[is_msg] + lengths[is_msg])
+
+    pending: deque = deque()  # (offset, record, future of its chunk or None), in file order
+    chunks_ahead = 0
+    with ThreadPoolExecutor(_READ_THREADS, thread_name_prefix="qhil-read") as pool:
+        for at, r in walk(path, log, count_indexes=True):
+            is_chunk = isinstance(r, Chunk)
+            pending.append((at, r, pool.submit(_open_chunk, r) if is_chunk else None))
+            chunks_ahead += is_chunk
+            while pending and (pending[0][2] is None or pending[0][2].done() or chunks_ahead > _READ_AHEAD_CHUNKS):
+                at0, r0, opened = pending.popleft()
+                chunks_ahead -= opened is not None
+                take(at0, r0, opened)
+        while pending:
+            take(*pending.popleft())
+    cols.into(rec)
     rec.damaged = log.found
     rec.first_log_ns = log.first_ns
-    _report(path, log)
+    report(path, log)
     return rec
-
-
-def copy_records(src: str | Path, dst: str | Path, transform: Callable | None = None,
-                 extra_metadata: dict[str, dict[str, str]] | None = None,
-                 replace_metadata: dict[str, dict[str, str]] | None = None,
-                 skip_damaged: bool = False, damage: list | None = None) -> dict[str, int]:
-    """Write every readable record of ``src`` into a new, finished MCAP file ``dst``.
-
-    ``transform(topic, schema, log_ns, publish_ns, data)`` may return new
-    ``data`` for a message (or None to drop it).  Schema and channel ids are
-    renumbered as they are registered again.  Metadata records named in
-    ``replace_metadata`` are written with its values instead; ``extra_metadata``
-    records are added at the end.  The output is written to ``DST.tmp`` and
-    renamed onto ``dst`` only when complete (removed on any error), so ``dst``
-    may be ``src``.  A damaged chunk in ``src`` (see :func:`iter_records`) is
-    an error unless ``skip_damaged`` (``qhil recover``), and never allowed when
-    ``dst`` is ``src``: nothing readable is ever lost by a copy.  Returns counts
-    of what was copied (``skipped``: messages in damaged chunks); ``damage``
-    receives the :class:`Damage` list.
-    """
-    src = check_readable(src)
-    counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0, "skipped": 0}
-    dst = Path(dst)
-    in_place = dst.exists() and os.path.samefile(src, dst)
-    tmp = dst.with_name(dst.name + ".tmp")
-    found: list[Damage] = []
-    try:
-        _copy(src, tmp, transform, extra_metadata, replace_metadata, counts, found)
-        chunks = [d for d in found if d.kind == "chunk"]
-        if chunks and (in_place or not skip_damaged):
-            raise ValueError(f"{src}: {len(chunks)} damaged chunk(s), {sum(d.messages or 0 for d in chunks)} "
-                             "messages unreadable; not copied" + (" over itself" if in_place else "")
-                             + " (qhil recover salvages the rest into another file)")
-        tmp.replace(dst)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    counts["skipped"] = sum(d.messages or 0 for d in found if d.kind == "chunk")
-    if damage is not None:
-        damage.extend(found)
-    return counts
-
-
-def _copy(src, tmp, transform, extra_metadata, replace_metadata, counts, found) -> None:
-    with open(tmp, "wb") as f:
-        w = Writer(f, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
-        w.start(profile="", library="qhil")
-        schema_ids: dict[int, int] = {}
-        schema_names: dict[int, str] = {}
-        channel_ids: dict[int, int] = {}
-        channel_info: dict[int, tuple[str, str]] = {}
-        for r in iter_records(src, damage=found):
-            if isinstance(r, Schema) and r.id not in schema_ids:
-                schema_ids[r.id] = w.register_schema(r.name, r.encoding, r.data)
-                schema_names[r.id] = r.name
-                counts["schemas"] += 1
-            elif isinstance(r, Channel) and r.id not in channel_ids:
-                channel_ids[r.id] = w.register_channel(r.topic, r.message_encoding, schema_ids.get(r.schema_id, 0),
-                                                       dict(r.metadata))
-                channel_info[r.id] = (r.topic, schema_names.get(r.schema_id, ""))
-                counts["channels"] += 1
-            elif isinstance(r, Message) and r.channel_id in channel_ids:
-                data = r.data
-                if transform is not None:
-                    data = transform(*channel_info[r.channel_id], r.log_time, r.publish_time, data)
-                    if data is None:
-                        continue
-                w.add_message(channel_ids[r.channel_id], log_time=r.log_time, data=data,
-                              publish_time=r.publish_time, sequence=r.sequence)
-                counts["messages"] += 1
-            elif isinstance(r, Metadata):
-                w.add_metadata(r.name, dict((replace_metadata or {}).get(r.name, r.metadata)))
-                counts["metadata"] += 1
-            elif isinstance(r, Attachment):
-                w.add_attachment(r.log_time, r.create_time, r.name, r.media_type, r.data)
-                counts["attachments"] += 1
-        for name, data in (extra_metadata or {}).items():
-            w.add_metadata(name, data)
-        w.finish()
 
 
 def qhil_metadata(rec: Recording) -> dict[str, str]:

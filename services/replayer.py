@@ -54,7 +54,8 @@ from services.defaults import TOL_ATTITUDE_RAD as DEFAULT_TOL_ATTITUDE_RAD
 from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
 from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
 from services.recorded_inputs import MALFORMED, NavInputs, RunInfo, decode_inputs, initial_state, run_info
-from services.recording import RAW_ZENOH_PREFIX, TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, Recording, copy_records, read
+from services.mcap_records import copy_records
+from services.recording import RAW_ZENOH_PREFIX, TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION, Recording, read
 
 
 # ---------------------------------------------------------------------------
@@ -215,6 +216,17 @@ def _live_notes(rec: Recording, info: RunInfo, inputs: NavInputs, keyed: bool = 
     return notes + _auth_notes(inputs, keyed, None if last is None else last.counters)
 
 
+CHECKED_SCHEMAS = frozenset({"qhil.CanFrame", "qhil.ColdAtomMeasurement", "qhil.AltimeterSample", "qhil.NavSolution",
+                             "qhil.NavStatus"})
+"""The channels a check reads of a recording (by schema): the navigator's inputs, its recorded solutions
+and status.  The rest (decoded IMU samples, MAVLink, the map and error channels) is not read into memory."""
+
+
+def read_for_check(path: str | Path) -> Recording:
+    """The part of a recording that :func:`check` uses (:data:`CHECKED_SCHEMAS`), read."""
+    return read(path, keep=lambda ch: ch.schema in CHECKED_SCHEMAS)
+
+
 def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS, DEFAULT_TOL_ATTITUDE_RAD),
           rec: Recording | None = None, can_auth_key: bytes | None = None, **config_changes) -> CheckResult:
     """Replay a recording's inputs through the current navigator core and compare with its recorded output.
@@ -223,7 +235,7 @@ def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELO
     IMU frames as the live navigator given it did (:func:`decode_inputs`).  ``config_changes`` override
     :class:`hil.navigator.NavigatorConfig` fields (e.g. ``gyro_bias_walk``).
     """
-    rec = rec or read(path)
+    rec = rec or read_for_check(path)
     info = run_info(rec)
     inputs = decode_inputs(rec, info, can_auth_key=can_auth_key)
     replayed = navigate(inputs, info, **config_changes)

@@ -418,7 +418,7 @@ def test_a_checkpoint_taken_during_a_restart_resync_still_drops_the_windows_over
 
 def test_malformed_records_in_a_recording_are_counted_and_skipped_not_fatal(tmp_path):
     from services import replayer
-    from services.recording import copy_records
+    from services.mcap_records import copy_records
     src, out = "recordings/nominal.mcap", tmp_path / "edited.mcap"
     seen = {"can": 0, "alt": 0}
     spoilt = [b'{"not": "a frame"', b'{"arbitration_id": 264, "data": "@@@@"}', b"[]", b'{"data": "AAAA"}']
@@ -493,22 +493,82 @@ def test_a_gate_that_has_seen_nothing_checkpoints_and_restores():
     assert b.counters.snapshot() == a.counters.snapshot()
 
 
-def test_fd_payloads_by_table_equal_binascii_and_refuse_what_it_would_not_read_the_same():
-    """Replay's vectorised base64 (services.recorded_inputs._fd_payloads) against the standard library's
-    decoder on random 64-byte payloads; texts of another length, with a character outside the
-    alphabet or without the "==" padding are not ok (they go through binascii one by one)."""
+def test_compiled_base64_equals_binascii_and_refuses_what_it_would_not_read_the_same():
+    """Replay's compiled base64 (services.can_scan.fd_payloads) against the standard library's decoder on
+    random 64-byte payloads; an 88-character text with a character outside the alphabet, "=" before the
+    padding, or no "==" padding is not ok (it goes through binascii alone)."""
     import base64
-    from services.recorded_inputs import _fd_payloads
+    from services import can_scan
     rng = np.random.default_rng(7)
     raw = [rng.integers(0, 256, 64, dtype=np.uint8).tobytes() for _ in range(500)]
     texts = [base64.b64encode(r) for r in raw]
-    bad = {3: texts[3][:-1], 10: texts[10][:40] + b"*" + texts[10][41:], 20: texts[20][:-2] + b"AA",
-           30: texts[30] + b"AAAA", 40: b""}
+    bad = {10: texts[10][:40] + b"*" + texts[10][41:], 20: texts[20][:-2] + b"AA", 25: texts[25][:-1] + b"A",
+           30: b"=" + texts[30][1:], 40: texts[40][:85] + b"-=="}
     for i, t in bad.items():
         texts[i] = t
-    out, ok = _fd_payloads(texts)
+    assert {len(t) for t in texts} == {88}
+    buf = np.frombuffer(b"".join(texts), np.uint8)
+    out, ok = can_scan.fd_payloads(buf, np.arange(500, dtype=np.int64) * 88, 64)
     assert ok.tolist() == [i not in bad for i in range(500)]
     for i in np.flatnonzero(ok):
         assert out[i].tobytes() == raw[i]
-    out, ok = _fd_payloads([])
+    assert not out[~ok].any()
+    out, ok = can_scan.fd_payloads(buf, np.zeros(0, np.int64), 64)
     assert out.shape == (0, 64) and ok.shape == (0,)
+
+
+def test_compiled_crc32_equals_zlib():
+    import zlib
+    from services import can_scan
+    rows = np.random.default_rng(8).integers(0, 256, (300, 60), dtype=np.uint8)
+    assert can_scan.crc32_rows(rows).tolist() == [zlib.crc32(r.tobytes()) for r in rows]
+    assert can_scan.crc32_rows(np.frombuffer(b"123456789", np.uint8).reshape(1, 9))[0] == 0xCBF43926  # check value
+
+
+def test_compiled_can_document_reader_takes_the_recorders_form_and_leaves_the_rest_to_json():
+    """services.can_scan.fields against json.loads on documents the recorder writes
+    (protocols.mcap_schemas.to_mcap_json of CanFrame): the arbitration id and the base64 text; every
+    document that is not exactly that form (an error or remote frame, a flag more, spaces, a reordered or
+    escaped field, trailing bytes, an id of 19 digits) gets id -1, for the JSON parser."""
+    from protocols import mcap_schemas as ms
+    from services import can_scan
+    frames = [ms.CanFrame(123_456_789_012, 0x100 + k, bytes(range(k, k + 8 * (k % 9))), k % 2 == 0, k % 3 == 0,
+                          "vcan0" if k % 4 else "", bitrate_switch=k % 5 == 0) for k in range(60)]
+    good = [ms.to_mcap_json(f) for f in frames]
+    d = json.loads(good[1])
+    others = [ms.to_mcap_json(ms.CanFrame(1, 5, b"", is_error_frame=True)),
+              ms.to_mcap_json(ms.CanFrame(1, 5, b"\x01", is_remote_frame=True)),
+              ms.to_mcap_json(ms.CanFrame(1, 5, b"\x01", error_state_indicator=True)),
+              json.dumps(d).encode(), good[1] + b" ", good[1][:-1] + b',"x":1}',
+              json.dumps({k: d[k] for k in reversed(list(d))}, separators=(",", ":")).encode(),
+              ms.to_mcap_json(ms.CanFrame(1, 5, b"\x01", channel="b\u00e4r")),
+              good[1].replace(b'"arbitration_id":257', b'"arbitration_id":1' + b"0" * 18), b"", b"{}"]
+    docs = good + others
+    blob = b"".join(docs)
+    ends = np.cumsum([len(x) for x in docs])
+    starts = ends - [len(x) for x in docs]
+    arb, at, length = can_scan.fields(np.frombuffer(blob, np.uint8), starts, ends)
+    for i, doc in enumerate(good):
+        want = json.loads(doc)
+        assert arb[i] == want["arbitration_id"]
+        assert blob[at[i]:at[i] + length[i]].decode() == want["data"]
+    assert (arb[len(good):] == -1).all()
+
+
+def test_replay_reads_documents_outside_the_recorders_form_as_the_service_does(tmp_path):
+    """A recording whose CAN documents are rewritten (spaces: valid JSON, not the recorder's form) replays
+    to the same accepted samples as the original: the JSON path and the compiled path agree."""
+    from services import recording
+    from services.mcap_records import copy_records
+    from services.recorded_inputs import decode_inputs, run_info
+    src = "recordings/imu-faults.mcap"
+    out = tmp_path / "spaced.mcap"
+
+    def transform(topic, schema, log_ns, pub_ns, data):
+        return json.dumps(json.loads(data)).encode() if schema == "qhil.CanFrame" and log_ns % 2 else data
+
+    copy_records(src, out, transform)
+    a, b = recording.read(src), recording.read(out)
+    ia, ib = decode_inputs(a, run_info(a)), decode_inputs(b, run_info(b))
+    assert np.array_equal(ia.imu_t, ib.imu_t) and np.array_equal(ia.imu, ib.imu)
+    assert ia.counters == ib.counters

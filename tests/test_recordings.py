@@ -284,3 +284,22 @@ def test_the_estimator_golden_learnt_the_cold_atom_sensors_misalignment_on_the_b
     est, sig = np.array(last["misalignment_est"]), np.array(last["misalignment_sigma"])
     assert np.all(np.abs(est - truth) < 3 * sig)
     assert np.all(sig[:2] < 0.25 * math.radians(0.02))
+
+
+@pytest.mark.parametrize("name", ["imu-faults", "calibration"])
+def test_the_message_columns_hold_what_the_mcap_library_reads(name):
+    """services.recording.read's message columns (tuples through ``messages``) against the mcap library's
+    own reader (``iter_messages`` in file order): every message, its channel, times and data; and a read
+    that keeps some channels holds exactly their messages, with the metadata and channels of the whole."""
+    path = GOLDEN / f"{name}.mcap"
+    with open(path, "rb") as f:
+        want = [(c.id, m.log_time, m.publish_time, bytes(m.data))
+                for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    full = recording.read(path)
+    assert full.messages == want and full.kept == "all"
+    assert full.topics() == {t: sum(1 for m in want if full.channels[m[0]].topic == t)
+                             for t in {full.channels[m[0]].topic for m in want}}
+    part = recording.read(path, keep=lambda ch: ch.schema in replayer.CHECKED_SCHEMAS)
+    assert part.kept == "some channels" and part.channels == full.channels and part.metadata == full.metadata
+    subset = [m for m in want if full.channels[m[0]].schema in replayer.CHECKED_SCHEMAS]
+    assert 0 < len(subset) < len(want) and part.messages == subset
