@@ -121,6 +121,17 @@ class _CanDocuments:
             return self.parsed[i]
         return self.blob[int(self.at[i]):int(self.end[i])]
 
+    def payload(self, i: int, decoder: CanImuDecoder) -> bytes | None:
+        """Frame ``i``'s payload bytes; None for an error frame or a document that did not parse (counted
+        when read), and for a text that is not base64 (counted ``recording.malformed`` now)."""
+        if self.arb[i] < 0:
+            return None
+        try:
+            return binascii.a2b_base64(self.text(i))
+        except (binascii.Error, TypeError, ValueError):
+            decoder.gate.counters.add(MALFORMED)
+            return None
+
 
 def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
@@ -140,13 +151,8 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     rest[fd_idx[ok]] = False
     more_order, more, cl = [], [], []
     for i in np.flatnonzero(rest).tolist():  # the rest, in bus order
-        a = int(arb[i])
-        if a < 0:  # an error frame or a document that did not parse: counted by _CanDocuments
-            continue
-        try:
-            payload = binascii.a2b_base64(docs.text(i))
-        except (binascii.Error, TypeError, ValueError):
-            decoder.gate.counters.add(MALFORMED)
+        a, payload = int(arb[i]), docs.payload(i, decoder)
+        if payload is None:
             continue
         if a == fd_id and len(payload) == imu_can.FD_LENGTH:  # not in the table's form, but a frame
             more_order.append(i)
@@ -188,12 +194,8 @@ def _imu_samples_keyed(rec: Recording, decoder: CanImuDecoder) -> list:
     docs = _CanDocuments(rec, decoder)
     frame, out = decoder.frame, []
     for i, a in enumerate(docs.arb.tolist()):
-        if a < 0:  # an error frame or a document that did not parse: counted by _CanDocuments
-            continue
-        try:
-            payload = binascii.a2b_base64(docs.text(i))
-        except (binascii.Error, TypeError, ValueError):
-            decoder.gate.counters.add(MALFORMED)
+        payload = docs.payload(i, decoder)
+        if payload is None:
             continue
         s = frame(a, payload)
         if s is not None:
