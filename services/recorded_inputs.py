@@ -143,8 +143,7 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
     docs = _CanDocuments(rec, decoder)
     arb = docs.arb
-    fd = (arb == fd_id) & (docs.end - docs.at == _FD_B64)
-    fd[list(docs.parsed)] = False
+    fd = (arb == fd_id) & (docs.end - docs.at == _FD_B64)  # a document json.loads read has no span (0, 0)
     fd_idx = np.flatnonzero(fd)
     payloads, ok = can_scan.fd_payloads(np.frombuffer(rec.blob, np.uint8), docs.at[fd_idx], imu_can.FD_LENGTH)
     rest = np.ones(len(arb), bool)
