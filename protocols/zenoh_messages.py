@@ -119,7 +119,7 @@ key_nav_status = _vehicle_key("nav/status", ".")
 key_health = _service_key("health", ": the liveliness token a running service declares.")
 key_health_all = _vehicle_key("health/*", ": the pattern a health watcher subscribes to.")
 key_clock_start = _vehicle_key("clock/start", ": the navigator's JSON epoch (wall-clock ns of scenario time 0, "
-                                              "speed factor).")
+                                              "speed factor, wall-clock ns at which it was issued).")
 key_clock_done = _service_key("clock/done", ": an emulator's JSON end-of-stream notice (last data time ns, count).")
 key_clock_done_all = _vehicle_key("clock/done/*", ": the pattern the navigator subscribes to for end-of-stream "
                                                   "notices.")

@@ -4,15 +4,19 @@ Start-up (all over Zenoh, loopback only):
 1. Every service declares a liveliness token ``qhil/<vehicle>/health/<service>``.
 2. The navigator, once it sees the tokens of every emulator it expects, publishes
    the run's epoch on ``qhil/<vehicle>/clock/start`` (JSON: wall-clock ns at which
-   scenario time 0 falls, and the speed factor), and repeats it while it runs, so
+   scenario time 0 falls, the speed factor, and the wall-clock ns at which it
+   was issued), and repeats it while it runs, so
    an emulator that joins late still gets it.
 3. Each emulator paces its data to that epoch: scenario time t goes out at wall
    time epoch + t / speed.  Data carry their own time tags; the epoch only sets
    the pace, never the numerics.
-   An emulator that (re)joins a running epoch (it first hears the epoch after
-   the epoch's own time) skips the items already overdue by more than
-   ``JOIN_LATE_S`` (wall) and streams on from the current time; one that heard
-   it before sends every item, catching up in batches if it was slow to start; a
+   The start document also says when the navigator issued the epoch
+   (``issued_wall_ns``).  An emulator that (re)joins a running epoch (it began
+   listening after the epoch was issued) skips the items already overdue by more
+   than ``JOIN_LATE_S`` (wall) and streams on from the current time; one that was
+   listening before, i.e. one of the peers the navigator waited for, sends every
+   item, catching up in batches if it heard the epoch late or was slow to start
+   (a loaded machine: the epoch can be heard after its own time); a
    navigator resumed from a checkpoint re-publishes the epoch it saved, so the
    pacing of the emulators that kept running is untouched.  Emulators never
    wait on the navigator once they have the epoch: a vanished navigator costs
@@ -152,18 +156,35 @@ class StartSignal:
         self.epoch_wall_ns = 0
         self.speed = 1.0
         self.heard_wall_ns = 0
-        """Wall-clock ns at which the epoch was first heard: after the epoch itself, this emulator joins
-        a run already under way (a restart); before it, it is at the run's start and sends everything."""
+        """Wall-clock ns at which the epoch was first heard."""
+        self.issued_wall_ns: int | None = None
+        """Wall-clock ns at which the navigator issued the epoch (None: a start document without it)."""
+        self.listening_wall_ns = time.time_ns()
+        """Wall-clock ns from which this side listened for the epoch (before its liveliness tokens)."""
 
         def on_start(sample):
             try:
                 doc = json.loads(bytes(sample.payload.to_bytes()))
-                self.epoch_wall_ns, self.speed = int(doc["epoch_wall_ns"]), float(doc["speed"])
-                self.heard_wall_ns = self.heard_wall_ns or time.time_ns()
-                self._event.set()
-            except (ValueError, KeyError, TypeError):
-                pass
+                epoch, speed = int(doc["epoch_wall_ns"]), float(doc["speed"])
+                issued = doc.get("issued_wall_ns")
+                issued = None if issued is None else int(issued)
+            except (ValueError, KeyError, TypeError, AttributeError):
+                return
+            self.epoch_wall_ns, self.speed, self.issued_wall_ns = epoch, speed, issued
+            self.heard_wall_ns = self.heard_wall_ns or time.time_ns()
+            self._event.set()
         self._sub = session.declare_subscriber(key_clock_start(vehicle), on_start)
+
+    def joins_late(self) -> bool:
+        """Whether this side joins a run already under way (a restart), once the epoch was heard.
+
+        It does when it began listening after the navigator issued the epoch: the navigator issues it
+        only once every expected peer's token is up, so a peer listening before that is one it waited
+        for, and sends everything however late it hears the epoch.  A start document that does not say
+        when it was issued falls back to the epoch itself: heard after the epoch's time is late."""
+        if self.issued_wall_ns is not None:
+            return self.listening_wall_ns > self.issued_wall_ns
+        return self.heard_wall_ns > self.epoch_wall_ns
 
     def wait(self, stop: threading.Event, timeout_s: float = 120.0) -> Pacer | None:
         """The pacer once the epoch arrived; None if stopped or timed out."""
@@ -267,8 +288,8 @@ class EmulatorStartup:
 
     The epoch subscriber is declared before the tokens, so the navigator's first epoch
     (sent once it sees every token) is not missed; the tokens are undeclared on leaving.
-    ``late`` (after :meth:`wait`): the epoch was first heard after its own time, i.e.
-    this emulator joins a run already under way.
+    ``late`` (after :meth:`wait`): this emulator joins a run already under way
+    (it began listening after the epoch was issued: :meth:`StartSignal.joins_late`).
     """
 
     def __init__(self, session, vehicle: str, names):
@@ -286,7 +307,7 @@ class EmulatorStartup:
     def wait(self, stop: threading.Event, timeout_s: float = 120.0) -> Pacer | None:
         """The pacer once the navigator's epoch arrived; None if stopped or timed out."""
         pacer = self._start.wait(stop, timeout_s)
-        self.late = pacer is not None and self._start.heard_wall_ns > pacer.epoch_wall_ns
+        self.late = pacer is not None and self._start.joins_late()
         return pacer
 
     def done(self, doc: dict) -> None:

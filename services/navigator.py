@@ -431,8 +431,9 @@ class NavigatorService:
             else:
                 while not stop.is_set() and not watch.all_alive(self.expect):
                     stop.wait(0.02)
-                epoch = time.time_ns() + EPOCH_LEAD_NS
-                start_doc = {"epoch_wall_ns": epoch, "speed": self.options.speed}
+                issued = time.time_ns()
+                start_doc = {"epoch_wall_ns": issued + EPOCH_LEAD_NS, "speed": self.options.speed,
+                             "issued_wall_ns": issued}
             publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
             if self.gps_time_origin_ns is None:  # GPS_INPUT's time: the run's epoch (UTC of scenario time 0)
                 self.gps_time_origin_ns = int(start_doc["epoch_wall_ns"])

@@ -298,6 +298,33 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def test_a_peer_that_hears_the_epoch_after_its_time_is_late_only_if_it_began_listening_after_the_issue():
+    """Start-up on a starved machine: an emulator the navigator waited for may hear the epoch after the
+    epoch's own time.  It must still send everything (it is at the run's start); only one that began
+    listening after the epoch was issued (a restart) joins late and skips what is overdue.  Real Zenoh
+    session on tcp/127.0.0.1; the start documents are published as the navigator publishes them."""
+    from services.common import EmulatorStartup, publish_json
+    from services.connections import open_zenoh
+    stop = threading.Event()
+    with open_zenoh(f"tcp/127.0.0.1:{_free_port()}", True) as session:
+        key = zm.key_clock_start("qhil1")
+        with EmulatorStartup(session, "qhil1", ["imu-emulator"]) as waited_for:
+            issued = time.time_ns()
+            time.sleep(0.05)  # the epoch (0.01 s after issue) is past before anyone hears it
+            publish_json(session, key, {"epoch_wall_ns": issued + 10_000_000, "speed": 1.0,
+                                        "issued_wall_ns": issued})
+            assert waited_for.wait(stop, 10) is not None
+            assert time.time_ns() > issued + 10_000_000 and not waited_for.late
+            with EmulatorStartup(session, "qhil1", ["cold-atom-emulator"]) as restarted:
+                publish_json(session, key, {"epoch_wall_ns": issued + 10_000_000, "speed": 1.0,
+                                            "issued_wall_ns": issued})  # the navigator's repeat
+                assert restarted.wait(stop, 10) is not None and restarted.late
+        # a start document that does not say when it was issued: heard after the epoch is late
+        with EmulatorStartup(session, "qhil1", ["altimeter-emulator"]) as old:
+            publish_json(session, key, {"epoch_wall_ns": time.time_ns() - 10_000_000, "speed": 1.0})
+            assert old.wait(stop, 10) is not None and old.late
+
+
 # -- (c), (d): live services on the in-process virtual CAN bus and Zenoh on 127.0.0.1 ------------
 SPEED = 20.0
 
