@@ -53,18 +53,20 @@ from services.recording_commands import (_add_export_can, _add_export_mavlink, _
 
 
 def _cmd_imu(args) -> int:
-    from hil.flight import Flight
-    from services.connections import CanLink, load_can_auth_key, parse_can
-    from services.emulators import ImuEmulator
-    options, scn = _options(args), _scenario(args)
-    faults = _faults(args, scn)
+    from services.connections import CanLink, check_can_cycle, load_can_auth_key, parse_can
+    options = _options(args)
+    faults = _faults(args)
     parse_can(args.can)
+    if faults.imu_bus_down_s > 0:  # a local problem is said first, before the scenario, truth and imports
+        check_can_cycle(args.can, "imu_bus_down")
+    scn = _scenario(args)
+    faults = _faults(args, scn)
     can_key = load_can_auth_key(args.can_auth_key)
+    from hil.flight import Flight
+    from services.emulators import ImuEmulator
     flight = _flight(Flight, scn, options.duration_s)
     stop = _stop_event()
     with CanLink(args.can, fd=args.framing == "fd") as link:
-        if faults.imu_bus_down_s > 0:  # before Zenoh: a local problem is said first
-            link.check_can_cycle("imu_bus_down")
         with _session(args, args.zenoh_listen) as session:
             emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link,
                               can_auth_key=can_key)

@@ -126,6 +126,23 @@ def _has_net_admin() -> bool:
     return os.geteuid() == 0
 
 
+def check_can_cycle(spec: str, what: str) -> None:
+    """Fail with one line (:class:`ConfigError`) if :class:`CanLink` could not set the ``--can spec``
+    interface down and up for the fault ``what``: on ``socketcan`` it needs the ``ip`` command and
+    CAP_NET_ADMIN; other interfaces are cycled on this side only and need nothing.  Opens nothing, so a
+    command can check it before any slow preparation."""
+    import shutil
+    interface, channel = parse_can(spec)
+    if interface != "socketcan":
+        return
+    if shutil.which("ip") is None:
+        raise ConfigError(f"{what} on --can {spec}: needs the 'ip' command (iproute2) to set "
+                          f"{channel} down and up")
+    if not _has_net_admin():
+        raise ConfigError(f"{what} on --can {spec}: needs CAP_NET_ADMIN to set {channel} down "
+                          "and up (run the IMU emulator as root, or give it the capability)")
+
+
 class CanLink:
     """A CAN bus that can be taken down and brought up again: the IMU emulator's fault
     "the CAN interface goes down and up" (``services/faults.py``, ``imu_bus_down_*``).
@@ -151,15 +168,7 @@ class CanLink:
 
     def check_can_cycle(self, what: str) -> None:
         """Fail at start-up, with one line, if ``down``/``up`` could not act on the interface."""
-        import shutil
-        if not self.sets_interface:
-            return
-        if shutil.which("ip") is None:
-            raise ConfigError(f"{what} on --can {self.spec}: needs the 'ip' command (iproute2) to set "
-                              f"{self.channel} down and up")
-        if not _has_net_admin():
-            raise ConfigError(f"{what} on --can {self.spec}: needs CAP_NET_ADMIN to set {self.channel} down "
-                              "and up (run the IMU emulator as root, or give it the capability)")
+        check_can_cycle(self.spec, what)
 
     def _ip_link(self, state: str) -> None:
         import subprocess

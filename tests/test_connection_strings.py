@@ -64,3 +64,22 @@ def test_a_receiving_socket_gets_the_larger_buffer():
         can_force = _has_net_admin()
         expect = 2 * (RX_BUFFER_BYTES if can_force else min(RX_BUFFER_BYTES, rmem_max))
         assert got == expect and got >= before, (before, got, rmem_max)
+
+
+def test_bus_down_fault_without_the_capability_is_refused_before_anything_slow(tmp_path):
+    """``imu_bus_down`` on socketcan needs CAP_NET_ADMIN (``ip link set dev vcan0 down``).  Without it the
+    IMU emulator says so in one line before it reads the scenario, builds the truth or imports the numerics
+    (in the QEMU guest those take a minute): the scenario named here does not exist, so a refusal that
+    came after loading it would name the scenario instead.  No interface is opened: vcan0 need not exist."""
+    import shutil
+    from services.connections import _has_net_admin
+    drop = (["setpriv", "--bounding-set=-net_admin"] if os.geteuid() == 0 and shutil.which("setpriv") else [])
+    if not drop and _has_net_admin():
+        pytest.skip("cannot drop CAP_NET_ADMIN here")
+    p = subprocess.run([*drop, sys.executable, "-m", "services.cli", "imu", "--can", "socketcan:vcan0",
+                        "--scenario", str(tmp_path / "missing.toml"), "--fault", "imu_bus_down_s=1"],
+                       capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    needs = "CAP_NET_ADMIN" if shutil.which("ip") else "iproute2"  # without ip(8) that is said first
+    assert needs in lines[0] and "vcan0" in lines[0] and "missing" not in lines[0], lines[0]
