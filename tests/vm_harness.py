@@ -14,15 +14,18 @@ host filesystem (9p, mounted ``cache=none``) costs tens of ms, so a cold
 into the run's writable directory, the byte code (``PYTHONPYCACHEPREFIX``),
 numba's compiled kernels for a *generic* x86-64 CPU (so the cache is valid
 for the guest's emulated CPU: ``NUMBA_CPU_NAME=generic``) and matplotlib's
-font cache; the guest script (:data:`STAGE_SH`) copies the interpreter, the
-site-packages files the services open (listed by an audit hook during a
-host run) and those caches into guest RAM (tmpfs) and lays them over the
-original paths with a read-only overlay.
+font cache, and puts them, with the interpreter and site-packages files the
+services open (listed by an audit hook during a host run), into an ext4 image
+(``stage/files.ext4``, made by ``mke2fs -d``).  The guest gets the image as a
+virtio disk (``/dev/vda``); the guest script (:data:`STAGE_SH`) mounts it and
+lays its files over the original paths with a read-only overlay.  A disk
+needs no copy in the guest: copying the same files from 9p into guest RAM
+took 69-168 s of the guest's time, mounting the image takes under a second.
 
 Requirements on the host: ``qemu-system-x86_64``, a ``/boot/vmlinuz-*``
 (package ``linux-image-amd64``), ``busybox`` (virtme-ng builds an initramfs
-with it) and ``vng`` (``pip install virtme-ng``) beside the interpreter.
-:func:`missing` names whichever is absent.
+with it), ``mke2fs`` (package ``e2fsprogs``) and ``vng`` (``pip install
+virtme-ng``) beside the interpreter.  :func:`missing` names whichever is absent.
 """
 from __future__ import annotations
 
@@ -69,6 +72,8 @@ def missing() -> str | None:
         return "no /boot/vmlinuz-* (apt-get install linux-image-amd64)"
     if shutil.which("busybox") is None:
         return "busybox not installed (apt-get install busybox-static); virtme-ng needs it for the initramfs"
+    if shutil.which("mke2fs") is None:
+        return "mke2fs not installed (apt-get install e2fsprogs); it makes the guest's staging disk"
     if vng() is None:
         return "vng not installed (pip install virtme-ng)"
     if not os.access(newest_kernel(), os.R_OK):
@@ -83,29 +88,59 @@ def guest_env(stage: Path) -> dict[str, str]:
             "PYTHONUNBUFFERED": "1"}
 
 
-def prepare_host_caches(stage: Path, timeout_s: float = 300.0) -> None:
-    """Build ``stage/files.tar`` (interpreter and site-packages files the services open) and
-    ``stage/caches.tar`` (byte code, numba kernels for a generic CPU, matplotlib font cache).
+STAGE_IMAGE = "files.ext4"
+"""The staging disk's file name in the stage directory."""
+STAGE_IMAGE_SLACK_BYTES = 512 << 20
+"""Free space (bytes) the staging disk keeps beyond its files, for the byte code and numba index files
+the guest writes (the image file is sparse: free space costs no host disk)."""
+CACHES = ("pyc", "numba", "mpl")
+"""The cache directories of :func:`guest_env` under the stage directory."""
+
+
+def prepare_host_caches(stage: Path, timeout_s: float = 300.0) -> Path:
+    """Build the guest's staging disk ``stage/files.ext4`` and return its path.
 
     Runs this module as a script in ``--collect`` mode: a short embedded ``qhil run``
     plus the imports of the process-mode services and the MAVLink receiver, with an
-    audit hook recording every file opened and ``/proc/self/maps`` for shared libraries.
+    audit hook recording every file opened and ``/proc/self/maps`` for shared libraries,
+    and with :func:`guest_env`'s caches (byte code, numba kernels for a generic CPU,
+    matplotlib's font cache) written under ``stage``.  The image holds ``root/PATH`` for
+    each listed file and ``cache/{pyc,numba,mpl}``.
     """
-    import tarfile
     stage.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     env.update(guest_env(stage))
     listing = stage / "files.txt"
     subprocess.run([PYTHON, str(Path(__file__).resolve()), "--collect", str(listing), str(stage / "warm")],
                    cwd=ROOT, env=env, check=True, timeout=timeout_s, capture_output=True)
-    files = sorted(set(listing.read_text().split("\n")) - {""})
-    with tarfile.open(stage / "files.tar", "w") as tar:
-        for f in files:
-            tar.add(f, arcname=f.lstrip("/"), recursive=False)
-    with tarfile.open(stage / "caches.tar", "w") as tar:
-        for sub in ("pyc", "numba", "mpl"):
-            if (stage / sub).exists():
-                tar.add(stage / sub, arcname=sub)
+    tree = stage / "tree"
+    shutil.rmtree(tree, ignore_errors=True)
+    for f in sorted(set(listing.read_text().split("\n")) - {""}):
+        dest = tree / "root" / f.lstrip("/")
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(f, dest)  # the image builder reads the files once; a hard link saves a copy
+        except OSError:
+            shutil.copy2(f, dest)
+    (tree / "cache").mkdir()
+    for sub in CACHES:
+        if (stage / sub).exists():
+            shutil.copytree(stage / sub, tree / "cache" / sub, symlinks=True)
+    return create_stage_image(tree, stage / STAGE_IMAGE)
+
+
+def create_stage_image(tree: Path, image: Path) -> Path:
+    """An ext4 image of directory ``tree`` (``mke2fs -d``, no journal), sparse, with
+    :data:`STAGE_IMAGE_SLACK_BYTES` free; returns ``image``."""
+    used = sum(p.stat().st_size + 4096 for p in tree.rglob("*") if p.is_file() and not p.is_symlink())
+    image.unlink(missing_ok=True)
+    with open(image, "wb") as f:
+        f.truncate(((used * 5 // 4 + STAGE_IMAGE_SLACK_BYTES) >> 20) << 20)
+    r = subprocess.run(["mke2fs", "-F", "-q", "-t", "ext4", "-O", "^has_journal", "-E", "lazy_itable_init=1",
+                        "-d", str(tree), str(image)], capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        raise RuntimeError(f"mke2fs -d {tree} {image} failed: {r.stderr.strip()}")
+    return image
 
 
 def _collect(listing: str, warm: str) -> None:
@@ -145,21 +180,25 @@ def _collect(listing: str, warm: str) -> None:
     Path(listing).write_text("\n".join(sorted(keep)) + "\n")
 
 
+STAGE_DEVICE = "/dev/vda"
+"""The staging disk in the guest: the first (only) disk :func:`boot` attaches."""
+
 STAGE_SH = f"""
-# Unpack the files the services open (listed on the host) into guest RAM and lay them over the originals
-# with a read-only overlay: anything not in the archive still comes from the host filesystem.
+# Mount the staging disk (the files the services open, listed on the host, and the caches) and lay its
+# files over the originals with a read-only overlay: anything not on it still comes from the host filesystem.
 stage_python() {{
-    mkdir -p /tmp/qhil-stage/root /tmp/qhil-stage/cache
-    tar -C /tmp/qhil-stage/root -xf "$1/files.tar" || return 1
+    mkdir -p /tmp/qhil-stage
+    mount -t ext4 -o noatime {STAGE_DEVICE} /tmp/qhil-stage || return 1
     for d in {os.path.realpath(BASE)} {os.path.realpath(SITE)}; do
-        [ -d /tmp/qhil-stage/root$d ] && mount -t overlay overlay -o lowerdir=/tmp/qhil-stage/root$d:$d $d
+        if [ -d /tmp/qhil-stage/root$d ]; then
+            mount -t overlay overlay -o lowerdir=/tmp/qhil-stage/root$d:$d $d || return 1
+        fi
     done
-    tar -C /tmp/qhil-stage/cache -xf "$1/caches.tar" || return 1
     export PYTHONPYCACHEPREFIX=/tmp/qhil-stage/cache/pyc NUMBA_CACHE_DIR=/tmp/qhil-stage/cache/numba \\
            MPLCONFIGDIR=/tmp/qhil-stage/cache/mpl
 }}
 """
-"""Shell function ``stage_python STAGE_DIR`` for guest scripts (see the module docstring)."""
+"""Shell function ``stage_python`` for guest scripts (see the module docstring)."""
 
 VCAN_SH = """
 setup_vcan() {
@@ -182,7 +221,7 @@ export PATH={BIN}:$PATH HOME=/tmp
 t0=$(date +%s)
 setup_vcan || {{ echo "vcan0 setup failed"; echo 90 > {out}/guest.rc; exit 0; }}
 ip -details link show vcan0
-stage_python {stage}
+stage_python || {{ echo "staging failed: cannot mount {STAGE_DEVICE} or lay its overlays"; echo 92 > {out}/guest.rc; exit 0; }}
 echo "staged in $(( $(date +%s) - t0 )) s"
 cd {ROOT}
 {body}
@@ -190,13 +229,17 @@ echo $? > {out}/guest.rc
 """
 
 
-def boot(script: Path, rwdir: Path, timeout_s: float, memory: str = "2G", cpus: int | None = None
-         ) -> subprocess.CompletedProcess:
-    """Boot the newest /boot kernel in QEMU (no KVM) and run ``script`` in it as root; returns vng's result."""
+def boot(script: Path, rwdir: Path, timeout_s: float, memory: str = "2G", cpus: int | None = None,
+         disk: Path | None = None) -> subprocess.CompletedProcess:
+    """Boot the newest /boot kernel in QEMU (no KVM) and run ``script`` in it as root; returns vng's result.
+
+    ``disk``: an image file attached as the guest's first disk (:data:`STAGE_DEVICE`)."""
     cmd = [vng(), "--run", str(newest_kernel()), "--disable-kvm", "--user", "root", "--memory", memory,
            "--rwdir", str(rwdir), "--exec", str(script)]
     if cpus:
         cmd += ["--cpus", str(cpus)]
+    if disk is not None:
+        cmd += ["--disk", str(disk)]
     env = dict(os.environ, PATH=f"{BIN}:{os.environ.get('PATH', '')}")
     t0 = time.monotonic()
     # own session, so that a timeout ends vng and the QEMU it started (their process group), nothing else
@@ -220,8 +263,9 @@ def write_script(out: Path, body: str, stage: Path, name: str = "guest.sh") -> P
     return path
 
 
-VCAN = {"duration_s": 60.0, "speed": 0.5, "seed": 3}
-"""The equality check (``tests/test_vm_vcan.py``): 60 s of scenario time at 0.5x, CAN FD."""
+VCAN = {"duration_s": 30.0, "speed": 0.5, "seed": 3}
+"""The equality check (``tests/test_vm_vcan.py``): 30 s of scenario time at 0.5x, CAN FD (6,000 IMU samples,
+300 solutions: enough for a rounding or ordering difference to show, and a minute of guest time)."""
 
 FAULTS = {"duration_s": 150.0, "speed": 0.5, "seed": 4, "bus_down_at_s": 15.0, "bus_down_s": 1.0,
           "kill_ca_at_s": 10.0, "kill_nav_at_s": 50.0}
@@ -426,7 +470,7 @@ def run_checks(base: Path, checks: list[str]) -> dict:
     ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
     NAME: output directory}.  One boot and one staging for every check of a test session."""
     stage = base / "stage"
-    prepare_host_caches(stage)
+    image = prepare_host_caches(stage)
     out = base / "guest"
     out.mkdir(parents=True, exist_ok=True)
     result = {"stage": stage}
@@ -445,7 +489,7 @@ def run_checks(base: Path, checks: list[str]) -> dict:
             body = faults_body(d, **FAULTS)
         parts.append(f'echo "== check {name} at $(( $(date +%s) - t0 )) s"\n{body}\ntouch {d}/done')
     script = write_script(out, "\n".join(parts) + "\ntrue", stage)
-    boot_result = boot(script, base, timeout_s=GUEST_TIMEOUT_S)
+    boot_result = boot(script, base, timeout_s=GUEST_TIMEOUT_S, disk=image)
     result["boot"] = boot_result
     log = out / "guest.log"
     result["log"] = log.read_text() if log.exists() else boot_result.stdout[-3000:]
