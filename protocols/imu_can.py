@@ -52,7 +52,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from enum import IntFlag
-from typing import NamedTuple
+from typing import Generic, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -113,8 +113,21 @@ class ImuStatus(IntFlag):
 NOMINAL_STATUS = ImuStatus.GYRO_VALID | ImuStatus.ACCEL_VALID
 
 
+_N = TypeVar("_N", int, float)
+
+
 @dataclass(slots=True)
-class ImuCounts:
+class _SampleFields(Generic[_N]):
+    """The fields of one IMU sample, in counts (:class:`ImuCounts`) or physical units (:class:`ImuSample`)."""
+
+    seq: int
+    t_ns: int
+    dtheta: tuple[_N, _N, _N]
+    dv: tuple[_N, _N, _N]
+    status: int
+
+
+class ImuCounts(_SampleFields[int]):
     """One IMU sample at integer level, exactly as on the wire.
 
     Attributes:
@@ -125,19 +138,14 @@ class ImuCounts:
         status: status/BIT word, see :class:`ImuStatus`.
     """
 
-    seq: int
-    t_ns: int
-    dtheta: tuple[int, int, int]
-    dv: tuple[int, int, int]
-    status: int
+    __slots__ = ()
 
     def to_sample(self) -> "ImuSample":
         """Scale counts to rad and m/s (exact: the LSBs are powers of two)."""
         return sample_of(self.seq, self.t_ns, *self.dtheta, *self.dv, self.status)
 
 
-@dataclass(slots=True)
-class ImuSample:
+class ImuSample(_SampleFields[float]):
     """One IMU sample in physical units.
 
     Attributes:
@@ -150,11 +158,7 @@ class ImuSample:
         status: status/BIT word, see :class:`ImuStatus`.
     """
 
-    seq: int
-    t_ns: int
-    dtheta: tuple[float, float, float]
-    dv: tuple[float, float, float]
-    status: int
+    __slots__ = ()
 
     def to_counts(self) -> ImuCounts:
         """Round each increment to the nearest LSB (no remainder carry; see :class:`ImuEncoder`).

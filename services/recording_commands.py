@@ -276,12 +276,18 @@ def _add_replay(rp: argparse.ArgumentParser) -> None:
     rp.set_defaults(func=_cmd_replay)
 
 
-def _add_export_can(ex: argparse.ArgumentParser) -> None:
+def _add_export_file_args(ex: argparse.ArgumentParser, out_help: str, clock_default: str, clock_help: str) -> None:
+    """The arguments every export command takes: the recording, the file to write, and ``--clock``
+    (``source``: scenario time; ``log``: the receipt wall clock)."""
     ex.add_argument("file", help="MCAP recording")
-    ex.add_argument("out", help="output file; the suffix picks the format")
-    ex.add_argument("--clock", choices=("source", "log"), default="source",
-                    help="timestamps: scenario time (source, default) or the receipt wall clock (log; whichever "
-                         "of the recording's MCAP times holds it, see --log-time)")
+    ex.add_argument("out", help=out_help)
+    ex.add_argument("--clock", choices=("source", "log"), default=clock_default, help=clock_help)
+
+
+def _add_export_can(ex: argparse.ArgumentParser) -> None:
+    _add_export_file_args(ex, "output file; the suffix picks the format", "source",
+                          "timestamps: scenario time (source, default) or the receipt wall clock (log; whichever "
+                          "of the recording's MCAP times holds it, see --log-time)")
     ex.add_argument("--bus", default=None, help="only this bus (the NAME of /can/NAME)")
     ex.add_argument("--channel", default=None, metavar="IFACE",
                     help="candump .log: the interface name written on each line, e.g. vcan0 for canplayer "
@@ -292,10 +298,8 @@ def _add_export_can(ex: argparse.ArgumentParser) -> None:
 
 
 def _add_export_mavlink(ex: argparse.ArgumentParser) -> None:
-    ex.add_argument("file", help="MCAP recording")
-    ex.add_argument("out", help="tlog to write (8-byte big-endian microseconds + the raw packet, as MAVProxy writes)")
-    ex.add_argument("--clock", choices=("log", "source"), default="log",
-                    help="timestamps: the receipt wall clock (log, default, as a ground station's tlog has; "
-                         "whichever of the recording's MCAP times holds it, see --log-time) or scenario time (source)")
+    _add_export_file_args(ex, "tlog to write (8-byte big-endian microseconds + the raw packet, as MAVProxy writes)",
+                          "log", "timestamps: the receipt wall clock (log, default, as a ground station's tlog has; "
+                          "whichever of the recording's MCAP times holds it, see --log-time) or scenario time (source)")
     ex.add_argument("--topic", default=None, help="only this MAVLink channel (default: every qhil.MavlinkPacket one)")
     ex.set_defaults(func=_cmd_export_mavlink)
