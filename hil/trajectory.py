@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.integrate import solve_ivp
 
 from hil import earth
 from hil.rotation import euler_to_dcm_v
@@ -138,8 +139,6 @@ class Trajectory:
         return np.array([vh * np.cos(psi) / (rn + h), vh * np.sin(psi) / ((re + h) * np.cos(lat)), dpsi])
 
     def _solve(self, heading, t_end, dense, turns):
-        from scipy.integrate import solve_ivp  # here, not at the top: a process that only imports the module
-        # (the navigator service, for the route's types) need not load scipy (26 s in the emulated guest)
         return solve_ivp(lambda t, y: self._rhs(t, y, turns), (0.0, t_end), [self.lat0, self.lon0, heading],
                          method="DOP853", rtol=1e-12, atol=1e-14, dense_output=dense)
 
