@@ -24,6 +24,7 @@ from mcap.stream_reader import StreamReader
 from protocols import mcap_schemas as ms
 from services import recording, replayer
 
+from bounds import CROSS_MACHINE_ROUNDOFF
 from test_protocols_mcap import validate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,13 +53,12 @@ def test_golden_is_small(name) -> None:
 
 @pytest.mark.parametrize("name", sorted(GOLDENS))
 def test_golden_replays_within_tolerance(name, recordings) -> None:
-    # Exact: the replay runs the same core over the same inputs on the same machine type, so today it
-    # reproduces every recorded solution to the last bit; the replayer's own tolerances (1e-4 m) would
-    # let a change of 1e-6 m pass.  An intended numerical change re-blesses the goldens
-    # (recordings/README.md).  (errstate: replayer.compare divides by the zero tolerances to rank
-    # the worst row; see issue 16's report.)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        result = replayer.check(GOLDEN / f"{name}.mcap", tolerances=(0.0, 0.0, 0.0), rec=recordings[name])
+    # To roundoff: the replay runs the same core over the same inputs, so on the machine type that recorded
+    # the goldens it reproduces every solution to the last bit, and on another CPU within a few ULPs
+    # (bounds.CROSS_MACHINE_ROUNDOFF says how the bound is derived); the replayer's own tolerances (1e-4 m)
+    # would let a change of 1e-6 m pass.  An intended numerical change re-blesses the goldens
+    # (recordings/README.md).
+    result = replayer.check(GOLDEN / f"{name}.mcap", tolerances=CROSS_MACHINE_ROUNDOFF, rec=recordings[name])
     assert result.passed, result.text()
     duration = GOLDENS[name][0]
     assert result.n_compared == duration * SOLUTION_HZ
@@ -261,9 +261,12 @@ def test_replay_drives_a_live_navigator_to_the_recorded_output(recordings) -> No
             stop.set()
             t.join(10)
     sol = nav.all_solutions()
-    result = replayer.compare(replayer.recorded_solutions(rec, info), sol)
-    assert result.passed, result.text()
-    assert result.max_position_m == 0.0 and result.max_attitude_rad == 0.0
+    result = replayer.compare(replayer.recorded_solutions(rec, info), sol, tolerances=CROSS_MACHINE_ROUNDOFF)
+    assert result.passed, result.text()  # recorded on another machine, perhaps: roundoff at most
+    # and on this machine the live service and the replay of the same recording agree to the last bit
+    replayed = replayer.navigate(replayer.decode_inputs(rec, info), info)
+    np.testing.assert_array_equal(sol.t_ns, replayed.t_ns)
+    np.testing.assert_array_equal(sol.rows, replayed.rows)
     assert result.n_compared == 60 * SOLUTION_HZ
 
 
