@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import can  # noqa: E402
 
 from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm  # noqa: E402
-from services.common import RunOptions  # noqa: E402
+from services.common import LOCKSTEP, RunOptions  # noqa: E402
 from services.connections import open_can, open_zenoh  # noqa: E402
 from services.recorder import Recorder  # noqa: E402
 
@@ -101,7 +101,7 @@ def bench_flight(path: Path | None) -> dict:
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             t = time.perf_counter()
-            run_embedded(scenario.load(), RunOptions(speed=1000.0), None, "fd", 10.0, str(path))
+            run_embedded(scenario.load(), RunOptions(speed=LOCKSTEP), None, "fd", 10.0, str(path))
             made = time.perf_counter() - t
     t0 = time.perf_counter()
     rec = replayer.read_for_check(path)  # what replay --check reads
@@ -111,7 +111,7 @@ def bench_flight(path: Path | None) -> dict:
     t2 = time.perf_counter()
     sol = replayer.navigate(inputs, info)
     t3 = time.perf_counter()
-    res = replayer.compare(replayer.recorded_solutions(rec, info), sol, inputs=inputs.counters)  # its notes aside
+    res = replayer.compare(replayer.recorded_solution_columns(rec, info), sol, inputs=inputs.counters)  # notes aside
     t4 = time.perf_counter()
     return {"path": str(path), "bytes": path.stat().st_size, "record_s": made, "messages": len(rec.cid),
             "imu": int(inputs.counters["imu.received"]), "read_s": t1 - t0, "decode_s": t2 - t1, "nav_s": t3 - t2,

@@ -21,6 +21,7 @@ Units: s, ns (int64 time tags), rad, m, m/s.
 """
 from __future__ import annotations
 
+import functools
 import threading
 
 import numpy as np
@@ -49,8 +50,16 @@ def initial_state_of(trajectory: Trajectory) -> InitialState:
 
 def initial_state(route: Route, duration_s: float | None = None) -> InitialState:
     """The navigator's initial condition for ``route`` flown for ``duration_s`` s (None or 0: to
-    the destination): the truth at t = 0, exactly as :class:`Flight` gives it."""
-    return initial_state_of(Trajectory(route, duration_s or None))
+    the destination): the truth at t = 0, exactly as :class:`Flight` gives it.  A fresh object each
+    call (its arrays are the caller's); the trajectory behind it is solved once per route and duration."""
+    s = _initial_state(route, duration_s or None)
+    return InitialState(s.t_ns, s.lat, s.lon, s.h, s.vel_ned.copy(), s.euler.copy())
+
+
+@functools.lru_cache(maxsize=8)
+def _initial_state(route: Route, duration_s: float | None) -> InitialState:
+    """:func:`initial_state`, solved (the route's shooting and a dense solve: 0.4 s for the paper's route)."""
+    return initial_state_of(Trajectory(route, duration_s))
 
 
 def altitude(alt_h: np.ndarray, noise_m: float, rng: np.random.Generator) -> np.ndarray:

@@ -76,6 +76,12 @@ def recorded_solutions(rec: Recording, info: RunInfo) -> list[zm.NavSolution]:
     return sorted(sols, key=lambda s: s.t_ns)
 
 
+def recorded_solution_columns(rec: Recording, info: RunInfo) -> ms.NavSolutionColumns:
+    """:func:`recorded_solutions` as columns (what :func:`compare` reads), in the same (time) order."""
+    cols = ms.nav_solution_columns([d for _, _, d in rec.of_topic(zm.key_nav_solution(info.vehicle))])
+    return cols.take(np.argsort(cols.t_ns, kind="stable"))
+
+
 def quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Rotation angle (rad) between unit quaternions (w, x, y, z), rows of (n, 4); sign-insensitive."""
     w1, v1 = q1[:, :1], q1[:, 1:]
@@ -126,12 +132,14 @@ class CheckResult:
         return "\n".join(lines)
 
 
-def compare(recorded: list[zm.NavSolution], replayed: Solutions,
+def compare(recorded: list[zm.NavSolution] | ms.NavSolutionColumns, replayed: Solutions,
             tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS, DEFAULT_TOL_ATTITUDE_RAD),
             inputs: dict | None = None, notes: list[str] | None = None) -> CheckResult:
-    """Compare at common epochs (ns)."""
+    """Compare at common epochs (ns); ``recorded``: decoded solutions or their columns."""
     notes = list(notes or [])
-    t_rec = np.array([s.t_ns for s in recorded], np.int64)
+    if not isinstance(recorded, ms.NavSolutionColumns):
+        recorded = ms.NavSolutionColumns.of(recorded)
+    t_rec = recorded.t_ns
     common, i_rec, i_rep = np.intersect1d(t_rec, replayed.t_ns, return_indices=True)
     if len(common) != len(t_rec) or len(common) != len(replayed.t_ns):
         notes.append(f"epochs differ: {len(t_rec) - len(common)} recorded only, "
@@ -139,14 +147,13 @@ def compare(recorded: list[zm.NavSolution], replayed: Solutions,
     if not len(common):
         return CheckResult(len(t_rec), len(replayed.t_ns), 0, math.inf, math.inf, math.inf, math.nan,
                            tuple(tolerances), inputs or {}, notes, replayed)
-    rec = [recorded[i] for i in i_rec]
+    rec = recorded.take(i_rec)
     rows = replayed.rows[i_rep]
-    p1 = geodetic_to_ecef(np.array([s.lat_rad for s in rec]), np.array([s.lon_rad for s in rec]),
-                          np.array([s.alt_m for s in rec]))
+    p1 = geodetic_to_ecef(rec.lat_rad, rec.lon_rad, rec.alt_m)
     p2 = geodetic_to_ecef(rows[:, kn.O_LAT], rows[:, kn.O_LON], rows[:, kn.O_H])
     dp = np.linalg.norm(p1 - p2, axis=1)
-    dv = np.linalg.norm(np.array([s.vel_ned for s in rec]) - rows[:, kn.O_VEL:kn.O_VEL + 3], axis=1)
-    da = quat_angle(np.array([s.quat_nb for s in rec]), rows[:, kn.O_QUAT:kn.O_QUAT + 4])
+    dv = np.linalg.norm(rec.vel_ned - rows[:, kn.O_VEL:kn.O_VEL + 3], axis=1)
+    da = quat_angle(rec.quat_nb, rows[:, kn.O_QUAT:kn.O_QUAT + 4])
     tp, tv, ta = tolerances
     tiny = np.finfo(float).tiny  # a zero tolerance (an exact check) still ranks the epochs
     with np.errstate(over="ignore"):
@@ -239,7 +246,7 @@ def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELO
     info = run_info(rec)
     inputs = decode_inputs(rec, info, can_auth_key=can_auth_key)
     replayed = navigate(inputs, info, **config_changes)
-    return compare(recorded_solutions(rec, info), replayed, tolerances, inputs.counters,
+    return compare(recorded_solution_columns(rec, info), replayed, tolerances, inputs.counters,
                    _live_notes(rec, info, inputs, can_auth_key is not None))
 
 
@@ -524,6 +531,7 @@ def export_mavlink(rec: Recording, out: str | Path, clock: str = "log", topic: s
     return n, bad
 
 
-__all__ = ["RunInfo", "run_info", "NavInputs", "decode_inputs", "navigate", "recorded_solutions", "compare",
+__all__ = ["RunInfo", "run_info", "NavInputs", "decode_inputs", "navigate", "recorded_solutions",
+           "recorded_solution_columns", "compare",
            "CheckResult", "check", "bless", "replay_to_buses", "export_can", "export_mavlink", "candump_line",
            "quat_angle", "RAW_ZENOH_PREFIX"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import json
 import math
@@ -165,3 +166,35 @@ def test_mcap_round_trip() -> None:
         assert ch.message_encoding == "json" and sch.encoding == "jsonschema"
         seen += 1
     assert seen == len(EXAMPLES) + 1
+
+
+def _columns_equal(a: ms.NavSolutionColumns, b: ms.NavSolutionColumns) -> bool:
+    import numpy as np
+    return all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True)
+               for f in ("t_ns", "lat_rad", "lon_rad", "alt_m", "vel_ned", "quat_nb"))
+
+
+def test_nav_solution_columns_are_what_the_message_decoder_gives_for_every_document() -> None:
+    """The replay check's bulk decode of recorded solutions (one typed parse of all documents) against
+    the reference, :func:`from_mcap_json` one document at a time: the same columns for well-formed
+    documents (nulls as NaN, integers as floats), and for documents the bulk decoder does not take, the
+    reference's own value or its own error (a missing field, a null position)."""
+    import numpy as np
+    sol = z.NavSolution(123_000_000, 0.9, -0.002, 3000.0, (94.6, float("nan"), 2e-5), (0.98, 2e-7, 3e-8, -0.16),
+                        4.3e-6, 1.0, (1e-9, 0.0, 0.0), (0.0, 0.0, 1e-7), 0)
+    good = [ms.to_mcap_json(sol), ms.to_mcap_json(dataclasses.replace(sol, t_ns=200_000_000, lat_rad=0.91))]
+    ref = lambda docs: ms.NavSolutionColumns.of([ms.from_mcap_json("qhil.NavSolution", d) for d in docs])  # noqa: E731
+    got = ms.nav_solution_columns(good)
+    assert _columns_equal(got, ref(good)) and np.isnan(got.vel_ned[0, 1]) and got.t_ns.dtype == np.int64
+    doc = json.loads(good[0])
+    as_int = json.dumps({**doc, "alt_m": 3000, "horiz_accuracy_m": "4.3e-06"}).encode()  # the reference takes both
+    assert _columns_equal(ms.nav_solution_columns(good + [as_int]), ref(good + [as_int]))
+    assert ms.nav_solution_columns([as_int]).alt_m.tolist() == [3000.0]
+    assert len(ms.nav_solution_columns([])) == 0
+    for bad in ({k: v for k, v in doc.items() if k != "flags"}, {**doc, "lat_rad": None}):
+        data = [good[0], json.dumps(bad).encode()]
+        with pytest.raises(ProtocolError) as want:
+            ref(data)
+        with pytest.raises(ProtocolError) as exc:
+            ms.nav_solution_columns(data)
+        assert str(exc.value) == str(want.value)

@@ -85,3 +85,19 @@ def test_increments_are_interval_integrals_not_end_samples():
     np.testing.assert_allclose(dv[0], np.trapezoid(f, ts, axis=0), rtol=1e-7, atol=1e-14)
     w_end, _ = tr.body_rates([t1])
     assert abs(w_end[0, 2] * 0.005 - dth[0, 2]) > 100 * abs(dth[0, 2] - np.trapezoid(w[:, 2], ts))
+
+
+def test_initial_state_is_solved_once_per_route_and_each_caller_gets_its_own_arrays():
+    """hil.flight.initial_state caches the solved trajectory (replay asks twice per check); the cache must give
+    what a fresh solve gives, and a caller that changes its arrays must not change the next caller's."""
+    from hil.flight import initial_state, initial_state_of
+    route = Route()
+    first = initial_state(route, 60.0)
+    first.vel_ned[:] = 0.0
+    first.euler[:] = 0.0
+    again = initial_state(route, 60.0)
+    fresh = initial_state_of(Trajectory(route, 60.0))
+    assert (again.lat, again.lon, again.h) == (fresh.lat, fresh.lon, fresh.h)
+    np.testing.assert_array_equal(again.vel_ned, fresh.vel_ned)
+    np.testing.assert_array_equal(again.euler, fresh.euler)
+    assert np.linalg.norm(again.vel_ned) > 99.0  # the route's 100 m/s, not the zeros written above
