@@ -27,7 +27,7 @@ def guest_checks(request, tmp_path_factory):
     equality run on vcan0 (``test_vm_vcan.py``), the fault run (``test_vm_faults.py``), can-utils'
     canplayer (``test_vm_canplayer.py``, first: the shortest) and the forgery runs with a hostile node on
     vcan0 (``test_vm_forgery.py``, and ``test_vm_run_options.py`` on the same run; last), one after the other in the same guest, so the boot and the
-    staging (minutes without KVM) are paid once."""
+    staging are paid once."""
     import vm_harness
     files = {"canplayer": ("test_vm_canplayer.py",), "vcan": ("test_vm_vcan.py",), "faults": ("test_vm_faults.py",),
              "forgery": ("test_vm_forgery.py", "test_vm_run_options.py")}
