@@ -217,9 +217,9 @@ def _cmd_run(args) -> int:
         check_can_interface(args.can)  # before any service starts: a missing vcan0 is said at once
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    flight = _flight(Flight, scn, options.duration_s)
     stop = _stop_event()
     if args.can is None:
-        flight = _flight(Flight, scn, options.duration_s)
         if not args.mavlink:
             print("qhil run: no MAVLink output (--mavlink '')", file=sys.stderr)
         pace = "as fast as it runs (lockstep)" if options.speed == LOCKSTEP else f"paced at {options.speed:g}x"
@@ -256,9 +256,6 @@ def _cmd_run(args) -> int:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
         result = pipeline.load_navigator_run(out / "navigator.npz", scn, args.rate)
-        # the truth for the summary is computed here, not before the services start: each computes its own,
-        # and on a slow machine (the QEMU guest: about a minute) the parent's would only delay them
-        flight = _flight(Flight, scn, options.duration_s)
     print(pipeline.summary(flight, result, out))
     if args.record:
         print(f"  recorded every bus to {args.record}")
