@@ -3,7 +3,7 @@
 Marker ``vm`` (stock Debian kernel in QEMU, ``tests/vm_harness.py``); skipped with
 the reason when qemu, a /boot kernel, busybox or vng is missing.  It shares one guest
 boot with ``tests/test_vm_vcan.py`` (the ``guest_checks`` fixture); its own part takes
-about 8 minutes on a 2-core host without KVM (497 s measured; every guest check in one boot: 1132 s).  The guest commands are
+about 9 minutes on a 2-core host without KVM (542 s measured; every guest check in one boot: 1259 s).  The guest commands are
 :func:`vm_harness.faults_body`; the data times below are :data:`vm_harness.FAULTS`.
 
 In the guest, every service is its own process: ``qhil router`` on

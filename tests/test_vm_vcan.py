@@ -3,7 +3,7 @@
 Marker ``vm``; skipped with the reason when qemu, a /boot kernel, busybox or vng
 is missing.  It shares one guest boot with
 ``tests/test_vm_faults.py`` (the ``guest_checks`` fixture); its own part takes about
-4 minutes on a 2-core host without KVM (254 s measured): 30 s of scenario time at 0.5x (the guest
+5 minutes on a 2-core host without KVM (296 s measured): 30 s of scenario time at 0.5x (the guest
 emulates the CPU 20-40x slower), the services' start-up (imports alone take
 40-50 s each) and the run's summary.  Inside the guest: ``qhil run --can socketcan:vcan0 --zenoh
 tcp/127.0.0.1:7447 --mavlink udpout:127.0.0.1:14561`` starts the navigator and

@@ -452,9 +452,9 @@ fi"""
 
 
 GUEST_TIMEOUT_S = 2400
-"""Wall seconds one boot running every guest check may take (about 18 minutes on an idle 2-core host
-without KVM, measured: staging 4 s, the canplayer check 18 s, the equality run 254 s, the fault run
-497 s, then the forgery run; 1094 s with the host's staging and the boot)."""
+"""Wall seconds one boot running every guest check may take (about 21 minutes on an idle 2-core host
+without KVM, measured in a clean-clone ``.ci/run``: staging 3 s, the canplayer check 19 s, the equality
+run 296 s, the fault run 542 s, then the forgery run; ``pytest -m vm`` 1259 s in all)."""
 
 
 def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
