@@ -508,8 +508,8 @@ class NavSolutionColumns:
     quat_nb: np.ndarray
 
     @classmethod
-    def of(cls, sols: list[NavSolution]) -> "NavSolutionColumns":
-        """The columns of decoded solutions, in the order given."""
+    def of(cls, sols) -> "NavSolutionColumns":
+        """The columns of decoded solutions (:class:`NavSolution`, or rows with its field names), in the order given."""
         return cls(np.array([s.t_ns for s in sols], np.int64), np.array([s.lat_rad for s in sols], float),
                    np.array([s.lon_rad for s in sols], float), np.array([s.alt_m for s in sols], float),
                    np.array([s.vel_ned for s in sols], float).reshape(-1, 3),
@@ -568,9 +568,5 @@ def nav_solution_columns(docs: list[bytes]) -> NavSolutionColumns:
     try:
         rows = decoder.decode(b"[" + b",".join(docs) + b"]")
     except decode_error:
-        return NavSolutionColumns.of([from_mcap_json("qhil.NavSolution", d) for d in docs])
-    n = len(rows)
-    return NavSolutionColumns(np.array([r.t_ns for r in rows], np.int64), np.array([r.lat_rad for r in rows], float),
-                              np.array([r.lon_rad for r in rows], float), np.array([r.alt_m for r in rows], float),
-                              np.array([r.vel_ned for r in rows], float).reshape(n, 3),
-                              np.array([r.quat_nb for r in rows], float).reshape(n, 4))
+        rows = [from_mcap_json("qhil.NavSolution", d) for d in docs]
+    return NavSolutionColumns.of(rows)

@@ -258,11 +258,18 @@ def _faults(args, scn=None):
         cfg = FaultConfig.from_items(items, base)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"faults: {exc}") from None
-    if scn is not None and cfg.imu_burst_rate > scn.imu.rate_hz:
+    if scn is not None:
+        _check_faults_for(cfg, scn)
+    return cfg
+
+
+def _check_faults_for(cfg, scn) -> None:
+    """The fault bounds that depend on the scenario: at most one IMU burst per sample."""
+    from services.connections import ConfigError
+    if cfg.imu_burst_rate > scn.imu.rate_hz:
         raise ConfigError(f"faults: fault imu_burst_rate = {cfg.imu_burst_rate:g}: must be in [0, "
                           f"{scn.imu.rate_hz:g}] bursts/s (at most one burst per IMU sample, the scenario's "
                           "imu.rate_hz)")
-    return cfg
 
 
 def _can_auth_option(p: argparse.ArgumentParser) -> None:

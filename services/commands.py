@@ -43,10 +43,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.command_common import (POLL_S, PROCESS_SPEED, _can_auth_option, _checkpoint_options, _common,
-                                     _fault_options, _faults, _flight, _log_time, _options, _overwrite,
-                                     _precheck_checkpoint, _rate, _scenario, _session, _stop_event, _utc_ns,
-                                     _without, _zenoh_listen, zenoh_endpoint)
+from services.command_common import (POLL_S, PROCESS_SPEED, _can_auth_option, _check_faults_for,
+                                     _checkpoint_options, _common, _fault_options, _faults, _flight, _log_time,
+                                     _options, _overwrite, _precheck_checkpoint, _rate, _scenario, _session,
+                                     _stop_event, _utc_ns, _without, _zenoh_listen, zenoh_endpoint)
 from services.connections import DEFAULT_FOXGLOVE, DEFAULT_MAVLINK, DEFAULT_ZENOH
 from services.recording_commands import (_add_export_can, _add_export_mavlink, _add_record, _add_recover,
                                          _add_replay)
@@ -60,7 +60,7 @@ def _cmd_imu(args) -> int:
     if faults.imu_bus_down_s > 0:  # a local problem is said first, before the scenario, truth and imports
         check_can_cycle(args.can, "imu_bus_down")
     scn = _scenario(args)
-    faults = _faults(args, scn)
+    _check_faults_for(faults, scn)
     can_key = load_can_auth_key(args.can_auth_key)
     from hil.flight import Flight
     from services.emulators import ImuEmulator
