@@ -7,9 +7,10 @@
   numba) that draws its own noise (float32 normals in blocks, as the IMU model does), in one
   process and in two at once (both cores): M steps/s (two processes: the sum of their rates), and
   what 1100 flights of the paper study would take at that rate;
-- study: the whole paper study (``paper-study`` sweep, 50 realisations: 22 distinct navigation
-  runs per realisation = 1100 flights) through ``hil.sweep_run.run`` on 2 local workers: wall
-  time and its ratio to the floor's time for the same number of steps;
+- study: the paper study (the ``paper-study`` sweep's paper cases and matrix, 50 realisations: 22
+  distinct navigation runs per realisation = 1100 flights; ``--whole-file`` adds the file's
+  ``estimator/`` cases) through ``hil.sweep_run.run`` on 2 local workers: wall time and its
+  ratio to the floor's time for the same number of steps;
 - profile: where the time goes, one realisation in this process: drawing the IMU per noise
   reading, each distinct navigation run by calibration mode, the errors; then the CPU seconds
   per realisation against the study's wall time x 2 cores (the rest is start-up, truth,
@@ -108,9 +109,16 @@ def load() -> str:
     return f"load average {la[0]:.1f} / {la[1]:.1f} / {la[2]:.1f} on {os.cpu_count()} cores"
 
 
-def study(realisations: int, workers: int = 2) -> tuple[float, int, int]:
-    """(wall s, flights, steps per flight) of the paper study through the sweep runner."""
-    sw = sweep.load("paper-study", realisations=realisations)
+def paper_only(name: str) -> bool:
+    """The paper's cases and the matrix: the 1100 flights issue 11's target counts (the file's
+    ``estimator/`` cases, issue 12's, are beyond the paper)."""
+    return not name.startswith("estimator/")
+
+
+def study(realisations: int, workers: int = 2, everything: bool = False) -> tuple[float, int, int]:
+    """(wall s, flights, steps per flight) of the paper study through the sweep runner: the
+    paper's cases and the matrix, or with ``everything`` the whole shipped file."""
+    sw = sweep.load("paper-study", realisations=realisations, keep=None if everything else paper_only)
     flights = mc.unique_runs([c.case for c in sw.cases]) * realisations
     steps = int(round(sw.cases[0].scenario.imu.rate_hz * mc.Flight(sweep_run.flight_scenario(
         sw.cases[0].scenario)).duration_s))
@@ -120,9 +128,9 @@ def study(realisations: int, workers: int = 2) -> tuple[float, int, int]:
         return time.perf_counter() - t, flights, steps
 
 
-def profile() -> float:
+def profile(everything: bool = False) -> float:
     """Where one realisation's time goes (this process, one thread); returns its CPU seconds."""
-    sw = sweep.load("paper-study", realisations=1)
+    sw = sweep.load("paper-study", realisations=1, keep=None if everything else paper_only)
     t = time.perf_counter()
     flight = mc.Flight(sweep_run.flight_scenario(sw.cases[0].scenario))
     print(f"  truth of the route (once per sweep, on one worker): {time.perf_counter() - t:6.2f} s")
@@ -223,6 +231,9 @@ def main() -> int:
     ap.add_argument("--realisations", type=int, default=50, help="realisations of the paper study (default 50)")
     ap.add_argument("--scaling-realisations", type=int, default=40)
     ap.add_argument("--memory-realisations", type=int, default=10_000)
+    ap.add_argument("--whole-file", action="store_true",
+                    help="study: the whole paper-study file, its estimator cases too (default: the paper's "
+                         "cases and the matrix, 22 runs per realisation)")
     args = ap.parse_args()
     only = set(args.only.split(","))
     print(f"bench_sweep: {load()}")
@@ -235,8 +246,9 @@ def main() -> int:
               f"{two:5.2f} M steps/s in two at once; 1100 flights of {steps_per_flight} steps: "
               f"{1100 * steps_per_flight / two / 1e6:6.1f} s")
     if "study" in only:
-        wall, flights, steps = study(args.realisations)
-        line = (f"paper study via the sweep runner, {args.realisations} realisations ({flights} flights of "
+        wall, flights, steps = study(args.realisations, everything=args.whole_file)
+        what = "the whole paper-study file" if args.whole_file else "paper study (its cases and the matrix)"
+        line = (f"{what} via the sweep runner, {args.realisations} realisations ({flights} flights of "
                 f"{steps} steps) on 2 local workers: {wall:6.1f} s (target 150 s at 50 realisations)")
         if rate2:
             floor_s = flights * steps / rate2 / 1e6
@@ -245,7 +257,7 @@ def main() -> int:
         print(f"  ({load()} after the study)")
     if "profile" in only:
         print("where the time goes (one realisation, this process):")
-        cpu = profile()
+        cpu = profile(args.whole_file)
         if "study" in only:
             ideal = cpu * args.realisations / 2
             print(f"  {args.realisations} realisations on 2 cores at that rate: {ideal:6.1f} s; the study took "

@@ -244,6 +244,66 @@ def late_window_ok(mode, t0, t1, hist_t):
     return t1 > hist_t[n - 1]
 
 
+@njit(cache=True, inline="always")
+def _window_end(imu_t, first, t_start, t1):
+    """Index of the increment, from ``first`` on, that ends the window ending at ``t1`` (ns): the
+    first whose end reaches ``t1``, skipping those that do not advance the time (as the main loop
+    of :func:`run_block` does, from the state's time ``t_start``); -1 if the block ends first."""
+    ts = t_start
+    for q in range(first, len(imu_t)):
+        te = imu_t[q]
+        if te <= ts:
+            continue
+        if te >= t1:
+            return q
+        ts = te
+    return -1
+
+
+@njit(cache=True, inline="always")
+def _integrate_window(mech, nav, clock, cal, mode, sensors, t0, t1, zk, use, bias_used, applied_used,
+                      imu_t, imu, first, last, alt_t, alt_h, ja, out_period_ns, out_t, out, o,
+                      dth, dvv, run_th, run_dv):
+    """Integrate increments ``first..last`` of a window [t0, t1] (ns) whose bias sample is known:
+    on the axes with ``use`` set, the part of each increment inside the window gets the window's
+    own correction ``zk`` (rad/s, m/s^2), the rest the correction in force before the window
+    (``bias_used``, or the EKF's ``applied_used`` model), so the window's integral equals the
+    cold-atom one.  Returns the updated (altitude index, output count)."""
+    for q in range(first, last + 1):
+        ts = clock[T_NS]
+        te = imu_t[q]
+        dtq = (te - ts) * 1e-9
+        if dtq <= 0.0:
+            continue
+        ov = max(min(te, t1) - max(ts, t0), 0) * 1e-9
+        if mode & EKF:
+            # the dead-time model on the part outside the window, the window's own
+            # correction inside it
+            est.correct(applied_used, 0, imu, q, dtq, run_th, run_dv)
+            out_frac = (dtq - ov) / dtq
+            for j in range(6):
+                raw = imu[q, j]
+                run = run_th[j] if j < 3 else run_dv[j - 3]
+                c = raw - run if use[j] <= 0.0 else zk[j] * ov + (raw - run) * out_frac
+                if j < 3:
+                    dth[j] = raw - c
+                else:
+                    dvv[j - 3] = raw - c
+        else:
+            for j in range(6):
+                if use[j] > 0.0:
+                    c = zk[j] * ov + _correction(mode, sensors, j, bias_used[j], dtq - ov)
+                else:
+                    c = _correction(mode, sensors, j, bias_used[j], dtq)
+                if j < 3:
+                    dth[j] = imu[q, j] - c
+                else:
+                    dvv[j - 3] = imu[q, j] - c
+        ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, te, dth, dvv, dtq,
+                         out_period_ns, out_t, out, o)
+    return ja, o
+
+
 @njit(cache=True, nogil=True)
 def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h,
               out_period_ns, out_t, out, hist_t, hist):
@@ -255,6 +315,12 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     up to ``clock[T_NS]`` (empty, n = 0, in a batch run): a window that starts before the state's
     time is applied from them if :func:`late_window_ok`, exactly as if it had been passed in
     time; otherwise it can no longer be applied and is counted in ``cal[N_MISSED]``.
+
+    WINDOW modes integrate each window once: the window's bias sample needs only the raw
+    increments over it and its cold-atom row, so when the block holds the window's end the
+    sample and the filter update come first (:func:`_window_end`), then the window is integrated
+    with its own correction (:func:`_integrate_window`).  A window the block ends inside is
+    integrated with the correction in force and left unconsumed.
     """
     mode = int(calp[P_MODE])
     sensors = int(calp[P_SENSORS])
@@ -263,11 +329,8 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     o = 0
     in_window = False
     first = 0
-    snap_nav = nav.copy()
-    snap_clock = clock.copy()
-    snap_alt = np.zeros(2)
-    snap_ja = 0
-    snap_o = 0
+    last = -1
+    win_ts = clock[T_NS]
     dth = np.zeros(3)
     dvv = np.zeros(3)
     zk = np.zeros(6)
@@ -286,7 +349,7 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
             continue
         zk[:] = 0.0
         var_cls[:] = 0.0
-        snap_clock[:] = clock
+        win_ts = clock[T_NS]
         _accumulate(zk, var_cls, calp, win_t0[k], win_t1[k], hist_t[0], hist_t[1:], hist, 0, len(hist))
         if win_t1[k] > clock[T_NS]:
             in_window = True  # completed in the loop below, from the block's first increment
@@ -295,11 +358,14 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
         use[:] = 0.0
         _update_filter(cal, calp, sensors, win, k, win_t0[k], win_t1[k], zk, var_cls, use)
         k += 1
-    for i in range(len(imu_t)):
+    n = len(imu_t)
+    i = 0
+    while i < n:
         t_start = clock[T_NS]
         t_end = imu_t[i]
         dt = (t_end - t_start) * 1e-9
         if dt <= 0.0:
+            i += 1
             continue
         while not in_window and k < len(win_t0) and win_t0[k] < t_start:
             cal[N_MISSED] += 1.0
@@ -307,13 +373,32 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
         if not in_window and k < len(win_t0) and t_end > win_t0[k]:
             in_window = True
             first = i
-            snap_nav[:] = nav
-            snap_clock[:] = clock
-            snap_alt[0], snap_alt[1] = cal[LAST_ALT_H], cal[N_ALT]
-            snap_ja = ja
-            snap_o = o
+            win_ts = t_start
             zk[:] = 0.0
             var_cls[:] = 0.0
+            last = _window_end(imu_t, first, t_start, win_t1[k]) if mode & WINDOW else -1
+            if last >= 0:
+                # The block holds the whole window: its bias sample and the filter update first.
+                t0, t1 = win_t0[k], win_t1[k]
+                for j in range(6):
+                    use[j] = 0.0
+                    bias_used[j] = cal[BIAS + j]
+                _accumulate(zk, var_cls, calp, t0, t1, win_ts, imu_t, imu, first, last + 1)
+                if mode & EKF:
+                    applied_used[:] = cal[ekf_applied:ekf_applied + est.APPLIED_SIZE]
+                    any_used = _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
+                else:
+                    any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
+                if any_used:
+                    ja, o = _integrate_window(mech, nav, clock, cal, mode, sensors, t0, t1, zk, use,
+                                              bias_used, applied_used, imu_t, imu, first, last, alt_t,
+                                              alt_h, ja, out_period_ns, out_t, out, o, dth, dvv,
+                                              run_th, run_dv)
+                    in_window = False
+                    k += 1
+                    i = last + 1
+                    continue
+                # no valid measurement: integrate on with the correction in force, close at ``last``
         if mode & EKF:
             est.correct(cal, ekf_applied, imu, i, dt, dth, dvv)
         else:
@@ -322,60 +407,20 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
                 dvv[j] = imu[i, 3 + j] - _correction(mode, sensors, 3 + j, cal[BIAS + 3 + j], dt)
         ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, t_end, dth, dvv, dt,
                          out_period_ns, out_t, out, o)
+        i += 1
         if not (in_window and t_end >= win_t1[k]):
             continue
-        # The window [t0, t1] is complete: classical integral, bias sample, filter update.
-        t0, t1 = win_t0[k], win_t1[k]
-        for j in range(6):
-            use[j] = 0.0
-            bias_used[j] = cal[BIAS + j]
-        _accumulate(zk, var_cls, calp, t0, t1, snap_clock[T_NS], imu_t, imu, first, i + 1)
-        if mode & EKF:
-            applied_used[:] = cal[ekf_applied:ekf_applied + est.APPLIED_SIZE]
-            any_used = _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
-        else:
-            any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
-        if any_used and mode & WINDOW:
-            # Re-integrate the window from its start with its own bias sample removed.
-            nav[:] = snap_nav
-            clock[:] = snap_clock
-            cal[LAST_ALT_H], cal[N_ALT] = snap_alt[0], snap_alt[1]
-            ja = snap_ja
-            o = snap_o
-            for q in range(first, i + 1):
-                ts = clock[T_NS]
-                te = imu_t[q]
-                dtq = (te - ts) * 1e-9
-                if dtq <= 0.0:
-                    continue
-                ov = max(min(te, t1) - max(ts, t0), 0) * 1e-9
-                if mode & EKF:
-                    # the dead-time model on the part outside the window, the window's own
-                    # correction inside it
-                    est.correct(applied_used, 0, imu, q, dtq, run_th, run_dv)
-                    out_frac = (dtq - ov) / dtq
-                    for j in range(6):
-                        raw = imu[q, j]
-                        run = run_th[j] if j < 3 else run_dv[j - 3]
-                        c = raw - run if use[j] <= 0.0 else zk[j] * ov + (raw - run) * out_frac
-                        if j < 3:
-                            dth[j] = raw - c
-                        else:
-                            dvv[j - 3] = raw - c
-                    ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, te, dth, dvv, dtq,
-                                     out_period_ns, out_t, out, o)
-                    continue
-                for j in range(6):
-                    if use[j] > 0.0:
-                        c = zk[j] * ov + _correction(mode, sensors, j, bias_used[j], dtq - ov)
-                    else:
-                        c = _correction(mode, sensors, j, bias_used[j], dtq)
-                    if j < 3:
-                        dth[j] = imu[q, j] - c
-                    else:
-                        dvv[j - 3] = imu[q, j] - c
-                ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, te, dth, dvv, dtq,
-                                 out_period_ns, out_t, out, o)
         in_window = False
+        if last >= 0:
+            # a WINDOW-mode window already updated (no valid measurement) at its start
+            last = -1
+            k += 1
+            continue
+        # The window [t0, t1] is complete (RUNNING mode): classical integral, bias sample, filter
+        # update, applied from the next increment on.
+        t0, t1 = win_t0[k], win_t1[k]
+        use[:] = 0.0
+        _accumulate(zk, var_cls, calp, t0, t1, win_ts, imu_t, imu, first, i)
+        _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
         k += 1
     return k, ja, o

@@ -38,7 +38,7 @@ import numpy as np
 from numba import njit
 
 from hil.earth import OMEGA_IE, radii_gravity
-from hil.rotation import euler_to_dcm_t, euler_to_quat, quat_to_euler, quat_mul_t, quat_to_dcm_t, rotvec_to_quat_t
+from hil.rotation import euler_to_dcm_sc, euler_to_quat, quat_to_euler, quat_mul_t, quat_to_dcm_t, rotvec_to_quat_t
 
 EULER = 0
 QUATERNION = 1
@@ -62,10 +62,14 @@ def initial_state(lat, lon, h, vel_ned, roll, pitch, yaw):
     return nav
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _wrap_pi(a):
-    """Angle (rad) wrapped to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    """Angle (rad) wrapped to [-pi, pi): (a + pi) mod 2 pi - pi, the remainder taken only when
+    a + pi lies outside [0, 2 pi) (inside it the remainder is a + pi itself, exactly)."""
+    x = a + math.pi
+    if 0.0 <= x < 2.0 * math.pi:
+        return x - math.pi
+    return x % (2.0 * math.pi) - math.pi
 
 
 @njit(cache=True, inline="always")
@@ -91,11 +95,14 @@ def _position_terms(nav):
     return lat, h, nav[VN], nav[VE], nav[VD], sl, math.cos(lat), rn, re, g
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def step_euler(nav, dtheta, dv, dt):
     """Advance ``nav`` by one IMU interval with the paper's Euler mechanisation (eqs. 5-11)."""
     lat, h, vn, ve, vd, sl, cl, rn, re, g = _position_terms(nav)
-    c00, c01, c02, c10, c11, c12, c20, c21, c22 = euler_to_dcm_t(nav[ROLL], nav[PITCH], nav[YAW])
+    r, p = nav[ROLL], nav[PITCH]
+    sr, cr = math.sin(r), math.cos(r)
+    sp, cp = math.sin(p), math.cos(p)
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = euler_to_dcm_sc(sr, cr, sp, cp, nav[YAW])
     fx, fy, fz = dv[0] / dt, dv[1] / dt, dv[2] / dt
     wx, wy, wz = dtheta[0] / dt, dtheta[1] / dt, dtheta[2] / dt
     fn, fe, fd = _rotate(c00, c01, c02, c10, c11, c12, c20, c21, c22, fx, fy, fz)
@@ -121,9 +128,7 @@ def step_euler(nav, dtheta, dv, dt):
     w2 = wy - (c01 * win_n + c11 * win_e + c21 * win_d)
     w3 = wz - (c02 * win_n + c12 * win_e + c22 * win_d)
     # eqs. 9-11: Euler-angle rates, integrated to first order.
-    r, p = nav[ROLL], nav[PITCH]
-    sr, cr = math.sin(r), math.cos(r)
-    cp, tp = math.cos(p), math.tan(p)
+    tp = math.tan(p)
     yaw_rate = (w2 * sr + w3 * cr) / cp
     pitch_rate = w2 * cr - w3 * sr
     roll_rate = w1 + (w2 * sr + w3 * cr) * tp
@@ -132,7 +137,7 @@ def step_euler(nav, dtheta, dv, dt):
     nav[YAW] = _wrap_pi(nav[YAW] + yaw_rate * dt)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def step_quaternion(nav, dtheta, dv, dt):
     """Advance ``nav`` by one IMU interval with the coning/sculling quaternion mechanisation."""
     lat, h, vn, ve, vd, sl, cl, rn, re, g = _position_terms(nav)

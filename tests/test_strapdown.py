@@ -49,3 +49,18 @@ def test_free_inertial_error_oscillates_with_the_schuler_period(paper_flight):
     assert err[mid].min() < 0.1 * err.max()
     quarter = (t > 0.1 * period) & (t < 0.4 * period)
     assert err[quarter].max() == pytest.approx(0.1 * period / (2 * math.pi), rel=0.05)
+
+
+def test_angle_wrap_is_the_modulo_it_is_written_as_to_the_last_bit():
+    # The Euler mechanisation wraps roll and yaw to [-pi, pi) with (a + pi) mod 2 pi - pi, taking
+    # the remainder only outside [0, 2 pi) (inside it the remainder is a + pi itself).  The
+    # reference is Python's own float modulo, on angles either side of every branch edge.
+    from hil.strapdown import _wrap_pi
+    pi = math.pi
+    edges = [-3 * pi, -pi, 0.0, pi, 3 * pi]
+    angles = [e + d for e in edges for d in (-1e-12, -4e-16, 0.0, 4e-16, 1e-12)]
+    angles += list(np.linspace(-20.0, 20.0, 4001)) + [np.nextafter(-pi, 0.0), np.nextafter(pi, 0.0)]
+    for a in angles:
+        want = (a + pi) % (2 * pi) - pi
+        got = _wrap_pi(a)
+        assert got == want, (a, got, want)
