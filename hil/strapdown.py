@@ -128,7 +128,7 @@ def step_euler(nav, dtheta, dv, dt):
     w2 = wy - (c01 * win_n + c11 * win_e + c21 * win_d)
     w3 = wz - (c02 * win_n + c12 * win_e + c22 * win_d)
     # eqs. 9-11: Euler-angle rates, integrated to first order.
-    tp = math.tan(p)
+    tp = sp / cp
     yaw_rate = (w2 * sr + w3 * cr) / cp
     pitch_rate = w2 * cr - w3 * sr
     roll_rate = w1 + (w2 * sr + w3 * cr) * tp
