@@ -1,7 +1,7 @@
 """Speed and memory of sweeps (issue 11): prints figures, asserts nothing.
 
     .venv/bin/python benchmarks/bench_sweep.py [--only floor,study,profile,scaling,memory]
-        [--realisations 50] [--scaling-realisations 16] [--memory-realisations 10000]
+        [--realisations 50] [--scaling-realisations 360] [--memory-realisations 10000]
 
 - floor: this file's own compiled floor, a naive strapdown step (quaternion, velocity, position;
   numba) that draws its own noise (float32 normals in blocks, as the IMU model does), in one
@@ -16,7 +16,8 @@
   per realisation against the study's wall time x 2 cores (the rest is start-up, truth,
   assembly, imbalance and the machine's other load);
 - scaling: the same small sweep (600 s flights, 2 cases) on 1 and on 2 local workers: the
-  throughput ratio in the steady state (tasks finished per second over the second half of them);
+  throughput ratio in the steady state (realisations finished per second over the second half
+  of the tasks);
 - memory: ``qhil sweep`` of ``--memory-realisations`` realisations of a 600 s flight (2 cases) in
   a child process: peak resident memory of it and its workers together (sampled every 0.2 s)
   and the wall time.
@@ -146,6 +147,13 @@ def profile(everything: bool = False) -> float:
         dt = time.perf_counter() - t
         total += dt
         print(f"  classical IMU, {conv:>10} reading (once per realisation): {dt:6.2f} s")
+    t = time.perf_counter()
+    configs = {c.cold_atom for c in runs.values() if c.cold_atom is not None and c.navigator.calibration != "none"}
+    for cfg in configs:
+        flight.windows(cfg)
+    schedules = len({(c.frequency_hz, c.duty_cycle, c.offset_s, c.gyro_range, c.accel_range) for c in configs})
+    print(f"  true cold-atom windows, {schedules} schedules (once per schedule and worker): "
+          f"{time.perf_counter() - t:6.2f} s")
     mc.navigate(flight, next(iter(runs.values())), imus["density"], flight.alt_h, lambda: rngs)  # compile
     by_mode: dict = {}
     for case in runs.values():
@@ -166,8 +174,9 @@ def profile(everything: bool = False) -> float:
     return total
 
 
-def scaling(realisations: int) -> tuple[float, float]:
-    """Steady-state tasks per second on 1 and on 2 local workers for the same sweep."""
+def scaling(realisations: int) -> tuple[float, float, int]:
+    """Steady-state realisations per second on 1 and on 2 local workers for the same sweep, and
+    the realisations per task (:data:`hil.sweep_run.TASK_S`)."""
     text = ('[sweep]\nname = "scaling"\nrealisations = %d\nseed = 2\n[base]\nduration_s = 600.0\n'
             'navigator.mechanisation = "euler"\n[grid]\nnavigator.calibration = ["none", "both"]\n' % realisations)
     rates = []
@@ -175,13 +184,14 @@ def scaling(realisations: int) -> tuple[float, float]:
         p = Path(d) / "scaling.sweep.toml"
         p.write_text(text)
         sw = sweep.load(p)
+        per_task = max(len(t.rs) for t in sweep_run.plan(sw)[1])
         for w in (1, 2):
             stamps = []
             sweep_run.run(sw, Path(d) / f"w{w}", workers=w, progress=False,
                           on_task=lambda n: stamps.append(time.perf_counter()))
             half = len(stamps) // 2  # the second half: both workers started, the truth on each
-            rates.append((len(stamps) - 1 - half) / (stamps[-1] - stamps[half]))
-    return rates[0], rates[1]
+            rates.append((len(stamps) - 1 - half) * per_task / (stamps[-1] - stamps[half]))
+    return rates[0], rates[1], per_task
 
 
 def memory(realisations: int) -> tuple[float, float]:
@@ -229,7 +239,7 @@ def main() -> int:
     ap.add_argument("--only", default="floor,study,profile,scaling",
                     help="comma-separated sections: floor, study, profile, scaling, memory (default all but memory)")
     ap.add_argument("--realisations", type=int, default=50, help="realisations of the paper study (default 50)")
-    ap.add_argument("--scaling-realisations", type=int, default=40)
+    ap.add_argument("--scaling-realisations", type=int, default=360)
     ap.add_argument("--memory-realisations", type=int, default=10_000)
     ap.add_argument("--whole-file", action="store_true",
                     help="study: the whole paper-study file, its estimator cases too (default: the paper's "
@@ -264,9 +274,9 @@ def main() -> int:
                   f"{wall:6.1f} s: the remaining {wall - ideal:6.1f} s are start-up, the truth, assembly, "
                   "imbalance and the machine's other load")
     if "scaling" in only:
-        r1, r2 = scaling(args.scaling_realisations)
-        print(f"scaling ({args.scaling_realisations} realisations x 2 cases of a 600 s flight): "
-              f"{r1:5.2f} tasks/s on 1 worker, {r2:5.2f} on 2: {r2 / r1:4.2f}x (target 1.8x)")
+        r1, r2, k = scaling(args.scaling_realisations)
+        print(f"scaling ({args.scaling_realisations} realisations x 2 cases of a 600 s flight, {k} realisations "
+              f"per task): {r1:5.1f} realisations/s on 1 worker, {r2:5.1f} on 2: {r2 / r1:4.2f}x (target 1.8x)")
     if "memory" in only:
         gib, wall = memory(args.memory_realisations)
         print(f"memory: qhil sweep of {args.memory_realisations} realisations x 2 cases of a 600 s flight on 2 "

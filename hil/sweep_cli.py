@@ -117,7 +117,7 @@ def reproduce(args) -> int:
     flight.scenario = sw.cases[0].scenario
     d = flight.trajectory.state([0.0, flight.duration_s])
     dist = float(report.earth.horizontal_error(d["lat"][1], d["lon"][1], 0.0, d["lat"][0], d["lon"][0]))
-    runs = sum(len({mc.run_key(sw.cases[i].case) for i in t.cases}) for t in sweep_run.plan(sw)[1])
+    runs = sum(len({mc.run_key(sw.cases[i].case) for i in t.cases}) * len(t.rs) for t in sweep_run.plan(sw)[1])
     meta = {"command": "qhil " + " ".join(shlex.quote(a) for a in sys.argv[1:]), "realisations": sw.realisations,
             "seed": sw.seed, "duration_s": flight.duration_s, "distance_km": dist / 1e3,
             "route": sw.cases[0].scenario.route.path, "mechanisation": args.mechanisation,

@@ -1,12 +1,13 @@
 """Running a sweep: tasks on Dask (a local cluster or a scheduler), results on disk, resumable.
 
-The work is cut into tasks of one realisation r of a chunk of cases that fly the same truth
-(:func:`plan`); a task calls :func:`hil.montecarlo.realisation`, which draws realisation r's
-classical IMU once per grade and noise reading and navigates every distinct run once (common
-random numbers; uncalibrated cases share one run).  A task's result is a pure function of its
-cases, the seed and r, so where or in what order it ran cannot change it: a Dask scheduler only
-decides where.  The truth of each route (:class:`hil.flight.Flight`) is one Dask task, computed
-once, copied to every worker and recomputed by Dask only if every copy is lost.
+The work is cut into tasks of a chunk of cases that fly the same truth, for one realisation or,
+when the flights are short, a block of them (:func:`plan`, :data:`TASK_S`); for each realisation r
+a task calls :func:`hil.montecarlo.realisation`, which draws r's classical IMU once per grade and
+noise reading and navigates every distinct run once (common random numbers; uncalibrated cases
+share one run).  Each result is a pure function of its case, the seed and r, so where, in what
+order or in which task it ran cannot change it: a Dask scheduler only decides where.  The truth
+of each route (:class:`hil.flight.Flight`) is one Dask task, computed once, copied to every
+worker and recomputed by Dask only if every copy is lost.
 
 On disk, in ``DIR``:
 
@@ -47,6 +48,15 @@ CHUNK_RUNS = 24
 FLUSH_S = 5.0
 """Finished tasks are written to a part file at least this often (s): what a SIGKILL can lose
 (the environment variable QHIL_SWEEP_FLUSH_S overrides it; 0 = after every task)."""
+TASK_S = 0.5
+"""Work per task at least (s, estimated from the steps it navigates, :data:`STEP_S`): a task of
+short flights holds several realisations, so that the scheduler's and the driver's work per task
+stays small beside it (the environment variable QHIL_SWEEP_TASK_S overrides it; 0 = one
+realisation per task).  The estimate depends only on the sweep, so the same command (with more
+realisations too) plans the same tasks and resumes."""
+STEP_S = 250e-9
+"""A navigation step's cost for :data:`TASK_S`'s estimate (s; the calibrated runs' on this 2-core
+machine, rounded up)."""
 CURVE_BATCH_BYTES = 256 * 2 ** 20
 """Curves read back at once during the final assembly, at most."""
 COUNTERS = ("windows_applied_gyro", "windows_applied_accel", "windows_null_gyro", "windows_null_accel",
@@ -55,11 +65,21 @@ COUNTERS = ("windows_applied_gyro", "windows_applied_accel", "windows_null_gyro"
 
 @dataclass(frozen=True)
 class Task:
-    """Realisation ``r`` of the cases ``cases`` (indices into the sweep), flying the truth of ``group``."""
+    """Realisations ``rs`` of the cases ``cases`` (indices into the sweep), flying the truth of ``group``."""
     id: str
     group: int
     cases: tuple[int, ...]
-    r: int
+    rs: tuple[int, ...]
+
+
+def realisations_per_task(scenario: Scenario, runs: int) -> int:
+    """How many realisations one task of ``runs`` distinct navigation runs of ``scenario``'s flight
+    holds: enough for :data:`TASK_S` of estimated work, at most 64."""
+    target = float(os.environ.get("QHIL_SWEEP_TASK_S", TASK_S))
+    work = runs * scenario.duration_s * scenario.imu.rate_hz * STEP_S
+    if target <= 0.0 or work <= 0.0:
+        return 1
+    return int(min(64, max(1, np.ceil(target / work))))
 
 
 def flight_scenario(s: Scenario) -> Scenario:
@@ -78,16 +98,23 @@ def plan(sweep: Sweep, realisations: int | None = None) -> tuple[list[Scenario],
             flights.append(fs)
             members.append([])
         members[flights.index(fs)].append(i)
-    chunks = []  # (group, case indices)
+    chunks = []  # (group, case indices, realisations per task)
     for g, idx in enumerate(members):
         keys: dict = {}
         for i in idx:
             keys.setdefault(mc.run_key(sweep.cases[i].case), []).append(i)
         ordered = sorted(keys.items(), key=lambda kv: (kv[0][0].imu_grade, kv[0][0].noise_convention))
         for c in range(0, len(ordered), CHUNK_RUNS):
-            chunks.append((g, tuple(sorted(i for _, ii in ordered[c:c + CHUNK_RUNS] for i in ii))))
+            part = ordered[c:c + CHUNK_RUNS]
+            chunks.append((g, tuple(sorted(i for _, ii in part for i in ii)),
+                           realisations_per_task(sweep.cases[idx[0]].scenario, len(part))))
     n = sweep.realisations if realisations is None else realisations
-    tasks = [Task(f"g{g}c{c}r{r}", g, cases, r) for r in range(n) for c, (g, cases) in enumerate(chunks)]
+    tasks = []
+    for r0 in range(n):
+        for c, (g, cases, k) in enumerate(chunks):
+            if r0 % k == 0:  # blocks of k realisations from 0: the same blocks for any n
+                rs = tuple(range(r0, min(r0 + k, n)))
+                tasks.append(Task(f"g{g}c{c}r{r0}" + (f"-{rs[-1]}" if k > 1 else ""), g, cases, rs))
     return flights, tasks
 
 
@@ -96,9 +123,10 @@ def build_flight(fs: Scenario) -> Flight:
     return Flight(fs)
 
 
-def run_task(flight: Flight, cases: list, seed: int, r: int) -> list:
-    """One task: realisation ``r`` of ``cases`` (:class:`hil.montecarlo.Case`), tracks kept for r = 0."""
-    return mc.realisation(flight, cases, seed, r, track=(r == 0))
+def run_task(flight: Flight, cases: list, seed: int, rs: tuple[int, ...]) -> list:
+    """One task: realisations ``rs`` of ``cases`` (:class:`hil.montecarlo.Case`), tracks kept for
+    r = 0; one list of results (one per case) per realisation."""
+    return [mc.realisation(flight, cases, seed, r, track=(r == 0)) for r in rs]
 
 
 # -- the results on disk ---------------------------------------------------------------------------
@@ -194,9 +222,9 @@ class Store:
                 counts[tid] = counts.get(tid, 0) + 1
             for tid, n in counts.items():
                 t = self.tasks.get(tid)
-                if t is not None and n != len(t.cases):
-                    raise SweepError(f"{p}: task {tid} has {n} rows, expected {len(t.cases)}: corrupt results file; "
-                                     "delete it to run its realisations again")
+                if t is not None and n != len(t.cases) * len(t.rs):
+                    raise SweepError(f"{p}: task {tid} has {n} rows, expected {len(t.cases) * len(t.rs)}: corrupt "
+                                     "results file; delete it to run its realisations again")
                 self.done.add(tid)
             self._next = max(self._next, int(p.stem.split("-")[1]) + 1)
         self.existing = existing
@@ -208,13 +236,15 @@ class Store:
                                             "source": sweep.source, "cases": len(sweep.cases)}, indent=1))
 
     def add(self, task: Task, results: list) -> None:
-        """Record a finished task's results (one :class:`hil.montecarlo.RunResult` per case)."""
-        for i, res in zip(task.cases, results):
-            self._buffer.append({
-                "task": task.id, "case_index": i, "case": self.sweep.cases[i].name, "realisation": task.r,
-                "final": float(res.error[-1]), "max": float(res.error.max()), "counters": res.counters,
-                "curve": res.error, "t_ns": res.t_ns if task.r == 0 else None,
-                "track_lat": res.track_lat, "track_lon": res.track_lon})
+        """Record a finished task's results (per realisation, one :class:`hil.montecarlo.RunResult`
+        per case)."""
+        for r, per_case in zip(task.rs, results):
+            for i, res in zip(task.cases, per_case):
+                self._buffer.append({
+                    "task": task.id, "case_index": i, "case": self.sweep.cases[i].name, "realisation": r,
+                    "final": float(res.error[-1]), "max": float(res.error.max()), "counters": res.counters,
+                    "curve": res.error, "t_ns": res.t_ns if r == 0 else None,
+                    "track_lat": res.track_lat, "track_lon": res.track_lon})
         self.done.add(task.id)
         if time.monotonic() - self._last_flush >= float(os.environ.get("QHIL_SWEEP_FLUSH_S", FLUSH_S)):
             self.flush()
@@ -272,7 +302,7 @@ def run(sweep: Sweep, out: str | Path, scheduler: str | None = None, workers: in
     per_case = np.zeros(n_cases, np.int64)
     for t in tasks:
         if t.id in store.done:
-            per_case[list(t.cases)] += 1
+            per_case[list(t.cases)] += len(t.rs)
     if log and len(todo) < len(tasks):
         log(f"qhil sweep: {len(tasks) - len(todo)} of {len(tasks)} tasks already in {out / 'parts'}, "
             f"running the {len(todo)} missing")
@@ -323,7 +353,7 @@ def _execute(client, sweep, flights, todo, store, bar, per_case, stop_after, on_
         if t is None:
             return
         cases = [sweep.cases[i].case for i in t.cases]
-        fut = client.submit(run_task, flight_futures[t.group], cases, sweep.seed, t.r,
+        fut = client.submit(run_task, flight_futures[t.group], cases, sweep.seed, t.rs,
                             key=f"qhil-{tag}-{t.id}", pure=False)
         pending[fut.key] = t
         ac.add(fut)
@@ -337,8 +367,8 @@ def _execute(client, sweep, flights, todo, store, bar, per_case, stop_after, on_
         results = fut.result()
         fut.release()
         store.add(t, results)
-        per_case[list(t.cases)] += 1
-        bar.update(len(t.cases))
+        per_case[list(t.cases)] += len(t.rs)
+        bar.update(len(t.cases) * len(t.rs))
         bar.set_postfix_str(_postfix(per_case, reals), refresh=False)
         done += 1
         if on_task is not None:

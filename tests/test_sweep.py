@@ -178,7 +178,10 @@ def _tables(out):
             pq.read_table(out / "curves.parquet").to_pydict())
 
 
-def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, local_run):
+def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, local_run, monkeypatch):
+    # One realisation per task here (the fixture's run put each chunk's three in one task), so the
+    # sweep can stop with tasks left; the tables must equal the fixture's all the same.
+    monkeypatch.setenv("QHIL_SWEEP_TASK_S", "0")
     sw, out = local_run
     with pytest.raises(sweep_run.Interrupted):
         sweep_run.run(sw, tmp_path / "r", workers=2, progress=False, stop_after=2)
@@ -191,6 +194,26 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, local_run):
     ran.clear()
     sweep_run.run(sw, tmp_path / "r", workers=1, progress=False, on_task=ran.append)  # nothing left
     assert ran == [] and _tables(tmp_path / "r") == _tables(out)
+
+
+def test_blocks_of_realisations_resume_and_grow_to_the_same_table(tmp_path, local_run, monkeypatch):
+    # Short flights put several realisations in one task (sweep_run.TASK_S).  With the target set
+    # so that the 60 s chunk (3 runs x 60 s x 200 Hz x STEP_S = 9 ms) holds 2 and the 40 s chunk 3:
+    sw, out = local_run
+    monkeypatch.setenv("QHIL_SWEEP_TASK_S", "0.015")
+    tasks = sweep_run.plan(sw)[1]
+    assert sorted(len(t.rs) for t in tasks) == [1, 2, 3]
+    with pytest.raises(sweep_run.Interrupted):
+        sweep_run.run(sw, tmp_path / "b", workers=2, progress=False, stop_after=1)
+    ran = []
+    sweep_run.run(sw, tmp_path / "b", workers=2, progress=False, on_task=ran.append)
+    assert len(ran) == len(tasks) - 1 and _tables(tmp_path / "b") == _tables(out)
+    # more realisations: the blocks stay where they were ([0, 1], then [2, 3] where [2] was a
+    # block of its own), so the same directory grows to the table of a fresh 5-realisation run
+    more = small(tmp_path, realisations=5)
+    sweep_run.run(more, tmp_path / "b", workers=2, progress=False)
+    sweep_run.run(more, tmp_path / "fresh", workers=2, progress=False)
+    assert _tables(tmp_path / "b") == _tables(tmp_path / "fresh")
 
 
 def test_a_truncated_results_file_is_a_one_line_error_and_nothing_is_overwritten(tmp_path, local_run):
@@ -229,7 +252,7 @@ def test_sweep_file_round_trips_through_tomllib():
     assert tomllib.loads(text)["sweep"]["name"] == "paper-study"
 
 
-def test_qhil_sweep_killed_with_sigkill_resumes_with_the_same_command(tmp_path):
+def test_qhil_sweep_killed_with_sigkill_resumes_with_the_same_command(tmp_path, monkeypatch):
     import os
     import signal
     import subprocess
@@ -237,6 +260,7 @@ def test_qhil_sweep_killed_with_sigkill_resumes_with_the_same_command(tmp_path):
     import time
     from pathlib import Path
     root = Path(__file__).resolve().parents[1]
+    monkeypatch.setenv("QHIL_SWEEP_TASK_S", "0")  # one realisation per task (40), for the command too
     src = tmp_path / "kill.sweep.toml"
     src.write_text('[sweep]\nrealisations = 40\nseed = 4\n[base]\nduration_s = 120.0\n'
                    '[grid]\nnavigator.calibration = ["none", "both"]\n')
