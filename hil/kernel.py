@@ -19,9 +19,11 @@ using the samples, selected by bits of ``cal_mode``:
   estimate subtracted from every increment after the window (eqs. 12-13).
   With no process noise this is the minimum-variance estimate of a constant
   bias: the prior-weighted running mean of all samples so far.
-- WINDOW: the state is restored to the window's start and the window is
-  re-integrated with its own sample z subtracted, so the window's integral
-  equals the cold-atom one (the toolbox's ConceptQuantumFusion).
+- WINDOW: the window is integrated with its own sample z subtracted, so the
+  window's integral equals the cold-atom one (the toolbox's ConceptQuantumFusion:
+  integrate, restore the window's start, integrate again; the sample needs only
+  the raw increments, so :func:`run_block` takes it first and integrates once,
+  with the same result to the last bit).
 - RUNNING | WINDOW ("both"): re-integration inside windows, the running
   estimate in the dead time.
 - EKF | WINDOW ("ekf", and "bound" = the same told the true errors): the Kalman
@@ -416,8 +418,8 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
             last = -1
             k += 1
             continue
-        # The window [t0, t1] is complete (RUNNING mode): classical integral, bias sample, filter
-        # update, applied from the next increment on.
+        # The window [t0, t1] is complete (modes without re-integration): classical integral, bias
+        # sample, filter update, applied from the next increment on.
         t0, t1 = win_t0[k], win_t1[k]
         use[:] = 0.0
         _accumulate(zk, var_cls, calp, t0, t1, win_ts, imu_t, imu, first, i)
