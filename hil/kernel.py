@@ -247,18 +247,14 @@ def late_window_ok(mode, t0, t1, hist_t):
 
 
 @njit(cache=True, inline="always")
-def _window_end(imu_t, first, t_start, t1):
+def _window_end(imu_t, first, t1):
     """Index of the increment, from ``first`` on, that ends the window ending at ``t1`` (ns): the
-    first whose end reaches ``t1``, skipping those that do not advance the time (as the main loop
-    of :func:`run_block` does, from the state's time ``t_start``); -1 if the block ends first."""
-    ts = t_start
+    first whose end reaches ``t1`` (one that does not advance the time, which the main loop of
+    :func:`run_block` skips, ends before the state's time, so before ``t1``); -1 if the block
+    ends first."""
     for q in range(first, len(imu_t)):
-        te = imu_t[q]
-        if te <= ts:
-            continue
-        if te >= t1:
+        if imu_t[q] >= t1:
             return q
-        ts = te
     return -1
 
 
@@ -378,7 +374,7 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
             win_ts = t_start
             zk[:] = 0.0
             var_cls[:] = 0.0
-            last = _window_end(imu_t, first, t_start, win_t1[k]) if mode & WINDOW else -1
+            last = _window_end(imu_t, first, win_t1[k]) if mode & WINDOW else -1
             if last >= 0:
                 # The block holds the whole window: its bias sample and the filter update first.
                 t0, t1 = win_t0[k], win_t1[k]
