@@ -15,6 +15,7 @@ the sweep's tables, ``results.json``, the paper-style figures and ``REPORT.md`` 
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 import time
@@ -59,7 +60,8 @@ def _cmd_sweep(args) -> int:
         raise ValueError("--workers must be at least 1")
     sw = sweep.load(args.file, realisations=args.sweep_realisations)
     t0 = time.time()
-    where = scheduler or f"a local cluster of {args.workers or 'every core'} worker processes"
+    where = scheduler or (f"a local cluster of {args.workers} worker processes" if args.workers
+                          else f"a local cluster of one worker process per core ({os.cpu_count()})")
     print(f"qhil sweep: {sw.name}: {len(sw.cases)} cases x {sw.realisations} realisations on {where}",
           file=sys.stderr)
     res = sweep_run.run(sw, args.out, scheduler, args.workers, progress=not args.no_progress,
