@@ -289,6 +289,10 @@ class Navigator:
         hist_t, _ = self._history_arrays()
         return bool(kn.late_window_ok(int(self.calp[kn.P_MODE]), t0_ns, t1_ns, hist_t))
 
+    def pending_window_ends(self) -> list[int]:
+        """The end times (ns) of the cold-atom windows queued and not yet applied, in time order."""
+        return sorted(t1 for _, t1 in self._pending.windows)
+
     def advance(self, until_ns: int) -> Solutions:
         """Integrate every queued datum up to data time ``until_ns``; return the new solutions.
 

@@ -54,6 +54,34 @@ def _common(p: argparse.ArgumentParser, zenoh_default: str | None = DEFAULT_ZENO
     p.add_argument("--zenoh-allow-remote", action="store_true", help="allow a non-loopback Zenoh endpoint")
 
 
+def _base_id(text: str) -> int:
+    """``--base-id``: an 11-bit CAN identifier, a multiple of 0x10 (decimal or 0x hex), as
+    :meth:`protocols.imu_can.ImuCanIds.from_base` takes (not imported here: it needs numpy)."""
+    try:
+        value = int(text, 0)
+        if value % 0x10 or not 0 <= value <= 0x7F0:
+            raise ValueError(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an IMU base CAN identifier, a multiple of 0x10 in "
+                                         f"0x000..0x7F0 (e.g. 0x110), got {text!r}") from None
+    return value
+
+
+def _vehicles_option(p: argparse.ArgumentParser) -> None:
+    """``--vehicles N``: a fleet (run: fly them; record: record them), :func:`services.fleet.plan`."""
+    p.add_argument("--vehicles", type=int, default=1, metavar="N",
+                   help="a fleet of N aircraft on the same buses (services/fleet.py: vehicle i has the next vehicle "
+                        "id, seed, IMU base identifier (+0x10) and MAVLink system id after the first's; default 1)")
+
+
+def _base_id_option(p: argparse.ArgumentParser) -> None:
+    """``--base-id``: the IMU's base CAN identifier ``B`` (protocols/IMU_CAN_ICD.md; it owns ``B .. B + 15``)."""
+    from services.defaults import IMU_BASE_ID
+    p.add_argument("--base-id", type=_base_id, default=IMU_BASE_ID, metavar="B",
+                   help=f"the IMU's base CAN identifier, a multiple of 0x10 (default 0x{IMU_BASE_ID:03X}; "
+                        "frames at B..B+15, protocols/IMU_CAN_ICD.md)")
+
+
 def check_options(args) -> None:
     """Every numeric option's bounds, for whichever command was parsed (hil.validation; one line naming the
     option and the accepted range).  Called by :func:`services.cli.main` before the command starts; the
@@ -79,7 +107,7 @@ def check_options(args) -> None:
     for name, unit in (("tol_position", "m"), ("tol_velocity", "m/s"), ("tol_attitude", "rad")):
         if get(name) is not None:
             v.non_negative("--" + name.replace("_", "-"), get(name), unit)
-    for name in ("workers", "realisations"):
+    for name in ("workers", "realisations", "vehicles"):
         if get(name) is not None:
             v.integer("--" + name, get(name), 1)
     if get("system_id") is not None:

@@ -43,10 +43,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.command_common import (POLL_S, PROCESS_SPEED, _can_auth_option, _check_faults_for,
+from services.command_common import (POLL_S, PROCESS_SPEED, _base_id_option, _can_auth_option, _check_faults_for,
                                      _checkpoint_options, _common, _fault_options, _faults, _flight, _log_time,
                                      _options, _overwrite, _precheck_checkpoint, _rate, _scenario, _session,
-                                     _stop_event, _utc_ns, _without, _zenoh_listen, zenoh_endpoint)
+                                     _stop_event, _utc_ns, _vehicles_option, _without, _zenoh_listen,
+                                     zenoh_endpoint)
 from services.connections import DEFAULT_FOXGLOVE, DEFAULT_MAVLINK, DEFAULT_ZENOH
 from services.recording_commands import (_add_export_can, _add_export_mavlink, _add_record, _add_recover,
                                          _add_replay)
@@ -69,7 +70,7 @@ def _cmd_imu(args) -> int:
     with CanLink(args.can, fd=args.framing == "fd") as link:
         with _session(args, args.zenoh_listen) as session:
             emu = ImuEmulator(flight, options, link.bus, session, args.framing, faults=faults, link=link,
-                              can_auth_key=can_key)
+                              can_auth_key=can_key, base_id=args.base_id)
             sent = emu.run(stop)
     print(f"imu-emulator: sent {sent} samples ({args.framing}), send errors {emu.send_errors}, "
           f"link cycles {link.cycles}", file=sys.stderr)
@@ -137,8 +138,9 @@ def _cmd_navigator(args) -> int:
         mav = open_mavlink(args.mavlink, args.system_id, _component_id(args), args.mavlink_allow_remote) \
             if args.mavlink else None
         try:
-            nav = NavigatorService(scn, options, bus, session, mav, expect, args.rate, signing_key=key,
-                                   checkpoint=args.checkpoint, checkpoint_period_s=args.checkpoint_period,
+            nav = NavigatorService(scn, options, bus, session, mav, expect, args.rate, base_id=args.base_id,
+                                   signing_key=key, checkpoint=args.checkpoint,
+                                   checkpoint_period_s=args.checkpoint_period,
                                    can_auth_key=can_key, **out_opts)
             nav.run(stop)
         finally:
@@ -213,6 +215,7 @@ def _cmd_run(args) -> int:
     can_key = load_can_auth_key(args.can_auth_key)
     faults = _faults(args, scn)  # checked here, once, before anything starts
     _precheck_checkpoint(args, scn)
+    members = _fleet(args, options, foxglove)
     if args.can is not None:
         check_can_interface(args.can)  # before any service starts: a missing vcan0 is said at once
     out = Path(args.out)
@@ -224,12 +227,21 @@ def _cmd_run(args) -> int:
             print("qhil run: no MAVLink output (--mavlink '')", file=sys.stderr)
         pace = "as fast as it runs (lockstep)" if options.speed == LOCKSTEP else f"paced at {options.speed:g}x"
         print(f"qhil run: embedded pipeline (virtual CAN, in-process Zenoh), {flight.duration_s:.0f} s of "
-              f"{scn.name}, {pace}", file=sys.stderr)
+              f"{scn.name}, {pace}" + (f", {len(members)} vehicles" if len(members) > 1 else ""), file=sys.stderr)
+        if len(members) > 1:
+            results = pipeline.run_fleet(scn, options, members, args.mavlink, args.framing, args.rate, args.record,
+                                         stop, flight, faults, signing_key=key, overwrite=args.overwrite,
+                                         mavlink_out=_mavlink_out(args), can_auth_key=can_key, log_time=args.log_time)
+            print(pipeline.fleet_summary(flight, members, results, out))
+            if args.record:
+                print(f"  recorded every bus to {args.record} (replay one vehicle: qhil replay {args.record} "
+                      f"--vehicle {members[-1].vehicle})")
+            return 0
         result = pipeline.run_embedded(scn, options, args.mavlink, args.framing, args.rate, args.record, stop, flight,
                                        faults, checkpoint=args.checkpoint, signing_key=key, overwrite=args.overwrite,
                                        mavlink_out=_mavlink_out(args), foxglove=foxglove,
                                        foxglove_allow_remote=args.foxglove_allow_remote, can_auth_key=can_key,
-                                       log_time=args.log_time)
+                                       log_time=args.log_time, fleet=members)
     else:
         zenoh = args.zenoh or (None if args.zenoh_config else DEFAULT_ZENOH)
         print(f"qhil run: services as processes on {args.can}, Zenoh {zenoh or args.zenoh_config}", file=sys.stderr)
@@ -248,18 +260,39 @@ def _cmd_run(args) -> int:
                                         signing_key_file=args.mavlink_signing_key, zenoh_config=args.zenoh_config,
                                         fault_args=fault_args, overwrite=args.overwrite,
                                         navigator_args=_mavlink_out_args(args), can_auth_key_file=args.can_auth_key,
-                                        log_time=args.log_time)
+                                        log_time=args.log_time, fleet=members)
         finally:
             if close_view is not None:
                 close_view()
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
+        if len(members) > 1:
+            results = [pipeline.load_navigator_run(out / m.vehicle / "navigator.npz", scn, args.rate) for m in members]
+            print(pipeline.fleet_summary(flight, members, results, out))
+            if args.record:
+                print(f"  recorded every bus to {args.record}")
+            return 0
         result = pipeline.load_navigator_run(out / "navigator.npz", scn, args.rate)
     print(pipeline.summary(flight, result, out))
     if args.record:
         print(f"  recorded every bus to {args.record}")
     return 0
+
+
+def _fleet(args, options, foxglove) -> list:
+    """The vehicles of ``qhil run`` (:func:`services.fleet.plan`): one, or ``--vehicles N`` of them; the options
+    a fleet cannot take are refused here, in one line."""
+    from services import fleet
+    from services.connections import ConfigError
+    from services.defaults import MAVLINK_SYSTEM_ID
+    members = fleet.plan(args.vehicles, options.vehicle, options.seed, args.base_id,
+                         MAVLINK_SYSTEM_ID if args.system_id is None else args.system_id)
+    if len(members) > 1:
+        for option, given in (("--checkpoint", args.checkpoint), ("--foxglove", foxglove)):
+            if given:
+                raise ConfigError(f"{option} is for one vehicle; a fleet (--vehicles {len(members)}) runs without it")
+    return members
 
 
 def _cmd_view(args) -> int:
@@ -315,6 +348,10 @@ def _add_run(r: argparse.ArgumentParser) -> None:
     _can_auth_option(r)
     _mavlink_out_options(r)
     r.add_argument("--framing", choices=("fd", "classic"), default="fd", help="IMU CAN framing (default fd)")
+    _vehicles_option(r)
+    _base_id_option(r)
+    r.add_argument("--system-id", type=int, default=None,
+                   help="the (first) navigator's MAVLink system id (default 1)")
     _rate(r, "solution rate in Hz")
     r.add_argument("--record", default=None, help="record every bus to this MCAP file (a new file, or --overwrite)")
     _overwrite(r)
@@ -346,6 +383,7 @@ def _add_imu(i: argparse.ArgumentParser) -> None:
     _common(i)
     i.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     i.add_argument("--framing", choices=("fd", "classic"), default="fd")
+    _base_id_option(i)
     _can_auth_option(i)
     _zenoh_listen(i)
     _fault_options(i)
@@ -379,6 +417,7 @@ def _add_navigator(n: argparse.ArgumentParser) -> None:
     n.add_argument("--mavlink", default=None, help="MAVLink output, e.g. udpout:127.0.0.1:14550")
     n.add_argument("--mavlink-signing-key", default=None, help="file with the 32-byte MAVLink 2 signing key (hex or raw)")
     n.add_argument("--mavlink-allow-remote", action="store_true", help="allow a non-loopback MAVLink address")
+    _base_id_option(n)
     _can_auth_option(n)
     n.add_argument("--system-id", type=int, default=DEFAULT_SYSTEM_ID)
     n.add_argument("--component-id", type=int, default=None,

@@ -16,6 +16,9 @@ CHECKPOINT_PERIOD_S = 1.0
 MAVLINK_SYSTEM_ID = 1
 """The navigator's MAVLink system id (``--system-id``); :data:`protocols.mavlink_mapping.DEFAULT_SYSTEM_ID`,
 restated here because the mapping imports pymavlink (tests/test_cli.py holds them equal)."""
+IMU_BASE_ID = 0x100
+"""The IMU's base CAN identifier (``--base-id``); :data:`protocols.imu_can.DEFAULT_BASE_ID`, restated as above
+(the protocol module imports numpy)."""
 MAVLINK_COMPONENT_ID = 191
 """The navigator's MAVLink component id, MAV_COMP_ID_ONBOARD_COMPUTER (``--component-id``);
 :data:`protocols.mavlink_mapping.DEFAULT_COMPONENT_ID`, restated as above."""

@@ -140,11 +140,40 @@ class RejectCounter:
         pass
 
 
+def other_can_key(arbitration_id: int) -> str:
+    """The counter of a frame that is not this IMU's: ``other.can.0x110`` for an 11-bit identifier
+    (its 16-identifier block, the base identifier of the IMU that would own it,
+    protocols/IMU_CAN_ICD.md), ``other.can.extended`` for a 29-bit one."""
+    if 0 <= arbitration_id <= 0x7FF:
+        return f"{OTHER_CAN_PREFIX}0x{arbitration_id & 0x7F0:03X}"
+    return f"{OTHER_CAN_PREFIX}extended"
+
+
+def count_other_frames(counters: Counters, arbitration_ids: np.ndarray) -> None:
+    """Count many frames that are not this IMU's at once, as :func:`other_can_key` names them (replay)."""
+    arb = np.asarray(arbitration_ids, np.int64)
+    blocks, n = np.unique(arb[(arb >= 0) & (arb <= 0x7FF)] & 0x7F0, return_counts=True)
+    for b, k in zip(blocks.tolist(), n.tolist()):
+        counters.add(other_can_key(b), k)
+    extended = int((arb > 0x7FF).sum())
+    if extended:
+        counters.add(other_can_key(0x800), extended)
+
+
+OTHER_CAN_PREFIX = "other.can."
+"""Counters of CAN frames that are not this IMU's (:func:`other_can_key`): ignored, not rejected."""
+OTHER_ZENOH_PREFIX = "other.zenoh."
+"""Counters of another vehicle's cold-atom and altimeter samples seen on Zenoh (``other.zenoh.qhil2``):
+ignored, not rejected."""
+
+
 class CanImuDecoder:
     """IMU samples from received CAN frames (FD frame or the six classic frames), every failure
     counted through ``gate.reject`` by its :class:`protocols.errors.Reason` (``imu.rejected.crc``,
-    ``.length``, ``.incomplete``, ...); frames of other identifiers are ignored.  Used by the live
-    service's CAN reader and by replay, so both count a bad frame the same way.
+    ``.length``, ``.incomplete``, ...).  Frames of other identifiers (another vehicle's IMU on a shared
+    bus, other traffic) are ignored and, when ``gate`` has ``counters``, counted apart from rejections
+    by the 16-identifier block they fall in (:func:`other_can_key`: ``other.can.0x110``).  Used by the
+    live service's CAN reader and by replay, so both count a bad frame the same way.
 
     ``auth_key`` (:class:`protocols.imu_can_auth.CanAuthKey`): the authenticated profile
     (IMU_CAN_ICD.md section 6).  Every sample that passed its CRC is then returned as an
@@ -159,6 +188,8 @@ class CanImuDecoder:
         self.base_id, self.auth_id, self.key = base_id, ids.auth, auth_key
         self.reassembler = ClassicReassembler(base_id)
         self._pending: tuple | None = None  # keyed classic: (sample, its 41 bytes) awaiting its authenticator
+        self.own_ids = frozenset((self.fd_id, self.auth_id, *self.classic_ids))
+        self._counters = getattr(gate, "counters", None)
 
     def frame(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
         """One received frame: the :class:`protocols.imu_can.ImuSample` it completes, else None
@@ -181,6 +212,8 @@ class CanImuDecoder:
         if arbitration_id == self.auth_id:
             return self._auth_frame(bytes(data))
         if arbitration_id not in self.classic_ids:
+            if self._counters is not None:
+                self._counters.add(other_can_key(arbitration_id))
             return None
         if self.key is not None:
             return self._classic_keyed(arbitration_id, data)

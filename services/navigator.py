@@ -50,7 +50,7 @@ from protocols.errors import ProtocolError
 from protocols.nav_flags import NavFlags
 from hil import kernel as kn
 from services import checkpoint as ckpt
-from services.gate_io import CanImuDecoder
+from services.gate_io import OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX, CanImuDecoder
 from services.input_gate import InputGate
 from services.common import EMULATORS, PeerWatch, RunOptions, publish_json, zenoh_encoding
 from services.trace import LatencyTrace
@@ -81,6 +81,16 @@ PACE_SHORTFALL = 0.8
 """A paced run that has taken in less than this fraction of the data due by then says it cannot hold its speed."""
 QUEUE_BATCH = 4096
 """Inputs handled between two horizon checks: bounded, so the horizon (and a dropout's detection) keeps up at any speed."""
+ALL_VEHICLES_INPUT_KEYS = ("qhil/*/cold_atom/*", "qhil/*/altimeter")
+"""What the navigator subscribes to: every vehicle's cold-atom and altimeter samples
+(:meth:`NavigatorService._zenoh_router`)."""
+ALL_VEHICLES_HEALTH_KEY = "qhil/*/health/*"
+"""Every vehicle's services' liveliness tokens (what a navigator waiting in vain asks about)."""
+IDENTITY_HINT_S = 5.0
+"""Wall seconds after which a navigator that has had nothing of its own vehicle, but another vehicle's
+frames or samples, says so (:meth:`NavigatorService._identity_hint`)."""
+MAX_OTHER_VEHICLES = 64
+"""Other vehicles' names counted one by one on Zenoh (``other.zenoh.<vehicle>``); any further: ``other.zenoh.more``."""
 RESUME_GRACE_S = 5.0
 """Wall seconds a resumed navigator waits for its peers' tokens before counting an absent one as finished."""
 
@@ -138,6 +148,8 @@ class NavigatorService:
         self._next_status_ns = 0
         self._bias_t_ns = -1  # data time (ns) of the filter state last published on nav/bias
         self.flags = int(NavFlags.SOLUTION_VALID)
+        self._identity_said = False  # _identity_hint said its warning
+        self.epoch_wall_ns: int | None = None  # the run's start epoch (wall-clock ns of scenario time 0), once set
         self._auth_alarm_on = False  # IMU_AUTH_ALARM in the last solution emitted (a STATUSTEXT when it rises)
         self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
         self._init_checkpoint(checkpoint, checkpoint_period_s)
@@ -192,7 +204,7 @@ class NavigatorService:
 
     # -- inputs -----------------------------------------------------------
     def _can_reader(self, stop: threading.Event):
-        decode = self.decoder.frame
+        decode, own = self.decoder.frame, self.decoder.own_ids
         while not stop.is_set():
             try:
                 msg = self.bus.recv(0.05)
@@ -204,7 +216,8 @@ class NavigatorService:
                 continue
             if msg is None:
                 continue
-            self._last_can_rx = time.monotonic()
+            if msg.arbitration_id in own or msg.is_error_frame:  # another vehicle's frames do not keep a run alive
+                self._last_can_rx = time.monotonic()
             sample = decode(msg.arbitration_id, bytes(msg.data), msg.is_error_frame)
             if sample is None:
                 continue
@@ -221,6 +234,30 @@ class NavigatorService:
                 return
             self._peer_rx_wall[_PEER_OF_STREAM[stream]] = time.monotonic()
             self.queue.put((stream, msg))
+        return cb
+
+    def _zenoh_router(self):
+        """One callback for every vehicle's cold-atom and altimeter keys: this vehicle's samples go to
+        their stream's decoder (:meth:`_on_zenoh`); another vehicle's are ignored and counted apart from
+        rejections, ``other.zenoh.<vehicle>`` (at most :data:`MAX_OTHER_VEHICLES` names, then
+        ``other.zenoh.more``), so a navigator given the wrong ``--vehicle`` can say what it does see."""
+        k = self.keys
+        routes = {k.cold_atom_gyro: self._on_zenoh("cold_atom_gyro", zm.ColdAtomMeasurement),
+                  k.cold_atom_accel: self._on_zenoh("cold_atom_accel", zm.ColdAtomMeasurement),
+                  k.altimeter: self._on_zenoh("altimeter", zm.AltimeterSample)}
+        own, seen = f"qhil/{k.vehicle}/", set()
+
+        def cb(sample):
+            key = str(sample.key_expr)
+            route = routes.get(key)
+            if route is not None:
+                route(sample)
+            elif not key.startswith(own):
+                name = key.split("/", 2)[1]
+                if name not in seen and len(seen) >= MAX_OTHER_VEHICLES:
+                    name = "more"
+                seen.add(name)
+                self.counters.add(OTHER_ZENOH_PREFIX + name)
         return cb
 
     def _bus_error(self, detail: str) -> None:
@@ -345,6 +382,20 @@ class NavigatorService:
             f |= NavFlags.ALTIMETER_OK
         return f
 
+    def _advance(self, h: int) -> None:
+        """The core up to the horizon ``h`` (ns), and out with the solutions, in pieces that end just before
+        each queued window's end: the reported accuracy of a solution comes from the calibration filter's
+        covariance as it stands once the piece is integrated, and within a piece it is the one in force at
+        every solution's time (it changes only at a window's end).  So the accuracy, like the solution, depends
+        on the data alone, not on how far the navigator lagged its inputs; the solutions are the same whatever
+        the pieces (a batch run gives them to the last bit)."""
+        for t1 in self.nav.pending_window_ends():
+            if t1 - 1 >= h:
+                break
+            if t1 - 1 > self.nav.t_ns:
+                self._emit(self.nav.advance(t1 - 1))
+        self._emit(self.nav.advance(h))
+
     def _emit(self, sol: Solutions) -> None:
         if not len(sol.t_ns):
             return
@@ -417,9 +468,8 @@ class NavigatorService:
 
     # -- the loop ---------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
-        subs = [self.session.declare_subscriber(self.keys.cold_atom_gyro, self._on_zenoh("cold_atom_gyro", zm.ColdAtomMeasurement)),
-                self.session.declare_subscriber(self.keys.cold_atom_accel, self._on_zenoh("cold_atom_accel", zm.ColdAtomMeasurement)),
-                self.session.declare_subscriber(self.keys.altimeter, self._on_zenoh("altimeter", zm.AltimeterSample))]
+        route = self._zenoh_router()
+        subs = [self.session.declare_subscriber(key, route) for key in ALL_VEHICLES_INPUT_KEYS]
         watch = PeerWatch(self.session, self.options.vehicle)
         token = self.session.liveliness().declare_token(self.keys.health(self.name))
         reader_stop = threading.Event()
@@ -429,12 +479,17 @@ class NavigatorService:
             if self.resumed_epoch is not None:  # the emulators run on: keep their epoch, do not wait for them
                 start_doc = dict(self.resumed_epoch)
             else:
+                t_hint = time.monotonic()
                 while not stop.is_set() and not watch.all_alive(self.expect):
                     stop.wait(0.02)
+                    if not watch.alive & set(self.expect) and time.monotonic() - t_hint > IDENTITY_HINT_S:
+                        self._identity_hint(waiting=True)  # none of ours: another vehicle's, perhaps
+                        t_hint = time.monotonic()
                 issued = time.time_ns()
                 start_doc = {"epoch_wall_ns": issued + EPOCH_LEAD_NS, "speed": self.options.speed,
                              "issued_wall_ns": issued}
             publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
+            self.epoch_wall_ns = int(start_doc["epoch_wall_ns"])
             if self.gps_time_origin_ns is None:  # GPS_INPUT's time: the run's epoch (UTC of scenario time 0)
                 self.gps_time_origin_ns = int(start_doc["epoch_wall_ns"])
             last_start = time.monotonic()
@@ -451,11 +506,13 @@ class NavigatorService:
                         self._handle(*self.queue.get_nowait())
                 except queue.Empty:
                     pass
-                self._emit(self.nav.advance(self.horizon(watch)))
+                self._advance(self.horizon(watch))
                 if not pace_checked and time.time_ns() - start_doc["epoch_wall_ns"] > PACE_CHECK_NS:
                     pace_checked = True
                     self._check_pace(start_doc)
                 if time.monotonic() - last_start > START_REPUBLISH_S:
+                    if time.monotonic() - t_resume > IDENTITY_HINT_S:
+                        self._identity_hint()
                     publish_json(self.session, zm.key_clock_start(self.options.vehicle), start_doc)
                     last_start = time.monotonic()
                 if time.monotonic() - last_ckpt >= self.checkpoint_period_s:
@@ -471,7 +528,7 @@ class NavigatorService:
             done = watch.finished(self.expect)
             if not done:  # stopped mid-run: resumable from before the final advance, as the stream left it
                 self.save_checkpoint(start_doc)
-            self._emit(self.nav.advance(self.horizon(watch, final=True)))
+            self._advance(self.horizon(watch, final=True))
             if self.solutions:
                 t_last = int(self.solutions[-1].t_ns[-1])
                 self._status(t_last, self._solution_flags())
@@ -486,6 +543,39 @@ class NavigatorService:
                 s.undeclare()
             if self.trace is not None:
                 self.trace.save()
+
+    def _identity_hint(self, waiting: bool = False) -> None:
+        """Say once, as a warning and in the status text, when nothing of this vehicle has come but another
+        vehicle's has: a navigator given the wrong ``--base-id`` or ``--vehicle``.  While ``waiting`` for its
+        emulators (none alive): the other vehicles whose services are alive on Zenoh (their liveliness tokens);
+        running: other IMUs' frames and other vehicles' samples (``other.can.*``, ``other.zenoh.*``)."""
+        if self._identity_said:
+            return
+        c = self.counters.snapshot()
+        own = [c.get(zm.counter_key(s, "received")) for s in ("imu", *_PEER_OF_STREAM)]
+        if all(own):
+            self._identity_said = True  # every stream of its own has come: nothing to say
+            return
+        hints = []
+        if waiting:
+            replies = self.session.liveliness().get(ALL_VEHICLES_HEALTH_KEY, timeout=0.5)
+            others = {str(r.ok.key_expr).split("/")[1] for r in replies if r.ok is not None} - {self.options.vehicle}
+            if others:
+                hints.append(f"waiting for the emulators of {self.options.vehicle}, none alive; services of other "
+                             f"vehicles are alive ({', '.join(sorted(others))}): is --vehicle right?")
+        other = {k[len(OTHER_CAN_PREFIX):]: n for k, n in c.items() if k.startswith(OTHER_CAN_PREFIX) and n}
+        if not waiting and other and not (c.get("imu.received") or c.get("imu.rejected")):
+            hints.append(f"no IMU frames at base 0x{self.decoder.base_id:03X}, but frames of other IMUs ("
+                         + ", ".join(f"{b}: {n}" for b, n in sorted(other.items())) + "): is --base-id right?")
+        other = {k[len(OTHER_ZENOH_PREFIX):]: n for k, n in c.items() if k.startswith(OTHER_ZENOH_PREFIX) and n}
+        if not waiting and other and not any(own[1:]):
+            hints.append(f"no cold-atom or altimeter samples of {self.options.vehicle}, but samples of other vehicles ("
+                         + ", ".join(f"{v}: {n}" for v, n in sorted(other.items())) + "): is --vehicle right?")
+        if hints:
+            self._identity_said = True
+            text = "; ".join(hints)
+            log.warning("%s", text)
+            self._status_text = self._status_text or text
 
     def _check_pace(self, start_doc: dict) -> None:
         """Early in a paced run: say at once if this machine cannot hold the speed asked for."""

@@ -13,6 +13,7 @@ calibration, and writes a plot (and, with ``--record``, an MCAP recording).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -70,7 +71,8 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
                  signing_key: bytes | None = None, overwrite: bool = False,
                  mavlink_out: dict | None = None, foxglove: tuple[str, int] | None = None,
                  foxglove_allow_remote: bool = False, can_auth_key: bytes | None = None,
-                 log_time: str = "scenario", can_channel: str | None = None) -> RunResult:
+                 log_time: str = "scenario", can_channel: str | None = None,
+                 fleet: list | None = None) -> RunResult:
     """All services in this process over the virtual CAN bus and an in-process Zenoh session.
 
     ``record``: an MCAP file to record every bus into (:class:`services.recorder.Recorder`;
@@ -88,42 +90,87 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
     ``log_time``: the recording's MCAP log time, "scenario" or "receipt" (:mod:`services.recording`).
     ``can_channel``: the python-can virtual bus, ``virtual:NAME`` (default: a name of this run's own); another
     node opened on it in this process (a test's hostile node) is on the run's CAN bus.
+    ``fleet``: one :class:`services.fleet.FleetMember` (its vehicle id, seed, IMU base identifier and MAVLink
+    system id in place of ``options``'s vehicle and seed and the defaults); several: :func:`run_fleet`.
     """
+    return _run_embedded(scenario, options, fleet or [_member(options)], mavlink, framing, rate_hz, record,
+                         stop, flight, faults, checkpoint, signing_key, overwrite, mavlink_out, foxglove,
+                         foxglove_allow_remote, can_auth_key, log_time, can_channel)[0]
+
+
+def run_fleet(scenario: Scenario, options: RunOptions, fleet: list, mavlink: str | None, framing: str = "fd",
+              rate_hz: float = DEFAULT_RATE_HZ, record: str | None = None, stop: threading.Event | None = None,
+              flight: Flight | None = None, faults=None, signing_key: bytes | None = None,
+              overwrite: bool = False, mavlink_out: dict | None = None, can_auth_key: bytes | None = None,
+              log_time: str = "scenario", can_channel: str | None = None, started=None) -> list[RunResult]:
+    """A fleet (:mod:`services.fleet`) in this process: every vehicle's IMU on one virtual CAN bus, its
+    cold-atom sensor and altimeter on one in-process Zenoh session, its own navigator (one thread each)
+    sending MAVLink as its own system id to ``mavlink``; one recording of them all.  The options are those
+    of :func:`run_embedded`, for every vehicle alike; the results are in the fleet's order.  ``started``: called
+    with the list of navigator services (:class:`services.navigator.NavigatorService`, in the fleet's order)
+    before they run, for a watcher (``benchmarks/bench_fleet.py``)."""
+    return _run_embedded(scenario, options, list(fleet), mavlink, framing, rate_hz, record, stop, flight, faults,
+                         None, signing_key, overwrite, mavlink_out, None, False, can_auth_key, log_time, can_channel,
+                         started)
+
+
+def _member(options: RunOptions):
+    from services.fleet import FleetMember
+    return FleetMember(options.vehicle, options.seed)
+
+
+def _run_embedded(scenario, options, members, mavlink, framing, rate_hz, record, stop, flight, faults, checkpoint,
+                  signing_key, overwrite, mavlink_out, foxglove, foxglove_allow_remote, can_auth_key, log_time,
+                  can_channel, started=None) -> list[RunResult]:
+    """:func:`run_embedded` and :func:`run_fleet`: one :class:`RunResult` a member of ``members``."""
     from services.connections import CanLink, open_can, open_mavlink, open_zenoh
     from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
     from services.faults import FaultConfig
-    faults = faults or FaultConfig()
-    fault_meta = {**faults.as_dict(), "seed": options.seed}
+    from services.fleet import fleet_metadata
     from services.navigator import NavigatorService
+    from services.recording import mavlink_topic
+    faults = faults or FaultConfig()
+    fault_meta = {**faults.as_dict(), "seed": members[0].seed}
     stop = stop or threading.Event()
     flight = flight or Flight(scenario, options.duration_s)
     channel = can_channel or f"virtual:qhil-{os.getpid()}-{id(stop)}"
+    vehicles = [m.vehicle for m in members]
     t_start = time.monotonic()
-    with open_zenoh(None, True) as session, CanLink(channel) as link_tx, open_can(channel) as bus_rx:
+    with open_zenoh(None, True) as session, CanLink(channel) as link_tx, contextlib.ExitStack() as buses:
         mavlink_out = dict(mavlink_out or {})
         from protocols.mavlink_mapping import VEHICLE_COMPONENT_ID
         component = VEHICLE_COMPONENT_ID if mavlink_out.get("mavlink_vehicle") else DEFAULT_COMPONENT_ID
-        mav = open_mavlink(mavlink, DEFAULT_SYSTEM_ID, component) if mavlink else None
+        mavs = [open_mavlink(mavlink, m.system_id, component) if mavlink else None for m in members]
         recorder = None
         if record:
             from services.recorder import Recorder
             rec_bus = open_can(channel)
-            recorder = Recorder(record, session, [("virtual", rec_bus)], options, scenario, overwrite=overwrite,
-                                log_time=log_time,
-                                metadata={"mode": "embedded", "framing": framing, "rate_hz": rate_hz,
-                                          "expect": list(EMULATORS), "faults": fault_meta})
+            meta = {"mode": "embedded", "framing": framing, "rate_hz": rate_hz, "expect": list(EMULATORS),
+                    "faults": fault_meta}
+            if len(members) > 1 or members[0].base_id != _member(options).base_id \
+                    or members[0].system_id != _member(options).system_id:
+                meta["fleet"] = fleet_metadata(members)
+            recorder = Recorder(record, session, [("virtual", rec_bus)],
+                                dataclasses.replace(options, vehicle=members[0].vehicle, seed=members[0].seed),
+                                scenario, overwrite=overwrite, log_time=log_time, metadata=meta,
+                                fleet={m.vehicle: m.base_id for m in members})
             recorder.start()
-            if mav is not None:
-                recorder.tap_mavlink(mav)
-        emulators = [ImuEmulator(flight, options, link_tx.bus, session, framing, faults=faults, link=link_tx,
-                                 can_auth_key=can_auth_key),
-                     ColdAtomEmulator(flight, options, session, faults),
-                     AltimeterEmulator(flight, options, session)]
-        nav = NavigatorService(scenario, options, bus_rx, session, mav, EMULATORS, rate_hz, checkpoint=checkpoint,
-                               signing_key=signing_key, can_auth_key=can_auth_key, **mavlink_out)
-        if options.speed == LOCKSTEP:  # the emulators send as fast as the navigator and the recorder take it
+            for m, mav in zip(members, mavs):
+                if mav is not None:
+                    recorder.tap_mavlink(mav, mavlink_topic(m.vehicle, vehicles))
+        emulators, navs = [], []
+        for m, mav in zip(members, mavs):
+            opts = dataclasses.replace(options, vehicle=m.vehicle, seed=m.seed)
+            emulators += [ImuEmulator(flight, opts, link_tx.bus, session, framing, faults=faults, link=link_tx,
+                                      can_auth_key=can_auth_key, base_id=m.base_id),
+                          ColdAtomEmulator(flight, opts, session, faults),
+                          AltimeterEmulator(flight, opts, session)]
+            navs.append(NavigatorService(scenario, opts, buses.enter_context(open_can(channel)), session, mav,
+                                         EMULATORS, rate_hz, base_id=m.base_id, checkpoint=checkpoint,
+                                         signing_key=signing_key, can_auth_key=can_auth_key, **mavlink_out))
+        if options.speed == LOCKSTEP:  # the emulators send as fast as the navigators and the recorder take it
             def backlog() -> int:
-                return nav.backlog() + (rec_bus.queue.qsize() if recorder is not None else 0)
+                return sum(n.backlog() for n in navs) + (rec_bus.queue.qsize() if recorder is not None else 0)
             for e in emulators:
                 e.backlog = backlog
         view = None
@@ -132,27 +179,40 @@ def run_embedded(scenario: Scenario, options: RunOptions, mavlink: str | None, f
             view = FoxgloveView(session, options.vehicle, *foxglove, allow_remote=foxglove_allow_remote,
                                 buses=[("virtual", open_can(channel))], imu_rate_hz=scenario.imu.rate_hz)
             print(f"qhil run: Foxglove live view on ws://{foxglove[0]}:{view.port}", file=sys.stderr, flush=True)
-        threads = [threading.Thread(target=e.run, args=(stop,), name=e.name, daemon=True) for e in emulators]
-        for t in threads:
+        threads = [threading.Thread(target=e.run, args=(stop,), name=f"{e.name}-{e.options.vehicle}", daemon=True)
+                   for e in emulators]
+        nav_threads = [threading.Thread(target=n.run, args=(stop,), name=f"navigator-{n.options.vehicle}",
+                                        daemon=True) for n in navs[1:]]
+        if started is not None:
+            started(list(navs))
+        for t in threads + nav_threads:
             t.start()
         try:
-            nav.run(stop)
+            navs[0].run(stop)
+            for t in nav_threads:
+                t.join()
         finally:
             stop.set()
-            for t in threads:
+            for t in threads + nav_threads:
                 t.join(THREAD_JOIN_S)
             if view is not None:
                 view.close()
-            for e in emulators[1:]:
-                e.close()
+            for e in emulators:
+                if not isinstance(e, ImuEmulator):
+                    e.close()
             if recorder is not None:
                 recorder.stop()
-            if mav is not None:
-                mav.close()
-    imu_t, imu = nav.received_imu()
-    unc = uncalibrated_replay(scenario, nav.initial, imu_t, imu, nav.alt_log, rate_hz)
-    return RunResult(nav.all_solutions(), unc, nav.counters.snapshot(), nav.nav.counters, time.monotonic() - t_start,
-                     {"navigator": nav, **{e.name: e for e in emulators}})
+            for mav in mavs:
+                if mav is not None:
+                    mav.close()
+    wall = time.monotonic() - t_start
+    out = []
+    for i, nav in enumerate(navs):
+        imu_t, imu = nav.received_imu()
+        unc = uncalibrated_replay(scenario, nav.initial, imu_t, imu, nav.alt_log, rate_hz)
+        out.append(RunResult(nav.all_solutions(), unc, nav.counters.snapshot(), nav.nav.counters, wall,
+                             {"navigator": nav, **{e.name: e for e in emulators[3 * i:3 * i + 3]}}))
+    return out
 
 
 def _forward(stream) -> None:
@@ -167,7 +227,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                   signing_key_file: str | None = None, zenoh_config: str | None = None,
                   fault_args: list[str] | None = None, overwrite: bool = False,
                   navigator_args: list[str] | None = None, can_auth_key_file: str | None = None,
-                  log_time: str = "scenario") -> int:
+                  log_time: str = "scenario", fleet: list | None = None) -> int:
     """Start each service as its own ``qhil`` process and wait for them; returns the worst exit code.
 
     Without ``zenoh_config`` a ``qhil router`` process listens on ``zenoh`` first and every
@@ -176,36 +236,52 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
     as the file says, to a router started beforehand (``qhil router --zenoh-config ...``).
     ``signing_key_file``: passed to the navigator as ``--mavlink-signing-key``; ``fault_args``
     (``--fault``/``--faults`` options) to the IMU and cold-atom emulators; ``can_auth_key_file``: to the IMU
-    emulator and the navigator as ``--can-auth-key``."""
+    emulator and the navigator as ``--can-auth-key``.
+
+    ``fleet``: the vehicles (:class:`services.fleet.FleetMember`, default the one of ``options``): four
+    services each (``--vehicle``, ``--seed``, ``--base-id``, the navigator's ``--system-id``), a navigator's
+    saved run in ``out_dir`` (one vehicle) or ``out_dir/<vehicle>`` (a fleet), one recorder for them all."""
     exe = [sys.executable, "-m", "services.cli"]
-    common = ["--vehicle", options.vehicle, "--speed", str(options.speed), "--seed", str(options.seed)]
-    common += ["--zenoh", zenoh] if zenoh else []
-    common += ["--zenoh-config", zenoh_config] if zenoh_config else []
+    members = list(fleet or [_member(options)])
+    shared = ["--speed", str(options.speed)]
+    shared += ["--zenoh", zenoh] if zenoh else []
+    shared += ["--zenoh-config", zenoh_config] if zenoh_config else []
     if options.duration_s:
-        common += ["--duration", str(options.duration_s)]
+        shared += ["--duration", str(options.duration_s)]
     if scenario_path:
-        common += ["--scenario", scenario_path]
+        shared += ["--scenario", scenario_path]
     faults = list(fault_args or [])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    nav_cmd = exe + ["navigator", "--can", can, "--rate", str(rate_hz), "--out", str(out_dir)] + common
-    if checkpoint:
-        nav_cmd += ["--checkpoint", checkpoint]
     can_auth = ["--can-auth-key", can_auth_key_file] if can_auth_key_file else []
-    nav_cmd += can_auth
-    nav_cmd += list(navigator_args or [])  # the navigator's own options (MAVLink output: --gps-input, ...)
-    if mavlink:
-        nav_cmd += ["--mavlink", mavlink]
-        if signing_key_file:
-            nav_cmd += ["--mavlink-signing-key", signing_key_file]
-    router = None if zenoh_config else exe + ["router", "--zenoh", zenoh or DEFAULT_ZENOH]
-    cmds = [nav_cmd,
-            exe + ["imu", "--can", can, "--framing", framing] + common + faults + can_auth,
-            exe + ["cold-atom"] + common + faults,
-            exe + ["altimeter"] + common]
+    cmds, names = [], []
+    for m in members:
+        common = ["--vehicle", m.vehicle, "--seed", str(m.seed)] + shared
+        nav_out = out_dir if len(members) == 1 else out_dir / m.vehicle
+        nav_out.mkdir(parents=True, exist_ok=True)
+        imu_id = ["--base-id", str(m.base_id)]
+        nav_cmd = (exe + ["navigator", "--can", can, "--rate", str(rate_hz), "--out", str(nav_out)] + common
+                   + can_auth + imu_id + ["--system-id", str(m.system_id)])
+        if checkpoint:
+            nav_cmd += ["--checkpoint", checkpoint]
+        nav_cmd += list(navigator_args or [])  # the navigator's own options (MAVLink output: --gps-input, ...)
+        if mavlink:
+            nav_cmd += ["--mavlink", mavlink]
+            if signing_key_file:
+                nav_cmd += ["--mavlink-signing-key", signing_key_file]
+        cmds += [nav_cmd,
+                 exe + ["imu", "--can", can, "--framing", framing] + common + faults + can_auth + imu_id,
+                 exe + ["cold-atom"] + common + faults,
+                 exe + ["altimeter"] + common]
+        tag = "" if len(members) == 1 else f" ({m.vehicle})"
+        names += [f"{n}{tag}" for n in ("navigator", "imu", "cold-atom", "altimeter")]
+    n_main = len(cmds)
     if record:
+        first = members[0]
         cmds.append(exe + ["record", record, "--can", can, "--rate", str(rate_hz), "--until-done",
-                           "--log-time", log_time] + common + faults
+                           "--log-time", log_time, "--vehicle", first.vehicle, "--seed", str(first.seed),
+                           "--base-id", str(first.base_id), "--vehicles", str(len(members))] + shared + faults
                     + (["--overwrite"] if overwrite else []))
+        names.append("record")
+    router = None if zenoh_config else exe + ["router", "--zenoh", zenoh or DEFAULT_ZENOH]
     procs, services = [], []
     try:
         if router is not None:
@@ -219,7 +295,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             services.append(subprocess.Popen(c))
             procs.append(services[-1])
         signalled = False
-        while any(p.poll() is None for p in services[:4]):
+        while any(p.poll() is None for p in services[:n_main]):
             failed = any(p.poll() for p in services)  # a service that failed (exit != 0) ends the run
             if ((stop is not None and stop.is_set()) or failed) and not signalled:  # once: each stops cleanly
                 signalled = True
@@ -227,16 +303,16 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                     if p.poll() is None:
                         p.send_signal(signal.SIGINT)
             time.sleep(POLL_S)
-        for p in services[4:]:  # the recorder stops by itself once every emulator is done
+        for p in services[n_main:]:  # the recorder stops by itself once every emulator is done
             try:
                 p.wait(RECORDER_WAIT_S)
             except subprocess.TimeoutExpired:
                 p.send_signal(signal.SIGINT)
                 p.wait(RECORDER_WAIT_S)
-        for p, name in zip(services, ("navigator", "imu", "cold-atom", "altimeter", "record")):
+        for p, name in zip(services, names):
             if p.returncode:
                 print(f"qhil run: qhil {name} exited with code {p.returncode}", file=sys.stderr)
-        return max(p.returncode for p in services[:4])
+        return max(p.returncode for p in services[:n_main])
     finally:
         for p in reversed(procs):  # the router last: the others close their sessions first
             if p.poll() is None:
@@ -324,3 +400,46 @@ def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
     write_atomic(out_dir / "run_solutions.npz", npz.getvalue())
     lines.append(f"  wrote {out_dir / 'run_error.png'} and {out_dir / 'run_solutions.npz'}")
     return "\n".join(lines)
+
+
+def fleet_summary(flight: Flight, members: list, results: list[RunResult], out_dir: Path) -> str:
+    """A fleet's result (:func:`run_fleet`): a line a vehicle (its identities, its navigator's inputs, the
+    other vehicles' frames and samples it ignored, its error uncalibrated and calibrated at the end) and
+    one plot of every vehicle's calibrated error (``fleet_error.png``) in ``out_dir``."""
+    from services.gate_io import OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX
+    t_end = max((r.calibrated.t_ns[-1] * 1e-9 for r in results if len(r.calibrated.t_ns)), default=0.0)
+    wall = results[0].wall_s
+    pace = f" in {wall:.1f} s wall ({t_end / max(wall, 1e-9):.0f}x real time)" if np.isfinite(wall) else ""
+    lines = [f"qhil run: {len(members)} vehicles, {t_end:.0f} s of flight{pace}",
+             "  vehicle   base  sysid  IMU recv  rej  lost  other CAN  other Zenoh  "
+             "uncalibrated (m)  calibrated (m)"]
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for m, r in zip(members, results):
+        c = r.counters
+        other_can = sum(n for k, n in c.items() if k.startswith(OTHER_CAN_PREFIX))
+        other_z = sum(n for k, n in c.items() if k.startswith(OTHER_ZENOH_PREFIX))
+        if len(r.calibrated.t_ns):
+            e_cal, e_unc = horizontal_errors(flight, r.calibrated), horizontal_errors(flight, r.uncalibrated)
+            errs = f"{e_unc[-1]:16.1f}  {e_cal[-1]:14.1f}"
+            ax.plot(r.calibrated.t_ns / 60e9, e_cal, label=f"{m.vehicle} (seed {m.seed})")
+        else:
+            errs = f"{'-':>16}  {'-':>14}"
+        lines.append(f"  {m.vehicle:<8} 0x{m.base_id:03X}  {m.system_id:5d}  {c.get('imu.received', 0):8d} "
+                     f"{c.get('imu.rejected', 0):4d} {c.get('imu.lost', 0):5d} {other_can:10d} {other_z:12d}  {errs}")
+    ax.set_xlabel("time (min)")
+    ax.set_ylabel("horizontal error, calibrated online (m)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    from services.checkpoint import write_atomic
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
+    plt.close(fig)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_atomic(out_dir / "fleet_error.png", png.getvalue())
+    lines.append(f"  wrote {out_dir / 'fleet_error.png'}")
+    return "\n".join(lines)
+

@@ -25,7 +25,7 @@ from hil.scenario import Scenario, parse
 from protocols import imu_can, imu_can_auth, mcap_schemas as ms
 from protocols.errors import ProtocolError
 from services import can_scan
-from services.gate_io import CanImuDecoder, Collector
+from services.gate_io import OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX, CanImuDecoder, Collector, count_other_frames
 from services.input_gate import InputGate
 from services.recording import Recording, json_field, qhil_metadata
 
@@ -39,22 +39,32 @@ MALFORMED = "recording.malformed"
 @dataclass(frozen=True)
 class RunInfo:
     """The run a recording came from: scenario, solution rate (Hz), flight duration (s or None),
-    the emulators the navigator expected, the vehicle id."""
+    the emulators the navigator expected, the vehicle id, its IMU's CAN base identifier, and the vehicle
+    ids of every vehicle the recording holds (a fleet's: :mod:`services.fleet`)."""
     scenario: Scenario
     rate_hz: float
     duration_s: float | None
     expect: tuple[str, ...]
     vehicle: str
+    base_id: int = imu_can.DEFAULT_BASE_ID
+    fleet: tuple[str, ...] = ()
 
 
-def run_info(rec: Recording) -> RunInfo:
+def run_info(rec: Recording, vehicle: str | None = None) -> RunInfo:
+    """The run of ``vehicle`` (a fleet's recording; None: its first vehicle, the only one of most).
+
+    Raises:
+        ValueError: no scenario metadata, or no such vehicle (the message lists the recording's)."""
+    from services.fleet import member_of, members_of
     meta = qhil_metadata(rec)
     if "scenario" not in rec.metadata or "toml" not in rec.metadata["scenario"]:
         raise ValueError(f"{rec.path}: no scenario metadata; cannot rebuild the navigator")
     scn = parse(tomllib.loads(rec.metadata["scenario"]["toml"]), f"{rec.path} [scenario metadata]")
     from services.common import EMULATORS
+    member = member_of(meta, vehicle)
     return RunInfo(scn, float(meta.get("rate_hz", "10.0")), json_field(meta, "duration_s"),
-                   tuple(json_field(meta, "expect", list(EMULATORS))), meta.get("vehicle", "qhil1"))
+                   tuple(json_field(meta, "expect", list(EMULATORS))), member.vehicle, member.base_id,
+                   tuple(m.vehicle for m in members_of(meta)))
 
 
 # ---------------------------------------------------------------------------
@@ -133,6 +143,15 @@ class _CanDocuments:
             return None
 
 
+def _own_frames(arb: np.ndarray, decoder: CanImuDecoder) -> np.ndarray:
+    """Which recorded frames are this IMU's (bool, in bus order); the rest, another vehicle's IMU or other
+    traffic on a shared bus, are counted apart from rejections (``other.can.*``) as the live navigator counts
+    them.  Frames of id -1 (an error frame, a document that did not parse) were counted when read."""
+    own = np.isin(arb, np.fromiter(decoder.own_ids, np.int64))
+    count_other_frames(decoder.gate.counters, arb[(arb >= 0) & ~own])
+    return own
+
+
 def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     """Every IMU sample the recorded CAN frames carry, in bus order: t_ns, seq, status, increments
     (n, 6); frames that fail to decode are counted by reason through ``decoder`` and skipped.
@@ -143,10 +162,11 @@ def _imu_samples(rec: Recording, decoder: CanImuDecoder):
     fd_id, classic, reject = decoder.fd_id, decoder.classic_ids, decoder.gate.reject
     docs = _CanDocuments(rec, decoder)
     arb = docs.arb
+    own = _own_frames(arb, decoder)
     fd = (arb == fd_id) & (docs.end - docs.at == _FD_B64)  # a document json.loads read has no span (0, 0)
     fd_idx = np.flatnonzero(fd)
     payloads, ok = can_scan.fd_payloads(np.frombuffer(rec.blob, np.uint8), docs.at[fd_idx], imu_can.FD_LENGTH)
-    rest = np.ones(len(arb), bool)
+    rest = own.copy()  # another IMU's frames were counted apart (_own_frames)
     rest[fd_idx[ok]] = False
     more_order, more, cl = [], [], []
     for i in np.flatnonzero(rest).tolist():  # the rest, in bus order
@@ -192,8 +212,9 @@ def _imu_samples_keyed(rec: Recording, decoder: CanImuDecoder) -> list:
     the live service, a classic sample still waiting for its authenticator at the end is not released."""
     docs = _CanDocuments(rec, decoder)
     frame, out = decoder.frame, []
-    for i, a in enumerate(docs.arb.tolist()):
-        payload = docs.payload(i, decoder)
+    own = _own_frames(docs.arb, decoder)
+    for i in np.flatnonzero(own).tolist():
+        a, payload = int(docs.arb[i]), docs.payload(i, decoder)
         if payload is None:
             continue
         s = frame(a, payload)
@@ -202,7 +223,7 @@ def _imu_samples_keyed(rec: Recording, decoder: CanImuDecoder) -> list:
     return out
 
 
-def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_BASE_ID, fast: bool = True,
+def decode_inputs(rec: Recording, info: RunInfo, base_id: int | None = None, fast: bool = True,
                   can_auth_key: bytes | None = None) -> NavInputs:
     """The inputs the navigator service accepted, from the recorded CAN frames and Zenoh samples.
 
@@ -214,6 +235,10 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     windows that arrived behind the solution, is reported by :func:`_live_notes`.)  ``fast``: the IMU
     samples through :meth:`services.input_gate.InputGate.imu_batch`, else one by one (the same result).
 
+    ``base_id``: the IMU's CAN base identifier (default the run's, ``info.base_id``).  In a fleet's
+    recording only ``info.vehicle``'s frames and samples are its inputs; the other vehicles' are counted
+    apart from rejections, ``other.can.<base>`` and ``other.zenoh.<vehicle>``, as by the live navigator.
+
     ``can_auth_key`` (16 bytes, the run's ``--can-auth-key``; ``protocols/IMU_CAN_ICD.md`` section 6): the
     gate of a navigator given the key, every frame's MAC checked by the service's decoder
     (:func:`_imu_samples_keyed`, one frame at a time: ``fast`` does not apply), so the accepted samples and
@@ -221,6 +246,7 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     are the keyed live run's.  Without it, authenticated frames are decoded unverified and counted
     ``imu.auth.unverified`` (said once), as by a live navigator without the key.
     """
+    base_id = info.base_id if base_id is None else base_id
     cfg = info.scenario.navigator_config(output_rate_hz=info.rate_hz)
     use_cold_atom = cfg.calibration != "none" and "cold-atom-emulator" in info.expect
     initial = initial_state(info)
@@ -239,8 +265,13 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
             for k, tk, sk, row in zip(seq.tolist(), t.tolist(), status.tolist(), inc.tolist()):
                 gate.imu(k, tk, sk, tuple(row))
     gate.flush()
+    own = f"qhil/{info.vehicle}/"
     for schema, take in (("qhil.ColdAtomMeasurement", gate.cold_atom), ("qhil.AltimeterSample", gate.altimeter)):
-        for _, _, _, data in rec.of_schema(schema):
+        for ch, _, _, data in rec.of_schema(schema):
+            if not ch.topic.startswith(own):
+                other = ch.topic.split("/", 2)[1] if ch.topic.startswith("qhil/") else ch.topic
+                gate.counters.add(OTHER_ZENOH_PREFIX + other)
+                continue
             try:
                 msg = ms.from_mcap_json(schema, data)
             except (ValueError, KeyError, TypeError, ProtocolError):
@@ -250,9 +281,9 @@ def decode_inputs(rec: Recording, info: RunInfo, base_id: int = imu_can.DEFAULT_
     alts = sorted(sink.alt)  # the core integrates fixes in time order
     acc_t, acc = gate.accepted_imu()
     counters = gate.counters.stream_counters()
-    n_bad = gate.counters.snapshot().get(MALFORMED, 0)
-    if n_bad:
-        counters[MALFORMED] = n_bad
+    for k, n in gate.counters.snapshot().items():
+        if n and (k == MALFORMED or k.startswith((OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX))):
+            counters[k] = n
     return NavInputs(sink.imu_t, sink.imu, sink.windows, np.array([a[0] for a in alts], np.int64),
                      np.array([a[1] for a in alts], float), counters, acc_t, acc,
                      list(gate.gap_log))

@@ -101,22 +101,48 @@ def run_metadata(options=None, scenario=None, **extra) -> dict[str, dict[str, st
 
 
 class _CanClock:
-    """Source time of CAN frames on one bus from the IMU's own time tags (see the module docstring),
-    and the samples they complete, decoded as the navigator decodes them."""
+    """Source time of CAN frames on one bus from the IMUs' own time tags (see the module docstring),
+    and the samples they complete, decoded as the navigator decodes them: one decoder per IMU on the
+    bus (``imus``: base identifier -> vehicle id), the time tag of the latest sample of any of them."""
 
-    def __init__(self, base_id: int):
+    def __init__(self, imus: dict[int, str]):
         from services.gate_io import CanImuDecoder, RejectCounter
         self.rejects = RejectCounter()  # frames that do not decode are recorded raw all the same
-        self.decoder = CanImuDecoder(self.rejects, base_id)
+        self.decoders = {base: CanImuDecoder(self.rejects, base) for base in imus}
+        self.vehicles = dict(imus)
         self.t_ns = 0
 
     def feed(self, arbitration_id: int, data: bytes, is_error_frame: bool = False):
-        """(source time ns, the :class:`protocols.imu_can.ImuSample` this frame completes or None); a
-        frame that fails its length or CRC check does not move the clock."""
-        sample = self.decoder.frame(arbitration_id, data, is_error_frame)
+        """(source time ns, the :class:`protocols.imu_can.ImuSample` this frame completes or None, its
+        vehicle id or None); a frame that fails its length or CRC check does not move the clock."""
+        base = arbitration_id & 0x7F0 if 0 <= arbitration_id <= 0x7FF else None
+        decoder = self.decoders.get(base)
+        if decoder is None:
+            return self.t_ns, None, None
+        sample = decoder.frame(arbitration_id, data, is_error_frame)
         if sample is not None:
             self.t_ns = sample.t_ns
-        return self.t_ns, sample
+        return self.t_ns, sample, self.vehicles[base]
+
+
+class _VehicleDerived:
+    """The derived channels of one vehicle (see the module docstring): its status lines, its error against
+    the truth, and the topic names, ``/nav/location`` ... for a one-vehicle recording's own vehicle, else
+    under the vehicle's name (``/qhil2/nav/location``, :func:`vehicle_topic`)."""
+
+    def __init__(self, vehicle: str, prefixed: bool):
+        self.vehicle, self.prefix = vehicle, f"/{vehicle}" if prefixed else ""
+        self.status_log = StatusLog(zm.VehicleKeys(vehicle))
+        self.nav_error = NavErrorTracker()
+
+    def topic(self, topic: str) -> str:
+        return self.prefix + topic
+
+
+def vehicle_topic(topic: str, vehicle: str, fleet) -> str:
+    """A derived channel's topic for ``vehicle``: ``topic`` as it is when the recording has one vehicle
+    and it is this one, else ``/<vehicle><topic>`` (a fleet's recording: ``/qhil2/nav/location``)."""
+    return topic if list(fleet) == [vehicle] else f"/{vehicle}{topic}"
 
 
 class Recorder:
@@ -133,6 +159,9 @@ class Recorder:
         mavlink: a pymavlink connection string to listen on, e.g.
             ``udpin:127.0.0.1:14551`` (or None).
         metadata: extra ``qhil`` metadata (str or JSON-able values).
+        fleet: the vehicles of a fleet's run, vehicle id -> its IMU's CAN base identifier, in order
+            (default: the one vehicle of ``options``, at ``base_id``); with more than one, every derived
+            channel is per vehicle, under its name (:func:`vehicle_topic`).
         flush_period_s: the longest a received message waits before its chunk
             is on disk (s).
         chunk_size, compression: MCAP chunking (bytes) and compression.
@@ -146,7 +175,7 @@ class Recorder:
     def __init__(self, path, session=None, buses=(), options=None, scenario=None, mavlink: str | None = None,
                  metadata: dict | None = None, flush_period_s: float = 0.5, chunk_size: int = 512 * 1024,
                  compression: str = "zstd", key_expr: str = KEY_SPACE, base_id: int = imu_can.DEFAULT_BASE_ID,
-                 overwrite: bool = False, log_time: str = DEFAULT_LOG_TIME):
+                 overwrite: bool = False, log_time: str = DEFAULT_LOG_TIME, fleet: dict[str, int] | None = None):
         if log_time not in LOG_TIMES:
             raise ValueError(f"--log-time must be one of {', '.join(LOG_TIMES)}, not {log_time!r}")
         self.path = Path(path)
@@ -165,8 +194,8 @@ class Recorder:
         self._imu_dt_s = 1.0 / (scenario.imu.rate_hz if scenario is not None else imu_can.SAMPLE_RATE_HZ)
         self._meta["qhil"]["imu_dt_s"] = repr(self._imu_dt_s)
         vehicle = self._meta["qhil"].get("vehicle") or "qhil1"
-        self._status_log = StatusLog(zm.VehicleKeys(vehicle))
-        self._nav_error = NavErrorTracker()
+        self.fleet = dict(fleet or {vehicle: base_id})
+        self._derived: dict[str, _VehicleDerived] = {}
         self._chunk_size, self._compression = chunk_size, compression
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop_inputs = threading.Event()
@@ -219,10 +248,11 @@ class Recorder:
         self._started = True
         return self
 
-    def tap_mavlink(self, connection) -> None:
-        """Record every packet sent on a pymavlink connection of this process, as written to the link."""
+    def tap_mavlink(self, connection, topic: str = TOPIC_MAVLINK) -> None:
+        """Record every packet sent on a pymavlink connection of this process, as written to the link, on
+        ``topic`` (a fleet: one per vehicle, :func:`services.recording.mavlink_topic`)."""
         def on_send(msg):
-            self._q.put(("m", time.time_ns(), bytes(msg.get_msgbuf())))
+            self._q.put(("m", time.time_ns(), bytes(msg.get_msgbuf()), topic))
         connection.mav.set_send_callback(on_send)
 
     def stop(self, drain_s: float = 0.2) -> dict[str, int]:
@@ -344,9 +374,9 @@ class Recorder:
             name, msg = item[2], item[3]
             clock = clocks.get(name)
             if clock is None:
-                clock = clocks[name] = _CanClock(self.base_id)
+                clock = clocks[name] = _CanClock({b: v for v, b in self.fleet.items()})
             data = bytes(msg.data)
-            t, sample = clock.feed(msg.arbitration_id, data, bool(msg.is_error_frame))
+            t, sample, vehicle = clock.feed(msg.arbitration_id, data, bool(msg.is_error_frame))
             if t > self._source_ns:
                 self._source_ns = t
             topic = can_topic(name)
@@ -359,7 +389,7 @@ class Recorder:
             w.add_timed(cid, log_ns, t, ms.to_mcap_json(frame))
             self._count(topic)
             if sample is not None:
-                topic = imu_topic(name)
+                topic = vehicle_topic(imu_topic(name), vehicle, self.fleet)
                 cid = chans.get(topic)
                 if cid is None:
                     cid = chans[topic] = w.channel(topic, "qhil.ImuSample", {
@@ -370,13 +400,13 @@ class Recorder:
         elif kind == "z":
             self._write_zenoh(log_ns, *item[2:], chans=chans)
         elif kind == "m":
-            raw = item[2]
+            raw, topic = item[2], item[3] if len(item) > 3 else TOPIC_MAVLINK
             t = self._mavlink_time(raw)
-            cid = chans.get(TOPIC_MAVLINK)
+            cid = chans.get(topic)
             if cid is None:
-                cid = chans[TOPIC_MAVLINK] = w.channel(TOPIC_MAVLINK, "qhil.MavlinkPacket")
+                cid = chans[topic] = w.channel(topic, "qhil.MavlinkPacket")
             w.add_timed(cid, log_ns, t, ms.to_mcap_json(ms.MavlinkPacket(t, raw)))
-            self._count(TOPIC_MAVLINK)
+            self._count(topic)
 
     def _write_zenoh(self, log_ns, key, payload, encoding, sample_kind, chans) -> None:
         w = self._w
@@ -399,9 +429,11 @@ class Recorder:
             w.add_timed(cid, log_ns, t, ms.zenoh_sample_json(t, key, encoding, payload, sample_kind))
             self._count(topic)
             if sample_kind == "put":
-                self._log_lines(log_ns, self._status_log.other(key, payload), chans)
-                if key.endswith("/" + NAV_BIAS_SUFFIX):
-                    self._nav_bias(log_ns, key, payload, chans)
+                v = self._vehicle(key)
+                if v is not None:
+                    self._log_lines(log_ns, v.status_log.other(key, payload), chans, v)
+                    if key.endswith("/" + NAV_BIAS_SUFFIX):
+                        self._nav_bias(log_ns, key, payload, chans, v)
             return
         t = msg.t1_ns if isinstance(msg, zm.ColdAtomMeasurement) else msg.t_ns
         if t > self._source_ns:
@@ -411,25 +443,37 @@ class Recorder:
             cid = chans[key] = w.channel(key, ms.schema_name_of(msg), meta)
         w.add_timed(cid, log_ns, t, ms.to_mcap_json(msg))
         self._count(key)
+        v = self._vehicle(key)
         if isinstance(msg, (zm.NavSolution, zm.TruthSample)):
-            topic = TOPIC_NAV_LOCATION if isinstance(msg, zm.NavSolution) else TOPIC_TRUTH_LOCATION
+            nav = isinstance(msg, zm.NavSolution)
+            topic = v.topic(TOPIC_NAV_LOCATION if nav else TOPIC_TRUTH_LOCATION)
             cid = chans.get(topic)
             if cid is None:
                 cid = chans[topic] = w.channel(topic, "foxglove.LocationFix", {"source_key": key})
-            w.add_timed(cid, log_ns, t, ms.to_location_fix(msg, "nav" if topic == TOPIC_NAV_LOCATION else "truth"))
+            w.add_timed(cid, log_ns, t, ms.to_location_fix(msg, "nav" if nav else "truth"))
             self._count(topic)
-            errors = (self._nav_error.solution(msg) if isinstance(msg, zm.NavSolution)
-                      else self._nav_error.truth(msg))
+            errors = v.nav_error.solution(msg) if nav else v.nav_error.truth(msg)
+            topic = v.topic(TOPIC_NAV_ERROR)
             for t_err, doc in errors:
-                cid = chans.get(TOPIC_NAV_ERROR)
+                cid = chans.get(topic)
                 if cid is None:
-                    cid = chans[TOPIC_NAV_ERROR] = w.channel(TOPIC_NAV_ERROR, "qhil.NavError")
+                    cid = chans[topic] = w.channel(topic, "qhil.NavError")
                 w.add_timed(cid, log_ns, t_err, doc)
-                self._count(TOPIC_NAV_ERROR)
+                self._count(topic)
         elif isinstance(msg, zm.NavStatus):
-            self._log_lines(log_ns, self._status_log.status(msg), chans)
+            self._log_lines(log_ns, v.status_log.status(msg), chans, v)
 
-    def _nav_bias(self, log_ns: int, key: str, payload: bytes, chans) -> None:
+    def _vehicle(self, key: str) -> _VehicleDerived | None:
+        """The derived state of the vehicle a key ``qhil/<vehicle>/...`` belongs to (made when first seen)."""
+        parts = key.split("/", 2)
+        if len(parts) < 3 or parts[0] != "qhil" or not parts[1]:
+            return None
+        v = self._derived.get(parts[1])
+        if v is None:
+            v = self._derived[parts[1]] = _VehicleDerived(parts[1], list(self.fleet) != [parts[1]])
+        return v
+
+    def _nav_bias(self, log_ns: int, key: str, payload: bytes, chans, v: _VehicleDerived) -> None:
         """The navigator's calibration state (kept raw above) also as ``qhil.NavBias`` on ``/nav/bias``, with
         each variance's square root as its 1-sigma (:func:`services.derived.nav_bias_message`, as in the live view)."""
         try:
@@ -437,21 +481,24 @@ class Recorder:
         except ValueError as exc:
             self._error("nav/bias", exc)
             return
-        cid = chans.get(TOPIC_NAV_BIAS)
+        topic = v.topic(TOPIC_NAV_BIAS)
+        cid = chans.get(topic)
         if cid is None:
-            cid = chans[TOPIC_NAV_BIAS] = self._w.channel(TOPIC_NAV_BIAS, SCHEMA_NAV_BIAS, {"source_key": key})
+            cid = chans[topic] = self._w.channel(topic, SCHEMA_NAV_BIAS, {"source_key": key})
         self._w.add_timed(cid, log_ns, t, doc)
-        self._count(TOPIC_NAV_BIAS)
+        self._count(topic)
 
-    def _log_lines(self, log_ns: int, lines, chans) -> None:
-        """``foxglove.Log`` messages on :data:`TOPIC_LOG` (a line without a time: the latest source time)."""
+    def _log_lines(self, log_ns: int, lines, chans, v: _VehicleDerived) -> None:
+        """``foxglove.Log`` messages on :data:`TOPIC_LOG` of vehicle ``v`` (a line without a time: the
+        latest source time)."""
+        topic = v.topic(TOPIC_LOG)
         for t, level, message, name in lines:
             t = self._source_ns if t is None else t
-            cid = chans.get(TOPIC_LOG)
+            cid = chans.get(topic)
             if cid is None:
-                cid = chans[TOPIC_LOG] = self._w.channel(TOPIC_LOG, "foxglove.Log")
+                cid = chans[topic] = self._w.channel(topic, "foxglove.Log")
             self._w.add_timed(cid, log_ns, t, ms.to_log(t, level, message, name))
-            self._count(TOPIC_LOG)
+            self._count(topic)
 
     def _mavlink_time(self, raw: bytes) -> int:
         """Source time of a MAVLink packet from its own time field, else the last one seen (ns)."""

@@ -86,6 +86,12 @@ def imu_topic(bus: str) -> str:
     return f"/imu/{bus}"
 
 
+def mavlink_topic(vehicle: str, fleet) -> str:
+    """The MAVLink channel of ``vehicle``: ``/mavlink`` in a one-vehicle recording, ``/mavlink/<vehicle>`` in a
+    fleet's (``fleet``: the run's vehicle ids)."""
+    return TOPIC_MAVLINK if list(fleet) == [vehicle] else f"{TOPIC_MAVLINK}/{vehicle}"
+
+
 def log_time_of(meta: dict[str, str] | None) -> str:
     """The log-time convention named by a recording's ``qhil`` metadata (absent: :data:`LEGACY_LOG_TIME`)."""
     value = (meta or {}).get("log_time", LEGACY_LOG_TIME)

@@ -8,9 +8,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.command_common import (POLL_S, _common, _fault_options, _faults, _log_time, _options, _overwrite,
-                                     _rate, _scenario, _session, _stop_event, _without, _zenoh_listen,
-                                     zenoh_endpoint)
+from services.command_common import (POLL_S, _base_id_option, _common, _fault_options, _faults, _log_time, _options,
+                                     _overwrite, _rate, _scenario, _session, _stop_event, _vehicles_option, _without,
+                                     _zenoh_listen, zenoh_endpoint)
 
 
 QUIET_S = 1.0
@@ -36,10 +36,15 @@ def _cmd_record(args) -> int:
             "zenoh": zenoh_endpoint(args)}
     if args.fault or args.faults:  # the emulators' fault configuration, as they were given it
         meta["faults"] = {**_faults(args).as_dict(), "seed": options.seed}
+    from services import fleet
+    members = fleet.plan(args.vehicles, options.vehicle, options.seed, args.base_id)
+    if len(members) > 1 or args.base_id != fleet.FleetMember(options.vehicle, options.seed).base_id:
+        meta["fleet"] = fleet.fleet_metadata(members)  # replay must know where each IMU is
     with _session(args, args.zenoh_listen) as session:
         rec = Recorder(args.file, session, buses, options, scn, args.mavlink, metadata=meta,
-                       flush_period_s=args.flush_period, overwrite=args.overwrite, log_time=args.log_time)
-        watch = PeerWatch(session, options.vehicle) if args.until_done else None
+                       flush_period_s=args.flush_period, overwrite=args.overwrite, log_time=args.log_time,
+                       fleet={m.vehicle: m.base_id for m in members})
+        watches = [PeerWatch(session, m.vehicle) for m in members] if args.until_done else []
         rec.start()
         print(f"qhil record: recording to {args.file} (Ctrl-C to stop)", file=sys.stderr)
         t0 = time.monotonic()
@@ -51,11 +56,11 @@ def _cmd_record(args) -> int:
                     break
                 if rec.received != last_n:
                     last_n, last_change = rec.received, now
-                if watch is not None and watch.finished(expect) and now - last_change > QUIET_S:
+                if watches and all(w.finished(expect) for w in watches) and now - last_change > QUIET_S:
                     break
         finally:
-            if watch is not None:
-                watch.close()
+            for w in watches:
+                w.close()
             counts = rec.stop()
     total = sum(counts.values())
     print(f"qhil record: {total} messages on {len(counts)} channels in {args.file}", file=sys.stderr)
@@ -123,15 +128,25 @@ def _cmd_replay(args) -> int:
     changes = _nav_changes(args.nav_set)
     if args.check or args.bless:
         tol = (args.tol_position, args.tol_velocity, args.tol_attitude)
-        result = replayer.check(args.file, tol, can_auth_key=can_key, **changes)
-        print(result.text())
+        rec = replayer.read_for_check(args.file)
+        vehicles = [args.vehicle] if args.vehicle else replayer.fleet_of(rec)
+        source, passed = args.file, True
+        for vehicle in vehicles:  # a fleet's recording without --vehicle: every vehicle in turn
+            if source != args.file:  # blessed into --out: the next vehicle's check reads that
+                rec = replayer.read_for_check(source)
+            result = replayer.check(source, tol, rec=rec, can_auth_key=can_key, vehicle=vehicle, **changes)
+            print((f"{vehicle}: " if len(vehicles) > 1 else "") + result.text())
+            passed = passed and result.passed
+            if args.bless:
+                replayer.bless(source, args.out, result, can_auth_key=can_key, vehicle=vehicle, **changes)
+                source = args.out or args.file
+                print(f"blessed: {source} now holds the current navigator's solutions"
+                      + (f" of {vehicle}" if len(vehicles) > 1 else "")
+                      + f" (they moved by up to {result.max_position_m:.3e} m, {result.max_velocity_mps:.3e} m/s, "
+                        f"{result.max_attitude_rad:.3e} rad)")
         if args.bless:
-            replayer.bless(args.file, args.out, result, can_auth_key=can_key, **changes)
-            print(f"blessed: {args.out or args.file} now holds the current navigator's solutions "
-                  f"(they moved by up to {result.max_position_m:.3e} m, {result.max_velocity_mps:.3e} m/s, "
-                  f"{result.max_attitude_rad:.3e} rad)")
             return 0
-        return 0 if result.passed else 1
+        return 0 if passed else 1
     if can_key is not None:
         raise ValueError("replay: --can-auth-key verifies the recorded frames with --check or --bless; onto the "
                          "buses the frames go as recorded (the navigator there needs the key itself)")
@@ -221,6 +236,8 @@ def _add_record(rc: argparse.ArgumentParser) -> None:
     _overwrite(rc)
     _log_time(rc)
     rc.add_argument("--can", action="append", default=None, help="INTERFACE:CHANNEL to record (repeatable)")
+    _base_id_option(rc)
+    _vehicles_option(rc)
     _zenoh_listen(rc)
     rc.add_argument("--mavlink", default=None, help="MAVLink to listen on, e.g. udpin:127.0.0.1:14551")
     _rate(rc, "the navigator's solution rate in Hz, for replay")
@@ -246,6 +263,8 @@ def _add_replay(rp: argparse.ArgumentParser) -> None:
     from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
     from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
     rp.add_argument("file", help="MCAP recording")
+    rp.add_argument("--vehicle", default=None,
+                    help="with --check/--bless: the vehicle of a fleet's recording to check (default: every one)")
     rp.add_argument("--check", action="store_true",
                     help="run the current navigator core over the recorded inputs and compare with the recorded "
                          "solutions; exit 1 beyond tolerance")

@@ -234,16 +234,27 @@ def read_for_check(path: str | Path) -> Recording:
     return read(path, keep=lambda ch: ch.schema in CHECKED_SCHEMAS)
 
 
+def fleet_of(rec: Recording) -> list[str]:
+    """The vehicle ids a recording holds (one, or a fleet's: :func:`services.fleet.members_of`)."""
+    from services.fleet import members_of
+    from services.recording import qhil_metadata
+    return [m.vehicle for m in members_of(qhil_metadata(rec))]
+
+
 def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELOCITY_MPS, DEFAULT_TOL_ATTITUDE_RAD),
-          rec: Recording | None = None, can_auth_key: bytes | None = None, **config_changes) -> CheckResult:
+          rec: Recording | None = None, can_auth_key: bytes | None = None, vehicle: str | None = None,
+          **config_changes) -> CheckResult:
     """Replay a recording's inputs through the current navigator core and compare with its recorded output.
+
+    ``vehicle``: which vehicle of a fleet's recording (:mod:`services.fleet`; None: its first, the only one of
+    a one-vehicle recording): its own frames and samples are the inputs, its solutions the output.
 
     ``can_auth_key``: the run's 16-byte authenticated-profile key (``--can-auth-key``), to verify the recorded
     IMU frames as the live navigator given it did (:func:`decode_inputs`).  ``config_changes`` override
     :class:`hil.navigator.NavigatorConfig` fields (e.g. ``gyro_bias_walk``).
     """
     rec = rec or read_for_check(path)
-    info = run_info(rec)
+    info = run_info(rec, vehicle)
     inputs = decode_inputs(rec, info, can_auth_key=can_auth_key)
     replayed = navigate(inputs, info, **config_changes)
     return compare(recorded_solution_columns(rec, info), replayed, tolerances, inputs.counters,
@@ -251,7 +262,7 @@ def check(path: str | Path, tolerances=(DEFAULT_TOL_POSITION_M, DEFAULT_TOL_VELO
 
 
 def bless(path: str | Path, out: str | Path | None = None, result: CheckResult | None = None,
-          can_auth_key: bytes | None = None, **config_changes) -> CheckResult:
+          can_auth_key: bytes | None = None, vehicle: str | None = None, **config_changes) -> CheckResult:
     """Rewrite a recording's solutions with the current core's output (after an intended change).
 
     The recorded NavSolution stream and its ``/nav/location`` fixes get the
@@ -259,12 +270,13 @@ def bless(path: str | Path, out: str | Path | None = None, result: CheckResult |
     flags kept), and ``/nav/error`` the error of the new solutions against the recorded truth; with ``config_changes`` the scenario metadata gets them too,
     so the next check uses them.  A ``blessed`` metadata record says when, by
     which version and by how much the solutions moved.  ``out`` defaults to
-    rewriting ``path`` in place.  ``can_auth_key``: as for :func:`check`.
+    rewriting ``path`` in place.  ``can_auth_key``, ``vehicle``: as for :func:`check` (a fleet's recording:
+    that vehicle's solutions and derived channels, the others' as they are).
     """
     rec = read(path)
-    info = run_info(rec)
+    info = run_info(rec, vehicle)
     if result is None:
-        result = check(path, rec=rec, can_auth_key=can_auth_key, **config_changes)
+        result = check(path, rec=rec, can_auth_key=can_auth_key, vehicle=vehicle, **config_changes)
     rep = result.replayed
     if result.n_compared != result.n_recorded or result.n_replayed != result.n_recorded:
         raise ValueError(f"{path}: replay gives different solution epochs ({result.n_replayed} vs "
@@ -284,6 +296,9 @@ def bless(path: str | Path, out: str | Path | None = None, result: CheckResult |
     from services.derived import NavErrorTracker
     tracker, errors = NavErrorTracker(), {}  # the error against truth, again from the new solutions
     truth_key = zm.key_truth(info.vehicle)
+    from services.recorder import vehicle_topic
+    fleet = info.fleet or (info.vehicle,)
+    topic_error, topic_location = (vehicle_topic(t, info.vehicle, fleet) for t in (TOPIC_NAV_ERROR, TOPIC_NAV_LOCATION))
 
     def transform(topic, schema, log_ns, pub_ns, data):
         if topic == key and schema == "qhil.NavSolution":
@@ -294,9 +309,9 @@ def bless(path: str | Path, out: str | Path | None = None, result: CheckResult |
         if topic == truth_key and schema == "qhil.TruthSample":
             errors.update(tracker.truth(ms.from_mcap_json(schema, data)))
             return data
-        if topic == TOPIC_NAV_ERROR and schema == "qhil.NavError":
+        if topic == topic_error and schema == "qhil.NavError":
             return errors.pop(json.loads(data)["t_ns"], data)
-        if topic == TOPIC_NAV_LOCATION:
+        if topic == topic_location:
             t = json.loads(data)["timestamp"]
             t_ns = t["sec"] * 1_000_000_000 + t["nsec"]
             if last_solution and last_solution[0].t_ns == t_ns:

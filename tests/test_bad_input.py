@@ -166,6 +166,15 @@ def test_the_scenario_output_rate_is_not_taken_silently_by_the_services(tmp_path
     (["run", "--zenoh", "garbage"], ["--zenoh"]),
     (["run", "--mavlink", "/dev/doesnotexist"], ["/dev/doesnotexist"]),  # was "No module named 'serial'"
     (["replay", GOLDEN], ["nothing to replay onto"]),                    # sent 0 messages, exit 0
+    # a fleet (services/fleet.py): identities that do not fit the ICD's 11-bit blocks or MAVLink's one byte
+    (["run", "--vehicles", "0"], ["--vehicles"]),
+    (["run", "--vehicles", "3", "--base-id", "0x7E0"], ["--vehicles 3", "2 vehicles fit"]),  # 0x7E0, 0x7F0
+    (["run", "--vehicles", "2", "--system-id", "255"], ["--vehicles 2", "1 vehicle fit"]),
+    (["run", "--base-id", "0x105"], ["--base-id", "0x105", "multiple of 0x10"]),
+    (["run", "--base-id", "0x800"], ["--base-id", "0x800"]),
+    (["navigator", "--can", "virtual:x", "--base-id", "abc"], ["--base-id", "abc"]),
+    (["run", "--vehicles", "2", "--checkpoint", "ck.npz"], ["--checkpoint", "one vehicle"]),
+    (["replay", GOLDEN, "--check", "--vehicle", "qhil9"], ["--vehicle qhil9", "qhil1"]),
 ])
 def test_a_bad_option_is_one_line(tmp_path, args, words):
     (tmp_path / "number.toml").write_text("faults = 3\n")

@@ -135,6 +135,8 @@ def test_option_tables_restated_for_a_fast_parser_equal_their_sources():
     assert core_cli.CALIBRATIONS == tuple(m for m in CAL_MODES if m != "none")
     assert core_cli.MECHANISATIONS == tuple(MECHANISATIONS)
     assert (defaults.MAVLINK_SYSTEM_ID, defaults.MAVLINK_COMPONENT_ID) == (mm.DEFAULT_SYSTEM_ID, mm.DEFAULT_COMPONENT_ID)
+    from protocols import imu_can
+    assert defaults.IMU_BASE_ID == imu_can.DEFAULT_BASE_ID
 
 
 def test_run_fault_options_are_one_fault_config(tmp_path):

@@ -403,6 +403,20 @@ def forgery_body(d: Path) -> str:
                          after=f"kill -INT $HOSTILE; wait $HOSTILE; echo $? > {d}/hostile.rc")
 
 
+FLEET = {"vehicles": 2, "duration_s": 10.0, "speed": 0.5, "seed": 21, "timeout_s": 600}
+"""The fleet check of :func:`run_checks` (``tests/test_vm_fleet.py``): ``qhil run --can socketcan:vcan0 --vehicles 2``,
+two aircraft's services as processes (eight, a router and a recorder) on one real vcan0 and one Zenoh router,
+recorded, both navigators' MAVLink to one receiver."""
+
+
+def fleet_body(d: Path) -> str:
+    """Guest commands of the fleet check (:data:`FLEET`) into ``d``: the files of :func:`pipeline_body` (a
+    navigator's saved run a vehicle, ``run/<vehicle>/navigator.npz``) and the recording ``run.mcap``."""
+    f = FLEET
+    return pipeline_body(d, f["speed"], f["duration_s"], f["seed"], mav_port=14564, zenoh_port=7449,
+                         run_args=f"--vehicles {f['vehicles']} --record {d}/run.mcap", limit_s=f["timeout_s"])
+
+
 CANPLAYER = {"recording": "imu-faults", "gap_ms": 2, "timeout_s": 600}
 """The can-utils check of :func:`run_checks`: ``qhil export-can recordings/RECORDING.mcap --channel
 vcan0`` on the host (11,877 FD frames for imu-faults), replayed onto the guest's vcan0 by
@@ -467,8 +481,8 @@ def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
 
 
 def run_checks(base: Path, checks: list[str]) -> dict:
-    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer", "forgery") one after the other, each into
-    ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
+    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer", "forgery", "fleet") one after the other,
+    each into ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
     NAME: output directory}.  One boot and one staging for every check of a test session."""
     stage = base / "stage"
     image = prepare_host_caches(stage)
@@ -486,6 +500,8 @@ def run_checks(base: Path, checks: list[str]) -> dict:
             body = canplayer_body(d, export_candump(d / "in.log"))
         elif name == "forgery":
             body = forgery_body(d)
+        elif name == "fleet":
+            body = fleet_body(d)
         else:
             body = faults_body(d, **FAULTS)
         parts.append(f'echo "== check {name} at $(( $(date +%s) - t0 )) s"\n{body}\ntouch {d}/done')
