@@ -278,6 +278,10 @@ class NavigatorService:
         if outcome == "behind":
             self._rejoining(peer)
         elif outcome == "complete" or (kind == "altimeter" and outcome == "accepted"):  # a full input: rejoined
+            if peer in self._stale or peer in self._stale_since:
+                t = msg.t_ns if kind == "altimeter" else msg.t1_ns
+                log.warning("%s back at data time %.3f s: %s again", peer, t * 1e-9,
+                            "holding the height" if kind == "altimeter" else "calibrating")
             self._stale.pop(peer, None)
             self._stale_since.pop(peer, None)
 
@@ -318,6 +322,8 @@ class NavigatorService:
         # a dropout: far behind in data time, quiet, and not a peer that reported done
         dropout = last_imu - h > DROPOUT_NS and peer not in watch.done and self._quiet(peer)
         if (last_imu - h > STALE_NS and gone) or dropout:
+            log.warning("carrying on without the %s from data time %.3f s (%s), DEGRADED until it is back",
+                        peer, h * 1e-9, "in a dropout" if dropout else "gone")
             self._stale[peer] = None  # DEGRADED while it lasts (_solution_flags), for solutions after h
             self._stale_since[peer] = h
             self.gate.forget_cycle("cold_atom" if peer == "cold-atom-emulator" else "altimeter")

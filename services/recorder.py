@@ -24,7 +24,10 @@ the navigator's status lines and warnings and the emulators' start and end as
 ``foxglove.Log`` on ``/log``; the solution's error against the truth (when truth
 is published) as ``qhil.NavError`` on ``/nav/error``; the navigator's bias
 estimates with their 1-sigma (from ``nav/bias``) as ``qhil.NavBias`` on
-``/nav/bias`` (all :mod:`services.derived`, as in the live view).
+``/nav/bias`` (all :mod:`services.derived`, as in the live view).  In a fleet's recording
+(:mod:`services.fleet`, the ``fleet`` argument) each vehicle has its own: ``/<vehicle>/imu/<bus>`` from its
+IMU's identifiers, ``/<vehicle>/log``, ``/<vehicle>/nav/location``, ... (:func:`vehicle_topic`), and its
+navigator's MAVLink on ``/mavlink/<vehicle>``; a vehicle outside the recording's own is named so too.
 
 Times: each message has a receipt time (wall-clock ns at receipt) and a
 source time, scenario ns; ``log_time`` (``"scenario"``, the default, or

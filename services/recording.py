@@ -17,6 +17,11 @@ A qhil recording is one MCAP file (zstd chunks) with these channels (all
     /nav/error                 qhil.NavError            horizontal error of the solution against the
                                                         truth, beside its 1-sigma, if truth is published
 
+A fleet's recording (:mod:`services.fleet`) has the navigators' MAVLink on ``/mavlink/<vehicle>``
+(:func:`mavlink_topic`) and each derived channel under the vehicle's name (``/<vehicle>/nav/location``,
+``/<vehicle>/imu/<bus>``, ...; :func:`services.recorder.vehicle_topic`); its ``qhil`` metadata lists the
+vehicles (``fleet``: JSON, each vehicle's id, seed, IMU base identifier and MAVLink system id).
+
 Times: every message has two, its source time (scenario ns: the message's
 own time tag, see :mod:`services.recorder` for how each bus's is found) and
 its receipt time (wall clock at the recorder, ns since the Unix epoch).  The

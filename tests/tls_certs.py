@@ -50,7 +50,7 @@ def _ca(cn: str):
     return cert, key
 
 
-def _leaf(ca_cert, ca_key, cn: str, server: bool):
+def _leaf(ca_cert, ca_key, cn: str, server: bool, ips: tuple[str, ...] = ("127.0.0.1",)):
     key = _key()
     now = dt.datetime.now(dt.timezone.utc)
     b = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(ca_cert.subject).public_key(key.public_key())
@@ -61,8 +61,8 @@ def _leaf(ca_cert, ca_key, cn: str, server: bool):
                                                else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
          .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False))
     if server:
-        b = b.add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
-                                                         x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+        b = b.add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]
+                                                        + [x509.IPAddress(ipaddress.ip_address(a)) for a in ips]),
                             critical=False)
     else:
         b = b.add_extension(x509.SubjectAlternativeName([x509.DNSName(cn)]), critical=False)
@@ -80,4 +80,20 @@ def make_pki(folder: Path) -> Path:
     rogue_ca, rogue_key = _ca("rogue CA")
     _write(folder, "rogue-ca", rogue_ca, rogue_key)
     _write(folder, "rogue", *_leaf(rogue_ca, rogue_key, "rogue", server=False))
+    return folder
+
+
+def make_host_pki(folder: Path, nav_ips: tuple[str, ...]) -> Path:
+    """The certificates of a three-host rig (services/zenoh-configs/hosts/): a CA, the navigator host's router
+    certificate for ``nav_ips`` (its link addresses, and 127.0.0.1), the IMU and cold-atom hosts' routers'
+    client certificates (``nav-host``, ``imu-host``, ``ca-host``), and a rogue CA's client (``rogue``)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ca, ca_key = _ca("qhil rig CA")
+    _write(folder, "ca", ca, ca_key)
+    _write(folder, "nav-host", *_leaf(ca, ca_key, "nav-host", server=True, ips=("127.0.0.1", *nav_ips)))
+    for host in ("imu-host", "ca-host"):
+        _write(folder, host, *_leaf(ca, ca_key, host, server=False))
+    rogue_ca, rogue_key = _ca("rogue CA")
+    _write(folder, "rogue", *_leaf(rogue_ca, rogue_key, "imu-host", server=False))
     return folder

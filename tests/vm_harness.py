@@ -417,6 +417,94 @@ def fleet_body(d: Path) -> str:
                          run_args=f"--vehicles {f['vehicles']} --record {d}/run.mcap", limit_s=f["timeout_s"])
 
 
+HOSTS = {"duration_s": 20.0, "speed": 0.5, "seed": 31, "cut": {"duration_s": 40.0, "at_s": 8.0, "for_s": 16.0},
+         "timeout_s": 600}
+"""The three-host check of :func:`run_checks` (``tests/test_vm_hosts.py``): the IMU, the cold-atom sensor and the
+navigator on three network namespaces of the guest (qh-imu, qh-ca, qh-nav) joined by veth pairs (10.77.1.0/24
+between the IMU's and the navigator's host, 10.77.2.0/24 between the cold-atom's and the navigator's), a
+``qhil router`` on each linked router to router with the shipped files of ``services/zenoh-configs/hosts/``
+(mutual TLS, a password each, the navigator host's access control), the IMU's CAN a vxcan pair from the IMU's
+host to the navigator's.  Two runs: ``equal`` (``duration_s`` of flight) and ``cut`` (``cut.duration_s``,
+the cold-atom host's link set down ``cut.at_s`` data seconds into the run for ``cut.for_s`` wall seconds)."""
+
+HOSTS_NET_SH = """
+setup_hosts() {
+    modprobe veth && modprobe vxcan || return 1
+    for h in imu ca nav; do ip netns add qh-$h && ip -n qh-$h link set lo up || return 1; done
+    ip link add v-imu type veth peer name v-nav1 && ip link set v-imu netns qh-imu && ip link set v-nav1 netns qh-nav \
+      && ip link add v-ca type veth peer name v-nav2 && ip link set v-ca netns qh-ca && ip link set v-nav2 netns qh-nav \
+      && ip -n qh-imu addr add 10.77.1.1/24 dev v-imu && ip -n qh-imu link set v-imu up \
+      && ip -n qh-nav addr add 10.77.1.2/24 dev v-nav1 && ip -n qh-nav link set v-nav1 up \
+      && ip -n qh-ca addr add 10.77.2.1/24 dev v-ca && ip -n qh-ca link set v-ca up \
+      && ip -n qh-nav addr add 10.77.2.2/24 dev v-nav2 && ip -n qh-nav link set v-nav2 up \
+      && ip link add can-imu type vxcan peer name can-nav && ip link set can-imu netns qh-imu \
+      && ip link set can-nav netns qh-nav && ip -n qh-imu link set can-imu mtu 72 up \
+      && ip -n qh-nav link set can-nav mtu 72 up || return 1
+}
+"""
+"""Shell function ``setup_hosts``: the three namespaces of :data:`HOSTS`, their veth links and the vxcan CAN pair."""
+
+
+def hosts_run_body(d: Path, cfg: Path, name: str, duration_s: float, cut: dict | None, mav_port: int) -> str:
+    """Guest commands of one run of the three-host check into ``d/name``: the routers, the services and a
+    MAVLink receiver on their hosts, each process's log and exit code (``NAME.log``, ``NAME.rc``)."""
+    f = HOSTS
+    out = d / name
+    q = f"env PYTHONPATH={ROOT} {PYTHON} -m services.cli"
+    common = f"--speed {f['speed']} --duration {duration_s} --seed {f['seed']}"
+    ns = {"imu": "ip netns exec qh-imu", "ca": "ip netns exec qh-ca", "nav": "ip netns exec qh-nav"}
+    ckpt = f"/tmp/hosts-{name}.ckpt"
+    lines = [f"mkdir -p {out}", f"cd {cfg}", f"rm -f /tmp/hosts-rx.ready {ckpt}",
+             f"{ns['nav']} {PYTHON} {ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:{mav_port} "
+             f"--out {out}/mavlink.jsonl --ready /tmp/hosts-rx.ready > {out}/receiver.log 2>&1 &", "RX=$!",
+             _wait_for("[ -e /tmp/hosts-rx.ready ]", "MAVLink receiver ready", 120)]
+    for host in ("nav", "imu", "ca"):
+        lines += [f"{ns[host]} {q} router --zenoh-config router-{host}.json5 --zenoh-allow-remote "
+                  f"> {out}/router-{host}.log 2>&1 &", f"R_{host.upper()}=$!",
+                  _wait_for(f"grep -q listening {out}/router-{host}.log", f"router of the {host} host listening", 180)]
+    services = {
+        "nav": (ns["nav"], f"navigator --can socketcan:can-nav --zenoh-config nav-local.json5 --mavlink "
+                           f"udpout:127.0.0.1:{mav_port} --checkpoint {ckpt} --out {out}/nav"),
+        "alt": (ns["nav"], "altimeter --zenoh-config nav-local.json5"),
+        "imu": (ns["imu"], "imu --can socketcan:can-imu --zenoh-config imu-local.json5"),
+        "ca": (ns["ca"], "cold-atom --zenoh-config ca-local.json5")}
+    for svc, (where, args) in services.items():
+        lines += [f"{where} {_limit(f'{q} {args} {common}', f['timeout_s'])} > {out}/{svc}.log 2>&1 &",
+                  f"P_{svc.upper()}=$!"]
+    if cut is not None:
+        wall = lambda t: int(t / f["speed"])  # noqa: E731  data seconds -> wall seconds after the start
+        lines += [_wait_for(f"[ -e {ckpt} ]", "run started (the navigator's first checkpoint)", 400),
+                  "T0=$(date +%s)",
+                  "until_wall() { while [ $(( $(date +%s) - T0 )) -lt $1 ]; do sleep 0.2; done; }",
+                  f"until_wall {wall(cut['at_s'])}",
+                  'ip -n qh-ca link set v-ca down; echo "cold-atom link down at $(( $(date +%s) - T0 )) s"',
+                  f"until_wall {wall(cut['at_s']) + int(cut['for_s'])}",
+                  'ip -n qh-ca link set v-ca up; echo "cold-atom link up at $(( $(date +%s) - T0 )) s"']
+    for svc in services:
+        lines.append(f"wait $P_{svc.upper()}; echo $? > {out}/{svc}.rc")
+    for host in ("ca", "imu", "nav"):
+        lines.append(f"kill -INT $R_{host.upper()}; wait $R_{host.upper()}; echo $? > {out}/router-{host}.rc")
+    lines += ["sleep 1", f"kill -INT $RX; wait $RX; echo $? > {out}/receiver.rc", f"cd {ROOT}"]
+    return "\n".join(lines)
+
+
+def hosts_body(d: Path) -> str:
+    """Guest commands of the three-host check (:data:`HOSTS`) into ``d``: the namespaces, then the runs ``equal``
+    and ``cut``.  The routers' files are the shipped ones, copied with certificates for the rig (made here, on
+    the host, by ``tests/tls_certs.py``) into ``d/cfg``."""
+    import shutil
+    from tls_certs import make_host_pki
+    cfg = d / "cfg"
+    shutil.copytree(ROOT / "services" / "zenoh-configs" / "hosts", cfg, dirs_exist_ok=True)
+    make_host_pki(cfg / "certs", ("10.77.1.2", "10.77.2.2"))
+    f = HOSTS
+    return "\n".join([HOSTS_NET_SH,
+                      'setup_hosts || { echo "SETUP FAILED: network namespaces, veth or vxcan"; ip -d link; }',
+                      "ip -n qh-nav -br addr; ip -n qh-imu -d link show can-imu",
+                      hosts_run_body(d, cfg, "equal", f["duration_s"], None, 14566),
+                      hosts_run_body(d, cfg, "cut", f["cut"]["duration_s"], f["cut"], 14567)])
+
+
 CANPLAYER = {"recording": "imu-faults", "gap_ms": 2, "timeout_s": 600}
 """The can-utils check of :func:`run_checks`: ``qhil export-can recordings/RECORDING.mcap --channel
 vcan0`` on the host (11,877 FD frames for imu-faults), replayed onto the guest's vcan0 by
@@ -481,8 +569,8 @@ def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
 
 
 def run_checks(base: Path, checks: list[str]) -> dict:
-    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer", "forgery", "fleet") one after the other,
-    each into ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
+    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer", "forgery", "fleet", "hosts") one after
+    the other, each into ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
     NAME: output directory}.  One boot and one staging for every check of a test session."""
     stage = base / "stage"
     image = prepare_host_caches(stage)
@@ -502,6 +590,8 @@ def run_checks(base: Path, checks: list[str]) -> dict:
             body = forgery_body(d)
         elif name == "fleet":
             body = fleet_body(d)
+        elif name == "hosts":
+            body = hosts_body(d)
         else:
             body = faults_body(d, **FAULTS)
         parts.append(f'echo "== check {name} at $(( $(date +%s) - t0 )) s"\n{body}\ntouch {d}/done')
