@@ -26,6 +26,8 @@ Every command takes the same options where they apply:
     --gps-input           navigator, run: also send GPS_INPUT (an autopilot's external position
                           source, ArduPilot GPS_TYPE 14); --gps-time-origin UTC sets its GPS time
     --fault KEY=VALUE, --faults FILE   inject faults (services/faults.py): run, imu, cold-atom
+    --base-id B           imu, navigator, run, record: the IMU's base CAN identifier (default 0x100)
+    --vehicles N          run, record: a fleet of N aircraft on the same buses (services/fleet.py)
 
 A bad option fails at start-up with one line (exit code 2).  SIGINT and SIGTERM
 stop a service cleanly: sessions closed, files finished, exit code 0.

@@ -162,9 +162,10 @@ def _cmd_replay(args) -> int:
         if args.zenoh or args.zenoh_config:
             with _session(args, args.zenoh_listen) as session:
                 stats = replayer.replay_to_buses(rec, args.speed, bus, session, mav, args.inputs_only,
-                                                 args.as_emulators, stop)
+                                                 args.as_emulators, stop, args.vehicle)
         else:
-            stats = replayer.replay_to_buses(rec, args.speed, bus, None, mav, args.inputs_only, False, stop)
+            stats = replayer.replay_to_buses(rec, args.speed, bus, None, mav, args.inputs_only, False, stop,
+                                             args.vehicle)
     finally:
         if bus is not None:
             bus.shutdown()
@@ -264,7 +265,8 @@ def _add_replay(rp: argparse.ArgumentParser) -> None:
     from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
     rp.add_argument("file", help="MCAP recording")
     rp.add_argument("--vehicle", default=None,
-                    help="with --check/--bless: the vehicle of a fleet's recording to check (default: every one)")
+                    help="a fleet's recording: this vehicle alone (--check/--bless default: every one in turn; onto "
+                         "the buses: every message of every vehicle)")
     rp.add_argument("--check", action="store_true",
                     help="run the current navigator core over the recorded inputs and compare with the recorded "
                          "solutions; exit 1 beyond tolerance")

@@ -350,20 +350,23 @@ _DERIVED_SCHEMAS = {"foxglove.LocationFix", "foxglove.Log", "qhil.ImuSample", "q
 
 def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, mav=None,
                     inputs_only: bool = False, as_emulators: bool = False,
-                    stop: threading.Event | None = None) -> ReplayStats:
+                    stop: threading.Event | None = None, vehicle: str | None = None) -> ReplayStats:
     """Put a recording back on the buses, paced by source time at ``speed`` (see the module docstring).
 
     Messages for a bus that is not given are skipped.  ``inputs_only``: only
     the sensors' streams (CAN, cold-atom, altimeter, truth), not the
-    navigator's outputs or clock messages.
+    navigator's outputs or clock messages.  ``vehicle``: one vehicle of a fleet's recording
+    (:mod:`services.fleet`) alone: the CAN frames of its IMU's identifiers, the Zenoh samples of its key
+    space, its navigator's MAVLink (None: every message, every vehicle's).
     """
     from contextlib import ExitStack
 
     import can
     from services.common import EmulatorStartup, Pacer, send_with_retry
     stop = stop or threading.Event()
-    info = run_info(rec)
+    info = run_info(rec, vehicle)
     stats = ReplayStats()
+    keep = None if vehicle is None else _vehicle_channels(rec, info)
     if not speed > 0:
         raise ValueError(f"--speed must be > 0, got {speed}")
     inputs_only = inputs_only or as_emulators
@@ -391,6 +394,8 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
                 break
             ch = rec.channels[cid]
             if inputs_only and ch.schema not in _INPUT_SCHEMAS:
+                continue
+            if keep is not None and not keep(ch, data):
                 continue
             due = max(due, m[src])
             if not pacer.wait_until(due, stop):
@@ -434,6 +439,28 @@ def replay_to_buses(rec: Recording, speed: float = 1.0, bus=None, session=None, 
         tokens.close()
     stats.wall_s = time.monotonic() - t_wall
     return stats
+
+
+def _vehicle_channels(rec: Recording, info: RunInfo):
+    """``keep(channel, data)``: whether a message of a fleet's recording is ``info.vehicle``'s (its IMU's CAN
+    identifiers, its Zenoh key space, its MAVLink channel)."""
+    from protocols import imu_can
+    from services.recording import mavlink_topic
+    ids = imu_can.ImuCanIds.from_base(info.base_id)
+    own_ids = {*ids.classic, ids.fd, ids.auth}
+    prefix = f"qhil/{info.vehicle}/"
+    mav = mavlink_topic(info.vehicle, info.fleet or (info.vehicle,))
+
+    def keep(ch, data) -> bool:
+        if ch.schema == "qhil.CanFrame":
+            try:
+                return int(json.loads(data)["arbitration_id"]) in own_ids
+            except (ValueError, KeyError, TypeError):
+                return False  # a damaged document belongs to no vehicle
+        if ch.schema == "qhil.MavlinkPacket":
+            return ch.topic == mav
+        return ch.metadata.get("zenoh_key", "").startswith(prefix)
+    return keep
 
 
 CAN_ERR_FLAG = 0x20000000

@@ -183,3 +183,32 @@ def test_a_navigator_waiting_for_another_vehicle_id_names_the_vehicles_it_sees(c
         emu.close()
     said = [r.getMessage() for r in caplog.records if "--vehicle" in r.getMessage()]
     assert len(said) == 1 and "qhil7" in said[0] and "qhil1" in said[0], said
+
+
+def test_one_vehicle_of_a_fleet_recording_goes_back_on_the_buses_alone(tmp_path):
+    """``qhil replay REC --vehicle qhil2`` onto a CAN bus and a Zenoh session: the frames of qhil2's IMU alone
+    (its block from base 0x110, one FD frame a sample, every sample of the flight) and the samples of its key
+    space alone: nothing of the other vehicle."""
+    from services.connections import open_can, open_zenoh
+    scn = scenario.load()
+    duration = 5.0
+    members = fleet.plan(2, "qhil1", 3)
+    run_fleet(scn, RunOptions(speed=LOCKSTEP, duration_s=duration), members, None,
+              record=str(tmp_path / "fleet.mcap"), flight=Flight(scn, duration))
+    rec = read(tmp_path / "fleet.mcap")
+    channel = f"virtual:replay-one-{id(rec)}"
+    got_keys: list[str] = []
+    with open_zenoh(None, True) as session, open_can(channel) as tx, open_can(channel) as rx:
+        sub = session.declare_subscriber("qhil/**", lambda s: got_keys.append(str(s.key_expr)))
+        stats = replayer.replay_to_buses(rec, 1000.0, tx, session, None, inputs_only=True, vehicle="qhil2")
+        time.sleep(0.5)
+        sub.undeclare()
+        ids = []
+        while (m := rx.recv(0.0)) is not None:
+            ids.append(m.arbitration_id)
+    n_imu = int(duration * scn.imu.rate_hz)
+    fd_id = imu_can.ImuCanIds.from_base(members[1].base_id).fd
+    assert ids == [fd_id] * n_imu
+    assert got_keys and all(k.startswith("qhil/qhil2/") for k in got_keys), set(got_keys)
+    assert {t for t in stats.sent} >= {"/can/virtual", "qhil/qhil2/cold_atom/gyro", "qhil/qhil2/altimeter"}
+    assert not any(t.startswith("qhil/qhil1/") for t in stats.sent), stats.sent
