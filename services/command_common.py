@@ -8,6 +8,7 @@ the scenario, the flight, the Zenoh session, the stop event.  The options themse
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 from pathlib import Path
@@ -220,7 +221,12 @@ def _flight(make, scn, duration_s):
         return make(scn, duration_s)
     except KeyboardInterrupt:  # stopped cleanly, as the services do: exit code 0
         print("qhil: stopped while computing the flight; nothing was started", file=sys.stderr)
-        raise SystemExit(0) from None
+        # Out at once, without the interpreter's teardown: the signal may have landed inside a numba
+        # compilation (a clean checkout has no kernel cache), and tearing down the half-built LLVM objects
+        # crashed the process twice in clean-clone test runs (SIGSEGV, exit -11). Nothing is open to close.
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(0)
     finally:
         for sig, handler in old:
             signal.signal(sig, handler)

@@ -88,9 +88,11 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
         assert c["imu.rejected"] == c["imu.lost"] == 0
         # every frame of the other IMU was seen and set aside, none taken for a bad frame of this one's
         assert c[f"other.can.0x{other.base_id:03X}"] == FRAMES_PER_SAMPLE[framing] * n_imu
+        # the other's samples on Zenoh: those that came while this navigator listened (from its run's start
+        # to its end; the other vehicle's own navigator may start before it and finish after it)
         n_other = sum(both[members.index(other)].counters[f"{s}.received"]
                       for s in ("cold_atom_gyro", "cold_atom_accel", "altimeter"))
-        assert n_other > 0 and c[f"other.zenoh.{other.vehicle}"] == n_other
+        assert 0.5 * n_other < c[f"other.zenoh.{other.vehicle}"] <= n_other
         assert not any(k.startswith("other.") for k in c_solo)  # alone, there is nothing else on the buses
         assert (_mavlink_packets(tmp_path / "fleet.mcap", f"/mavlink/{m.vehicle}")
                 == _mavlink_packets(tmp_path / f"{m.vehicle}.mcap", "/mavlink"))
@@ -115,9 +117,15 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
         assert info.base_id == m.base_id
         inputs = replayer.decode_inputs(rec, info)
         assert np.array_equal(inputs.accepted_t, r.services["navigator"].received_imu()[0])
-        for k, n in r.counters.items():  # replay sets aside the same frames and samples as the live navigator
-            if k.startswith("other."):
+        # replay sets aside the same frames as the live navigator, and every sample of the other vehicle
+        # the recording holds (the live navigator, those that came while it listened)
+        for k, n in r.counters.items():
+            if k.startswith("other.can."):
                 assert inputs.counters[k] == n, k
+        other = members[1 - members.index(m)].vehicle
+        recorded = sum(n for t, n in topics.items() if t.startswith(f"qhil/{other}/")
+                       and t.split("/", 2)[2] in ("cold_atom/gyro", "cold_atom/accel", "altimeter"))
+        assert inputs.counters[f"other.zenoh.{other}"] == recorded >= r.counters[f"other.zenoh.{other}"]
 
 
 # -- a navigator given the wrong identity says so ---------------------------------------------------------------------
