@@ -207,11 +207,18 @@ def zenoh_endpoint(args) -> str | None:
 
 def _flight(make, scn, duration_s):
     """The flight's truth; SIGINT or SIGTERM while it is computed (a 78 h flight takes minutes) ends the
-    command at once with exit code 0 and one line: nothing has started yet."""
+    command at once with exit code 0 and one line: nothing has started yet.
+
+    The handler writes the line and leaves with ``os._exit(0)`` there and then, raising nothing: an exception
+    raised by a signal can land inside a numba compilation (a clean checkout has no kernel cache), and
+    unwinding or tearing down its half-built LLVM objects crashed the process in clean-clone test runs
+    (SIGSEGV, exit -11), with the exit through ``SystemExit`` and with ``os._exit`` after it alike.
+    Nothing is open to close at this point."""
     import signal
 
     def interrupt(signum, frame):
-        raise KeyboardInterrupt
+        os.write(2, b"qhil: stopped while computing the flight; nothing was started\n")
+        os._exit(0)
 
     try:
         old = [(sig, signal.signal(sig, interrupt)) for sig in (signal.SIGINT, signal.SIGTERM)]
@@ -219,14 +226,6 @@ def _flight(make, scn, duration_s):
         old = []
     try:
         return make(scn, duration_s)
-    except KeyboardInterrupt:  # stopped cleanly, as the services do: exit code 0
-        print("qhil: stopped while computing the flight; nothing was started", file=sys.stderr)
-        # Out at once, without the interpreter's teardown: the signal may have landed inside a numba
-        # compilation (a clean checkout has no kernel cache), and tearing down the half-built LLVM objects
-        # crashed the process twice in clean-clone test runs (SIGSEGV, exit -11). Nothing is open to close.
-        sys.stderr.flush()
-        sys.stdout.flush()
-        os._exit(0)
     finally:
         for sig, handler in old:
             signal.signal(sig, handler)
