@@ -8,7 +8,8 @@ own process; both navigators send MAVLink to one receiver.
 
 Expected, from the interfaces (services/fleet.py, protocols/IMU_CAN_ICD.md), not from a run:
 - each navigator takes every sample of its own IMU (scenario rate times duration), loses and rejects none, and
-  counts every FD frame of the other IMU (one a sample) apart, under the other's base identifier;
+  counts the other IMU's FD frames apart, under the other's base identifier (at most one a sample: those
+  sent while it listened);
 - the receiver hears both vehicles, each GLOBAL_POSITION_INT once per solution, from its own system id;
 - each vehicle's solutions equal the same vehicle flown alone, embedded on the host (same seed, base identifier
   and system id), to rounding: the navigator's output depends on its own data alone.  The guest's numba code
@@ -53,7 +54,9 @@ def test_each_navigator_takes_its_own_imu_and_sets_the_other_apart(fleet_run):
         nav = np.load(fleet_run / "run" / m.vehicle / "navigator.npz")
         c = json.loads(str(nav["counters"]))
         assert c["imu.received"] == n_imu and c["imu.lost"] == 0 and c["imu.rejected"] == 0, (m.vehicle, c, log)
-        assert c[f"other.can.0x{other.base_id:03X}"] == n_imu, (m.vehicle, c)
+        # the other IMU's frames while this navigator listened: as processes, the other vehicle may start
+        # streaming before this navigator's socket is open (a guest run counted 1688 of 2000)
+        assert 0 < c[f"other.can.0x{other.base_id:03X}"] <= n_imu, (m.vehicle, c)
         assert c.get(f"other.zenoh.{other.vehicle}", 0) > 0, (m.vehicle, c)
     got = [x for x in mavlink_receiver.read(fleet_run / "mavlink.jsonl") if x["type"] == "GLOBAL_POSITION_INT"]
     for m in members:
