@@ -133,13 +133,13 @@ class _VehicleDerived:
     the truth, and the topic names, ``/nav/location`` ... for a one-vehicle recording's own vehicle, else
     under the vehicle's name (``/qhil2/nav/location``, :func:`vehicle_topic`)."""
 
-    def __init__(self, vehicle: str, prefixed: bool):
-        self.vehicle, self.prefix = vehicle, f"/{vehicle}" if prefixed else ""
+    def __init__(self, vehicle: str, fleet):
+        self.vehicle, self.fleet = vehicle, tuple(fleet)
         self.status_log = StatusLog(zm.VehicleKeys(vehicle))
         self.nav_error = NavErrorTracker()
 
     def topic(self, topic: str) -> str:
-        return self.prefix + topic
+        return vehicle_topic(topic, self.vehicle, self.fleet)
 
 
 def vehicle_topic(topic: str, vehicle: str, fleet) -> str:
@@ -473,7 +473,7 @@ class Recorder:
             return None
         v = self._derived.get(parts[1])
         if v is None:
-            v = self._derived[parts[1]] = _VehicleDerived(parts[1], list(self.fleet) != [parts[1]])
+            v = self._derived[parts[1]] = _VehicleDerived(parts[1], self.fleet)
         return v
 
     def _nav_bias(self, log_ns: int, key: str, payload: bytes, chans, v: _VehicleDerived) -> None:
