@@ -7,8 +7,15 @@
 #   mutant that makes a test wait forever is killed, not left hanging (mutmut limits only CPU time;
 #   the thread method, because a test blocked in a lock never sees the signal method's SIGALRM)
 #
+#   MUTATION_AGAIN=1 (with the MUTATION_OUT of an earlier run): only the second pass again, on the
+#   mutants the kept first pass left alive, with the tree as it is now (after new tests were written)
+#
 # Each module is mutated in its own scratch copy of the tracked tree (nothing here is touched),
-# against the test files that guard it (the table below).  Needs the `mutation` extra:
+# against the test files that guard it (the table below), in two passes: every mutant against those
+# files less the slow end-to-end tests in QUICK, then the mutants that pass left alive (survived,
+# no test, anything but killed) again against the whole of those files.  A mutant the smaller set
+# kills is killed by the larger one, so the verdicts are those of one full run, at a fraction of
+# its time.  MUTATION_ONE_PASS=1 runs the full set once instead.  Needs the `mutation` extra:
 #   .venv/bin/pip install -e '.[test,mutation]'
 # Not part of .ci/run: it runs the module's tests once per mutant (minutes per module).
 # hil/kernel.py is numba-compiled (@njit): mutmut's trampolines cannot enter a compiled function,
@@ -17,7 +24,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 py=${PYTHON:-$root/.venv/bin/python}
 declare -A TESTS=(
-  [services/input_gate.py]="tests/test_input_gate.py tests/test_reorder_buffer.py"
+  [services/input_gate.py]="tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_reorder_buffer.py tests/test_can_auth.py tests/test_faults.py"
   [services/imu_reorder.py]="tests/test_reorder_buffer.py tests/test_input_gate.py"
   [services/gate_io.py]="tests/test_input_gate.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
@@ -28,44 +35,93 @@ declare -A TESTS=(
 FAST="not embedded and not keyed_run and not live_navigator and not bad_key and not hostile and not alarm_shows"
 FAST="$FAST and not keyed_recording and not qhil_replay"
 declare -A SELECT=(
+  [services/input_gate.py]="$FAST"
   [services/gate_io.py]="$FAST"
   [protocols/imu_can_classic.py]="$FAST"
 )
+# The first pass leaves these out too: the live service against replay with every fault (15 s a mutant),
+# which reaches every rule of the gate; the mutants the unit tests leave alive meet it in the second pass
+QUICK="not live_service_and_replay"
 mods=("$@")
 [ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py
                                protocols/imu_can.py protocols/imu_can_classic.py)
+# results.txt of the first pass (argv[2]) and of the second (argv[3], only its mutants count): the score,
+# then every mutant not killed, with its verdict
 SUMMARY='
-import re, sys, collections
-c = collections.Counter()
-for line in open("results.txt"):
-    m = re.match(r"\s*(\S+__mutmut_\d+): (.+)", line)
-    if m:
-        c[m.group(2).strip()] += 1
+import re, sys, collections, os
+def verdicts(path):
+    v = {}
+    for line in open(path):
+        m = re.match(r"\s*(\S+__mutmut_\d+): (.+)", line)
+        if m:
+            v[m.group(1)] = m.group(2).strip()
+    return v
+v = verdicts(sys.argv[2])
+again = sys.argv[4].split() if len(sys.argv) > 4 else []
+if again:
+    second = verdicts(sys.argv[3])
+    v.update({k: second.get(k, "not checked") for k in again})
+c = collections.Counter(v.values())
 n = sum(c.values())
 k = c.get("killed", 0) + c.get("timeout", 0)
-print(f"{sys.argv[1]}: {k}/{n} killed ({100.0 * k / max(n, 1):.1f} %); " + ", ".join(f"{v} {s}" for s, v in sorted(c.items())))
+print(f"{sys.argv[1]}: {k}/{n} killed ({100.0 * k / max(n, 1):.1f} %); " + ", ".join(f"{x} {s}" for s, x in sorted(c.items()))
+      + (f" ({len(again)} mutants of the first pass run again against every test)" if again else ""))
+for name, s in sorted(v.items()):
+    if s not in ("killed", "timeout"):
+        print(f"   {name}: {s}")
+'
+# the names of the mutants a results.txt leaves alive (not killed, not timed out)
+ALIVE='
+import re, sys
+for line in open(sys.argv[1]):
+    m = re.match(r"\s*(\S+__mutmut_\d+): (.+)", line)
+    if m and m.group(2).strip() not in ("killed", "timeout"):
+        print(m.group(1))
 '
 out=${MUTATION_OUT:-$(mktemp -d /tmp/qhil-mutation.XXXXXX)}
 for m in "${mods[@]}"; do
   [ -n "${TESTS[$m]:-}" ] || { echo "mutation.sh: no test table entry for $m (known: ${!TESTS[*]})" >&2; exit 2; }
   w=$out/$(echo "$m" | tr / _)
-  rm -rf "$w" && mkdir -p "$w"
+  if [ -n "${MUTATION_AGAIN:-}" ]; then
+    [ -f "$w/results.txt" ] || { echo "mutation.sh: MUTATION_AGAIN: no first pass of $m in $w (set MUTATION_OUT)" >&2; exit 2; }
+  else
+    rm -rf "$w" && mkdir -p "$w"
+  fi
   (cd "$root" && git ls-files -z hil services protocols tests recordings pyproject.toml | xargs -0 tar cf - 2>/dev/null) | tar xf - -C "$w"
-  # the mutmut configuration of this module (pyproject.toml's copy has no [tool.mutmut]: setup.cfg is read)
-  {
+  # the mutmut configuration of this module (pyproject.toml's copy has no [tool.mutmut]: setup.cfg is read);
+  # $1: the -k expression of the run ("" for none)
+  config() {
     echo "[mutmut]"
     echo "source_paths="; for d in hil services protocols; do echo "    $d"; done
     echo "only_mutate=$m"
     echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-120} --timeout-method=thread; do echo "    $a"; done
-    [ -z "${SELECT[$m]:-}" ] || { echo "    -k"; echo "    ${SELECT[$m]}"; }
+    [ -z "$1" ] || { echo "    -k"; echo "    $1"; }
     echo "pytest_add_cli_args_test_selection="; for t in ${TESTS[$m]}; do echo "    $t"; done
     echo "max_children=${MUTMUT_MAX_CHILDREN:-2}"
+    # each mutant's tests in a process forked from a server that has only imported them: with mutmut's
+    # default (forked from the process that ran the stats), a test that opens a Zenoh session hangs in
+    # the fork (its runtime's threads are not copied) and the mutant is counted as timed out, a kill
+    echo "process_isolation=forkserver"
     echo "also_copy="; echo "    recordings"
-  } > "$w/setup.cfg"
+  }
+  full=${SELECT[$m]:-}
+  if [ -n "${MUTATION_ONE_PASS:-}" ]; then quick=$full; else quick="$QUICK${full:+ and $full}"; fi
+  config "$quick" > "$w/setup.cfg"
   echo "== $m: tests ${TESTS[$m]} (in $w)"
-  (cd "$w" && "$py" -m mutmut run > run.log 2>&1 || true
-   "$py" -m mutmut results --all true > results.txt 2>&1 || true
-   "$py" -c "$SUMMARY" "$m"
-   grep "__mutmut_" results.txt | grep -v -e ": killed" -e ": not checked" | sed 's/^/   /' || true
-   grep -q ": not checked" results.txt && echo "   (mutants not checked: the run stopped early; see $w/run.log)" || true)
+  (cd "$w" && if [ -z "${MUTATION_AGAIN:-}" ]; then
+     "$py" -m mutmut run > run.log 2>&1 || true
+     "$py" -m mutmut results --all true > results.txt 2>&1 || true
+   fi
+   again=""
+   if [ -z "${MUTATION_ONE_PASS:-}" ]; then
+     again=$("$py" -c "$ALIVE" results.txt | tr '\n' ' ')
+     if [ -n "$again" ]; then
+       # a changed test selection makes mutmut forget every verdict: the first pass's are kept in results.txt
+       config "$full" > setup.cfg
+       "$py" -m mutmut run $again > run-again.log 2>&1 || true
+       "$py" -m mutmut results --all true > results-again.txt 2>&1 || true
+     fi
+   fi
+   "$py" -c "$SUMMARY" "$m" results.txt results-again.txt "$again"
+   grep -q ": not checked" results.txt && echo "   (mutants not checked: the first pass stopped early; see $w/run.log)" || true)
 done

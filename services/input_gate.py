@@ -309,7 +309,8 @@ class InputGate:
 
     def _accept_imu(self, seq: int, t_ns: int, status: int, row: tuple) -> None:
         if status & VALID != VALID:
-            self.counters.reject("imu", "invalid", "sample flagged invalid by its status word")
+            self.counters.reject("imu", "invalid", f"sample seq={seq} t={t_ns} ns flagged invalid by its status word "
+                                                   f"0x{status:04X}")
             return
         why = imu_rejection(seq, t_ns, status, row, self.last_seq, self.last_imu_t, self.last_row, self.limits)
         resync = False
@@ -493,7 +494,9 @@ class InputGate:
         return t_ns < self.trouble_until_ns
 
     def gap_bridged(self, t_ns: int, out_period_ns: int) -> bool:
-        """Whether the solution interval (t_ns - out_period_ns, t_ns] held bridged rows; forgets older gaps."""
+        """Whether the solution interval (t_ns - out_period_ns, t_ns] overlaps a bridged gap's span (its
+        last sample before, its first after]: the interval held bridged rows or the sample that closed
+        the gap.  Forgets gaps that end before the interval."""
         gaps = self.bridged_gaps
         while gaps and gaps[0][1] <= t_ns - out_period_ns:
             gaps.pop(0)

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from services.imu_reorder import REORDER_NS, ReorderBuffer
+from protocols.imu_can import SAMPLE_RATE_HZ
+from services.imu_reorder import REORDER_NS, SEQ_MASK, ReorderBuffer, consistent
 
 P = 5_000_000
 
@@ -60,6 +61,8 @@ def test_duplicate_is_released_at_once_for_the_checks_to_reject():
     buf = ReorderBuffer()
     assert buf.push(7, 7 * P, "a") == ["a"]
     assert buf.push(7, 7 * P, "dup") == ["dup"]
+    # a repeat has the newest time tag, not an earlier one: nothing overtook it
+    assert buf.reordered == 0
 
 
 def test_sequence_wraps():
@@ -88,3 +91,43 @@ def test_a_restored_buffer_goes_on_exactly_as_the_original_while_it_waits_for_a_
         got_a, got_b = a.push(seq, sample(seq)[1], sample(seq)), b.push(seq, sample(seq)[1], sample(seq))
         assert [s[0] for s in got_a] == released and got_b == got_a
     assert [s[0] for s in a.flush()] == [s[0] for s in b.flush()] == []
+
+
+def test_the_default_period_is_the_icds_sample_rate():
+    """The ICD's 200 Hz (protocols/IMU_CAN_ICD.md) is 5 ms between samples."""
+    assert ReorderBuffer().period_ns == round(1e9 / SAMPLE_RATE_HZ) == P
+
+
+def test_a_time_tag_agrees_with_its_sequence_to_half_a_period_modulo_the_counter_wrap():
+    """The rule of :func:`consistent`, worked by hand: sample ``seq`` after ``last_seq`` is due
+    ``((seq - last_seq) mod 65536)`` periods later, to within half a period either way (the bound
+    itself included), and a counter that came round is 65536 periods (327.68 s at 5 ms) on."""
+    half = P // 2
+    assert consistent(1, P, 0, 0, P)
+    assert consistent(1, P + half, 0, 0, P) and consistent(1, P - half, 0, 0, P)  # the bound itself
+    assert not consistent(1, P + half + 1, 0, 0, P) and not consistent(1, P - half - 1, 0, 0, P)
+    assert consistent(1, P - 1, 0, 0, P)  # a tag a nanosecond early is due, not 65536 periods late
+    wrap = (SEQ_MASK + 1) * P
+    assert consistent(5, wrap, 5, 0, P) and consistent(6, wrap + P, 5, 0, P)  # one whole wrap on
+    assert consistent(5, 7 * wrap - half, 5, 0, P)
+    for periods in (65534, 65535, 65537, 65538):  # near a wrap, but not one: the counter says otherwise
+        assert not consistent(5, periods * P, 5, 0, P)
+    assert consistent(4, 4 * P, 5, 5 * P, P)  # a late (older) sample agrees too
+    # with an odd period the bound is the whole nanoseconds within half of it
+    assert consistent(1, 7 + 3, 0, 0, 7) and not consistent(1, 7 + 4, 0, 0, 7)
+
+
+def test_a_sample_arriving_reorder_ns_behind_the_newest_is_released_at_once():
+    """0, then 5 (1 to 4 missing: held), then 9: 9 is REORDER_NS (4 periods) newer than 5, so 5 is
+    released and 9 held (6 to 8 missing).  Then 4 arrives: 5 periods behind the newest seen (9),
+    more than REORDER_NS, so it is released at once for the order check to reject; arriving last
+    does not make it the newest."""
+    buf = ReorderBuffer()
+    assert buf.push(0, 0, 0) == [0]
+    assert buf.push(5, 5 * P, 5) == []
+    assert buf.push(9, 9 * P, 9) == [5]
+    assert buf.push(4, 4 * P, 4) == [4]
+    assert buf.reordered == 1 and len(buf) == 1
+    # 10 is only one period newer than the held 9, which is not next after 4: 9 waits for 13
+    assert buf.push(10, 10 * P, 10) == []
+    assert buf.push(13, 13 * P, 13) == [9, 10]
