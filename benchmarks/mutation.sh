@@ -112,6 +112,10 @@ for m in "${mods[@]}"; do
      "$py" -m mutmut run > run.log 2>&1 || true
      "$py" -m mutmut results --all true > results.txt 2>&1 || true
    fi
+   if grep -q ": not checked" results.txt; then  # the run stopped (a test failed without a mutant?)
+     echo "$m: the first pass stopped before it checked every mutant; see $w/run.log:" >&2
+     tail -c 2000 run.log >&2; exit 0
+   fi
    again=""
    if [ -z "${MUTATION_ONE_PASS:-}" ]; then
      again=$("$py" -c "$ALIVE" results.txt | tr '\n' ' ')
@@ -122,6 +126,5 @@ for m in "${mods[@]}"; do
        "$py" -m mutmut results --all true > results-again.txt 2>&1 || true
      fi
    fi
-   "$py" -c "$SUMMARY" "$m" results.txt results-again.txt "$again"
-   grep -q ": not checked" results.txt && echo "   (mutants not checked: the first pass stopped early; see $w/run.log)" || true)
+   "$py" -c "$SUMMARY" "$m" results.txt results-again.txt "$again")
 done

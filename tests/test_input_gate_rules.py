@@ -21,7 +21,8 @@ from services.input_gate import CA_FRESH_NS, InputGate, bridge, imu_rejection, i
 
 P = 5_000_000
 """The ICD's 200 Hz sample period (ns)."""
-LIMITS = increment_limits(P)
+LIMITS = (imu_can.GYRO_RANGE_RAD_S * P * 1e-9,) * 3 + (imu_can.ACCEL_RANGE_MPS2 * P * 1e-9,) * 3
+"""The sensor's range over one period (rad x3, m/s x3), from the ICD's ranges."""
 ROW = (1e-4, -2e-4, 3e-4, 0.05, -0.04, 9.81 * P * 1e-9)
 OK = int(imu_can.NOMINAL_STATUS)
 SIGMA = {"gyro": 1e-7, "accel": 1e-5}
@@ -44,8 +45,7 @@ def window(sensor: str, t0_ns: int, t1_ns: int) -> zm.ColdAtomMeasurement:
 
 
 def test_the_limits_are_the_sensor_range_over_one_period():
-    dt = P * 1e-9
-    assert LIMITS == (imu_can.GYRO_RANGE_RAD_S * dt,) * 3 + (imu_can.ACCEL_RANGE_MPS2 * dt,) * 3
+    assert increment_limits(P) == LIMITS
 
 
 @pytest.mark.parametrize("axis", range(6))
@@ -571,3 +571,23 @@ def test_the_fast_path_measures_a_samples_interval_from_its_predecessor_near_tim
     s2, batch = _run(stream, True)
     assert one.counters.snapshot()["imu.rejected.time_tag"] == 1
     assert np.array_equal(s1.imu_t, s2.imu_t) and one.counters.snapshot() == batch.counters.snapshot()
+
+
+@pytest.mark.parametrize("keyed", [False, True])
+def test_a_sample_held_across_a_resynchronisation_is_out_of_order_or_with_the_key_stale(keyed):
+    """1..5, then 7 (held: 6 is missing); then a sensor restart: RESYNC_SAMPLES samples of a new
+    sequence 100 periods on, which disagree with the old one and are rejected ``time_tag`` until the
+    last of them re-synchronises the gate.  At the end of the stream the held 7 comes out behind the
+    new stream: ``order``, which the keyed profile names ``stale`` (it passed the freshness check
+    when it arrived)."""
+    from services.input_gate import RESYNC_SAMPLES
+    g, _ = gate(authenticated=keyed)
+    pairs = [(k, k * P) for k in (1, 2, 3, 4, 5, 7)]
+    pairs += [(1000 + k, (100 + k) * P) for k in range(RESYNC_SAMPLES)]  # then the end of the stream
+    for seq, t in pairs:
+        g.imu(seq, t, OK, row(seq), "ok" if keyed else None, _d(seq) if keyed else None)
+    g.flush()
+    c = g.counters.snapshot()
+    assert c["imu.resynchronised"] == 1 and c["imu.rejected.time_tag"] == RESYNC_SAMPLES - 1
+    late = "stale" if keyed else "order"
+    assert c[f"imu.rejected.{late}"] == 1 and not c.get(f"imu.rejected.{'order' if keyed else 'stale'}")
