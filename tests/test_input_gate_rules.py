@@ -21,7 +21,9 @@ from services.input_gate import CA_FRESH_NS, InputGate, bridge, imu_rejection, i
 
 P = 5_000_000
 """The ICD's 200 Hz sample period (ns)."""
-LIMITS = (imu_can.GYRO_RANGE_RAD_S * P * 1e-9,) * 3 + (imu_can.ACCEL_RANGE_MPS2 * P * 1e-9,) * 3
+DT = P * 1e-9
+"""The period, s."""
+LIMITS = (imu_can.GYRO_RANGE_RAD_S * DT,) * 3 + (imu_can.ACCEL_RANGE_MPS2 * DT,) * 3
 """The sensor's range over one period (rad x3, m/s x3), from the ICD's ranges."""
 ROW = (1e-4, -2e-4, 3e-4, 0.05, -0.04, 9.81 * P * 1e-9)
 OK = int(imu_can.NOMINAL_STATUS)
