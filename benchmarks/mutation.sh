@@ -26,7 +26,7 @@ py=${PYTHON:-$root/.venv/bin/python}
 declare -A TESTS=(
   [services/input_gate.py]="tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_reorder_buffer.py tests/test_can_auth.py tests/test_faults.py"
   [services/imu_reorder.py]="tests/test_reorder_buffer.py tests/test_input_gate.py"
-  [services/gate_io.py]="tests/test_input_gate.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
+  [services/gate_io.py]="tests/test_gate_io.py tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
   [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
 )
