@@ -3,10 +3,13 @@
 #
 #   benchmarks/mutation.sh [MODULE ...]      default: every module below; prints the score of each
 #   MUTMUT_MAX_CHILDREN=2 (default) parallel mutants; MUTATION_OUT=DIR keeps each module's run there;
-#   MUTATION_TEST_TIMEOUT_S=120 (default): a test still running after it fails (pytest-timeout), so a
+#   MUTATION_TEST_TIMEOUT_S=600 (default): a test still running after it fails (pytest-timeout), so a
 #   mutant that makes a test wait forever is killed, not left hanging (mutmut limits only CPU time;
-#   the thread method, because a test blocked in a lock never sees the signal method's SIGALRM)
+#   the thread method, because a test blocked in a lock never sees the signal method's SIGALRM).  Not
+#   less: mutmut's stats run traces every call of the module, and the live-against-replay test took
+#   over 120 s so traced on a loaded machine; the timeout ends the whole run then, as a failure
 #
+#   MUTATION_DEBUG=1: mutmut's debug mode (every pytest run's output in the logs)
 #   MUTATION_AGAIN=1 (with the MUTATION_OUT of an earlier run): only the second pass again, on the
 #   mutants the kept first pass left alive, with the tree as it is now (after new tests were written)
 #
@@ -84,6 +87,9 @@ for m in "${mods[@]}"; do
   w=$out/$(echo "$m" | tr / _)
   if [ -n "${MUTATION_AGAIN:-}" ]; then
     [ -f "$w/results.txt" ] || { echo "mutation.sh: MUTATION_AGAIN: no first pass of $m in $w (set MUTATION_OUT)" >&2; exit 2; }
+    # the first pass's verdicts name mutants by their number in the module as it was then
+    cmp -s "$w/$m" "$root/$m" || { echo "mutation.sh: MUTATION_AGAIN: $m changed since its first pass in $w: run it whole" >&2; exit 2; }
+    rm -rf "$w/mutants"  # mutmut would keep its old copy of the tests there
   else
     rm -rf "$w" && mkdir -p "$w"
   fi
@@ -94,7 +100,7 @@ for m in "${mods[@]}"; do
     echo "[mutmut]"
     echo "source_paths="; for d in hil services protocols; do echo "    $d"; done
     echo "only_mutate=$m"
-    echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-120} --timeout-method=thread; do echo "    $a"; done
+    echo "pytest_add_cli_args="; for a in -q -p no:cacheprovider --timeout=${MUTATION_TEST_TIMEOUT_S:-600} --timeout-method=thread; do echo "    $a"; done
     [ -z "$1" ] || { echo "    -k"; echo "    $1"; }
     echo "pytest_add_cli_args_test_selection="; for t in ${TESTS[$m]}; do echo "    $t"; done
     echo "max_children=${MUTMUT_MAX_CHILDREN:-2}"
@@ -103,6 +109,7 @@ for m in "${mods[@]}"; do
     # the fork (its runtime's threads are not copied) and the mutant is counted as timed out, a kill
     echo "process_isolation=forkserver"
     echo "also_copy="; echo "    recordings"
+    [ -z "${MUTATION_DEBUG:-}" ] || echo "debug=true"  # mutmut's own output, and the tests', in run*.log
   }
   full=${SELECT[$m]:-}
   if [ -n "${MUTATION_ONE_PASS:-}" ]; then quick=$full; else quick="$QUICK${full:+ and $full}"; fi
