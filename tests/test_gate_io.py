@@ -78,16 +78,20 @@ def test_a_bad_fd_frame_is_rejected_by_its_reason_and_the_log_says_what_was_wron
     assert "(crc)" in msg and "CRC" in msg.split("(crc):")[1]
 
 
-def test_classic_reassembly_failures_are_each_counted_once_by_reason():
+def test_classic_reassembly_failures_are_each_counted_once_by_reason(caplog):
     """Frames 0..5 of one sample with frame 3 left out, twice: the reassembler gives up on each
-    sample once (``incomplete``), and each is counted once, not once per frame seen since."""
+    sample once (``incomplete``), and each is counted once, not once per frame seen since; the log
+    line gives the reassembler's own account (which sample, where it ended)."""
     g = _gate()
     dec = CanImuDecoder(g)
-    for seq in (1, 2):
-        s = imu_can.ImuSample(seq, seq * P, SAMPLE.dtheta, SAMPLE.dv, SAMPLE.status)
-        for n, (arb, data) in enumerate(icc.encode_classic(s)):
-            if n != 3:
-                dec.frame(arb, data)
+    with caplog.at_level(logging.WARNING, logger="qhil"):
+        for seq in (1, 2):
+            s = imu_can.ImuSample(seq, seq * P, SAMPLE.dtheta, SAMPLE.dv, SAMPLE.status)
+            for n, (arb, data) in enumerate(icc.encode_classic(s)):
+                if n != 3:
+                    dec.frame(arb, data)
+    (msg,) = [r.getMessage() for r in caplog.records]
+    assert "(incomplete): " in msg and "sample 1 " in msg.split("(incomplete): ")[1]
     good = imu_can.ImuSample(3, 3 * P, SAMPLE.dtheta, SAMPLE.dv, SAMPLE.status)
     out = [dec.frame(arb, data) for arb, data in icc.encode_classic(good)]
     assert out[-1] is not None and out[-1].seq == 3
