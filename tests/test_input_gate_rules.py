@@ -202,9 +202,13 @@ def test_the_first_rejection_of_each_kind_is_logged_with_what_was_rejected(caplo
 
 
 # -- the batch fast path at each of its preconditions ---------------------------------------
+def _no_batch_method(self):
+    raise AttributeError("add_imu_batch")
+
+
 class _PlainSink(Collector):
-    """A sink with no batch method: the gate hands it rows one at a time."""
-    add_imu_batch = property(lambda self: (_ for _ in ()).throw(AttributeError("add_imu_batch")))
+    """A sink with no batch method (``hasattr`` finds none): the gate hands it rows one at a time."""
+    add_imu_batch = property(_no_batch_method)
 
 
 def _boundary_stream() -> list[tuple]:
