@@ -243,6 +243,11 @@ class PeerWatch:
         with self._lock:
             return all(n in self.done or (n in self.ever and n not in self.alive) for n in names)
 
+    def none_alive(self, names) -> bool:
+        """None of ``names`` holds a liveliness token now (never seen, or gone)."""
+        with self._lock:
+            return not set(names) & self.alive
+
     def close(self):
         self._tokens.undeclare()
         self._done.undeclare()

@@ -14,7 +14,12 @@ from services.command_common import (POLL_S, _base_id_option, _common, _fault_op
 
 
 QUIET_S = 1.0
-"""``qhil record --until-done``: wall seconds without a new message, after every emulator is done, before it stops."""
+"""``qhil record --until-done``: wall seconds without a new message, once every emulator is done and no
+navigator holds its liveliness token, before it stops."""
+
+NAVIGATOR = "navigator"
+"""The navigator's liveliness name (:attr:`services.navigator.NavigatorService.name`): a recorder run
+``--until-done`` waits for it to leave, so a navigator that lags its emulators is recorded to its last output."""
 
 
 DEFAULT_FLUSH_PERIOD_S = 0.5
@@ -56,7 +61,10 @@ def _cmd_record(args) -> int:
                     break
                 if rec.received != last_n:
                     last_n, last_change = rec.received, now
-                if watches and all(w.finished(expect) for w in watches) and now - last_change > QUIET_S:
+                # a navigator still working through its input (a loaded machine: seconds behind its
+                # emulators) may be quiet for longer than QUIET_S while it computes: wait until it leaves
+                if (watches and all(w.finished(expect) and w.none_alive([NAVIGATOR]) for w in watches)
+                        and now - last_change > QUIET_S):
                     break
         finally:
             for w in watches:
@@ -244,7 +252,8 @@ def _add_record(rc: argparse.ArgumentParser) -> None:
     _rate(rc, "the navigator's solution rate in Hz, for replay")
     _without(rc, "an emulator the navigator runs without (for replay)")
     rc.add_argument("--until-done", action="store_true",
-                    help=f"stop once every emulator reported done and the buses were quiet for {QUIET_S:g} s")
+                    help=f"stop once every emulator reported done, every navigator has left (its liveliness "
+                         f"token gone) and the buses were quiet for {QUIET_S:g} s")
     rc.add_argument("--max-wall", type=float, default=None, help="stop after this many wall-clock seconds")
     rc.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S,
                     help="seconds between chunk flushes: the most a SIGKILL can lose "

@@ -171,6 +171,50 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
     assert recording.read(fixed).metadata["qhil"]["vehicle"] == "crash1"
 
 
+def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path) -> None:
+    """``qhil record --until-done`` stops once every emulator reported done, the navigator has left and
+    the bus has been quiet for ``QUIET_S``: a navigator still computing (quiet for several ``QUIET_S``
+    after its emulators finished, as on a loaded machine) has its last output recorded.
+
+    The peers are real Zenoh liveliness tokens and done messages (:class:`services.common.EmulatorStartup`,
+    as the emulators send them); the expected behaviour is the option's contract (``qhil record --help``)."""
+    from protocols.zenoh_messages import key_altimeter, key_health
+    from services.common import EMULATORS, EmulatorStartup
+    from services.recording_commands import QUIET_S
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "lag.mcap"
+    with open_zenoh(endpoint, True) as session:
+        up = threading.Event()
+        watch = session.liveliness().declare_subscriber(
+            "qhil/lag1/health/recorder", lambda s: up.set(), history=True)
+        nav = session.liveliness().declare_token(key_health("lag1", "navigator"))
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
+                                 "--vehicle", "lag1", "--until-done"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            assert up.wait(30), "the recorder never declared its liveliness token"
+            with EmulatorStartup(session, "lag1", EMULATORS) as emulators:
+                time.sleep(0.5)  # the recorder has seen the emulators' tokens
+                emulators.done({"t_end_ns": 0, "count": 0})
+            time.sleep(4 * QUIET_S)
+            assert proc.poll() is None, "the recorder stopped while the navigator was still running"
+            session.put(key_altimeter("lag1"), zm.encode(zm.AltimeterSample(0, 5_000_000, 3000.0, 0.1, True)))
+            time.sleep(0.5)
+            nav.undeclare()
+            nav = None
+            _, err = proc.communicate(timeout=30)
+            assert proc.returncode == 0, err
+        finally:
+            if nav is not None:
+                nav.undeclare()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            watch.undeclare()
+    assert recording.read(out).topics().get("qhil/lag1/altimeter") == 1
+
+
 @pytest.mark.parametrize("framing", ["fd", "classic"])
 def test_embedded_run_records(tmp_path, framing) -> None:
     from hil import scenario
