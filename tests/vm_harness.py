@@ -403,7 +403,7 @@ def forgery_body(d: Path) -> str:
                          after=f"kill -INT $HOSTILE; wait $HOSTILE; echo $? > {d}/hostile.rc")
 
 
-FLEET = {"vehicles": 2, "duration_s": 10.0, "speed": 0.5, "seed": 21, "timeout_s": 600}
+FLEET = {"vehicles": 2, "duration_s": 10.0, "speed": 0.5, "seed": 21, "timeout_s": RUN_TIMEOUT_S}
 """The fleet check of :func:`run_checks` (``tests/test_vm_fleet.py``): ``qhil run --can socketcan:vcan0 --vehicles 2``,
 two aircraft's services as processes (eight, a router and a recorder) on one real vcan0 and one Zenoh router,
 recorded, both navigators' MAVLink to one receiver."""
@@ -553,10 +553,11 @@ wait $lpid; echo $? > {out}/listener.rc
 fi"""
 
 
-GUEST_TIMEOUT_S = 2400
-"""Wall seconds one boot running every guest check may take (about 21 minutes on an idle 2-core host
-without KVM, measured in a clean-clone ``.ci/run``: staging 3 s, the canplayer check 19 s, the equality
-run 296 s, the fault run 542 s, then the forgery run; ``pytest -m vm`` 1259 s in all)."""
+GUEST_TIMEOUT_S = 3000
+"""Wall seconds one boot running every guest check may take.  Measured on 2-core hosts without KVM: the
+project's CI of stop 25 ran ``pytest -m vm`` (the six checks of one boot, then the host-side comparisons)
+in 2028 s; a rehearsal on a host that also ran mutation tests reached the hosts check at 2207 s and was
+killed at the old limit of 2400 s.  A limit costs nothing while the guest is on time."""
 
 
 def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
