@@ -514,8 +514,8 @@ def test_a_collision_is_noticed_on_any_of_the_last_claim_window_sequence_numbers
 
 def test_the_forgery_alarm_holds_auth_alarm_hold_ns_from_the_collision_and_is_said_once_a_raising(caplog):
     """A collision raises the alarm over [now, now + AUTH_ALARM_HOLD_NS) of data time (now: the last
-    accepted sample's time, 0 before any); another while it is raised extends it and is not logged
-    again; one at the moment it ends raises (and logs) a new one."""
+    accepted sample's time, 0 before any); another while it is raised (from its first instant on)
+    extends it and is not logged again; one at the moment it ends raises (and logs) a new one."""
     from services.input_gate import AUTH_ALARM_HOLD_NS as H
     g, _ = gate(authenticated=True)
     with caplog.at_level(logging.WARNING, logger="qhil"):
@@ -531,8 +531,13 @@ def test_the_forgery_alarm_holds_auth_alarm_hold_ns_from_the_collision_and_is_sa
     g, _ = gate(authenticated=True)
     g.last_imu_t = 0
     _signed(g, 2, 2 * P, _d(2))
-    _signed(g, 2, 2 * P, _d(2, forged=True), verdict="mac")
+    with caplog.at_level(logging.WARNING, logger="qhil"):
+        caplog.clear()
+        _signed(g, 2, 2 * P, _d(2, forged=True), verdict="mac")
+        # another collision at the alarm's first instant (no sample accepted between): raised already
+        _signed(g, 2, 2 * P, _d(2, forged=True) + b"4", verdict="mac")
     assert g.auth_alarm_ns == (2 * P, 2 * P + H)
+    assert sum("CAN forgery alarm" in r.getMessage() for r in caplog.records) == 1
     g.last_imu_t = 2 * P + H                                          # the alarm ends now
     with caplog.at_level(logging.WARNING, logger="qhil"):
         caplog.clear()
