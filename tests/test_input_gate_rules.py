@@ -302,6 +302,56 @@ def test_the_fast_path_equals_one_sample_at_a_time_at_every_boundary(restart_at,
     assert "imu.resynchronised" not in c
 
 
+def _clean_run(first: int, last: int) -> list:
+    return [(k, k * P, OK, row(k)) for k in range(first, last + 1)]
+
+
+BAD = OK & ~int(imu_can.ImuStatus.GYRO_VALID)
+LATE_STREAMS = {
+    # 8 after 10: under REORDER_NS behind the newest, held; 11 waits behind it, 12 releases both
+    "held": (_clean_run(1, 10) + [(8, 8 * P, OK, row(908))] + _clean_run(11, 20),
+             {"order": 1}, {"imu.reordered": 1, "imu.received": 20}),
+    # 5 after 10: REORDER_NS behind the newest, released at once and rejected; the buffer's last
+    # released sample is then not the gate's last accepted one, and 11 (not next after 5) waits until
+    # it is REORDER_NS behind the newest: 11..13 are still held where the stream ends
+    "stepped back": (_clean_run(1, 10) + [(5, 5 * P, OK, row(905))] + _clean_run(11, 13),
+                     {"order": 1}, {"imu.reordered": 1}),
+    # 11..15 invalid, then 10 again (released at once: a duplicate) and a valid 11, both behind the
+    # newest (15), so reordered; 11 is accepted; then 16..20 (12..15 lost and bridged)
+    "behind the newest": (_clean_run(1, 10) + [(k, k * P, BAD, row(k)) for k in range(11, 16)]
+                          + [(10, 10 * P, OK, row(10)), (11, 11 * P, OK, row(911))] + _clean_run(16, 20),
+                          {"invalid": 5, "duplicate": 1}, {"imu.reordered": 2, "imu.lost": 4, "imu.bridged": 4}),
+}
+
+
+@pytest.mark.parametrize("case", LATE_STREAMS)
+def test_the_fast_path_equals_one_sample_at_a_time_around_a_late_sample(case):
+    """A sample older than the newest one pushed goes through the reorder buffer
+    (services/imu_reorder.py): held while under REORDER_NS (4 periods) behind the newest, the samples
+    after it waiting behind it, or released at once.  The fast path must take nothing the one-by-one
+    rules would hold, and count what they count: the two ways agree at every point of the stream,
+    compared here before the end of stream (flush) releases what is held, where an end-of-stream
+    comparison would not see the difference."""
+    from services.imu_reorder import REORDER_NS
+    assert 2 * P < REORDER_NS <= 4 * P  # the streams' "under" and "at least REORDER_NS behind"
+    stream, rejected, counts = LATE_STREAMS[case]
+    got = []
+    for batch in (False, True):
+        sink = Collector(0)
+        g = InputGate(sink, P, True, SIGMA, keep_log=True)
+        if batch:
+            g.imu_batch(*(np.array([s[i] for s in stream], np.int64) for i in range(3)),
+                        np.array([s[3] for s in stream]))
+        else:
+            for s in stream:
+                g.imu(*s)
+        got.append((sink.imu_t, g.counters.snapshot(), json.dumps(g.state())))
+    (t1, c1, st1), (t2, c2, st2) = got
+    assert np.array_equal(t1, t2) and c1 == c2 and st1 == st2
+    assert {k.rsplit(".", 1)[1]: v for k, v in c1.items() if k.startswith("imu.rejected.")} == rejected
+    assert {k: c1.get(k) for k in counts} == counts
+
+
 def test_a_keyed_gate_rejects_a_batch_as_it_rejects_each_sample_naming_it(caplog):
     """Rows of a batch carry no authenticator: a gate given the key rejects each one
     ``unauthenticated``, as :meth:`InputGate.imu` does, and the log names the first by its
