@@ -47,6 +47,33 @@ def test_every_frame_and_signal_matches_layout(db) -> None:
             assert (dbc_sig.unit or "") == sig.unit
 
 
+def _as_dbc(sig: ic.SignalLayout) -> tuple:
+    return sig.name, sig.start_bit, sig.length, sig.signed, sig.scale, sig.unit, sig.comment
+
+
+def _of_dbc(sig) -> tuple:
+    return sig.name, sig.start, sig.length, sig.is_signed, sig.scale, sig.unit or "", sig.comment
+
+
+def test_the_layout_helpers_called_again_give_the_shipped_dbc(db) -> None:
+    """FRAMES is built once, at import, by helpers: the status bits, an increment, a field's byte.  Called
+    again here, each gives the shipped DBC's signals (cantools: start bit, length, sign, scale, unit,
+    comment), so a change to one shows here and not only in what the import left behind (mutation
+    testing can switch a mutant on only after the import)."""
+    for frame in ("IMU_FD", "IMU_C0"):  # the status word at bit 16, after the 16-bit sequence number
+        msg = db.get_message_by_name(frame)
+        status = ic._status_signals(16)
+        assert [s.name for s in status] == [s.name for s in msg.signals[1:10]]
+        assert [_as_dbc(s) for s in status] == [_of_dbc(s) for s in msg.signals[1:10]]
+    increments = [s for m in db.messages for s in m.signals if s.name.startswith(("DeltaTheta", "DeltaVel"))]
+    assert len(increments) == 12  # six in the FD frame, one in each classic frame
+    for s in increments:
+        assert _as_dbc(ic._incr(s.name, s.start)) == _of_dbc(s)
+    for s in db.get_message_by_name("IMU_FD").signals:  # the byte a signal's lowest bit is in
+        at = ic._byte(ic.FD_FRAME, s.name)
+        assert type(at) is int and at == s.start // 8, s.name
+
+
 def test_scales_are_the_icd_lsbs(db) -> None:
     fd = db.get_message_by_name("IMU_FD")
     assert fd.get_signal_by_name("DeltaThetaX").scale == 2.0 ** -33

@@ -168,8 +168,16 @@ def fd_fields_by_hand(data: bytes) -> tuple[int, int, int, tuple[int, ...], bool
             zlib.crc32(data[:60]) == int.from_bytes(data[60:64], "little"))
 
 
-def test_fd_batch_matches_scalar_decoder_and_icd() -> None:
-    """decode_fd_batch reads every frame as the ICD and decode_fd_counts do, and flags exactly the corrupted ones."""
+def _crc32_rows_by_hand(rows):
+    """zlib.crc32 of each row of an (n, 60) uint8 array: the row function replay passes, written plainly."""
+    assert rows.dtype == np.uint8 and rows.ndim == 2 and rows.shape[1] == 60
+    return np.array([zlib.crc32(r.tobytes()) for r in rows], np.uint32)
+
+
+@pytest.mark.parametrize("crc32_rows", [None, _crc32_rows_by_hand], ids=["zlib per frame", "row function"])
+def test_fd_batch_matches_scalar_decoder_and_icd(crc32_rows) -> None:
+    """decode_fd_batch reads every frame as the ICD and decode_fd_counts do, and flags exactly the corrupted
+    ones, with its own CRC loop and with a row function (replay's compiled one, here written by hand)."""
     rnd = random.Random(11)
     frames = []
     for seq in range(2000):
@@ -184,7 +192,7 @@ def test_fd_batch_matches_scalar_decoder_and_icd() -> None:
             data[:60] = rnd.randbytes(60)
             data[60:] = le(zlib.crc32(bytes(data[:60])), 4)
         frames.append(bytes(data))
-    seq, status, t_ns, counts, crc_ok = ic.decode_fd_batch(b"".join(frames))
+    seq, status, t_ns, counts, crc_ok = ic.decode_fd_batch(b"".join(frames), crc32_rows)
     assert counts.shape == (2000, 6) and 600 < int((~crc_ok).sum()) <= 667
     for k, data in enumerate(frames):
         s, st_, t, cnt, ok = fd_fields_by_hand(data)
