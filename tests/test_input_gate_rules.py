@@ -268,14 +268,19 @@ def _run(stream, batch: bool, restart_at: int | None = None, sink_cls=Collector)
     for n, part in enumerate(parts):
         if n:
             g.restart()
-        if batch:
-            g.imu_batch(*(np.array([s[i] for s in part], np.int64) for i in range(3)),
-                        np.array([s[3] for s in part]))
-        else:
-            for s in part:
-                g.imu(*s)
+        _feed(g, part, batch)
     g.flush()
     return sink, g
+
+
+def _feed(g: InputGate, stream, batch: bool) -> None:
+    """``stream`` of (seq, t_ns, status, row) into ``g``: as one batch (the fast path) or one at a time."""
+    if batch:
+        g.imu_batch(*(np.array([s[i] for s in stream], np.int64) for i in range(3)),
+                    np.array([s[3] for s in stream]))
+    else:
+        for s in stream:
+            g.imu(*s)
 
 
 @pytest.mark.parametrize("restart_at", [None, 40])
@@ -339,12 +344,7 @@ def test_the_fast_path_equals_one_sample_at_a_time_around_a_late_sample(case):
     for batch in (False, True):
         sink = Collector(0)
         g = InputGate(sink, P, True, SIGMA, keep_log=True)
-        if batch:
-            g.imu_batch(*(np.array([s[i] for s in stream], np.int64) for i in range(3)),
-                        np.array([s[3] for s in stream]))
-        else:
-            for s in stream:
-                g.imu(*s)
+        _feed(g, stream, batch)
         got.append((sink.imu_t, g.counters.snapshot(), json.dumps(g.state())))
     (t1, c1, st1), (t2, c2, st2) = got
     assert np.array_equal(t1, t2) and c1 == c2 and st1 == st2

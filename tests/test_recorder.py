@@ -127,19 +127,29 @@ def test_recover_a_truncated_file(tmp_path) -> None:
             assert make_reader(f).get_summary().statistics.message_count == got["messages"]
 
 
+def _recorder_token(session, vehicle: str):
+    """(event set once a recorder of ``vehicle`` holds its liveliness token, the subscriber to undeclare)."""
+    up = threading.Event()
+    watch = session.liveliness().declare_subscriber(f"qhil/{vehicle}/health/recorder", lambda s: up.set(),
+                                                    history=True)
+    return up, watch
+
+
+def _record(out: Path, endpoint: str, vehicle: str, *args: str) -> subprocess.Popen:
+    """A ``qhil record`` process into ``out``, connected to ``endpoint``; its stderr piped, as text."""
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
+                             "--vehicle", vehicle, *args], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
 def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
     """A `qhil record` process fed over Zenoh (tcp/127.0.0.1) and SIGKILLed mid-run keeps every
     message it received up to about one second before the kill."""
-    port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     out = tmp_path / "killed.mcap"
     with open_zenoh(endpoint, True) as session:
-        up = threading.Event()
-        watch = session.liveliness().declare_subscriber(
-            "qhil/crash1/health/recorder", lambda s: up.set(), history=True)
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
-                                 "--vehicle", "crash1", "--flush-period", "0.5"], cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        up, watch = _recorder_token(session, "crash1")
+        proc = _record(out, endpoint, "crash1", "--flush-period", "0.5")
         try:
             assert up.wait(30), "recorder never came up"
             pub = session.declare_publisher("qhil/crash1/altimeter")
@@ -181,17 +191,12 @@ def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path) -> N
     from protocols.zenoh_messages import key_altimeter, key_health
     from services.common import EMULATORS, EmulatorStartup
     from services.recording_commands import QUIET_S
-    port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     out = tmp_path / "lag.mcap"
     with open_zenoh(endpoint, True) as session:
-        up = threading.Event()
-        watch = session.liveliness().declare_subscriber(
-            "qhil/lag1/health/recorder", lambda s: up.set(), history=True)
+        up, watch = _recorder_token(session, "lag1")
         nav = session.liveliness().declare_token(key_health("lag1", "navigator"))
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
-                                 "--vehicle", "lag1", "--until-done"], cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = _record(out, endpoint, "lag1", "--until-done")
         try:
             assert up.wait(30), "the recorder never declared its liveliness token"
             with EmulatorStartup(session, "lag1", EMULATORS) as emulators:
