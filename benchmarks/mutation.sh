@@ -21,8 +21,9 @@
 # its time.  MUTATION_ONE_PASS=1 runs the full set once instead.  Needs the `mutation` extra:
 #   .venv/bin/pip install -e '.[test,mutation]'
 # Not part of .ci/run: it runs the module's tests once per mutant (minutes per module).
-# hil/kernel.py is numba-compiled (@njit): mutmut's trampolines cannot enter a compiled function,
-# so it is not in the table; tests/test_kernel_rules.py holds hand-made mutants of its rules instead.
+# hil/kernel.py is numba-compiled (@njit): mutmut does not mutate a function with a decorator other than
+# staticmethod or classmethod (its trampolines could not enter a compiled one either), so it is not in the
+# table; tests/test_kernel_rules.py holds hand-made mutants of its rules instead.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 py=${PYTHON:-$root/.venv/bin/python}
@@ -32,6 +33,7 @@ declare -A TESTS=(
   [services/gate_io.py]="tests/test_gate_io.py tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
   [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
+  [hil/navigator.py]="tests/test_navigator.py tests/test_kernel_rules.py tests/test_kernel_windows.py tests/test_calibration.py tests/test_estimator.py tests/test_layers.py"
 )
 # Tests of those files left out of a module's run (pytest -k): end-to-end runs that take tens of seconds a
 # mutant and reach the module only through paths the unit tests there already drive
@@ -47,7 +49,7 @@ declare -A SELECT=(
 QUICK="not live_service_and_replay"
 mods=("$@")
 [ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py
-                               protocols/imu_can.py protocols/imu_can_classic.py)
+                               protocols/imu_can.py protocols/imu_can_classic.py hil/navigator.py)
 # results.txt of the first pass (argv[2]) and of the second (argv[3], only its mutants count): the score,
 # then every mutant not killed, with its verdict
 SUMMARY='
