@@ -44,6 +44,8 @@ from dataclasses import dataclass
 from protocols.zenoh_messages import key_clock_done, key_clock_done_all, key_clock_start, key_health_all
 
 EMULATORS = ("imu-emulator", "cold-atom-emulator", "altimeter-emulator")
+NAVIGATOR = "navigator"
+"""The navigator's liveliness name (``qhil/<vehicle>/health/navigator``)."""
 JOIN_LATE_S = 0.1
 """Wall seconds: an emulator joining a run under way skips every item already overdue by more than this."""
 DEFAULT_RATE_HZ = 10.0

@@ -52,7 +52,7 @@ from hil import kernel as kn
 from services import checkpoint as ckpt
 from services.gate_io import OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX, CanImuDecoder
 from services.input_gate import InputGate
-from services.common import EMULATORS, PeerWatch, RunOptions, publish_json, zenoh_encoding
+from services.common import EMULATORS, NAVIGATOR, PeerWatch, RunOptions, publish_json, zenoh_encoding
 from services.trace import LatencyTrace
 
 log = logging.getLogger("qhil.navigator")
@@ -102,7 +102,7 @@ _PEER_OF_STREAM = {"cold_atom_gyro": "cold-atom-emulator", "cold_atom_accel": "c
 class NavigatorService:
     """The navigator process's logic; ``run(stop)`` returns when the emulators are done or ``stop`` is set."""
 
-    name = "navigator"
+    name = NAVIGATOR
 
     def __init__(self, scenario: Scenario, options: RunOptions, bus, session, mavlink=None,
                  expect=EMULATORS, rate_hz: float = 10.0, base_id: int = imu_can.DEFAULT_BASE_ID,

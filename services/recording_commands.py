@@ -17,10 +17,6 @@ QUIET_S = 1.0
 """``qhil record --until-done``: wall seconds without a new message, once every emulator is done and no
 navigator holds its liveliness token, before it stops."""
 
-NAVIGATOR = "navigator"
-"""The navigator's liveliness name (:attr:`services.navigator.NavigatorService.name`): a recorder run
-``--until-done`` waits for it to leave, so a navigator that lags its emulators is recorded to its last output."""
-
 
 DEFAULT_FLUSH_PERIOD_S = 0.5
 """``qhil record``: wall seconds between chunk flushes (the most a SIGKILL can lose)."""
@@ -28,7 +24,7 @@ DEFAULT_FLUSH_PERIOD_S = 0.5
 
 def _cmd_record(args) -> int:
     import time
-    from services.common import EMULATORS, PeerWatch
+    from services.common import EMULATORS, NAVIGATOR, PeerWatch
     from services.connections import check_mavlink, open_can
     from services.recorder import Recorder
     options, scn = _options(args), _scenario(args)
