@@ -66,7 +66,9 @@ PEER_QUIET_S = 2.0
 """A peer is quiet when nothing of it waits in the navigator's input queue and nothing has come from it
 for this many wall seconds.  Only a quiet peer can be in a dropout, or have lost the last data it said it
 sent: at high speed on a busy machine an emulator can run DROPOUT_NS of data time ahead in a few ms, and
-a navigator lagging its emulators has their data in its own queue."""
+a navigator lagging its emulators has their data in its own queue.  For a peer that reported done or went,
+the seconds count from when that was heard, too: its last data can come after (:class:`PeerWatch`), and
+in a lockstep run a peer held back by the navigator's backlog may have sent nothing for longer."""
 EPOCH_LEAD_NS = 300_000_000
 """The start epoch (wall-clock ns of scenario time 0) is set this far after every peer is seen, so each has it in time."""
 START_REPUBLISH_S = 0.5
@@ -292,22 +294,26 @@ class NavigatorService:
             self._stale[peer] = self.nav.t_ns
 
     def _peer_gone(self, known_t: int, peer: str, watch: PeerWatch) -> bool:
-        """True when nothing more can come from ``peer``: it has gone (token removed without a done
-        message), or it reported done and its data up to the done message's ``t_end_ns`` has arrived.
-        A done peer whose last data is still on its way (queued, or in Zenoh) is not gone, unless
-        it is quiet (:data:`PEER_QUIET_S`): its last data was lost in transit."""
+        """True when nothing more can come from ``peer``: it reported done and its data up to the done
+        message's ``t_end_ns`` has arrived; or it reported done, or went (token removed without a done
+        message), and has been quiet (:data:`PEER_QUIET_S`) since: what it sent before was lost in transit.
+        Its data may still be on its way after its done message or its token's removal (Zenoh delivers
+        each subscriber's samples on a thread of its own, :class:`PeerWatch`), or wait in the queue."""
         doc = watch.done.get(peer)
         if doc is None:
-            return watch.finished([peer]) or peer not in watch.alive
-        end = doc.get("t_end_ns")
-        if not isinstance(end, int) or known_t >= end:
-            return True
-        return self._quiet(peer)
+            if not (watch.finished([peer]) or peer not in watch.alive):
+                return False
+        else:
+            end = doc.get("t_end_ns")
+            if not isinstance(end, int) or known_t >= end:
+                return True
+        return self._quiet(peer, watch.ended_at(peer))
 
-    def _quiet(self, peer: str) -> bool:
-        """Nothing of ``peer`` is queued here and nothing has come from it for PEER_QUIET_S wall seconds."""
-        silent_s = time.monotonic() - self._peer_rx_wall.get(peer, self._started_wall)
-        return self.queue.empty() and silent_s > PEER_QUIET_S
+    def _quiet(self, peer: str, since: float | None = None) -> bool:
+        """Nothing of ``peer`` is queued here and nothing has come from it for PEER_QUIET_S wall seconds,
+        counted from its last input (or the start) and, if given, from ``since`` (monotonic s)."""
+        last = max(self._peer_rx_wall.get(peer, self._started_wall), since or 0.0)
+        return self.queue.empty() and time.monotonic() - last > PEER_QUIET_S
 
     def _stream_horizon(self, known_t: int, predicted_next: int | None, peer: str, watch: PeerWatch) -> int:
         h = predicted_next if predicted_next is not None else known_t
@@ -343,12 +349,26 @@ class NavigatorService:
                 # RUNNING: up to just before the next window's end (its increments need nothing of its
                 # measurement); WINDOW modes re-integrate a window, so up to its start
                 nxt = b1 + (b0 - a0) - 1 if self.nav.late_windows else b0 + (b0 - a0)
-            h = min(h, self._stream_horizon(max(g.ca_seen_t, 0), nxt, "cold-atom-emulator", watch))
+            h = min(h, self._stream_horizon(self._known_t("cold-atom-emulator"), nxt, "cold-atom-emulator", watch))
         if self.use_altimeter:
             last = g.alt_last
             nxt = last[-1] + (last[-1] - last[-2]) - 1 if len(last) == 2 else None
-            h = min(h, self._stream_horizon(last[-1] if last else 0, nxt, "altimeter-emulator", watch))
+            h = min(h, self._stream_horizon(self._known_t("altimeter-emulator"), nxt, "altimeter-emulator", watch))
         return h
+
+    def _known_t(self, peer: str) -> int:
+        """The data time (ns) up to which ``peer``'s stream is known: the last complete cold-atom window's
+        end, or the last altimeter fix (0 before the first, and after its cycle was forgotten)."""
+        if peer == "cold-atom-emulator":
+            return max(self.gate.ca_seen_t, 0)
+        return self.gate.alt_last[-1] if self.gate.alt_last else 0
+
+    def _streams_ended(self, watch: PeerWatch) -> bool:
+        """Nothing more can come from any Zenoh peer in use (:meth:`_peer_gone`): the run may end.  A peer's
+        done message, or its token's removal, alone does not say so: its last data can come after them."""
+        peers = [p for p, used in (("cold-atom-emulator", self.use_cold_atom), ("altimeter-emulator", self.use_altimeter))
+                 if used]
+        return all(self._peer_gone(self._known_t(p), p, watch) for p in peers)
 
     # -- outputs ----------------------------------------------------------
     def _solution_flags(self, t_ns: int | None = None) -> int:
@@ -526,7 +546,8 @@ class NavigatorService:
                     last_ckpt = time.monotonic()
                 if self.restarts and time.monotonic() - t_resume > RESUME_GRACE_S:
                     watch.assume_seen(self.expect)  # a peer that finished while we were down has no token now
-                if watch.finished(self.expect) and self.queue.empty() and time.monotonic() - self._last_can_rx > CAN_QUIET_S:
+                if watch.finished(self.expect) and self.queue.empty() and \
+                        time.monotonic() - self._last_can_rx > CAN_QUIET_S and self._streams_ended(watch):
                     break
             while not self.queue.empty():
                 self._handle(*self.queue.get_nowait())

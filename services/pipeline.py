@@ -374,7 +374,8 @@ def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
              f"  IMU samples received {c.get('imu.received', 0)}, rejected {c.get('imu.rejected', 0)}, "
              f"lost {c.get('imu.lost', 0)}; cold-atom windows applied "
              f"{result.nav_counters['windows_applied_gyro']} (gyro), {result.nav_counters['windows_applied_accel']} (accel), "
-             f"null {result.nav_counters['windows_null_gyro']}",
+             f"null {result.nav_counters['windows_null_gyro']}; altimeter fixes applied "
+             f"{result.nav_counters['altitude_fixes']}",
              f"  horizontal error at {t[-1] / 60:.1f} min:  uncalibrated {e_unc[-1]:8.1f} m   "
              f"calibrated online {e_cal[-1]:8.1f} m"]
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,8 @@ from services.command_common import (POLL_S, _base_id_option, _common, _fault_op
 
 QUIET_S = 1.0
 """``qhil record --until-done``: wall seconds without a new message, once every emulator is done and no
-navigator holds its liveliness token, before it stops."""
+navigator holds its liveliness token, before it stops; counted from the last message and from the last
+done message or token removal heard (a peer's last messages can come after those)."""
 
 
 DEFAULT_FLUSH_PERIOD_S = 0.5
@@ -58,9 +59,12 @@ def _cmd_record(args) -> int:
                 if rec.received != last_n:
                     last_n, last_change = rec.received, now
                 # a navigator still working through its input (a loaded machine: seconds behind its
-                # emulators) may be quiet for longer than QUIET_S while it computes: wait until it leaves
+                # emulators) may be quiet for longer than QUIET_S while it computes: wait until it leaves.
+                # A peer's last messages can arrive after its done message or token removal (PeerWatch):
+                # the quiet time counts from the latest of those too
                 if (watches and all(w.finished(expect) and w.none_alive([NAVIGATOR]) for w in watches)
-                        and now - last_change > QUIET_S):
+                        and now - max([last_change] + [w.ended_at(n) or 0.0 for w in watches
+                                                       for n in (*expect, NAVIGATOR)]) > QUIET_S):
                     break
         finally:
             for w in watches:

@@ -115,3 +115,89 @@ def test_a_window_older_than_the_history_is_missed_not_applied(short_flight):
             nav.add_imu(short_flight.imu_t[j], short_flight.imu_truth[j])
         nav.advance(short_flight.imu_t[499])
         assert nav.counters["windows_missed"] == 1 and nav.counters["windows_applied_gyro"] == 0
+
+
+def _stream_with_restarts(short_flight, conf, imu, cam, n, restart_every: int | None):
+    """Stream the first ``n`` increments as a service would, in blocks of 1..399 rows, altimeter fixes as
+    they fall due.  RUNNING: each window once the IMU has reached its end, advancing to just before the
+    next one's end (so windows come late, applied from the history); else: windows 0.3 s after their
+    end, advancing to the last delivered one's end.
+    Every ``restart_every`` blocks, the navigator is replaced by a new one restored from its
+    :meth:`~hil.navigator.Navigator.state` (copied through an ``.npz`` file's bytes, as a checkpoint
+    keeps it).  Returns (solutions, the last navigator, the IMU rows queued at each restart)."""
+    import io
+    rng = np.random.default_rng(8)
+    nav = Navigator(conf, short_flight.initial)
+    alt_t, alt_h = short_flight.alt_t[:600], short_flight.alt_h[:600]
+    parts, queued, i, k, a, blocks = [], [], 0, 0, 0, 0
+    while i < n:
+        step = int(rng.integers(1, 400))
+        for j in range(i, min(n, i + step)):
+            nav.add_imu(short_flight.imu_t[j], imu[j])
+        i = min(n, i + step)
+        t_now = short_flight.imu_t[i - 1]
+        late = 0 if nav.late_windows else 300_000_000
+        while k < len(cam.t0) and (cam.t1[k] + late <= t_now or i == n):
+            nav.add_cold_atom("accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
+            nav.add_cold_atom("gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
+            k += 1
+        while a < len(alt_t) and alt_t[a] <= t_now:
+            nav.add_altitude(alt_t[a], alt_h[a])
+            a += 1
+        blocks += 1
+        if restart_every and blocks % restart_every == 0:
+            buf = io.BytesIO()
+            np.savez(buf, **nav.state())
+            state = dict(np.load(io.BytesIO(buf.getvalue())))
+            queued.append(nav.queued_imu)  # what the restore must carry
+            fresh = Navigator(conf, short_flight.initial)
+            fresh.restore(state)
+            after = fresh.state()
+            assert all(np.array_equal(after[key], state[key]) for key in state)
+            nav = fresh
+        if nav.late_windows:
+            horizon = min(t_now, cam.t1[k] - 1) if k < len(cam.t0) else t_now
+        else:
+            horizon = t_now if i == n else min(t_now, cam.t1[k - 1] if k else 0)
+        parts.append(nav.advance(horizon))
+    return Solutions.concat(parts), nav, queued
+
+
+@pytest.mark.parametrize("mode", ["running", "window", "both", "ekf"])
+def test_a_navigator_restored_from_its_state_mid_stream_goes_on_bit_for_bit(short_flight, mode):
+    """What a checkpoint keeps (:meth:`Navigator.state`) is everything later solutions depend on: a
+    navigator restored from it, mid-stream, with IMU rows, cold-atom windows and altimeter fixes
+    queued and (RUNNING) the history of raw increments kept for late windows, goes on exactly as the
+    one never stopped.  Expected: the rows and counters of the uninterrupted stream, to the last bit
+    (the determinism contract; the uninterrupted stream equals the batch run,
+    test_streaming_in_random_blocks_equals_batch)."""
+    imu, cam = _sensors(short_flight, np.random.default_rng(21))
+    n = 12_000
+    conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0, misalignment_sigma_deg=0.02)
+    ref, ref_nav, _ = _stream_with_restarts(short_flight, conf, imu, cam, n, None)
+    got, got_nav, queued = _stream_with_restarts(short_flight, conf, imu, cam, n, 7)
+    assert len(queued) >= 5 and min(queued) > 0  # restarts with rows still queued
+    np.testing.assert_array_equal(got.t_ns, ref.t_ns)
+    np.testing.assert_array_equal(got.rows, ref.rows)
+    assert got_nav.counters == ref_nav.counters
+    assert ref_nav.counters["windows_applied_gyro"] > 100 and ref_nav.counters["windows_missed"] == 0
+    assert ref_nav.counters["altitude_fixes"] == 600
+    if ref_nav.late_windows:  # the restores carried a history that windows were applied from
+        assert len(ref_nav.history()[1]) > 0
+
+
+def test_a_state_that_does_not_fit_is_refused():
+    """restore() refuses, with the reason, a state of another shape or another configuration, and
+    restore_history() a history whose times and rows do not pair (n + 1 times for n rows)."""
+    from hil.navigator import InitialState
+    init = InitialState(0, 0.9, -0.002, 100.0, np.zeros(3), np.zeros(3))
+    nav = Navigator(NavigatorConfig(calibration="running"), init)
+    state = nav.state()
+    other = Navigator(NavigatorConfig(calibration="window"), init)
+    with pytest.raises(ValueError, match="calibration parameters differ"):
+        other.restore(state)
+    with pytest.raises(ValueError, match=r"cal has shape \(3,\)"):
+        nav.restore({**state, "cal": np.zeros(3)})
+    with pytest.raises(ValueError, match="history: 2 times for 2 rows"):
+        nav.restore_history(np.zeros(2, np.int64), np.zeros((2, 6)), 0)
+    nav.restore(state)  # its own state fits

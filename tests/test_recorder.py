@@ -181,10 +181,13 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
     assert recording.read(fixed).metadata["qhil"]["vehicle"] == "crash1"
 
 
-def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path) -> None:
+@pytest.mark.parametrize("token_first", [False, True], ids=["output-then-token-removed", "token-removed-then-output"])
+def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path, token_first) -> None:
     """``qhil record --until-done`` stops once every emulator reported done, the navigator has left and
     the bus has been quiet for ``QUIET_S``: a navigator still computing (quiet for several ``QUIET_S``
-    after its emulators finished, as on a loaded machine) has its last output recorded.
+    after its emulators finished, as on a loaded machine) has its last output recorded.  Also when the
+    navigator's token removal reaches the recorder before that last output (Zenoh hands each subscriber's
+    samples to a thread of its own, :class:`services.common.PeerWatch`): the quiet time counts from then.
 
     The peers are real Zenoh liveliness tokens and done messages (:class:`services.common.EmulatorStartup`,
     as the emulators send them); the expected behaviour is the option's contract (``qhil record --help``)."""
@@ -204,10 +207,15 @@ def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path) -> N
                 emulators.done({"t_end_ns": 0, "count": 0})
             time.sleep(4 * QUIET_S)
             assert proc.poll() is None, "the recorder stopped while the navigator was still running"
+            if token_first:
+                nav.undeclare()
+                nav = None
+                time.sleep(QUIET_S / 2)
             session.put(key_altimeter("lag1"), zm.encode(zm.AltimeterSample(0, 5_000_000, 3000.0, 0.1, True)))
-            time.sleep(0.5)
-            nav.undeclare()
-            nav = None
+            if nav is not None:
+                time.sleep(0.5)
+                nav.undeclare()
+                nav = None
             _, err = proc.communicate(timeout=30)
             assert proc.returncode == 0, err
         finally:

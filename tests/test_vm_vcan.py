@@ -72,6 +72,7 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(guest_checks, tmp_pa
     assert cmp["differing"] <= len(expected) // 100, cmp
     # the navigator's float solutions agree to rounding
     np.testing.assert_array_equal(nav["t_ns"], ref["t_ns"])
-    np.testing.assert_allclose(nav["rows"][:, :3], ref["rows"][:, :3], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(nav["rows"][:, :3], ref["rows"][:, :3], rtol=0, atol=1e-9,
+                               err_msg=f"guest counters {counters}\nthe embedded run's log:\n{r.stderr[-3000:]}")
     for kind in ("ATTITUDE_QUATERNION", "ESTIMATOR_STATUS"):
         assert sum(m["type"] == kind for m in mavlink_receiver.read(guest_out / "mavlink.jsonl")) == len(expected)
