@@ -1,0 +1,238 @@
+"""The navigator's set-up and book-keeping against values computed here from their definitions.
+
+What the streaming and batch tests (``tests/test_navigator.py``) cannot see, because both paths
+share it: the solution epochs of the output rate, the running bias filter's numbers (its prior,
+the noise it expects in a window, its process noise over the time since its last update), the
+filter handed the true errors (``know_errors``), the residual variances the service reports, and
+the two ways of giving ``run`` its cold-atom windows.  Expected values come from the module's
+documented rules and Wright et al. (2022) eqs. 12-13, computed here with the datasheet
+(:mod:`hil.imu_model`), not read from the navigator.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hil import cold_atom, estimator as est
+from hil.imu_model import grade, increment_sigma
+from hil.navigator import InitialState, Navigator, NavigatorConfig, Solutions, set_window_row
+
+T0_NS = 2_000_000_000
+"""The navigator's start time (ns): not zero, so a rule that mixes up ns and s, or ignores the
+start, shows."""
+DT_NS = 5_000_000
+
+
+def _start(short_flight) -> InitialState:
+    i = short_flight.initial
+    return InitialState(T0_NS, i.lat, i.lon, i.h, i.vel_ned, i.euler)
+
+
+def _imu(short_flight, seconds: float):
+    """The flight's true increments from T0_NS on: end times (ns) and rows (rad, m/s)."""
+    n = int(round(seconds * 1e9 / DT_NS))
+    return T0_NS + short_flight.imu_t[:n] - short_flight.imu_t[0] + DT_NS, short_flight.imu_truth[:n].copy()
+
+
+@pytest.mark.parametrize("offset_ns", [0, 2_500_000, 12_500_000])
+@pytest.mark.parametrize("rate_hz", [1.0, 10.0, 50.0])
+def test_solutions_fall_on_every_multiple_of_the_output_period(short_flight, rate_hz, offset_ns):
+    """A solution row is written at each increment whose interval crosses a multiple of the output
+    period (hil.kernel), at that increment's end: for each multiple M after the start, the first
+    increment end >= M.  With 5 ms increments from 2 s on, exactly at 2 s + k / rate; from 2.0025 s
+    or 2.0125 s on (not a multiple: the epochs are multiples of the period, not of it after the start),
+    2.5 ms after each multiple."""
+    i = short_flight.initial
+    start = InitialState(T0_NS + offset_ns, i.lat, i.lon, i.h, i.vel_ned, i.euler)
+    imu_t, imu = _imu(short_flight, 3.0)
+    ends = imu_t + offset_ns
+    sol = Navigator(NavigatorConfig(calibration="none", output_rate_hz=rate_hz), start).run(ends, imu)
+    period = int(round(1e9 / rate_hz))
+    multiples = np.arange((T0_NS + offset_ns) // period + 1, ends[-1] // period + 1) * period
+    expect = ends[np.searchsorted(ends, multiples, side="left")]
+    assert len(expect) >= int(2.9 * rate_hz)
+    np.testing.assert_array_equal(sol.t_ns, expect)
+    if offset_ns:
+        np.testing.assert_array_equal(expect - multiples, 2_500_000)
+
+
+@pytest.mark.parametrize("mechanisation", ["quaternion", "euler"])
+def test_the_navigator_integrates_with_the_mechanisation_configured(short_flight, mechanisation):
+    """With no calibration and no fixes, the navigator's last row is the state hil.strapdown's step of
+    the configured mechanisation reaches over the same increments, called here one by one; the other
+    mechanisation ends elsewhere (so the comparison can tell them apart)."""
+    from hil import strapdown as sd
+    imu_t, imu = _imu(short_flight, 5.0)
+    i = short_flight.initial
+    ends = {}
+    for name in ("quaternion", "euler"):
+        nav = sd.initial_state(i.lat, i.lon, i.h, np.asarray(i.vel_ned, float), *i.euler)
+        for row in imu:
+            sd.step(sd.MECHANISATIONS[name], nav, row[:3].copy(), row[3:].copy(), DT_NS * 1e-9)
+        ends[name] = nav[[sd.LAT, sd.LON, sd.H]]
+    sol = Navigator(NavigatorConfig(calibration="none", mechanisation=mechanisation), _start(short_flight)).run(imu_t, imu)
+    np.testing.assert_array_equal(sol.rows[-1, :3], ends[mechanisation])
+    other = "euler" if mechanisation == "quaternion" else "quaternion"
+    assert not np.array_equal(ends[other], ends[mechanisation])
+
+
+def _window(imu_t, imu, i0: int, i1: int, bias):
+    """A window over increments i0..i1-1 (ends on increment boundaries), with the cold-atom integral
+    of a perfect sensor: the increments' sum less ``bias`` x T (rad or m/s); returns t0, t1, integral."""
+    t0, t1 = int(imu_t[i0] - DT_NS), int(imu_t[i1 - 1])
+    integral = imu[i0:i1].sum(axis=0) - np.asarray(bias) * (t1 - t0) * 1e-9
+    return t0, t1, integral
+
+
+@pytest.mark.parametrize("walk", [0.0, 1e-6])
+def test_the_running_filter_after_two_windows_is_the_scalar_kalman_update(short_flight, walk):
+    """RUNNING mode, two windows: each axis's estimate and variance are the scalar Kalman filter of
+    hil.kernel written out here: prior variance = the datasheet bias^2 (grade ``aviation``); a window
+    of n increments gives z = (sum - cold-atom integral) / T with variance n s^2 / T^2 + sigma^2
+    (s: one increment's noise, increment_sigma; sigma: the cold-atom 1-sigma); before each update the
+    variance grows by walk^2 x (the window's end - the last update), the first counted from the start."""
+    g = grade("aviation")
+    conf = NavigatorConfig(calibration="running", gyro_bias_walk=walk, accel_bias_walk=2 * walk)
+    nav = Navigator(conf, _start(short_flight))
+    imu_t, imu = _imu(short_flight, 4.0)
+    s_th, s_dv = increment_sigma(g, "density", DT_NS * 1e-9)
+    var_inc = np.array([s_th ** 2] * 3 + [s_dv ** 2] * 3)
+    q = np.array([walk ** 2] * 3 + [(2 * walk) ** 2] * 3)
+    sigma = np.array([3e-7] * 3 + [2e-5] * 3)
+    bias = np.array([1e-6, -2e-6, 3e-6, 1e-3, -2e-3, 5e-4])
+    x, p, t_last = np.zeros(6), np.array([g.gyro_bias ** 2] * 3 + [g.accel_bias ** 2] * 3), T0_NS * 1e-9
+    for i0, i1 in ((100, 300), (400, 700)):
+        t0, t1, integral = _window(imu_t, imu, i0, i1, bias)
+        nav.add_cold_atom("gyro", t0, t1, integral[:3], sigma[:3], True)
+        nav.add_cold_atom("accel", t0, t1, integral[3:], sigma[3:], True)
+        tw = (t1 - t0) * 1e-9
+        # the classical integral over the window, corrected by nothing (the estimate changes only at a
+        # window's end, and RUNNING's correction applies to the increments after it): z = the bias
+        z = (imu[i0:i1].sum(axis=0) - integral) / tw
+        r = (i1 - i0) * var_inc / tw ** 2 + sigma ** 2
+        p = p + q * (t1 * 1e-9 - t_last)
+        k = p / (p + r)
+        x, p, t_last = x + k * (z - x), (1 - k) * p, t1 * 1e-9
+    for t, row in zip(imu_t, imu):
+        nav.add_imu(t, row)
+    nav.advance(int(imu_t[-1]))
+    assert nav.counters["windows_applied_gyro"] == nav.counters["windows_applied_accel"] == 2
+    np.testing.assert_allclose(nav.bias_estimate, x, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(nav.bias_variance, p, rtol=1e-9, atol=0)
+    # a minimum-variance estimate shrinks the windows' samples (the true bias) towards the prior's 0
+    assert np.all((nav.bias_estimate / bias > 0) & (nav.bias_estimate / bias < 1))
+
+
+def test_a_null_window_is_counted_and_changes_nothing(short_flight):
+    """A window flagged invalid (null) for one sensor is counted null for it and leaves its estimate
+    at the prior (0, datasheet bias^2), whatever its integral says; the other sensor is applied."""
+    g = grade("aviation")
+    nav = Navigator(NavigatorConfig(calibration="running"), _start(short_flight))
+    imu_t, imu = _imu(short_flight, 2.0)
+    t0, t1, integral = _window(imu_t, imu, 100, 300, [1e-5] * 3 + [1e-2] * 3)
+    nav.add_cold_atom("gyro", t0, t1, integral[:3], [3e-7] * 3, False)
+    nav.add_cold_atom("accel", t0, t1, integral[3:], [2e-5] * 3, True)
+    for t, row in zip(imu_t, imu):
+        nav.add_imu(t, row)
+    nav.advance(int(imu_t[-1]))
+    c = nav.counters
+    assert (c["windows_null_gyro"], c["windows_applied_gyro"], c["windows_null_accel"], c["windows_applied_accel"]) == \
+        (1, 0, 0, 1)
+    np.testing.assert_array_equal(nav.bias_estimate[:3], 0.0)
+    np.testing.assert_array_equal(nav.bias_variance[:3], g.gyro_bias ** 2)
+    assert np.all((nav.bias_estimate[3:] > 0.0) & (nav.bias_estimate[3:] < 1e-2))  # moved towards its sample
+
+
+def test_residual_variances_are_the_bias_variances_or_the_filters(short_flight):
+    """residual_error_variances: outside the EKF modes, the mean accelerometer and gyro bias variances
+    (before any window: the datasheet's bias^2); in the EKF modes, hil.estimator's horizontal error
+    variances of the filter's state, which a filter told the true errors (know_errors: zero covariance)
+    brings to zero."""
+    g = grade("aviation")
+    nav = Navigator(NavigatorConfig(calibration="running"), _start(short_flight))
+    assert nav.residual_error_variances(0.5) == pytest.approx((g.accel_bias ** 2, g.gyro_bias ** 2), rel=1e-12)
+    nav.cal[6:12] = [1.0, 2.0, 3.0, 10.0, 20.0, 60.0]  # the variances kernel.PVAR holds: gyro x3, accel x3
+    assert nav.residual_error_variances(0.5) == (30.0, 2.0)
+    ekf = Navigator(NavigatorConfig(calibration="ekf", misalignment_sigma_deg=0.02), _start(short_flight))
+    expect = est.horizontal_error_variances(ekf.estimator_state, ekf.estimator_covariance, 0.5, (0.0, 0.0, -9.81),
+                                            (0.0, 0.0, 0.0))
+    assert ekf.residual_error_variances(0.5) == pytest.approx(expect, rel=1e-12)
+    assert min(expect) > 0  # the prior leaves an error
+    truth = np.linspace(1e-6, 2e-6, est.NX)
+    ekf.know_errors(truth)
+    assert ekf.residual_error_variances(0.5) == (0.0, 0.0)
+
+
+def test_know_errors_hands_the_filter_the_truth_with_no_uncertainty(short_flight):
+    """know_errors(truth): the filter's state is ``truth`` and its covariance zero; the bias estimate
+    and its variances (what the solution rows and the running modes read) mirror it: truth[:6] and 0.
+    Outside the EKF modes it is refused with the reason."""
+    nav = Navigator(NavigatorConfig(calibration="bound", misalignment_sigma_deg=0.02), _start(short_flight))
+    truth = np.arange(1, est.NX + 1) * 1e-6
+    nav.know_errors(truth)
+    np.testing.assert_array_equal(nav.estimator_state, truth)
+    np.testing.assert_array_equal(nav.estimator_covariance, 0.0)
+    np.testing.assert_array_equal(nav.bias_estimate, truth[:6])
+    np.testing.assert_array_equal(nav.bias_variance, 0.0)
+    with pytest.raises(ValueError, match="know_errors needs calibration 'ekf' or 'bound'"):
+        Navigator(NavigatorConfig(calibration="running"), _start(short_flight)).know_errors(truth)
+
+
+def test_an_ekf_with_a_known_alignment_never_moves_it(short_flight):
+    """misalignment_sigma_deg = 0 (known to be aligned) or None outside a scenario (0): the filter's
+    prior variance of the misalignment is zero, so no window can move it (a Kalman gain of zero)."""
+    imu_t, imu = _imu(short_flight, 4.0)
+    for m in (0.0, None):
+        nav = Navigator(NavigatorConfig(calibration="ekf", misalignment_sigma_deg=m), _start(short_flight))
+        np.testing.assert_array_equal(nav.misalignment_variance, 0.0)
+        rows: dict = {}
+        for i0, i1 in ((100, 300), (400, 700)):
+            t0, t1, integral = _window(imu_t, imu, i0, i1, [1e-6] * 3 + [1e-3] * 3)
+            set_window_row(rows, "gyro", t0, t1, integral[:3], [3e-7] * 3, True)
+            set_window_row(rows, "accel", t0, t1, integral[3:], [2e-5] * 3, True)
+        nav.run(imu_t, imu, rows)
+        assert nav.counters["windows_applied_gyro"] == 2
+        np.testing.assert_array_equal(nav.misalignment_estimate, 0.0)
+        assert np.any(nav.bias_estimate != 0.0)
+
+
+@pytest.mark.parametrize("mode", ["running", "window", "ekf"])
+def test_windows_as_rows_or_as_measurements_navigate_the_same(short_flight, mode):
+    """run() takes the cold-atom windows as hil.cold_atom.ColdAtomMeasurements or as rows keyed
+    (t0, t1) (set_window_row, in any order); null windows (gyro or accelerometer invalid) and each
+    sensor's own sigma included, both give the same solutions and counters.  And no windows, or no
+    altimeter fixes, given as None or as empty arrays, navigate the same."""
+    rng = np.random.default_rng(3)
+    n = 6000
+    imu_t, imu = short_flight.imu_t[:n], short_flight.imu_truth[:n]
+    cfg = dataclasses.replace(cold_atom.ColdAtomConfig(), gyro_noise=1e-7, accel_noise=2e-6)
+    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 30.0, np.eye(3), rng)
+    cam.gyro_valid[3] = cam.accel_valid[5] = cam.gyro_valid[8] = cam.accel_valid[8] = False
+    rows: dict = {}
+    for k in rng.permutation(len(cam.t0)):
+        set_window_row(rows, "accel", cam.t0[k], cam.t1[k], cam.accel[k], [cam.accel_sigma] * 3, cam.accel_valid[k])
+        set_window_row(rows, "gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [cam.gyro_sigma] * 3, cam.gyro_valid[k])
+    conf = NavigatorConfig(calibration=mode, output_rate_hz=10.0, misalignment_sigma_deg=0.02)
+    alt = short_flight.alt_t[:300], short_flight.alt_h[:300]
+    a_nav, b_nav = Navigator(conf, short_flight.initial), Navigator(conf, short_flight.initial)
+    a, b = a_nav.run(imu_t, imu, cam, *alt), b_nav.run(imu_t, imu, rows, *alt)
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    np.testing.assert_array_equal(a.rows, b.rows)
+    assert a_nav.counters == b_nav.counters
+    assert a_nav.counters["windows_null_gyro"] == 2 and a_nav.counters["windows_null_accel"] == 2
+    plain = [Navigator(conf, short_flight.initial).run(imu_t, imu, c, t, h)
+             for c, t, h in ((None, None, None), ({}, np.zeros(0, np.int64), np.zeros(0)))]
+    np.testing.assert_array_equal(plain[0].rows, plain[1].rows)
+    assert not np.array_equal(plain[0].rows, a.rows)  # the windows and fixes did something
+
+
+def test_an_empty_advance_and_concat_give_typed_empty_solutions(short_flight):
+    """Nothing to integrate gives no rows, typed as rows are (int64 ns, OUT_SIZE floats), so the
+    service can concatenate them with real ones."""
+    nav = Navigator(NavigatorConfig(), _start(short_flight))
+    sol = nav.advance(T0_NS + 10 * DT_NS)
+    assert sol.t_ns.dtype == np.int64 and sol.t_ns.shape == (0,) and sol.rows.shape[0] == 0
+    none = Solutions.concat([])
+    assert none.t_ns.dtype == np.int64 and none.rows.shape == sol.rows.shape
