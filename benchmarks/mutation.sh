@@ -33,7 +33,7 @@ declare -A TESTS=(
   [services/gate_io.py]="tests/test_gate_io.py tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
   [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
-  [hil/navigator.py]="tests/test_navigator.py tests/test_kernel_rules.py tests/test_kernel_windows.py tests/test_calibration.py tests/test_estimator.py tests/test_layers.py"
+  [hil/navigator.py]="tests/test_navigator.py tests/test_navigator_setup.py tests/test_kernel_rules.py tests/test_kernel_windows.py tests/test_calibration.py tests/test_estimator.py tests/test_layers.py"
 )
 # Tests of those files left out of a module's run (pytest -k): end-to-end runs that take tens of seconds a
 # mutant and reach the module only through paths the unit tests there already drive
