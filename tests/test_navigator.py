@@ -17,6 +17,20 @@ def _sensors(short_flight, rng):
     return imu, cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 60.0, np.eye(3), rng)
 
 
+def _add_window(nav, cam, k: int, first: str = "accel") -> None:
+    """Queue window ``k`` of ``cam``, both halves, ``first`` (accel or gyro) before the other."""
+    halves = {"accel": (cam.accel[k], [0.0] * 3, cam.accel_valid[k]), "gyro": (cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])}
+    for sensor in (first, "gyro" if first == "accel" else "accel"):
+        nav.add_cold_atom(sensor, cam.t0[k], cam.t1[k], *halves[sensor])
+
+
+def _add_imu(nav, flight, imu, i: int, j: int) -> int:
+    """Queue increments ``i..j-1``; returns ``j``."""
+    for q in range(i, j):
+        nav.add_imu(flight.imu_t[q], imu[q])
+    return j
+
+
 @pytest.mark.parametrize("mode", ["running", "window", "both", "ekf"])
 def test_streaming_in_random_blocks_equals_batch(short_flight, mode):
     rng = np.random.default_rng(21)
@@ -34,15 +48,11 @@ def test_streaming_in_random_blocks_equals_batch(short_flight, mode):
     delivered = np.zeros(len(cam.t0), bool)
     i = 0
     while i < n:
-        step = int(rng.integers(1, 400))
-        for j in range(i, min(n, i + step)):
-            nav.add_imu(short_flight.imu_t[j], imu[j])
-        i = min(n, i + step)
+        i = _add_imu(nav, short_flight, imu, i, min(n, i + int(rng.integers(1, 400))))
         t_now = short_flight.imu_t[i - 1]
         for k in order:
             if not delivered[k] and (cam.t1[k] + 300_000_000 <= t_now or i == n):
-                nav.add_cold_atom("accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
-                nav.add_cold_atom("gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
+                _add_window(nav, cam, k)
                 delivered[k] = True
         for t, h in zip(alt_t, alt_h):
             if t <= t_now and t > nav.t_ns:
@@ -77,16 +87,12 @@ def test_running_mode_applies_windows_that_arrive_after_their_start_exactly_as_b
     nav = Navigator(conf, short_flight.initial)
     parts, i, k = [], 0, 0
     while i < n:
-        step = int(rng.integers(1, 60))
-        for j in range(i, min(n, i + step)):
-            nav.add_imu(short_flight.imu_t[j], imu[j])
-        i = min(n, i + step)
+        i = _add_imu(nav, short_flight, imu, i, min(n, i + int(rng.integers(1, 60))))
         t_now = short_flight.imu_t[i - 1]
         # a window's measurement comes once the IMU stream has reached its end
         while k < len(cam.t0) and cam.t1[k] <= t_now:
             assert nav.accepts_window(cam.t0[k], cam.t1[k])
-            nav.add_cold_atom("gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
-            nav.add_cold_atom("accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
+            _add_window(nav, cam, k, first="gyro")
             k += 1
         nxt_end = cam.t1[k] - 1 if k < len(cam.t0) else t_now
         parts.append(nav.advance(min(t_now, nxt_end)))
@@ -131,15 +137,11 @@ def _stream_with_restarts(short_flight, conf, imu, cam, n, restart_every: int | 
     alt_t, alt_h = short_flight.alt_t[:600], short_flight.alt_h[:600]
     parts, queued, i, k, a, blocks = [], [], 0, 0, 0, 0
     while i < n:
-        step = int(rng.integers(1, 400))
-        for j in range(i, min(n, i + step)):
-            nav.add_imu(short_flight.imu_t[j], imu[j])
-        i = min(n, i + step)
+        i = _add_imu(nav, short_flight, imu, i, min(n, i + int(rng.integers(1, 400))))
         t_now = short_flight.imu_t[i - 1]
         late = 0 if nav.late_windows else 300_000_000
         while k < len(cam.t0) and (cam.t1[k] + late <= t_now or i == n):
-            nav.add_cold_atom("accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
-            nav.add_cold_atom("gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
+            _add_window(nav, cam, k)
             k += 1
         while a < len(alt_t) and alt_t[a] <= t_now:
             nav.add_altitude(alt_t[a], alt_h[a])
