@@ -196,10 +196,101 @@ def test_a_state_that_does_not_fit_is_refused():
     nav = Navigator(NavigatorConfig(calibration="running"), init)
     state = nav.state()
     other = Navigator(NavigatorConfig(calibration="window"), init)
-    with pytest.raises(ValueError, match="calibration parameters differ"):
+    with pytest.raises(ValueError) as e:
         other.restore(state)
+    assert str(e.value) == "calibration parameters differ from this configuration"
     with pytest.raises(ValueError, match=r"cal has shape \(3,\)"):
         nav.restore({**state, "cal": np.zeros(3)})
     with pytest.raises(ValueError, match="history: 2 times for 2 rows"):
         nav.restore_history(np.zeros(2, np.int64), np.zeros((2, 6)), 0)
     nav.restore(state)  # its own state fits
+
+
+def test_an_advance_into_a_queued_window_stops_at_its_start_in_the_window_modes(short_flight):
+    """WINDOW modes re-integrate a window whole: asked to advance to a time inside a queued window (the
+    IMU stream has not yet reached its end), the navigator stops at the window's start, keeps the
+    window queued (pending_window_ends) and applies it once the increments reach its end; the result
+    is the batch run's to the last bit and no window is missed.  RUNNING goes on into the window (its
+    increments need nothing of the measurement until its end) and keeps it queued until then."""
+    imu, cam = _sensors(short_flight, np.random.default_rng(4))
+    k = 3
+    t0, t1 = int(cam.t0[k]), int(cam.t1[k])
+    inside = (t0 + t1) // 2
+    n = int(np.searchsorted(short_flight.imu_t, t1)) + 400
+    for mode in ("window", "both", "running"):
+        conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0)
+        batch_nav = Navigator(conf, short_flight.initial)
+        batch = batch_nav.run(short_flight.imu_t[:n], imu[:n], {key: row for key, row in _rows(cam).items()
+                                                                   if key[1] <= t1})
+        nav = Navigator(conf, short_flight.initial)
+        for q in range(k + 1):
+            _add_window(nav, cam, q)
+        assert nav.pending_window_ends() == [int(t) for t in cam.t1[:k + 1]]
+        _add_imu(nav, short_flight, imu, 0, n)
+        parts = [nav.advance(inside)]
+        if mode == "running":
+            assert nav.t_ns == int(short_flight.imu_t[np.searchsorted(short_flight.imu_t, inside, "right") - 1])
+        else:
+            assert t0 - 5_000_000 < nav.t_ns <= t0
+        assert nav.pending_window_ends() == [t1]  # the earlier ones applied, this one still queued
+        parts.append(nav.advance(int(short_flight.imu_t[n - 1])))
+        assert nav.pending_window_ends() == []
+        stream = Solutions.concat(parts)
+        np.testing.assert_array_equal(stream.rows, batch.rows)
+        assert nav.counters == batch_nav.counters and nav.counters["windows_missed"] == 0
+        assert nav.counters["windows_applied_gyro"] == k + 1
+
+
+def _rows(cam) -> dict:
+    """The windows of ``cam`` as rows keyed (t0, t1) (hil.navigator.set_window_row)."""
+    from hil.navigator import set_window_row
+    rows: dict = {}
+    for k in range(len(cam.t0)):
+        set_window_row(rows, "accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
+        set_window_row(rows, "gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
+    return rows
+
+
+def test_windows_whose_end_the_increments_have_not_reached_stay_queued(short_flight):
+    """advance(until) past two queued windows' ends, with increments only into the second (RUNNING: it
+    started before the state's time, so it is applied from the history later): the first is applied,
+    the second stays queued with the history it needs, and is applied, not missed, once the increments
+    reach its end; the same as batch to the last bit."""
+    imu, cam = _sensors(short_flight, np.random.default_rng(6))
+    conf = NavigatorConfig(calibration="running", output_rate_hz=50.0)
+    t1a, t0b, t1b = int(cam.t1[2]), int(cam.t0[3]), int(cam.t1[3])
+    n = int(np.searchsorted(short_flight.imu_t, t1b)) + 400
+    batch_nav = Navigator(conf, short_flight.initial)
+    batch = batch_nav.run(short_flight.imu_t[:n], imu[:n], {k: r for k, r in _rows(cam).items() if k[1] <= t1b})
+    nav = Navigator(conf, short_flight.initial)
+    mid = int(np.searchsorted(short_flight.imu_t, (t0b + t1b) // 2))
+    _add_imu(nav, short_flight, imu, 0, mid)
+    for q in range(4):
+        _add_window(nav, cam, q)
+    parts = [nav.advance(t1b + 1_000_000_000)]  # past both ends: the increments stop inside the second
+    assert nav.counters["windows_applied_gyro"] == 3 and nav.pending_window_ends() == [t1b]
+    assert nav.accepts_window(t0b, t1b) and t1a <= nav.history_cut_ns < t0b
+    _add_imu(nav, short_flight, imu, mid, n)
+    parts.append(nav.advance(int(short_flight.imu_t[n - 1])))
+    np.testing.assert_array_equal(Solutions.concat(parts).rows, batch.rows)
+    assert nav.counters == batch_nav.counters and nav.counters["windows_applied_gyro"] == 4
+
+
+def test_a_window_older_than_the_history_kept_is_missed(short_flight):
+    """RUNNING keeps HISTORY_NS of raw increments for late windows, in the blocks it integrated: a window
+    still open (its end not yet reached) that started more than HISTORY_NS and a whole block before the
+    state's time cannot be applied exactly any more, and accepts_window says so; one that started
+    within HISTORY_NS can.  (Windows that long are not the cold-atom sensor's, but the rule is the
+    navigator's; a late window must also not have ended, hil.kernel.late_window_ok.)"""
+    from hil.navigator import HISTORY_NS
+    imu, _ = _sensors(short_flight, np.random.default_rng(7))
+    nav = Navigator(NavigatorConfig(calibration="running"), short_flight.initial)
+    i = 0
+    for step in [200] * 50:  # 1 s blocks, 50 s: no window queued, so only HISTORY_NS trims the history
+        i = _add_imu(nav, short_flight, imu, i, i + step)
+        nav.advance(int(short_flight.imu_t[i - 1]))
+    hist_t, _ = nav.history()
+    assert nav.t_ns - HISTORY_NS - 1_000_000_000 <= hist_t[0] <= nav.t_ns - HISTORY_NS
+    end = nav.t_ns + 2_000_000_000
+    assert not nav.accepts_window(nav.t_ns - HISTORY_NS - 2_000_000_000, end)
+    assert nav.accepts_window(nav.t_ns - HISTORY_NS + 1_000_000_000, end)

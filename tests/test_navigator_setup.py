@@ -54,6 +54,7 @@ def test_solutions_fall_on_every_multiple_of_the_output_period(short_flight, rat
     expect = ends[np.searchsorted(ends, multiples, side="left")]
     assert len(expect) >= int(2.9 * rate_hz)
     np.testing.assert_array_equal(sol.t_ns, expect)
+    assert sol.t_ns.dtype == np.int64  # ns time tags, exact at any time (a float64 is not past 2^53 ns)
     if offset_ns:
         np.testing.assert_array_equal(expect - multiples, 2_500_000)
 
@@ -176,8 +177,13 @@ def test_know_errors_hands_the_filter_the_truth_with_no_uncertainty(short_flight
     np.testing.assert_array_equal(nav.estimator_covariance, 0.0)
     np.testing.assert_array_equal(nav.bias_estimate, truth[:6])
     np.testing.assert_array_equal(nav.bias_variance, 0.0)
-    with pytest.raises(ValueError, match="know_errors needs calibration 'ekf' or 'bound'"):
+    # the filter alone: the time of its last update (the start, from which the process noise of the next
+    # one counts) and the counters stay
+    from hil import kernel as kn
+    assert nav.cal[kn.T_LAST] == T0_NS * 1e-9 and not any(nav.counters.values())
+    with pytest.raises(ValueError) as e:
         Navigator(NavigatorConfig(calibration="running"), _start(short_flight)).know_errors(truth)
+    assert str(e.value) == "know_errors needs calibration 'ekf' or 'bound'"
 
 
 def test_an_ekf_with_a_known_alignment_never_moves_it(short_flight):
@@ -225,6 +231,12 @@ def test_windows_as_rows_or_as_measurements_navigate_the_same(short_flight, mode
     plain = [Navigator(conf, short_flight.initial).run(imu_t, imu, c, t, h)
              for c, t, h in ((None, None, None), ({}, np.zeros(0, np.int64), np.zeros(0)))]
     np.testing.assert_array_equal(plain[0].rows, plain[1].rows)
+    # from a start after 0 too (the kernel first looks for windows that began before the start)
+    later_t, later = _imu(short_flight, 30.0)
+    navs = [Navigator(conf, _start(short_flight)) for _ in range(2)]
+    sols = [navs[0].run(later_t, later, None), navs[1].run(later_t, later, {})]
+    np.testing.assert_array_equal(sols[0].rows, sols[1].rows)
+    assert navs[0].counters == navs[1].counters and not any(navs[0].counters.values())
     assert not np.array_equal(plain[0].rows, a.rows)  # the windows and fixes did something
 
 
@@ -236,3 +248,21 @@ def test_an_empty_advance_and_concat_give_typed_empty_solutions(short_flight):
     assert sol.t_ns.dtype == np.int64 and sol.t_ns.shape == (0,) and sol.rows.shape[0] == 0
     none = Solutions.concat([])
     assert none.t_ns.dtype == np.int64 and none.rows.shape == sol.rows.shape
+
+
+@pytest.mark.parametrize("field, value", [("output_rate_hz", 0.0), ("imu_rate_hz", 0.0), ("output_rate_hz", -1.0),
+                                          ("imu_rate_hz", float("nan"))])
+def test_a_rate_that_is_not_positive_is_refused_with_the_reason(field, value):
+    """Each rate on its own: a zero, negative or NaN output or IMU rate is refused, with the message
+    the configuration's reader shows; a rate below 1 Hz is a rate (a slow output, or an IMU read slowly)."""
+    with pytest.raises(ValueError) as e:
+        NavigatorConfig(**{field: value})
+    assert str(e.value) == "navigator.output_rate_hz and imu_rate_hz must be > 0"
+    NavigatorConfig(output_rate_hz=0.5, imu_rate_hz=0.5)
+
+
+def test_an_unknown_name_is_refused_with_the_names_allowed():
+    with pytest.raises(ValueError) as e:
+        NavigatorConfig(calibration="sometimes")
+    assert str(e.value) == ("navigator.calibration must be one of none, running, window, both, ekf, bound; "
+                            "got 'sometimes'")
