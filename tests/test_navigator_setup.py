@@ -266,3 +266,52 @@ def test_an_unknown_name_is_refused_with_the_names_allowed():
         NavigatorConfig(calibration="sometimes")
     assert str(e.value) == ("navigator.calibration must be one of none, running, window, both, ekf, bound; "
                             "got 'sometimes'")
+
+
+@pytest.mark.parametrize("mode", ["running", "window", "ekf"])
+def test_time_tags_far_from_zero_navigate_as_scenario_time(short_flight, mode):
+    """Real hardware stamps its samples with an absolute clock (GPS or Unix time: ~2^60 ns), not scenario
+    time from 0.  Every rule works on differences of int64 ns time tags, so shifting all of them by
+    S = 1.7e18 ns (a Unix time of 2023, in ns; a multiple of the output period, so the solution epochs
+    shift with them) changes no solution row and no counter; streamed in blocks, with late windows from
+    the history in RUNNING, and windows whose edges cut increments (the pro-rata share of an increment
+    inside a window).  A float64 time tag would not do: there its spacing is 256 ns, and the 5 ms
+    increments' ends are not multiples of it."""
+    shift = 1_700_000_000 * 10 ** 9
+    skew = 1_234_567  # the windows off the increments' ends: each edge takes part of an increment
+    imu, cam = _sensors_30s(short_flight)
+    n = 6000
+    conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0, misalignment_sigma_deg=0.02)
+    runs = []
+    for s in (0, shift):
+        i = short_flight.initial
+        nav = Navigator(conf, InitialState(i.t_ns + s, i.lat, i.lon, i.h, i.vel_ned, i.euler))
+        parts, k = [], 0
+        for lo in range(0, n, 250):
+            for q in range(lo, lo + 250):
+                nav.add_imu(int(short_flight.imu_t[q]) + s, imu[q])
+            t_now = int(short_flight.imu_t[lo + 249])
+            while k < len(cam.t0) and cam.t1[k] + skew <= t_now:
+                t0, t1 = int(cam.t0[k]) + skew + s, int(cam.t1[k]) + skew + s
+                nav.add_cold_atom("gyro", t0, t1, cam.gyro[k], [1e-7] * 3, True)
+                nav.add_cold_atom("accel", t0, t1, cam.accel[k], [2e-6] * 3, True)
+                k += 1
+            for t, h in zip(short_flight.alt_t[:300], short_flight.alt_h[:300]):
+                if nav.t_ns - s < t <= t_now:
+                    nav.add_altitude(int(t) + s, h)
+            horizon = t_now  # RUNNING: to just before the next window's end; else: not into it before it is queued
+            if k < len(cam.t0):
+                horizon = min(t_now, int(cam.t1[k] if nav.late_windows else cam.t0[k]) + skew - nav.late_windows)
+            parts.append(nav.advance(horizon + s))
+        runs.append((Solutions.concat(parts), nav.counters))
+    (a, ca), (b, cb) = runs
+    np.testing.assert_array_equal(b.t_ns - shift, a.t_ns)
+    np.testing.assert_array_equal(b.rows, a.rows)
+    assert ca == cb and ca["windows_applied_gyro"] > 50 and ca["windows_missed"] == 0 and ca["altitude_fixes"] > 250
+
+
+def _sensors_30s(short_flight):
+    """The flight's true increments and a cold-atom sensor's windows over its first 30 s."""
+    cfg = dataclasses.replace(cold_atom.ColdAtomConfig(), gyro_noise=1e-7, accel_noise=2e-6)
+    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 30.0, np.eye(3), np.random.default_rng(9))
+    return short_flight.imu_truth[:6000], cam
