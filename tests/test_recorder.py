@@ -210,7 +210,7 @@ def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path, toke
             if token_first:
                 nav.undeclare()
                 nav = None
-                time.sleep(QUIET_S / 2)
+                time.sleep(0.3 * QUIET_S)  # longer than the recorder's poll (0.1 s), well inside QUIET_S
             session.put(key_altimeter("lag1"), zm.encode(zm.AltimeterSample(0, 5_000_000, 3000.0, 0.1, True)))
             if nav is not None:
                 time.sleep(0.5)
