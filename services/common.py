@@ -205,8 +205,9 @@ class PeerWatch:
     Zenoh hands each subscriber's samples to that subscriber's own callback thread, so the order in
     which a peer published its data, its done message and its token's removal is not the order in
     which they arrive here (``benchmarks/zenoh_delivery_order.py``, in-process, 1000 pairs of puts on two
-    keys: 23 to 994 pairs came the other way round in three runs; each key kept its own order).  :meth:`ended_at` says when a peer was last seen to end, so a reader can
-    give the data it sent before that time to come in."""
+    keys: 23 to 994 pairs came the other way round in three runs; each key kept its own order).
+    :meth:`ended_at` says when a peer was last seen to end, so a reader can give the data it sent before
+    that time to come in."""
 
     def __init__(self, session, vehicle: str):
         import zenoh

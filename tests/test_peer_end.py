@@ -55,8 +55,7 @@ def _run(end: str, caplog) -> tuple[NavigatorService, list[str]]:
         imu.backlog = nav.backlog
 
         def altimeter():
-            startup = EmulatorStartup(session, opts.vehicle, [ALT]).__enter__()
-            try:
+            with EmulatorStartup(session, opts.vehicle, [ALT]) as startup:
                 assert startup.wait(stop) is not None
                 alt.send_range(0, n // 2)
                 t_quiet = time.monotonic()
@@ -64,14 +63,12 @@ def _run(end: str, caplog) -> tuple[NavigatorService, list[str]]:
                     time.sleep(0.01)  # the IMU's whole stream is in: the navigator waits on the altimeter alone
                 time.sleep(max(0.0, PEER_QUIET_S + 0.5 - (time.monotonic() - t_quiet)))
                 if end == "token":
-                    startup.__exit__(None, None, None)
+                    startup.__exit__(None, None, None)  # the token goes now; leaving the block again is a no-op
                 else:
                     startup.done({"t_end_ns": int(alt.t_ns[-1]), "count": n, "skipped": 0})
                 time.sleep(0.5)  # the end is heard; the data it followed is still on its way
                 if end != "lost":
                     alt.send_range(n // 2, n)
-            finally:
-                startup.__exit__(None, None, None)
 
         threads = [threading.Thread(target=imu.run, args=(stop,), daemon=True),
                    threading.Thread(target=altimeter, daemon=True)]
