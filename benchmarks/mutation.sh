@@ -22,8 +22,14 @@
 #   .venv/bin/pip install -e '.[test,mutation]'
 # Not part of .ci/run: it runs the module's tests once per mutant (minutes per module).
 # hil/kernel.py is numba-compiled (@njit): mutmut does not mutate a function with a decorator other than
-# staticmethod or classmethod (its trampolines could not enter a compiled one either), so it is not in the
-# table; tests/test_kernel_rules.py holds hand-made mutants of its rules instead.
+# staticmethod or classmethod (its trampolines could not enter a compiled one either).  So its scratch copy
+# has the decorators taken out (PLAIN below): mutmut mutates it, and its tests run it as Python, calling
+# the still-compiled hil.strapdown and hil.estimator.  Its arithmetic is the same as compiled (float64,
+# and int64 time tags far from overflow: the tests pass on the plain copy), so a mutant the plain copy's
+# tests kill is a bug the compiled kernel would show too; one numba would refuse to compile (a kill in
+# earnest) can only survive here, so the score errs low.  As Python a survivor costs about 40 s of its
+# table's tests on one core, so the table leaves out the fault matrix and the strapdown drift flights
+# (another 40 s), which reach the kernel only through rules its own tests drive; one pass then.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 py=${PYTHON:-$root/.venv/bin/python}
@@ -34,7 +40,12 @@ declare -A TESTS=(
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
   [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
   [hil/navigator.py]="tests/test_navigator.py tests/test_navigator_setup.py tests/test_kernel_rules.py tests/test_kernel_windows.py tests/test_calibration.py tests/test_estimator.py tests/test_layers.py"
+  [hil/kernel.py]="tests/test_kernel_rules.py tests/test_kernel_windows.py tests/test_navigator.py tests/test_navigator_setup.py tests/test_calibration.py tests/test_estimator.py tests/test_error_budget.py tests/test_cold_atom.py"
 )
+# modules whose scratch copy is mutated and tested as plain Python: their numba decorators taken out
+declare -A PLAIN=([hil/kernel.py]=1)
+# the one line a decorator takes in them (checked: a module with a decorator this leaves is refused)
+plain() { sed -E 's/^@njit(\(.*\))?$//' "$1"; }
 # Tests of those files left out of a module's run (pytest -k): end-to-end runs that take tens of seconds a
 # mutant and reach the module only through paths the unit tests there already drive
 FAST="not embedded and not keyed_run and not live_navigator and not bad_key and not hostile and not alarm_shows"
@@ -47,9 +58,11 @@ declare -A SELECT=(
 # The first pass leaves these out too: the live service against replay with every fault (15 s a mutant),
 # which reaches every rule of the gate; the mutants the unit tests leave alive meet it in the second pass
 QUICK="not live_service_and_replay"
+# a module's own first-pass selection instead of QUICK ("" for its whole table: one pass then)
+declare -A QUICK_OF=([hil/kernel.py]="")
 mods=("$@")
 [ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py
-                               protocols/imu_can.py protocols/imu_can_classic.py hil/navigator.py)
+                               protocols/imu_can.py protocols/imu_can_classic.py hil/navigator.py hil/kernel.py)
 # results.txt of the first pass (argv[2]) and of the second (argv[3], only its mutants count): the score,
 # then every mutant not killed, with its verdict
 SUMMARY='
@@ -90,12 +103,17 @@ for m in "${mods[@]}"; do
   if [ -n "${MUTATION_AGAIN:-}" ]; then
     [ -f "$w/results.txt" ] || { echo "mutation.sh: MUTATION_AGAIN: no first pass of $m in $w (set MUTATION_OUT)" >&2; exit 2; }
     # the first pass's verdicts name mutants by their number in the module as it was then
-    cmp -s "$w/$m" "$root/$m" || { echo "mutation.sh: MUTATION_AGAIN: $m changed since its first pass in $w: run it whole" >&2; exit 2; }
+    if [ -n "${PLAIN[$m]:-}" ]; then now=$(plain "$root/$m"); else now=$(cat "$root/$m"); fi
+    [ "$now" == "$(cat "$w/$m")" ] || { echo "mutation.sh: MUTATION_AGAIN: $m changed since its first pass in $w: run it whole" >&2; exit 2; }
     rm -rf "$w/mutants"  # mutmut would keep its old copy of the tests there
   else
     rm -rf "$w" && mkdir -p "$w"
   fi
   (cd "$root" && git ls-files -z hil services protocols tests recordings pyproject.toml | xargs -0 tar cf - 2>/dev/null) | tar xf - -C "$w"
+  if [ -n "${PLAIN[$m]:-}" ]; then
+    plain "$root/$m" > "$w/$m"
+    ! grep -nE '^\s*@' "$w/$m" || { echo "mutation.sh: $m keeps a decorator mutmut would skip (above)" >&2; exit 2; }
+  fi
   # the mutmut configuration of this module (pyproject.toml's copy has no [tool.mutmut]: setup.cfg is read);
   # $1: the -k expression of the run ("" for none)
   config() {
@@ -114,7 +132,10 @@ for m in "${mods[@]}"; do
     [ -z "${MUTATION_DEBUG:-}" ] || echo "debug=true"  # mutmut's own output, and the tests', in run*.log
   }
   full=${SELECT[$m]:-}
-  if [ -n "${MUTATION_ONE_PASS:-}" ]; then quick=$full; else quick="$QUICK${full:+ and $full}"; fi
+  if [ -n "${MUTATION_ONE_PASS:-}" ]; then quick=$full
+  elif [ -n "${QUICK_OF[$m]+set}" ]; then quick=${QUICK_OF[$m]}; [ -z "$quick" ] || quick="$quick${full:+ and $full}"
+  else quick="$QUICK${full:+ and $full}"; fi
+  one_pass=""; [ "$quick" != "$full" ] || [ -n "${MUTATION_AGAIN:-}" ] || one_pass=1
   config "$quick" > "$w/setup.cfg"
   echo "== $m: tests ${TESTS[$m]} (in $w)"
   (cd "$w" && if [ -z "${MUTATION_AGAIN:-}" ]; then
@@ -126,7 +147,7 @@ for m in "${mods[@]}"; do
      tail -c 2000 run.log >&2; exit 0
    fi
    again=""
-   if [ -z "${MUTATION_ONE_PASS:-}" ]; then
+   if [ -z "${MUTATION_ONE_PASS:-}${one_pass:-}" ]; then
      again=$("$py" -c "$ALIVE" results.txt | tr '\n' ' ')
      if [ -n "$again" ]; then
        # a changed test selection makes mutmut forget every verdict: the first pass's are kept in results.txt

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from hil import kernel as kn
 from hil import strapdown as sd
 from hil.imu_model import grade, increment_sigma
 from hil.navigator import InitialState, Navigator, NavigatorConfig
@@ -68,3 +69,111 @@ def test_altimeter_vertical_velocity_is_minus_the_climb_rate():
     assert nav.nav[sd.H] == H0 + 10.0
     assert sol.t_ns[-1] == 2_000_000_000
     assert sol.vel_ned[-1, 2] == -10.0
+
+
+# hist_t of late_window_ok: the state's time before the history, then the end of each increment
+# integrated since (ns); the state is now at the last.  A late window can be applied exactly only if
+# (a) its start is in the history (its classical integral can still be summed), and (b) the increment
+# whose end reaches its end is the last one integrated, or not integrated yet: the estimate it gives
+# applies from the increment after that one (eq. 13), so one already integrated after it would have
+# been corrected with the old estimate.  Only RUNNING has no re-integration to redo.
+HIST = np.array([0, 10, 20, 30], np.int64)
+
+
+@pytest.mark.parametrize("hist_t, t0, t1, ok, why", [
+    (HIST, 0, 25, True, "starts at the history's start; reached by the last increment (20, 30]"),
+    (HIST, 5, 25, True, "starts inside the first increment (its overlap counts pro rata)"),
+    (HIST, -1, 25, False, "starts before the history"),
+    (HIST, 0, 21, True, "ends 1 ns into the last increment"),
+    (HIST, 0, 30, True, "ends where the last increment ends"),
+    (HIST, 0, 20, False, "ends where the second last ends: the last was integrated uncorrected"),
+    (HIST, 0, 15, False, "reached by the second last increment"),
+    (HIST, 20, 45, True, "not reached yet"),
+    (HIST[:2], 0, 5, True, "one increment integrated, and it reaches the end"),
+    (HIST[:1], 0, 5, False, "no increment in the history"),
+])
+def test_a_late_window_is_taken_only_while_the_history_can_apply_it_exactly(hist_t, t0, t1, ok, why):
+    assert kn.late_window_ok(kn.RUNNING, t0, t1, hist_t) is ok, why
+    for mode in ("none", "window", "both", "ekf"):  # re-integrating a window already passed is not possible
+        assert kn.late_window_ok(kn.CAL_MODES[mode], t0, t1, hist_t) is False, mode
+
+
+@pytest.mark.parametrize("calibrate", ["gyro", "accel"])
+@pytest.mark.parametrize("mode", ["running", "window"])
+def test_only_the_sensors_calibrated_count_and_learn(mode, calibrate):
+    # One window valid for both sensors, calibrate = one of them: the other's estimate stays at 0 and
+    # its variance at the datasheet's bias^2 (its window is not applied, nor counted applied or null).
+    g = grade("aviation")
+    nav = _navigator(calibration=mode, calibrate=calibrate)
+    for i in range(1, N_WIN + 1):
+        nav.add_imu(i * DT_NS, np.zeros(6))
+    nav.add_cold_atom("gyro", 0, N_WIN * DT_NS, [g.gyro_bias * TW] * 3, [g.gyro_bias] * 3, True)
+    nav.add_cold_atom("accel", 0, N_WIN * DT_NS, [g.accel_bias * TW] * 3, [g.accel_bias] * 3, True)
+    nav.advance(N_WIN * DT_NS)
+    on, off = (slice(0, 3), slice(3, 6)) if calibrate == "gyro" else (slice(3, 6), slice(0, 3))
+    other = "accel" if calibrate == "gyro" else "gyro"
+    c = nav.counters
+    assert (c[f"windows_applied_{calibrate}"], c[f"windows_applied_{other}"], c[f"windows_null_{other}"]) == (1, 0, 0)
+    assert np.all(nav.bias_estimate[on] < 0.0)  # z = -I / T_w: towards the window's sample
+    np.testing.assert_array_equal(nav.bias_estimate[off], 0.0)
+    np.testing.assert_array_equal(nav.bias_variance[off], nav.bias_variance[off][0])
+    assert nav.bias_variance[off][0] == (g.accel_bias if calibrate == "gyro" else g.gyro_bias) ** 2
+
+
+def test_a_window_that_cuts_increments_takes_their_overlap_pro_rata():
+    # Window [5 ms - 1 ns, 252.5 ms]: 1 ns of increment 1 (0, 5] ms, increments 2..50 whole, half of
+    # increment 51 (250, 255] ms.  Increment 1 and 51 carry rows a and b, the others zero; one
+    # increment is sent twice (a repeat of the same time tag: it does not advance the time and is
+    # skipped, by the integral too).  Hand calculation, running filter (eqs. 12-13, as the first test):
+    #   classical = a / 5e6 + b / 2;  its noise variance = s^2 (1/5e6^2 + 49 + 1/4)
+    #   z = (classical - I) / T_w;  R = variance / T_w^2 + sigma^2;  b_est = P0 / (P0 + R) z
+    # a is large enough that its 1 ns share moves the estimate by over 1e-6 of itself, and sigma is
+    # small beside the increments' noise, so their weights (w^2, not w) decide R.
+    g = grade("aviation")
+    nav = _navigator(calibration="running", calibrate="both")
+    s_th, s_dv = increment_sigma(g, "density", DT_NS * 1e-9)
+    a = np.array([1.0, -2.0, 3.0, 4.0, -5.0, 6.0]) * 1e-3
+    b = np.array([2.0, 1.0, -1.0, 3.0, 2.0, -2.0]) * 1e-6
+    for i in range(1, 61):
+        row = a if i == 1 else b if i == 51 else np.zeros(6)
+        nav.add_imu(i * DT_NS, row)
+        if i == 20:
+            nav.add_imu(i * DT_NS, np.full(6, 1.0))  # the repeat: not integrated, not in the window
+    t0, t1 = DT_NS - 1, 50 * DT_NS + DT_NS // 2
+    tw = (t1 - t0) * 1e-9
+    i_g, i_a = np.array([1.0, 2.0, -1.0]) * 1e-9, np.array([-2.0, 1.0, 1.0]) * 1e-7
+    s_g, s_a = 1e-3 * s_th / tw, 1e-3 * s_dv / tw
+    nav.add_cold_atom("gyro", t0, t1, i_g, [s_g] * 3, True)
+    nav.add_cold_atom("accel", t0, t1, i_a, [s_a] * 3, True)
+    nav.advance(60 * DT_NS)
+    assert nav.counters["windows_applied_gyro"] == nav.counters["windows_applied_accel"] == 1
+    classical = a / 5e6 + b / 2
+    weights = 1.0 / 5e6 ** 2 + 49 + 0.25
+    for sl, integral, sig, p0, s_inc in ((slice(0, 3), i_g, s_g, g.gyro_bias ** 2, s_th),
+                                         (slice(3, 6), i_a, s_a, g.accel_bias ** 2, s_dv)):
+        z = (classical[sl] - integral) / tw
+        r = weights * s_inc ** 2 / tw ** 2 + sig ** 2
+        np.testing.assert_allclose(nav.bias_estimate[sl], p0 / (p0 + r) * z, rtol=1e-9)
+        np.testing.assert_allclose(nav.bias_variance[sl], p0 * r / (p0 + r), rtol=1e-9)
+
+
+def test_a_certain_estimate_is_not_moved_by_a_later_window():
+    # Noise-free increments and cold-atom windows (sigma 0): the first window's variance R is 0, so its
+    # gain is 1 (P0 / (P0 + 0)) and the estimate becomes its sample z1 with variance 0.  The second
+    # window's update is 0 / 0; a certain estimate keeps its value (gain 0), whatever z2 says.
+    nav = _navigator(calibration="running", calibrate="both")
+    nav.calp[kn.P_VAR_INC:kn.P_VAR_INC + 6] = 0.0  # an IMU without noise
+    for i in range(1, 2 * N_WIN + 1):
+        nav.add_imu(i * DT_NS, np.zeros(6))
+    z1, z2 = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]) * 1e-6, np.array([-3.0, 1.0, 2.0, 7.0, -1.0, 0.5]) * 1e-6
+    for w, z in ((0, z1), (1, z2)):
+        t0, t1 = w * N_WIN * DT_NS, (w + 1) * N_WIN * DT_NS
+        nav.add_cold_atom("gyro", t0, t1, -z[:3] * TW, [0.0] * 3, True)
+        nav.add_cold_atom("accel", t0, t1, -z[3:] * TW, [0.0] * 3, True)
+    nav.advance(N_WIN * DT_NS)
+    np.testing.assert_allclose(nav.bias_estimate, z1, rtol=1e-12)
+    np.testing.assert_array_equal(nav.bias_variance, 0.0)
+    nav.advance(2 * N_WIN * DT_NS)
+    assert nav.counters["windows_applied_gyro"] == 2
+    np.testing.assert_allclose(nav.bias_estimate, z1, rtol=1e-12)
+    np.testing.assert_array_equal(nav.bias_variance, 0.0)

@@ -96,8 +96,10 @@ def _two_pass(nv: Navigator, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h):
     return k, ja, out_t[:o], out[:o]
 
 
-@pytest.mark.parametrize("mode", ["window", "both", "ekf"])
-def test_one_pass_windows_equal_the_two_pass_definition_to_the_last_bit(short_flight, mode):
+@pytest.mark.parametrize("mode, mechanisation", [("window", "quaternion"), ("both", "quaternion"),
+                                                  ("ekf", "quaternion"), ("both", "euler")])
+def test_one_pass_windows_equal_the_two_pass_definition_to_the_last_bit(short_flight, mode, mechanisation):
+    """(The last case: the configured mechanisation integrates inside windows too.)"""
     n = 12_000  # the first 60 s
     imu_t = short_flight.imu_t[:n].copy()
     g = grade("aviation")
@@ -122,7 +124,8 @@ def test_one_pass_windows_equal_the_two_pass_definition_to_the_last_bit(short_fl
     assert inside.any() and (~inside).any()
     m = n - 60  # the data end at 59.7 s, inside the last window [59.5025, 59.8025] s
     imu_t, imu = imu_t[:m], imu[:m]
-    cfg_nav = NavigatorConfig(calibration=mode, noise_convention="density", misalignment_sigma_deg=0.01)
+    cfg_nav = NavigatorConfig(calibration=mode, noise_convention="density", misalignment_sigma_deg=0.01,
+                              mechanisation=mechanisation)
     ref = Navigator(cfg_nav, short_flight.initial)
     k_ref, ja_ref, t_ref, rows_ref = _two_pass(ref, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h)
     one = Navigator(cfg_nav, short_flight.initial)

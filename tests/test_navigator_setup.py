@@ -87,13 +87,19 @@ def _window(imu_t, imu, i0: int, i1: int, bias):
     return t0, t1, integral
 
 
+@pytest.mark.parametrize("windows", [((100, 300), (400, 700)), ((100, 150), (200, 300))],
+                         ids=["2s-apart", "0.75s-apart"])
 @pytest.mark.parametrize("walk", [0.0, 1e-6])
-def test_the_running_filter_after_two_windows_is_the_scalar_kalman_update(short_flight, walk):
+def test_the_running_filter_after_two_windows_is_the_scalar_kalman_update(short_flight, walk, windows):
     """RUNNING mode, two windows: each axis's estimate and variance are the scalar Kalman filter of
     hil.kernel written out here: prior variance = the datasheet bias^2 (grade ``aviation``); a window
     of n increments gives z = (sum - cold-atom integral) / T with variance n s^2 / T^2 + sigma^2
     (s: one increment's noise, increment_sigma; sigma: the cold-atom 1-sigma); before each update the
-    variance grows by walk^2 x (the window's end - the last update), the first counted from the start."""
+    variance grows by walk^2 x (the window's end - the last update), the first counted from the start
+    (windows ending 0.75 s apart too: the growth is walk^2 x the time, under a second as over it).
+    The estimate corrects every increment after its window's end by estimate x dt (eq. 13): the
+    navigator ends where hil.strapdown's step, called here on the increments so corrected, ends."""
+    from hil import strapdown as sd
     g = grade("aviation")
     conf = NavigatorConfig(calibration="running", gyro_bias_walk=walk, accel_bias_walk=2 * walk)
     nav = Navigator(conf, _start(short_flight))
@@ -104,7 +110,8 @@ def test_the_running_filter_after_two_windows_is_the_scalar_kalman_update(short_
     sigma = np.array([3e-7] * 3 + [2e-5] * 3)
     bias = np.array([1e-6, -2e-6, 3e-6, 1e-3, -2e-3, 5e-4])
     x, p, t_last = np.zeros(6), np.array([g.gyro_bias ** 2] * 3 + [g.accel_bias ** 2] * 3), T0_NS * 1e-9
-    for i0, i1 in ((100, 300), (400, 700)):
+    corrected = imu.copy()
+    for i0, i1 in windows:
         t0, t1, integral = _window(imu_t, imu, i0, i1, bias)
         nav.add_cold_atom("gyro", t0, t1, integral[:3], sigma[:3], True)
         nav.add_cold_atom("accel", t0, t1, integral[3:], sigma[3:], True)
@@ -116,14 +123,72 @@ def test_the_running_filter_after_two_windows_is_the_scalar_kalman_update(short_
         p = p + q * (t1 * 1e-9 - t_last)
         k = p / (p + r)
         x, p, t_last = x + k * (z - x), (1 - k) * p, t1 * 1e-9
+        corrected[i1:] = imu[i1:] - x * (DT_NS * 1e-9)  # from the increment after the window's end
     for t, row in zip(imu_t, imu):
         nav.add_imu(t, row)
     nav.advance(int(imu_t[-1]))
     assert nav.counters["windows_applied_gyro"] == nav.counters["windows_applied_accel"] == 2
     np.testing.assert_allclose(nav.bias_estimate, x, rtol=1e-9, atol=0)
     np.testing.assert_allclose(nav.bias_variance, p, rtol=1e-9, atol=0)
+    i = short_flight.initial
+    expect = sd.initial_state(i.lat, i.lon, i.h, np.asarray(i.vel_ned, float), *i.euler)
+    for row in corrected:
+        sd.step(sd.MECHANISATIONS["quaternion"], expect, row[:3].copy(), row[3:].copy(), DT_NS * 1e-9)
+    got = nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]]
+    # to 1e-12 of the state: the bias a window finds (up to 3e-6 rad/s, 2e-3 m/s^2) moves the velocity by
+    # millimetres per second within a second, 1e6 times that
+    np.testing.assert_allclose(got, expect[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], rtol=1e-12, atol=1e-9)
     # a minimum-variance estimate shrinks the windows' samples (the true bias) towards the prior's 0
     assert np.all((nav.bias_estimate / bias > 0) & (nav.bias_estimate / bias < 1))
+
+
+def test_the_ekf_after_two_windows_is_hil_estimators_predict_and_update(short_flight):
+    """EKF mode, a window with only the gyro valid, then one with only the accelerometer valid,
+    0.75 s apart: the filter is hil.estimator's predict (the biases' random walk over the window's
+    end less the last update, the first counted from the start) then update (the window's raw
+    classical integral c, the cold-atom integral y, variance = n s^2 + (sigma T)^2 a row: the
+    increments' noise over the window plus the cold-atom 1-sigma turned into an integral), called here
+    on the navigator's prior, on the valid sensor's rows only.  The estimates and variances the
+    navigator reports for the biases are the filter's.  The walks double the prior variance every
+    second and sigma T is twice the increments' noise, so a mistake in either shows."""
+    from hil import kernel as kn
+    g = grade("aviation")
+    conf = NavigatorConfig(calibration="ekf", misalignment_sigma_deg=0.02, gyro_bias_walk=g.gyro_bias,
+                           accel_bias_walk=g.accel_bias)
+    nav = Navigator(conf, _start(short_flight))
+    ekf = nav.cal[kn.EKF0:].copy()  # the prior (its set-up: tests/test_estimator.py)
+    prior = np.diag(ekf[est.P:est.P + est.NX * est.NX].reshape(est.NX, est.NX))[:6].copy()
+    imu_t, imu = _imu(short_flight, 2.0)
+    s_th, s_dv = increment_sigma(g, "density", DT_NS * 1e-9)
+    var_inc = np.array([s_th ** 2] * 3 + [s_dv ** 2] * 3)
+    q = np.array([g.gyro_bias ** 2] * 3 + [g.accel_bias ** 2] * 3)
+    bias = np.array([1e-6, -2e-6, 3e-6, 1e-3, -2e-3, 5e-4])
+    rows: dict = {}
+    t_last = T0_NS * 1e-9
+    for (i0, i1), valid in (((100, 150), "gyro"), ((200, 300), "accel")):
+        t0, t1, integral = _window(imu_t, imu, i0, i1, bias)
+        tw = (t1 - t0) * 1e-9
+        n_var = (i1 - i0) * var_inc
+        sigma = 2.0 * np.sqrt(n_var) / tw
+        for name, sl in (("gyro", slice(0, 3)), ("accel", slice(3, 6))):
+            set_window_row(rows, name, t0, t1, integral[sl], sigma[sl], name == valid)
+        use = np.array([valid == "gyro"] * 3 + [valid == "accel"] * 3, float)
+        est.predict(ekf, q, t1 * 1e-9 - t_last)
+        est.update(ekf, imu[i0:i1].sum(axis=0), np.where(use > 0, integral, 0.0), n_var + (sigma * tw) ** 2, tw, use)
+        t_last = t1 * 1e-9
+    nav.run(imu_t, imu, rows)
+    c = nav.counters
+    assert (c["windows_applied_gyro"], c["windows_null_gyro"], c["windows_applied_accel"], c["windows_null_accel"]) == \
+        (1, 1, 1, 1)
+    x, p = ekf[est.X:est.X + est.NX], ekf[est.P:est.P + est.NX * est.NX].reshape(est.NX, est.NX)
+    scale = np.sqrt(np.diag(p))
+    np.testing.assert_allclose(nav.estimator_state / scale, x / scale, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(nav.estimator_covariance / np.outer(scale, scale), p / np.outer(scale, scale),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(nav.bias_estimate, x[:6], rtol=1e-9, atol=0)
+    np.testing.assert_allclose(nav.bias_variance, np.diag(p)[:6], rtol=1e-9, atol=0)
+    # each window taught its sensor's biases something: below the prior grown by the walk alone
+    assert np.all(np.diag(p)[:6] < prior + q * (t_last - T0_NS * 1e-9))
 
 
 def test_a_null_window_is_counted_and_changes_nothing(short_flight):
