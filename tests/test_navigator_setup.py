@@ -59,6 +59,21 @@ def test_solutions_fall_on_every_multiple_of_the_output_period(short_flight, rat
         np.testing.assert_array_equal(expect - multiples, 2_500_000)
 
 
+def test_solution_epochs_stay_on_the_multiples_when_the_increments_jitter(short_flight):
+    """The same rule with increment ends jittered by up to 2 ms (a real IMU's time tags): each row at the
+    first end >= each multiple M, so the next epoch is the next multiple, never a period after the
+    row's own (jittered) time, which would drift off the multiples."""
+    imu_t, imu = _imu(short_flight, 3.0)
+    ends = imu_t + np.random.default_rng(3).integers(-2_000_000, 2_000_001, len(imu_t))
+    assert np.all(np.diff(ends) > 0)
+    period = 100_000_000
+    sol = Navigator(NavigatorConfig(calibration="none", output_rate_hz=10.0), _start(short_flight)).run(ends, imu)
+    multiples = np.arange(T0_NS // period + 1, ends[-1] // period + 1) * period
+    expect = ends[np.searchsorted(ends, multiples, side="left")]
+    assert len(expect) >= 29 and np.any(expect % period != 0)
+    np.testing.assert_array_equal(sol.t_ns, expect)
+
+
 @pytest.mark.parametrize("mechanisation", ["quaternion", "euler"])
 def test_the_navigator_integrates_with_the_mechanisation_configured(short_flight, mechanisation):
     """With no calibration and no fixes, the navigator's last row is the state hil.strapdown's step of
@@ -126,9 +141,11 @@ def test_the_running_filter_after_two_windows_is_the_scalar_kalman_update(short_
         corrected[i1:] = imu[i1:] - x * (DT_NS * 1e-9)  # from the increment after the window's end
     for t, row in zip(imu_t, imu):
         nav.add_imu(t, row)
-    nav.advance(int(imu_t[-1]))
+    sol = nav.advance(int(imu_t[-1]))
     assert nav.counters["windows_applied_gyro"] == nav.counters["windows_applied_accel"] == 2
     np.testing.assert_allclose(nav.bias_estimate, x, rtol=1e-9, atol=0)
+    # the solutions carry the estimate in force: after the last window, the last
+    np.testing.assert_array_equal(np.hstack([sol.gyro_bias[-1], sol.accel_bias[-1]]), nav.bias_estimate)
     np.testing.assert_allclose(nav.bias_variance, p, rtol=1e-9, atol=0)
     i = short_flight.initial
     expect = sd.initial_state(i.lat, i.lon, i.h, np.asarray(i.vel_ned, float), *i.euler)
