@@ -86,8 +86,11 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
         c, c_solo = r.counters, solo.counters
         assert c["imu.received"] == c_solo["imu.received"] == n_imu
         assert c["imu.rejected"] == c["imu.lost"] == 0
-        # every frame of the other IMU was seen and set aside, none taken for a bad frame of this one's
-        assert c[f"other.can.0x{other.base_id:03X}"] == FRAMES_PER_SAMPLE[framing] * n_imu
+        # the other IMU's frames were set aside, none taken for a bad frame of this one's (no rejection
+        # above): those that came while this navigator listened, as on Zenoh below.  Each navigator stops
+        # when its own streams end, and the other IMU, held back by its own navigator, may still be sending
+        # then: with both cores busy, one run here counted 23339 of the 24000 classic frames
+        assert 0 < c[f"other.can.0x{other.base_id:03X}"] <= FRAMES_PER_SAMPLE[framing] * n_imu
         # the other's samples on Zenoh: those that came while this navigator listened (from its run's start
         # to its end; the other vehicle's own navigator may start before it and finish after it)
         n_other = sum(both[members.index(other)].counters[f"{s}.received"]

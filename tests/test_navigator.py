@@ -294,3 +294,79 @@ def test_a_window_older_than_the_history_kept_is_missed(short_flight):
     end = nav.t_ns + 2_000_000_000
     assert not nav.accepts_window(nav.t_ns - HISTORY_NS - 2_000_000_000, end)
     assert nav.accepts_window(nav.t_ns - HISTORY_NS + 1_000_000_000, end)
+
+
+def _rows_of(cam, ks) -> dict:
+    """Windows ``ks`` of ``cam`` as rows keyed (t0, t1), with the halves :func:`_add_window` sends."""
+    from hil.navigator import set_window_row
+    rows: dict = {}
+    for k in ks:
+        set_window_row(rows, "accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
+        set_window_row(rows, "gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
+    return rows
+
+
+@pytest.mark.parametrize("case", ["end-is-state-time", "end-inside-last-increment", "missed-then-late"])
+def test_late_windows_at_the_edges_of_the_history_apply_as_batch(short_flight, case):
+    """RUNNING mode, each window queued only once the state has reached or passed its end, which the
+    kernel applies from the history at once (the update's place is right after the increment that
+    reaches the window's end, which is the last integrated: hil.kernel.late_window_ok).  Expected: the
+    rows of a batch run that knew the windows in time, bit for bit.
+    - end-is-state-time: windows on the increments' grid, the state advanced to exactly each end;
+    - end-inside-last-increment: windows 2.5 ms off the grid, the state at the first increment end
+      past each window's end (that increment counts pro rata);
+    - (both: the history's first increment straddles the next window's start, the last one's end)
+    - missed-then-late: windows 0 and 1 are queued only after window 2 was applied (their starts
+      have left the history) together with window 3, which is late but in the history: 0 and 1 are
+      counted missed, 3 applied; the batch run is given windows 2 onwards."""
+    rng = np.random.default_rng(8)
+    g = grade("aviation")
+    imu = measure(short_flight.imu_truth, 0.005, ImuErrors.draw(g, rng), ImuNoise(*increment_sigma(g, "density", 0.005), rng))
+    offset = 0.0 if case == "end-is-state-time" else 0.0025
+    cfg = cold_atom.ColdAtomConfig(gyro_noise=1e-7, offset_s=offset)
+    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 20.0, np.eye(3), rng)
+    n = 4000  # 20 s
+    imu_t = short_flight.imu_t[:n]
+    conf = NavigatorConfig(calibration="running", output_rate_hz=50.0)
+    dropped = (0, 1) if case == "missed-then-late" else ()
+    batch_nav = Navigator(conf, short_flight.initial)
+    batch = batch_nav.run(imu_t, imu[:n], _rows_of(cam, [k for k in range(len(cam.t0)) if k not in dropped]))
+    # (state time to advance to, windows queued first): window k once the state has reached its end
+    ends = imu_t[np.searchsorted(imu_t, cam.t1, side="left")]
+    assert (np.array_equal(ends, cam.t1) if case == "end-is-state-time" else np.all(ends > cam.t1))
+    plan = [(int(ends[0]), [])] + [(int(ends[k + 1]), [k]) for k in range(len(cam.t0) - 1)]
+    if case == "missed-then-late":
+        plan[1:4] = [(int(ends[1]), []), (int(ends[2]), []), (int(ends[3]), [2])]
+        plan[4] = (plan[4][0], [0, 1, 3])
+    plan.append((int(imu_t[-1]), [len(cam.t0) - 1]))
+    nav = Navigator(conf, short_flight.initial)
+    parts, i = [], 0
+    for t_stop, ks in plan:
+        t_stop = min(t_stop, int(imu_t[-1]))
+        i = _add_imu(nav, short_flight, imu, i, int(np.searchsorted(imu_t, t_stop, side="right")))
+        for k in ks:
+            _add_window(nav, cam, k, first="gyro")
+        parts.append(nav.advance(t_stop))
+    stream = Solutions.concat(parts)
+    np.testing.assert_array_equal(stream.t_ns, batch.t_ns)
+    np.testing.assert_array_equal(stream.rows, batch.rows)
+    c, c_batch = nav.counters, batch_nav.counters
+    assert c.pop("windows_missed") == len(dropped) and c_batch.pop("windows_missed") == 0
+    assert c == c_batch and c["windows_applied_gyro"] > 30
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: a window that starts inside the increment that ends the "
+                   "previous one (dead time under one IMU interval, windows off the IMU's grid) is counted missed")
+@pytest.mark.parametrize("mode", ["running", "both"])
+def test_windows_with_less_dead_time_than_one_increment_are_all_applied(short_flight, mode):
+    """Duty cycle 1 (no dead time) with window edges 2.5 ms off the 5 ms increments: each window's classical
+    integral needs the part of the increment it shares with the one before (pro rata), which the kernel
+    already takes for a window that begins inside an increment.  Measured: 19 of 39 windows missed in 20 s,
+    every other one."""
+    rng = np.random.default_rng(8)
+    cfg = cold_atom.ColdAtomConfig(gyro_noise=1e-7, offset_s=0.0025, duty_cycle=1.0)
+    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 20.0, np.eye(3), rng)
+    nav = Navigator(NavigatorConfig(calibration=mode), short_flight.initial)
+    nav.run(short_flight.imu_t[:4000], short_flight.imu_truth[:4000], cam)
+    assert nav.counters["windows_missed"] == 0
+    assert nav.counters["windows_applied_gyro"] == np.count_nonzero(cam.t1 <= short_flight.imu_t[3999])
