@@ -177,3 +177,30 @@ def test_a_certain_estimate_is_not_moved_by_a_later_window():
     assert nav.counters["windows_applied_gyro"] == 2
     np.testing.assert_allclose(nav.bias_estimate, z1, rtol=1e-12)
     np.testing.assert_array_equal(nav.bias_variance, 0.0)
+
+
+@pytest.mark.parametrize("mode", ["none", "running"])
+def test_an_increment_that_does_not_advance_the_time_is_not_integrated(mode):
+    # An increment whose end is not after the state's time (a repeated or earlier time tag) covers no
+    # time: the kernel skips it, so the stream navigates as the same stream without it, to the last bit.
+    # Outside windows here (the window paths have tests of their own above and in test_kernel_windows).
+    rng = np.random.default_rng(4)
+    t = np.arange(1, 401, dtype=np.int64) * DT_NS
+    rows = np.tile([0.0, 0.0, 1e-6, 0.0, 0.0, -9.81 * DT_NS * 1e-9], (400, 1)) + rng.normal(0.0, 1e-7, (400, 6))
+    bad = np.array([100, 101, 250])
+    t_bad = t.copy()
+    t_bad[[100, 101]] = t[99]       # two repeats of the time tag before them
+    t_bad[250] = t[240]             # one from the past
+    rows_bad = rows.copy()
+    rows_bad[bad] = 1.0             # would be seen at once if integrated
+    keep = np.ones(400, bool)
+    keep[bad] = False
+    sols = []
+    for tt, rr in ((t_bad, rows_bad), (t[keep], rows[keep])):
+        nav = _navigator(calibration=mode, output_rate_hz=50.0)
+        for ti, ri in zip(tt, rr):
+            nav.add_imu(int(ti), ri)
+        sols.append((nav.advance(int(t[-1])), nav.nav.copy()))
+    np.testing.assert_array_equal(sols[0][0].t_ns, sols[1][0].t_ns)
+    np.testing.assert_array_equal(sols[0][0].rows, sols[1][0].rows)
+    np.testing.assert_array_equal(sols[0][1], sols[1][1])
