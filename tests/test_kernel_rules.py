@@ -93,9 +93,9 @@ HIST = np.array([0, 10, 20, 30], np.int64)
     (HIST[:1], 0, 5, False, "no increment in the history"),
 ])
 def test_a_late_window_is_taken_only_while_the_history_can_apply_it_exactly(hist_t, t0, t1, ok, why):
-    assert kn.late_window_ok(kn.RUNNING, t0, t1, hist_t) is ok, why
+    assert kn.late_window_ok(kn.RUNNING, t0, t1, hist_t) == ok, why  # ==: as Python (mutation.sh) it is a numpy bool
     for mode in ("none", "window", "both", "ekf"):  # re-integrating a window already passed is not possible
-        assert kn.late_window_ok(kn.CAL_MODES[mode], t0, t1, hist_t) is False, mode
+        assert not kn.late_window_ok(kn.CAL_MODES[mode], t0, t1, hist_t), mode
 
 
 @pytest.mark.parametrize("calibrate", ["gyro", "accel"])
@@ -204,3 +204,35 @@ def test_an_increment_that_does_not_advance_the_time_is_not_integrated(mode):
     np.testing.assert_array_equal(sols[0][0].t_ns, sols[1][0].t_ns)
     np.testing.assert_array_equal(sols[0][0].rows, sols[1][0].rows)
     np.testing.assert_array_equal(sols[0][1], sols[1][1])
+
+
+@pytest.mark.parametrize("calibrate", ["gyro", "accel"])
+def test_the_running_correction_applies_to_the_calibrated_sensor_alone(calibrate):
+    # RUNNING, one window (zero increments, cold-atom integrals I): the estimate b = P0 / (P0 + R) z of
+    # the first test on the calibrated sensor's axes, 0 on the other's.  Every increment after the window
+    # is corrected by b dt on those axes (eq. 13) and left raw on the others: the state ends where
+    # hil.strapdown's step, called here on the increments so corrected, ends.
+    g = grade("aviation")
+    s_th, s_dv = increment_sigma(g, "density", DT_NS * 1e-9)
+    nav = _navigator(calibration="running", calibrate=calibrate)
+    rows = np.zeros((3 * N_WIN, 6))
+    rows[N_WIN:] = [1e-7, -2e-7, 3e-7, 1e-4, -1e-4, -9.81 * DT_NS * 1e-9]
+    for i, row in enumerate(rows):
+        nav.add_imu((i + 1) * DT_NS, row)
+    i_g, i_a = np.array([2.0, -1.0, 0.5]) * g.gyro_bias * TW, np.array([-1.5, 1.0, 3.0]) * g.accel_bias * TW
+    s_g, s_a = g.gyro_bias, g.accel_bias
+    nav.add_cold_atom("gyro", 0, N_WIN * DT_NS, i_g, [s_g] * 3, True)
+    nav.add_cold_atom("accel", 0, N_WIN * DT_NS, i_a, [s_a] * 3, True)
+    nav.advance(3 * N_WIN * DT_NS)
+    b = np.zeros(6)
+    sl, integral, sig, p0, s_inc = ((slice(0, 3), i_g, s_g, g.gyro_bias ** 2, s_th) if calibrate == "gyro"
+                                    else (slice(3, 6), i_a, s_a, g.accel_bias ** 2, s_dv))
+    r = N_WIN * s_inc ** 2 / TW ** 2 + sig ** 2
+    b[sl] = p0 / (p0 + r) * (-integral / TW)
+    np.testing.assert_allclose(nav.bias_estimate, b, rtol=1e-12, atol=0)
+    expect = sd.initial_state(LAT, LON, H0, np.zeros(3), 0.0, 0.0, 0.0)
+    for i, row in enumerate(rows):
+        step = row - (b * DT_NS * 1e-9 if i >= N_WIN else 0.0)
+        sd.step(sd.MECHANISATIONS["quaternion"], expect, step[:3].copy(), step[3:].copy(), DT_NS * 1e-9)
+    np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]],
+                               expect[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], rtol=1e-13, atol=1e-12)
