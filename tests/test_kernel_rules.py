@@ -236,3 +236,31 @@ def test_the_running_correction_applies_to_the_calibrated_sensor_alone(calibrate
         sd.step(sd.MECHANISATIONS["quaternion"], expect, step[:3].copy(), step[3:].copy(), DT_NS * 1e-9)
     np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]],
                                expect[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("valid", [True, False])
+@pytest.mark.parametrize("mode", ["window", "both"])
+def test_a_window_inside_one_increment_is_reintegrated_onto_the_cold_atom_integral(mode, valid):
+    # A 2 ms window [1, 3] ms inside the first increment (0, 5] ms (a cold-atom sensor faster than the
+    # IMU), WINDOW modes.  The window's classical part is 2/5 of the increment (pro rata), so its sample is
+    # z = (0.4 row - I) / T (T = 2 ms), and the increment is integrated with z T removed on the window's
+    # part: row - (0.4 row - I) on every axis (the 3 ms outside get the running correction in force, 0
+    # before any window), so the window's integral is the cold-atom one.  The state ends where
+    # hil.strapdown's step, called here on that increment, ends.  A null window (invalid) is counted once
+    # and changes nothing: the increment is integrated raw.
+    nav = _navigator(calibration=mode, calibrate="both")
+    row = np.array([1e-6, -2e-6, 3e-6, 1e-3, -2e-3, -9.81 * DT_NS * 1e-9])
+    nav.add_imu(DT_NS, row)
+    t0, t1 = 1_000_000, 3_000_000
+    i_cold = np.array([1.0, 2.0, -1.0, 3.0, -1.0, 2.0]) * 1e-7
+    nav.add_cold_atom("gyro", t0, t1, i_cold[:3], [1e-7] * 3, valid)
+    nav.add_cold_atom("accel", t0, t1, i_cold[3:], [1e-5] * 3, valid)
+    nav.advance(DT_NS)
+    c = nav.counters
+    assert (c["windows_applied_gyro"], c["windows_applied_accel"], c["windows_null_gyro"], c["windows_null_accel"]) \
+        == ((1, 1, 0, 0) if valid else (0, 0, 1, 1))
+    step = row - (0.4 * row - i_cold) if valid else row
+    expect = sd.initial_state(LAT, LON, H0, np.zeros(3), 0.0, 0.0, 0.0)
+    sd.step(sd.MECHANISATIONS["quaternion"], expect, step[:3].copy(), step[3:].copy(), DT_NS * 1e-9)
+    np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]],
+                               expect[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], rtol=1e-14, atol=1e-13)
