@@ -120,11 +120,11 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
         assert info.base_id == m.base_id
         inputs = replayer.decode_inputs(rec, info)
         assert np.array_equal(inputs.accepted_t, r.services["navigator"].received_imu()[0])
-        # replay sets aside the same frames as the live navigator, and every sample of the other vehicle
-        # the recording holds (the live navigator, those that came while it listened)
-        for k, n in r.counters.items():
-            if k.startswith("other.can."):
-                assert inputs.counters[k] == n, k
+        # replay sets aside every frame and sample of the other vehicle the recording holds (all its IMU's
+        # frames: the recorder ran until both were done), the live navigator those that came while it listened
+        other_can = f"other.can.0x{members[1 - members.index(m)].base_id:03X}"
+        assert [k for k in r.counters if k.startswith("other.can.")] == [other_can]
+        assert inputs.counters[other_can] == FRAMES_PER_SAMPLE[framing] * n_imu >= r.counters[other_can]
         other = members[1 - members.index(m)].vehicle
         recorded = sum(n for t, n in topics.items() if t.startswith(f"qhil/{other}/")
                        and t.split("/", 2)[2] in ("cold_atom/gyro", "cold_atom/accel", "altimeter"))
