@@ -24,6 +24,15 @@ def _navigator(**cfg):
     return Navigator(NavigatorConfig(**cfg), InitialState(0, LAT, LON, H0, np.zeros(3), np.zeros(3)))
 
 
+def _strapdown_end(rows) -> np.ndarray:
+    """Latitude, longitude (rad), height (m) and NED velocity (m/s) where hil.strapdown's quaternion step,
+    called here row by row from :func:`_navigator`'s start, ends."""
+    nav = sd.initial_state(LAT, LON, H0, np.zeros(3), 0.0, 0.0, 0.0)
+    for row in rows:
+        sd.step(sd.MECHANISATIONS["quaternion"], nav, row[:3].copy(), row[3:].copy(), DT_NS * 1e-9)
+    return nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]]
+
+
 @pytest.mark.parametrize("convention", ["density", "per-sample"])
 def test_running_update_weighs_the_cold_atom_sigma_in_the_measurement_variance(convention):
     # One window, zero classical increments, a cold-atom integral I and a 1-sigma s (per axis).
@@ -230,12 +239,10 @@ def test_the_running_correction_applies_to_the_calibrated_sensor_alone(calibrate
     r = N_WIN * s_inc ** 2 / TW ** 2 + sig ** 2
     b[sl] = p0 / (p0 + r) * (-integral / TW)
     np.testing.assert_allclose(nav.bias_estimate, b, rtol=1e-12, atol=0)
-    expect = sd.initial_state(LAT, LON, H0, np.zeros(3), 0.0, 0.0, 0.0)
-    for i, row in enumerate(rows):
-        step = row - (b * DT_NS * 1e-9 if i >= N_WIN else 0.0)
-        sd.step(sd.MECHANISATIONS["quaternion"], expect, step[:3].copy(), step[3:].copy(), DT_NS * 1e-9)
-    np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]],
-                               expect[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], rtol=1e-13, atol=1e-12)
+    corrected = rows.copy()
+    corrected[N_WIN:] -= b * DT_NS * 1e-9
+    np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], _strapdown_end(corrected),
+                               rtol=1e-13, atol=1e-12)
 
 
 @pytest.mark.parametrize("valid", [True, False])
@@ -260,7 +267,5 @@ def test_a_window_inside_one_increment_is_reintegrated_onto_the_cold_atom_integr
     assert (c["windows_applied_gyro"], c["windows_applied_accel"], c["windows_null_gyro"], c["windows_null_accel"]) \
         == ((1, 1, 0, 0) if valid else (0, 0, 1, 1))
     step = row - (0.4 * row - i_cold) if valid else row
-    expect = sd.initial_state(LAT, LON, H0, np.zeros(3), 0.0, 0.0, 0.0)
-    sd.step(sd.MECHANISATIONS["quaternion"], expect, step[:3].copy(), step[3:].copy(), DT_NS * 1e-9)
-    np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]],
-                               expect[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], rtol=1e-14, atol=1e-13)
+    np.testing.assert_allclose(nav.nav[[sd.LAT, sd.LON, sd.H, sd.VN, sd.VE, sd.VD]], _strapdown_end([step]),
+                               rtol=1e-14, atol=1e-13)

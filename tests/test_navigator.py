@@ -241,11 +241,12 @@ def test_an_advance_into_a_queued_window_stops_at_its_start_in_the_window_modes(
         assert nav.counters["windows_applied_gyro"] == k + 1
 
 
-def _rows(cam) -> dict:
-    """The windows of ``cam`` as rows keyed (t0, t1) (hil.navigator.set_window_row)."""
+def _rows(cam, ks=None) -> dict:
+    """The windows of ``cam`` (or windows ``ks`` of it) as rows keyed (t0, t1) (hil.navigator.set_window_row),
+    with the halves :func:`_add_window` sends."""
     from hil.navigator import set_window_row
     rows: dict = {}
-    for k in range(len(cam.t0)):
+    for k in range(len(cam.t0)) if ks is None else ks:
         set_window_row(rows, "accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
         set_window_row(rows, "gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
     return rows
@@ -296,16 +297,6 @@ def test_a_window_older_than_the_history_kept_is_missed(short_flight):
     assert nav.accepts_window(nav.t_ns - HISTORY_NS + 1_000_000_000, end)
 
 
-def _rows_of(cam, ks) -> dict:
-    """Windows ``ks`` of ``cam`` as rows keyed (t0, t1), with the halves :func:`_add_window` sends."""
-    from hil.navigator import set_window_row
-    rows: dict = {}
-    for k in ks:
-        set_window_row(rows, "accel", cam.t0[k], cam.t1[k], cam.accel[k], [0.0] * 3, cam.accel_valid[k])
-        set_window_row(rows, "gyro", cam.t0[k], cam.t1[k], cam.gyro[k], [1e-7] * 3, cam.gyro_valid[k])
-    return rows
-
-
 @pytest.mark.parametrize("case", ["end-is-state-time", "end-inside-last-increment", "missed-then-late"])
 def test_late_windows_at_the_edges_of_the_history_apply_as_batch(short_flight, case):
     """RUNNING mode, each window queued only once the state has reached or passed its end, which the
@@ -330,7 +321,7 @@ def test_late_windows_at_the_edges_of_the_history_apply_as_batch(short_flight, c
     conf = NavigatorConfig(calibration="running", output_rate_hz=50.0)
     dropped = (0, 1) if case == "missed-then-late" else ()
     batch_nav = Navigator(conf, short_flight.initial)
-    batch = batch_nav.run(imu_t, imu[:n], _rows_of(cam, [k for k in range(len(cam.t0)) if k not in dropped]))
+    batch = batch_nav.run(imu_t, imu[:n], _rows(cam, [k for k in range(len(cam.t0)) if k not in dropped]))
     # (state time to advance to, windows queued first): window k once the state has reached its end
     ends = imu_t[np.searchsorted(imu_t, cam.t1, side="left")]
     assert (np.array_equal(ends, cam.t1) if case == "end-is-state-time" else np.all(ends > cam.t1))
