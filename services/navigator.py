@@ -154,6 +154,7 @@ class NavigatorService:
         self.epoch_wall_ns: int | None = None  # the run's start epoch (wall-clock ns of scenario time 0), once set
         self._auth_alarm_on = False  # IMU_AUTH_ALARM in the last solution emitted (a STATUSTEXT when it rises)
         self.trace = LatencyTrace.from_env()  # None unless QHIL_TRACE_DIR is set (services/trace.py)
+        self.ended = False  # run() has returned: it takes no more input, so it holds no lockstep emulator back
         self._init_checkpoint(checkpoint, checkpoint_period_s)
 
     # -- checkpoint and restart (services/checkpoint.py) -------------------
@@ -562,6 +563,7 @@ class NavigatorService:
             if done:
                 self.save_checkpoint(start_doc, finished=True)
         finally:
+            self.ended = True
             reader_stop.set()
             reader.join(1.0)
             token.undeclare()
@@ -615,7 +617,14 @@ class NavigatorService:
 
     def backlog(self) -> int:
         """Inputs received and not yet handled (what a lockstep emulator waits on): the queue, plus
-        the CAN frames the reader has not taken from the bus when it reports them (python-can virtual)."""
+        the CAN frames the reader has not taken from the bus when it reports them (python-can virtual).
+
+        0 once :meth:`run` has returned.  In a fleet every navigator's bus gets every IMU's frames and the
+        emulators wait on the sum of the backlogs; a navigator that has finished reads its bus no more, so
+        the frames of an IMU still sending would pile up there, hold that IMU back for good, and with it the
+        navigator waiting for its data (a fleet run hung so when one vehicle finished first)."""
+        if self.ended:
+            return 0
         pending = getattr(self.bus, "queue", None)
         return self.queue.qsize() + (pending.qsize() if hasattr(pending, "qsize") else 0)
 

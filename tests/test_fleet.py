@@ -132,6 +132,30 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
 
 
 # -- a navigator given the wrong identity says so ---------------------------------------------------------------------
+def test_a_navigator_that_has_finished_holds_no_lockstep_emulator_back():
+    """In a fleet every navigator's bus gets every IMU's frames, and a lockstep emulator sends only while
+    the navigators' summed backlog is under LOCKSTEP_BACKLOG.  A navigator whose run has ended reads its bus
+    no more: the frames another IMU still sends must not count as its backlog, or that IMU waits for good,
+    and so does its own navigator (a fleet run hung so when one vehicle finished before the other)."""
+    import can
+    from services.common import LOCKSTEP_BACKLOG, LockstepPacer
+    from services.connections import open_can, open_zenoh
+    from services.navigator import NavigatorService
+    scn = scenario.load()
+    stop = threading.Event()
+    stop.set()  # the run ends at once, as a navigator whose streams have all ended
+    channel = f"virtual:finished-{id(stop)}"
+    with open_zenoh(None, True) as session, open_can(channel) as tx, open_can(channel) as rx:
+        nav = NavigatorService(scn, RunOptions(speed=LOCKSTEP, duration_s=1.0), rx, session, None)
+        nav.run(stop)
+        frame = can.Message(arbitration_id=0x118, data=bytes(64), is_fd=True, is_extended_id=False)
+        for _ in range(LOCKSTEP_BACKLOG + 1):  # another IMU's FD frames, one per sample, as in a fleet
+            tx.send(frame)
+        assert rx.queue.qsize() == LOCKSTEP_BACKLOG + 1  # they are there, unread: this test can fail
+        assert nav.backlog() == 0
+        assert LockstepPacer(nav.backlog).wait_until(0, threading.Event())  # sends on at once
+
+
 def test_a_navigator_at_the_wrong_base_id_says_what_it_sees(caplog):
     """The vehicle's IMU sends at 0x100; its navigator listens at 0x110.  It takes none of the frames (they
     are another IMU's, counted apart, not rejected), and within IDENTITY_HINT_S says which IMUs it does hear."""
