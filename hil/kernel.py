@@ -247,6 +247,17 @@ def late_window_ok(mode, t0, t1, hist_t):
 
 
 @njit(cache=True, inline="always")
+def starts_in_last_increment(t0, hist_t):
+    """Whether a window starting at ``t0`` (ns), before the state's time, starts inside the last
+    increment integrated (``hist_t``: the start time, then the end times, ns, of the raw increments
+    kept; :func:`run_block`).  Such a window follows one that this increment closed, with less dead
+    time than one increment between them: :func:`run_block` applies it in every mode, its bias sample
+    taking that increment's share pro rata, its re-integration (WINDOW modes) starting after it."""
+    n = len(hist_t) - 1
+    return n >= 1 and hist_t[n - 1] <= t0 < hist_t[n]
+
+
+@njit(cache=True, inline="always")
 def _window_end(imu_t, first, t1):
     """Index of the increment, from ``first`` on, that ends the window ending at ``t1`` (ns): the
     first whose end reaches ``t1`` (one that does not advance the time, which the main loop of
@@ -266,13 +277,16 @@ def _integrate_window(mech, nav, clock, cal, mode, sensors, t0, t1, zk, use, bia
     on the axes with ``use`` set, the part of each increment inside the window gets the window's
     own correction ``zk`` (rad/s, m/s^2), the rest the correction in force before the window
     (``bias_used``, or the EKF's ``applied_used`` model), so the window's integral equals the
-    cold-atom one.  Returns the updated (altitude index, output count)."""
+    cold-atom one.  Returns the updated (altitude index, output count) and the start time (ns) of the
+    last increment integrated (the one that closes the window)."""
+    ts_last = clock[T_NS]
     for q in range(first, last + 1):
         ts = clock[T_NS]
         te = imu_t[q]
         dtq = (te - ts) * 1e-9
         if dtq <= 0.0:
             continue
+        ts_last = ts
         ov = max(min(te, t1) - max(ts, t0), 0) * 1e-9
         if mode & EKF:
             # the dead-time model on the part outside the window, the window's own
@@ -299,7 +313,17 @@ def _integrate_window(mech, nav, clock, cal, mode, sensors, t0, t1, zk, use, bia
                     dvv[j - 3] = imu[q, j] - c
         ja, o = _advance(mech, nav, clock, cal, alt_t, alt_h, ja, te, dth, dvv, dtq,
                          out_period_ns, out_t, out, o)
-    return ja, o
+    return ja, o, ts_last
+
+
+@njit(cache=True, inline="always")
+def _keep_closing(shared_t, shared, t_start, t_end, row):
+    """Keep the increment that closed a window (start and end, ns, in ``shared_t``; its raw row in
+    ``shared``): the next window may start inside it."""
+    shared_t[0] = t_start
+    shared_t[1] = t_end
+    for j in range(6):
+        shared[0, j] = row[j]
 
 
 @njit(cache=True, nogil=True)
@@ -312,7 +336,12 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     then the end time of each) and ``hist`` (n, 6) are the raw increments already integrated
     up to ``clock[T_NS]`` (empty, n = 0, in a batch run): a window that starts before the state's
     time is applied from them if :func:`late_window_ok`, exactly as if it had been passed in
-    time; otherwise it can no longer be applied and is counted in ``cal[N_MISSED]``.
+    time; otherwise it can no longer be applied and is counted in ``cal[N_MISSED]``.  A window that
+    starts inside the increment that closed the window before it (less dead time than one increment,
+    edges off the IMU's time grid) is applied in every mode (:func:`starts_in_last_increment`): its
+    sample takes that increment's share pro rata, from the block or, at a block's start, from the last
+    increment of the history; WINDOW modes re-integrate it from the next increment, the shared one
+    having been integrated as the earlier window's last.
 
     WINDOW modes integrate each window once: the window's bias sample needs only the raw
     increments over it and its cold-atom row, so when the block holds the window's end the
@@ -339,9 +368,18 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     run_th = np.zeros(3)
     run_dv = np.zeros(3)
     ekf_applied = EKF0 + est.APPLIED
+    # the increment that closed the last window, [start, end] ns, and its raw row: the next window
+    # may start inside it; at the block's start, the last one of the history
+    shared_t = np.full(2, -(1 << 62), np.int64)
+    shared = np.zeros((1, 6))
+    nh = len(hist)
+    if nh >= 1:
+        _keep_closing(shared_t, shared, hist_t[nh - 1], hist_t[nh], hist[nh - 1])
     # Windows that started before this block, applied from the history where it holds them.
     while k < len(win_t0) and win_t0[k] < clock[T_NS]:
         if not late_window_ok(mode, win_t0[k], win_t1[k], hist_t):
+            if starts_in_last_increment(win_t0[k], hist_t):
+                break  # opened from the history's last increment by the loop below
             cal[N_MISSED] += 1.0
             k += 1
             continue
@@ -365,15 +403,32 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
         if dt <= 0.0:
             i += 1
             continue
-        while not in_window and k < len(win_t0) and win_t0[k] < t_start:
+        late = (not in_window and k < len(win_t0) and shared_t[1] == t_start
+                and shared_t[0] <= win_t0[k] < t_start)
+        if late:
+            # window k starts inside the increment that closed the one before: its share of that
+            # increment first, pro rata
+            zk[:] = 0.0
+            var_cls[:] = 0.0
+            _accumulate(zk, var_cls, calp, win_t0[k], win_t1[k], shared_t[0], shared_t[1:], shared, 0, 1)
+            if win_t1[k] <= t_start:  # and ends in it too: complete, nothing of it left to integrate
+                use[:] = 0.0
+                if mode & EKF:
+                    _update_ekf(cal, calp, sensors, win, k, win_t0[k], win_t1[k], zk, var_cls, use)
+                else:
+                    _update_filter(cal, calp, sensors, win, k, win_t0[k], win_t1[k], zk, var_cls, use)
+                k += 1
+                continue
+        while not late and not in_window and k < len(win_t0) and win_t0[k] < t_start:
             cal[N_MISSED] += 1.0
             k += 1
-        if not in_window and k < len(win_t0) and t_end > win_t0[k]:
+        if late or (not in_window and k < len(win_t0) and t_end > win_t0[k]):
             in_window = True
             first = i
             win_ts = t_start
-            zk[:] = 0.0
-            var_cls[:] = 0.0
+            if not late:
+                zk[:] = 0.0
+                var_cls[:] = 0.0
             last = _window_end(imu_t, first, win_t1[k]) if mode & WINDOW else -1
             if last >= 0:
                 # The block holds the whole window: its bias sample and the filter update first.
@@ -388,10 +443,11 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
                 else:
                     any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
                 if any_used:
-                    ja, o = _integrate_window(mech, nav, clock, cal, mode, sensors, t0, t1, zk, use,
-                                              bias_used, applied_used, imu_t, imu, first, last, alt_t,
-                                              alt_h, ja, out_period_ns, out_t, out, o, dth, dvv,
-                                              run_th, run_dv)
+                    ja, o, ts_last = _integrate_window(mech, nav, clock, cal, mode, sensors, t0, t1, zk, use,
+                                                       bias_used, applied_used, imu_t, imu, first, last,
+                                                       alt_t, alt_h, ja, out_period_ns, out_t, out, o, dth,
+                                                       dvv, run_th, run_dv)
+                    _keep_closing(shared_t, shared, ts_last, imu_t[last], imu[last])
                     in_window = False
                     k += 1
                     i = last + 1
@@ -409,6 +465,7 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
         if not (in_window and t_end >= win_t1[k]):
             continue
         in_window = False
+        _keep_closing(shared_t, shared, t_start, t_end, imu[i - 1])
         if last >= 0:
             # a WINDOW-mode window already updated (no valid measurement) at its start
             last = -1

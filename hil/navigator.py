@@ -287,7 +287,24 @@ class Navigator:
         if t0_ns >= self.t_ns:
             return True
         hist_t, _ = self._history_arrays()
-        return bool(kn.late_window_ok(int(self.calp[kn.P_MODE]), t0_ns, t1_ns, hist_t))
+        return bool(kn.late_window_ok(int(self.calp[kn.P_MODE]), t0_ns, t1_ns, hist_t)
+                    or kn.starts_in_last_increment(t0_ns, hist_t))
+
+    def window_horizon(self, t0_next_ns: int) -> int:
+        """How far (data time, ns) increments may be integrated before the cold-atom window that starts
+        at ``t0_next_ns`` is known, in the WINDOW modes (which re-integrate a window, so stop at its start):
+        ``t0_next_ns``, or the end of the increment queued across it if that increment also closes a
+        queued window (less dead time than one increment): it is integrated as that window's last, and
+        the next window takes its share from the history (:func:`hil.kernel.starts_in_last_increment`)."""
+        ts = self.t_ns
+        for te in self._pending.imu_t:  # in the kernel's order, skipping those that do not advance the time
+            if te <= ts:
+                continue
+            if te > t0_next_ns:
+                closes = any(ts < t1 <= t0_next_ns for _, t1 in self._pending.windows)
+                return te if closes else t0_next_ns
+            ts = te
+        return t0_next_ns
 
     def pending_window_ends(self) -> list[int]:
         """The end times (ns) of the cold-atom windows queued and not yet applied, in time order."""
@@ -297,17 +314,26 @@ class Navigator:
         """Integrate every queued datum up to data time ``until_ns``; return the new solutions.
 
         Without late windows (WINDOW modes), the block stops short of any queued window that has
-        not ended by ``until_ns``, so a window is always integrated whole.  In RUNNING mode a
+        not ended by ``until_ns``, or whose end the increments queued up to ``until_ns`` do not reach,
+        so a window is always integrated whole.  In RUNNING mode a
         window may be queued after the state has passed its start (the service's horizon is the
         next window's end), and is applied from the history of raw increments kept here
         (:data:`HISTORY_NS`), which gives the same result as a batch run to the last bit.
         """
         p = self._pending
+        imu_t = np.asarray(p.imu_t, np.int64)
         if not self.late_windows:
             for (t0, t1) in p.windows:
                 if t0 < until_ns < t1:
                     until_ns = t0
-        imu_t = np.asarray(p.imu_t, np.int64)
+            # a window ended by until_ns whose closing increment ends after it: not this time (and
+            # then perhaps not the one before it either, if the two share that increment)
+            while True:
+                reach = max(self.t_ns, int(imu_t[imu_t <= until_ns].max(initial=self.t_ns)))
+                short = [t0 for (t0, t1) in p.windows if reach < t1 <= until_ns]
+                if not short:
+                    break
+                until_ns = min(short)
         take = imu_t <= until_ns
         if not take.any():
             return Solutions.concat([])
@@ -335,10 +361,11 @@ class Navigator:
 
     # -- the history of integrated increments (late windows) ---------------
     def _remember(self, t_before: int, imu_t, imu, last_window_t1: int | None) -> None:
-        """Keep the raw increments just integrated (from ``t_before``) for late windows, and drop
+        """Keep the raw increments just integrated (from ``t_before``) for late windows (RUNNING), and
+        for a window that starts inside the increment closing the one before (every mode), and drop
         what no window can need: blocks ending at or before the last consumed window's end
         (windows do not overlap) or more than HISTORY_NS before the state's time."""
-        if not self.late_windows or not len(imu_t):
+        if not len(imu_t):
             return
         h = self._history
         if not h:

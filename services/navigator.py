@@ -348,8 +348,9 @@ class NavigatorService:
             if len(g.last_windows) == 2:
                 (a0, _), (b0, b1) = g.last_windows
                 # RUNNING: up to just before the next window's end (its increments need nothing of its
-                # measurement); WINDOW modes re-integrate a window, so up to its start
-                nxt = b1 + (b0 - a0) - 1 if self.nav.late_windows else b0 + (b0 - a0)
+                # measurement); WINDOW modes re-integrate a window, so up to its start (or through the
+                # increment that closes this one, when the next starts inside it: Navigator.window_horizon)
+                nxt = b1 + (b0 - a0) - 1 if self.nav.late_windows else self.nav.window_horizon(b0 + (b0 - a0))
             h = min(h, self._stream_horizon(self._known_t("cold-atom-emulator"), nxt, "cold-atom-emulator", watch))
         if self.use_altimeter:
             last = g.alt_last

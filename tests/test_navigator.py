@@ -346,18 +346,95 @@ def test_late_windows_at_the_edges_of_the_history_apply_as_batch(short_flight, c
     assert c == c_batch and c["windows_applied_gyro"] > 30
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: a window that starts inside the increment that ends the "
-                   "previous one (dead time under one IMU interval, windows off the IMU's grid) is counted missed")
-@pytest.mark.parametrize("mode", ["running", "both"])
-def test_windows_with_less_dead_time_than_one_increment_are_all_applied(short_flight, mode):
-    """Duty cycle 1 (no dead time) with window edges 2.5 ms off the 5 ms increments: each window's classical
-    integral needs the part of the increment it shares with the one before (pro rata), which the kernel
-    already takes for a window that begins inside an increment.  Measured: 19 of 39 windows missed in 20 s,
-    every other one."""
-    rng = np.random.default_rng(8)
+def _no_dead_time(short_flight, n):
+    """Duty cycle 1 (no dead time: each window starts where the one before ends) at 2 Hz, window edges
+    2.5 ms off the 5 ms increments, over the first ``n`` increments: every edge but the first lies inside an
+    increment that the window before and the window after share."""
     cfg = cold_atom.ColdAtomConfig(gyro_noise=1e-7, offset_s=0.0025, duty_cycle=1.0)
-    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, 20.0, np.eye(3), rng)
+    imu, _ = _sensors(short_flight, np.random.default_rng(8))
+    cam = cold_atom.measure(cfg, short_flight.imu_t, short_flight.imu_truth, n * 0.005, np.eye(3),
+                            np.random.default_rng(9))
+    ends = short_flight.imu_t[:n]
+    assert np.all(np.isin(cam.t0[1:], ends, invert=True)) and np.array_equal(cam.t0[1:], cam.t1[:-1])
+    return imu[:n], cam
+
+
+@pytest.mark.parametrize("mode", ["running", "window", "both", "ekf"])
+def test_windows_with_less_dead_time_than_one_increment_are_all_applied(short_flight, mode):
+    """With no dead time off the IMU's grid each window shares an increment with the one before; none may
+    be counted missed (before the fix, 19 of 39 were, every other one).  RUNNING: the bias estimate is the
+    scalar Kalman filter of eqs. 12-13 over the samples z = (classical - cold-atom) / T, computed here with
+    numpy, each classical integral taking every increment's overlap with the window pro rata (the shared
+    increment's share included: leaving it out moves z by its share of the Earth rate and more)."""
+    n = 4000  # 20 s
+    imu, cam = _no_dead_time(short_flight, n)
+    t = short_flight.imu_t[:n]
     nav = Navigator(NavigatorConfig(calibration=mode), short_flight.initial)
-    nav.run(short_flight.imu_t[:4000], short_flight.imu_truth[:4000], cam)
+    prior = nav.cal.copy()
+    nav.run(t, imu, cam)
+    done = np.flatnonzero(cam.t1 <= t[-1])
     assert nav.counters["windows_missed"] == 0
-    assert nav.counters["windows_applied_gyro"] == np.count_nonzero(cam.t1 <= short_flight.imu_t[3999])
+    assert nav.counters["windows_applied_gyro"] == nav.counters["windows_applied_accel"] == len(done) == 39
+    if mode != "running":
+        return
+    from hil import kernel as kn
+    starts = np.concatenate([[short_flight.initial.t_ns], t[:-1]])
+    x, p = prior[kn.BIAS:kn.BIAS + 6].copy(), prior[kn.PVAR:kn.PVAR + 6].copy()
+    var_inc, q = nav.calp[kn.P_VAR_INC:kn.P_VAR_INC + 6], nav.calp[kn.P_Q:kn.P_Q + 6]
+    t_last = prior[kn.T_LAST]
+    for k in done:
+        w = np.clip(np.minimum(t, cam.t1[k]) - np.maximum(starts, cam.t0[k]), 0, None) / (t - starts)
+        tw = (cam.t1[k] - cam.t0[k]) * 1e-9
+        z = (w @ imu - np.concatenate([cam.gyro[k], cam.accel[k]])) / tw
+        r = (w ** 2).sum() * var_inc / tw ** 2 + np.repeat([cam.gyro_sigma, cam.accel_sigma], 3) ** 2
+        p = p + q * (cam.t1[k] * 1e-9 - t_last)
+        gain = p / (p + r)
+        x, p, t_last = x + gain * (z - x), (1 - gain) * p, cam.t1[k] * 1e-9
+    np.testing.assert_allclose(nav.cal[kn.BIAS:kn.BIAS + 6], x, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(nav.cal[kn.PVAR:kn.PVAR + 6], p, rtol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["running", "window", "both", "ekf"])
+def test_streaming_with_no_dead_time_equals_batch(short_flight, mode):
+    """The same windows streamed in random blocks, each delivered some time after its end, with altimeter
+    fixes, advanced as the service does (RUNNING: to just before the next window's end; WINDOW modes: to
+    Navigator.window_horizon of the next window's start, which takes the increment shared with the window
+    before when it closes that one): the batch result bit for bit, nothing missed."""
+    n = 4000
+    imu, cam = _no_dead_time(short_flight, n)
+    t = short_flight.imu_t[:n]
+    alt_t, alt_h = short_flight.alt_t[:100], short_flight.alt_h[:100]
+    conf = NavigatorConfig(calibration=mode, output_rate_hz=50.0, misalignment_sigma_deg=0.02)
+    batch_nav = Navigator(conf, short_flight.initial)
+    batch = batch_nav.run(t, imu, _rows(cam), alt_t, alt_h)  # the rows _add_window sends
+    nav = Navigator(conf, short_flight.initial)
+    rng = np.random.default_rng(31)
+    parts, i, k, ja = [], 0, 0, 0
+    while i < n:
+        i = _add_imu(nav, short_flight, imu, i, min(n, i + int(rng.integers(1, 150))))
+        t_now = int(t[i - 1])
+        while k < len(cam.t0) and (cam.t1[k] + int(rng.integers(0, 200_000_000)) <= t_now or i == n):
+            _add_window(nav, cam, k)
+            k += 1
+        while ja < len(alt_t) and alt_t[ja] <= t_now:
+            nav.add_altitude(alt_t[ja], alt_h[ja])
+            ja += 1
+        if i == n:
+            horizon = t_now
+        elif k == len(cam.t0):
+            horizon = min(t_now, int(alt_t[alt_t <= t_now].max()))
+        elif nav.late_windows:
+            horizon = min(t_now, int(cam.t1[k]) - 1)
+        else:
+            horizon = min(t_now, nav.window_horizon(int(cam.t0[k])))
+        lowered = k and rng.random() < 0.3
+        if lowered:  # any earlier horizon is a true one too (a slower peer's, say): here one just after
+            # the last window's end, often inside the increment that closes it
+            horizon = min(horizon, int(cam.t1[k - 1]) + int(rng.integers(0, 5_000_000)))
+        parts.append(nav.advance(horizon))
+        if not lowered and i < n:  # the service's horizon holds no window back once the IMU has passed its end
+            assert not [t1 for t1 in nav.pending_window_ends() if t1 <= t_now - 5_000_000]
+    stream = Solutions.concat(parts)
+    np.testing.assert_array_equal(stream.t_ns, batch.t_ns)
+    np.testing.assert_array_equal(stream.rows, batch.rows)
+    assert nav.counters == batch_nav.counters and nav.counters["windows_missed"] == 0

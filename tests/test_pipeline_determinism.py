@@ -35,3 +35,25 @@ def test_repeated_embedded_runs_are_identical(tmp_path):
         assert np.array_equal(r.calibrated.t_ns, ref.calibrated.t_ns)
         assert np.array_equal(r.calibrated.rows, ref.calibrated.rows)
         assert np.array_equal(r.uncalibrated.rows, ref.uncalibrated.rows)
+
+
+def test_the_service_applies_every_window_with_no_dead_time_between_them():
+    """Cold-atom windows with no dead time (duty cycle 1), their edges 2.5 ms off the IMU's 5 ms grid: each
+    window starts inside the increment that closes the one before.  On the buses, lockstep, every window
+    that ends in the run is applied, none missed (the WINDOW modes' horizon takes that shared increment:
+    hil.navigator.Navigator.window_horizon), and a paced run gives the same solutions to the last bit."""
+    import dataclasses
+    base = scenario.load()
+    duration = 20.0
+    for mode in ("both", "running"):
+        scn = dataclasses.replace(base, cold_atom=dataclasses.replace(base.cold_atom, duty_cycle=1.0, offset_s=0.0025),
+                                  navigator=dataclasses.replace(base.navigator, calibration=mode))
+        flight = Flight(scn, duration)
+        n_win = 39  # windows [0.0025 + k/2, 0.0025 + (k + 1)/2] s ending by 20 s
+        runs = [run_embedded(scn, RunOptions(speed=s, duration_s=duration), None, flight=flight)
+                for s in (LOCKSTEP, 50.0)]
+        for r in runs:
+            c = r.nav_counters
+            assert c["windows_missed"] == 0, mode
+            assert c["windows_applied_gyro"] == c["windows_applied_accel"] == n_win, mode
+            assert np.array_equal(r.calibrated.rows, runs[0].calibrated.rows), mode
