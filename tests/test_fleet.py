@@ -89,13 +89,15 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
         # the other IMU's frames were set aside, none taken for a bad frame of this one's (no rejection
         # above): those that came while this navigator listened, as on Zenoh below.  Each navigator stops
         # when its own streams end, and the other IMU, held back by its own navigator, may still be sending
-        # then: with both cores busy, one run here counted 23339 of the 24000 classic frames
-        assert 0 < c[f"other.can.0x{other.base_id:03X}"] <= FRAMES_PER_SAMPLE[framing] * n_imu
+        # then, or may not have started: with both cores busy, one run here counted 23339 of the 24000
+        # classic frames, another none of the other vehicle's samples (its vehicle had flown first); the
+        # replay below counts every one the recording holds
+        assert c.get(f"other.can.0x{other.base_id:03X}", 0) <= FRAMES_PER_SAMPLE[framing] * n_imu
         # the other's samples on Zenoh: those that came while this navigator listened (from its run's start
         # to its end; the other vehicle's own navigator may start before it and finish after it)
         n_other = sum(both[members.index(other)].counters[f"{s}.received"]
                       for s in ("cold_atom_gyro", "cold_atom_accel", "altimeter"))
-        assert 0 < c[f"other.zenoh.{other.vehicle}"] <= n_other  # a run here counted 80 of 280
+        assert c.get(f"other.zenoh.{other.vehicle}", 0) <= n_other  # a run here counted 80 of 280
         assert not any(k.startswith("other.") for k in c_solo)  # alone, there is nothing else on the buses
         assert (_mavlink_packets(tmp_path / "fleet.mcap", f"/mavlink/{m.vehicle}")
                 == _mavlink_packets(tmp_path / f"{m.vehicle}.mcap", "/mavlink"))
@@ -123,12 +125,13 @@ def test_two_vehicles_each_fly_as_they_would_alone(tmp_path, framing):
         # replay sets aside every frame and sample of the other vehicle the recording holds (all its IMU's
         # frames: the recorder ran until both were done), the live navigator those that came while it listened
         other_can = f"other.can.0x{members[1 - members.index(m)].base_id:03X}"
-        assert [k for k in r.counters if k.startswith("other.can.")] == [other_can]
-        assert inputs.counters[other_can] == FRAMES_PER_SAMPLE[framing] * n_imu >= r.counters[other_can]
+        assert [k for k in r.counters if k.startswith("other.can.")] in ([other_can], [])
+        assert inputs.counters[other_can] == FRAMES_PER_SAMPLE[framing] * n_imu >= r.counters.get(other_can, 0)
         other = members[1 - members.index(m)].vehicle
         recorded = sum(n for t, n in topics.items() if t.startswith(f"qhil/{other}/")
                        and t.split("/", 2)[2] in ("cold_atom/gyro", "cold_atom/accel", "altimeter"))
-        assert inputs.counters[f"other.zenoh.{other}"] == recorded >= r.counters[f"other.zenoh.{other}"]
+        assert inputs.counters[f"other.zenoh.{other}"] == recorded > 0
+        assert recorded >= r.counters.get(f"other.zenoh.{other}", 0)
 
 
 # -- a navigator given the wrong identity says so ---------------------------------------------------------------------
