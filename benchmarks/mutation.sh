@@ -10,6 +10,9 @@
 #   over 120 s so traced on a loaded machine; the timeout ends the whole run then, as a failure
 #
 #   MUTATION_DEBUG=1: mutmut's debug mode (every pytest run's output in the logs)
+#   MUTATION_ONLY="PATTERN ...": only the mutants whose names match (fnmatch, as mutmut's own filter), for
+#   instance the functions a change touched: 'hil.navigator.xǁNavigatorǁadvance__mutmut_*'.  mutmut numbers
+#   mutants per function, so the verdicts of the functions left out keep their numbers from a full run
 #   MUTATION_AGAIN=1 (with the MUTATION_OUT of an earlier run): only the second pass again, on the
 #   mutants the kept first pass left alive, with the tree as it is now (after new tests were written)
 #
@@ -139,8 +142,15 @@ for m in "${mods[@]}"; do
   config "$quick" > "$w/setup.cfg"
   echo "== $m: tests ${TESTS[$m]} (in $w)"
   (cd "$w" && if [ -z "${MUTATION_AGAIN:-}" ]; then
-     "$py" -m mutmut run > run.log 2>&1 || true
+     "$py" -m mutmut run ${MUTATION_ONLY:-} > run.log 2>&1 || true
      "$py" -m mutmut results --all true > results.txt 2>&1 || true
+     if [ -n "${MUTATION_ONLY:-}" ]; then  # the verdicts of the mutants asked for alone
+       "$py" -c 'import fnmatch, re, sys
+pats = sys.argv[2].split()
+lines = [l for l in open(sys.argv[1]) if (m := re.match(r"\s*(\S+__mutmut_\d+):", l))
+         and any(fnmatch.fnmatch(m.group(1), p) for p in pats)]
+open(sys.argv[1], "w").writelines(lines)' results.txt "$MUTATION_ONLY"
+     fi
    fi
    if grep -q ": not checked" results.txt; then  # the run stopped (a test failed without a mutant?)
      echo "$m: the first pass stopped before it checked every mutant; see $w/run.log:" >&2

@@ -438,3 +438,28 @@ def test_streaming_with_no_dead_time_equals_batch(short_flight, mode):
     np.testing.assert_array_equal(stream.t_ns, batch.t_ns)
     np.testing.assert_array_equal(stream.rows, batch.rows)
     assert nav.counters == batch_nav.counters and nav.counters["windows_missed"] == 0
+
+
+def test_window_horizon_takes_the_increment_across_the_next_start_only_when_it_closes_a_window():
+    """Navigator.window_horizon (WINDOW modes): increments may be integrated up to the next window's start,
+    or through the increment across that start when it also closes a queued window (the next window then
+    takes its share from the history, as in batch).  An increment across the next start that closes no
+    window must wait for that window: batch re-integrates all of it with the window's own correction."""
+    from hil.navigator import InitialState
+    ms = 1_000_000
+
+    def horizon(ends_ms, windows_ms, t0_next_ms):
+        nav = Navigator(NavigatorConfig(calibration="both"), InitialState(0, 0.9, 0.0, 100.0, np.zeros(3), np.zeros(3)))
+        for te in ends_ms:
+            nav.add_imu(int(te * ms), np.zeros(6))
+        for t0, t1 in windows_ms:
+            nav.add_cold_atom("gyro", int(t0 * ms), int(t1 * ms), [0.0] * 3, [1e-7] * 3, True)
+        return nav.window_horizon(int(t0_next_ms * ms)) / ms
+
+    assert horizon([5, 10, 15, 20], [(1, 12.5)], 12.5) == 15  # (10, 15] closes [1, 12.5] and crosses 12.5
+    assert horizon([5, 10, 15, 20], [(1, 12.5)], 14) == 15  # dead time 1.5 ms, inside the same increment
+    assert horizon([5, 10, 10, 15, 20], [(1, 12.5)], 12.5) == 15  # a repeated time tag does not end the search
+    assert horizon([5, 10, 15, 20], [(1, 10)], 12.5) == 12.5  # [1, 10] ends at the start of (10, 15]: it closes none
+    assert horizon([5, 10, 15, 20], [(1, 7.5)], 12.5) == 12.5  # closed by (5, 10], a whole increment before
+    assert horizon([5, 10], [(1, 7.5)], 12.5) == 12.5  # the increment across 12.5 has not come
+    assert horizon([5, 10, 15], [], 10) == 10  # an increment ending at the next start does not cross it
