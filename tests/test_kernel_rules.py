@@ -271,58 +271,59 @@ def test_a_window_inside_one_increment_is_reintegrated_onto_the_cold_atom_integr
                                rtol=1e-14, atol=1e-13)
 
 
-@pytest.mark.parametrize("blocks", ["batch", "one increment a block"])
 @pytest.mark.parametrize("mode", ["running", "both", "ekf"])
-def test_windows_that_start_inside_the_increment_closing_the_one_before_take_their_share(mode, blocks):
-    # Three windows with no dead time between them, edges off the 5 ms grid, in the third increment
-    # (10, 15] ms: A = [11, 12.5] ms inside it, B = [12.5, 14] ms starting where A ends, C = [14, 25] ms
-    # starting where B ends and ending with the fifth increment.  Each window's classical integral takes
-    # every increment's overlap pro rata: A = B = 0.3 r3, C = 0.2 r3 + r4 + r5, so each sample is
-    # z = (classical - I) / T and the bias filter's three updates follow by hand (eqs. 12-13; ekf: the same
-    # biases, its own filter, so only the counts and streaming = batch are asserted).  Streamed one increment
-    # a block, B and C come after the state has passed their start, with a history of that one increment
-    # (the earlier ones dropped at A's end): applied the same, to the last bit, none missed.
-    nav = _navigator(calibration=mode, calibrate="both")
-    prior = nav.cal.copy()
+def test_windows_that_start_inside_the_increment_closing_the_one_before_take_their_share(mode):
+    # Four windows with no dead time between them, edges off the 5 ms grid, in the third increment
+    # (10, 15] ms: A = [11, 12.5] ms inside it, B = [12.5, 14] ms starting where A ends, B2 = [14, 15] ms
+    # ending with it, C = [15, 25] ms on the grid, ending with the fifth increment.  Each window's classical
+    # integral takes every increment's overlap pro rata: A = B = 0.3 r3, B2 = 0.2 r3, C = r4 + r5, so each
+    # sample is z = (classical - I) / T and the bias filter's four updates follow by hand (eqs. 12-13; ekf:
+    # the same biases, its own filter, so only the counts are asserted).  B2 is complete at the third increment's end,
+    # so RUNNING applies its update to the fourth increment on.  Streamed one increment a block, B, B2 and C
+    # come after the state has passed the start of B and B2, with a history of that one increment (the
+    # earlier ones dropped at A's end): the batch result to the last bit, none missed.
     rng = np.random.default_rng(3)
     rows = rng.normal(size=(5, 6)) * np.array([1e-6] * 3 + [1e-3] * 3)
-    edges = [(11_000_000, 12_500_000), (12_500_000, 14_000_000), (14_000_000, 25_000_000)]
-    shares = np.array([[0, 0, 0.3, 0, 0], [0, 0, 0.3, 0, 0], [0, 0, 0.2, 1, 1]])
-    i_cold = rng.normal(size=(3, 6)) * np.array([1e-9] * 3 + [1e-6] * 3)
+    edges = [(11_000_000, 12_500_000), (12_500_000, 14_000_000), (14_000_000, 15_000_000), (15_000_000, 25_000_000)]
+    shares = np.array([[0, 0, 0.3, 0, 0], [0, 0, 0.3, 0, 0], [0, 0, 0.2, 0, 0], [0, 0, 0, 1, 1]])
+    i_cold = rng.normal(size=(4, 6)) * np.array([1e-9] * 3 + [1e-6] * 3)
     sig = np.array([1e-7] * 3 + [1e-5] * 3)
 
-    def window(q):
+    def window(nav, q):
         nav.add_cold_atom("gyro", *edges[q], i_cold[q, :3], sig[:3], True)
         nav.add_cold_atom("accel", *edges[q], i_cold[q, 3:], sig[3:], True)
 
-    if blocks == "batch":
-        for i in range(5):
-            nav.add_imu((i + 1) * DT_NS, rows[i])
-        for q in range(3):
-            window(q)
-        nav.advance(5 * DT_NS)
-    else:
-        window(0)
-        for i in range(5):
-            nav.add_imu((i + 1) * DT_NS, rows[i])
-            nav.advance((i + 1) * DT_NS)
-            if i == 2:  # A applied at 15 ms; B and C start before the state's time now
-                hist_t, hist = nav.history()
-                assert list(hist_t) == [10_000_000, 15_000_000] and np.array_equal(hist, rows[2:3])
-                assert nav.accepts_window(*edges[1]) and nav.accepts_window(*edges[2])
-                window(1)
-                window(2)
-    c = nav.counters
-    assert c["windows_missed"] == 0 and c["windows_applied_gyro"] == c["windows_applied_accel"] == 3
+    batch = _navigator(calibration=mode, calibrate="both")
+    prior = batch.cal.copy()
+    for i in range(5):
+        batch.add_imu((i + 1) * DT_NS, rows[i])
+    for q in range(4):
+        window(batch, q)
+    batch.advance(5 * DT_NS)
+    stream = _navigator(calibration=mode, calibrate="both")
+    window(stream, 0)
+    for i in range(5):
+        stream.add_imu((i + 1) * DT_NS, rows[i])
+        stream.advance((i + 1) * DT_NS)
+        if i == 2:  # A applied at 15 ms; B and B2 started before the state's time
+            hist_t, hist = stream.history()
+            assert list(hist_t) == [10_000_000, 15_000_000] and np.array_equal(hist, rows[2:3])
+            assert all(stream.accepts_window(*edges[q]) for q in (1, 2, 3))
+            for q in (1, 2, 3):
+                window(stream, q)
+    assert np.array_equal(stream.nav, batch.nav) and np.array_equal(stream.cal, batch.cal)
+    c = batch.counters
+    assert c == stream.counters
+    assert c["windows_missed"] == 0 and c["windows_applied_gyro"] == c["windows_applied_accel"] == 4
     if mode == "ekf":
         return
     x, p, t_last = prior[kn.BIAS:kn.BIAS + 6].copy(), prior[kn.PVAR:kn.PVAR + 6].copy(), prior[kn.T_LAST]
-    var_inc, q_walk = nav.calp[kn.P_VAR_INC:kn.P_VAR_INC + 6], nav.calp[kn.P_Q:kn.P_Q + 6]
+    var_inc, q_walk = batch.calp[kn.P_VAR_INC:kn.P_VAR_INC + 6], batch.calp[kn.P_Q:kn.P_Q + 6]
     for (t0, t1), w, i in zip(edges, shares, i_cold):
         tw = (t1 - t0) * 1e-9
         z = (w @ rows - i) / tw
         p = p + q_walk * (t1 * 1e-9 - t_last)
         gain = p / (p + (w ** 2).sum() * var_inc / tw ** 2 + sig ** 2)
         x, p, t_last = x + gain * (z - x), (1 - gain) * p, t1 * 1e-9
-    np.testing.assert_allclose(nav.bias_estimate, x, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(nav.bias_variance, p, rtol=1e-12)
+    np.testing.assert_allclose(batch.bias_estimate, x, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(batch.bias_variance, p, rtol=1e-12)

@@ -359,17 +359,22 @@ def _no_dead_time(short_flight, n):
     return imu[:n], cam
 
 
+@pytest.mark.parametrize("shift", [0, 1_700_000_000 * 10 ** 9])
 @pytest.mark.parametrize("mode", ["running", "window", "both", "ekf"])
-def test_windows_with_less_dead_time_than_one_increment_are_all_applied(short_flight, mode):
+def test_windows_with_less_dead_time_than_one_increment_are_all_applied(short_flight, mode, shift):
     """With no dead time off the IMU's grid each window shares an increment with the one before; none may
     be counted missed (before the fix, 19 of 39 were, every other one).  RUNNING: the bias estimate is the
     scalar Kalman filter of eqs. 12-13 over the samples z = (classical - cold-atom) / T, computed here with
     numpy, each classical integral taking every increment's overlap with the window pro rata (the shared
-    increment's share included: leaving it out moves z by its share of the Earth rate and more)."""
+    increment's share included: leaving it out moves z by its share of the Earth rate and more).  The same
+    with every time tag shifted by a Unix time in ns (test_navigator_setup's time-tag test: the increment
+    kept for the next window is held in int64 ns too, or its share is cut at 256 ns)."""
     n = 4000  # 20 s
     imu, cam = _no_dead_time(short_flight, n)
-    t = short_flight.imu_t[:n]
-    nav = Navigator(NavigatorConfig(calibration=mode), short_flight.initial)
+    cam = dataclasses.replace(cam, t0=cam.t0 + shift, t1=cam.t1 + shift)
+    t = short_flight.imu_t[:n] + shift
+    nav = Navigator(NavigatorConfig(calibration=mode),
+                    dataclasses.replace(short_flight.initial, t_ns=short_flight.initial.t_ns + shift))
     prior = nav.cal.copy()
     nav.run(t, imu, cam)
     done = np.flatnonzero(cam.t1 <= t[-1])
@@ -378,7 +383,7 @@ def test_windows_with_less_dead_time_than_one_increment_are_all_applied(short_fl
     if mode != "running":
         return
     from hil import kernel as kn
-    starts = np.concatenate([[short_flight.initial.t_ns], t[:-1]])
+    starts = np.concatenate([[short_flight.initial.t_ns + shift], t[:-1]])
     x, p = prior[kn.BIAS:kn.BIAS + 6].copy(), prior[kn.PVAR:kn.PVAR + 6].copy()
     var_inc, q = nav.calp[kn.P_VAR_INC:kn.P_VAR_INC + 6], nav.calp[kn.P_Q:kn.P_Q + 6]
     t_last = prior[kn.T_LAST]
