@@ -327,3 +327,22 @@ def test_windows_that_start_inside_the_increment_closing_the_one_before_take_the
         x, p, t_last = x + gain * (z - x), (1 - gain) * p, t1 * 1e-9
     np.testing.assert_allclose(batch.bias_estimate, x, rtol=1e-12, atol=0)
     np.testing.assert_allclose(batch.bias_variance, p, rtol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["running", "both"])
+def test_windows_that_start_inside_an_applied_window_are_counted_missed(mode):
+    # Windows may not overlap (a cold-atom sensor has one measurement window at a time), so a window whose
+    # start the integration has passed, other than inside the increment that closed the window before, can
+    # no longer be applied: A = [0, 25] ms is applied; B1 = [10, 30] ms and B2 = [12, 28] ms start inside
+    # A, more than an increment before its end, and are counted missed, each once; C = [40, 50] ms, after
+    # them, is applied as usual.
+    nav = _navigator(calibration=mode, calibrate="both")
+    for i in range(1, 13):
+        nav.add_imu(i * DT_NS, np.zeros(6))
+    for t0, t1 in ((0, 25), (10, 30), (12, 28), (40, 50)):
+        nav.add_cold_atom("gyro", t0 * 1_000_000, t1 * 1_000_000, [0.0] * 3, [1e-7] * 3, True)
+        nav.add_cold_atom("accel", t0 * 1_000_000, t1 * 1_000_000, [0.0] * 3, [1e-5] * 3, True)
+    nav.advance(12 * DT_NS)
+    c = nav.counters
+    assert c["windows_missed"] == 2 and c["windows_applied_gyro"] == c["windows_applied_accel"] == 2
+    assert nav.pending_window_ends() == []
