@@ -41,10 +41,9 @@ def quat_to_euler(q, out):
 
 
 @njit(cache=True, inline="always")
-def euler_to_dcm_sc(sr, cr, sp, cp, yaw):
+def euler_to_dcm_sc(sr, cr, sp, cp, sy, cy):
     """C_b^n for Euler angles as a row-major 9-tuple (no allocation), from the sines and cosines of
-    roll and pitch (already taken by the caller, which needs them again) and the yaw (rad)."""
-    sy, cy = math.sin(yaw), math.cos(yaw)
+    roll, pitch and yaw (the caller has them: :mod:`hil.strapdown`'s EULER step carries them)."""
     return (cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy,
             cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy,
             -sp, sr * cp, cr * cp)

@@ -26,7 +26,10 @@ State vector ``nav`` (float64, length ``NAV_SIZE``):
     mechanisation, [QW..QZ] that of the QUATERNION one; :func:`sync_attitude`
     brings the other representation up to date when a solution is read;
     [PDT0..PDT2], [PDV0..PDV2] previous increments (rad, m/s) for coning and
-    sculling; [HAVE_PREV] 1.0 once a previous increment exists.
+    sculling; [HAVE_PREV] 1.0 once a previous increment exists;
+    [TRIG0..TRIG0+7] the EULER step's sines and cosines of latitude, roll, pitch and yaw
+    (sin, cos pairs, dimensionless), valid at the angles in [TRIG_AT..TRIG_AT+3] (rad), and
+    [TRIG_AGE] the steps since they were last taken exactly (see :func:`step_euler`).
 Increments: ``dtheta`` (rad) and ``dv`` (m/s), body axes (x fwd, y right, z down),
 over an interval ``dt`` (s).
 """
@@ -49,7 +52,13 @@ QW, QX, QY, QZ = 6, 7, 8, 9
 ROLL, PITCH, YAW = 10, 11, 12
 PDT0, PDV0 = 13, 16
 HAVE_PREV = 19
-NAV_SIZE = 20
+TRIG0, TRIG_AT, TRIG_AGE = 20, 28, 32
+NAV_SIZE = 33
+TRIG_EXACT_EVERY = 1024
+"""The EULER step takes its sines and cosines exactly at least this often (steps), and follows them
+by the angle's change in between (:func:`_turn`)."""
+TRIG_TURN_MAX = 1e-2
+"""Largest change of an angle in one step (rad) that :func:`_turn` follows; past it, exact."""
 
 
 def initial_state(lat, lon, h, vel_ned, roll, pitch, yaw):
@@ -59,6 +68,7 @@ def initial_state(lat, lon, h, vel_ned, roll, pitch, yaw):
     nav[VN:VD + 1] = vel_ned
     nav[ROLL], nav[PITCH], nav[YAW] = roll, pitch, yaw
     euler_to_quat(roll, pitch, yaw, nav[QW:QZ + 1])
+    nav[TRIG_AGE] = TRIG_EXACT_EVERY  # no sines and cosines yet: the first EULER step takes them
     return nav
 
 
@@ -70,6 +80,21 @@ def _wrap_pi(a):
     if 0.0 <= x < 2.0 * math.pi:
         return x - math.pi
     return x % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True, inline="always")
+def _turn(s, c, d, a):
+    """Sine and cosine of an angle that was changed by ``d`` (rad) to ``a`` (rad), from its old
+    sine ``s`` and cosine ``c``: the angle-sum formulas with sin d and cos d from their series to
+    d^5 and d^6, whose truncation (|d|^7/5040 = 2e-18, |d|^8/40320 at |d| = :data:`TRIG_TURN_MAX`)
+    lies below half a double's last bit at 1 (5.6e-17); a larger change takes sin a and cos a
+    exactly."""
+    if abs(d) > TRIG_TURN_MAX:
+        return math.sin(a), math.cos(a)
+    d2 = d * d
+    sd = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0))
+    cd = 1.0 - 0.5 * d2 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0))
+    return s * cd + c * sd, c * cd - s * sd
 
 
 @njit(cache=True, inline="always")
@@ -97,12 +122,32 @@ def _position_terms(nav):
 
 @njit(cache=True, inline="always")
 def step_euler(nav, dtheta, dv, dt):
-    """Advance ``nav`` by one IMU interval with the paper's Euler mechanisation (eqs. 5-11)."""
-    lat, h, vn, ve, vd, sl, cl, rn, re, g = _position_terms(nav)
-    r, p = nav[ROLL], nav[PITCH]
-    sr, cr = math.sin(r), math.cos(r)
-    sp, cp = math.sin(p), math.cos(p)
-    c00, c01, c02, c10, c11, c12, c20, c21, c22 = euler_to_dcm_sc(sr, cr, sp, cp, nav[YAW])
+    """Advance ``nav`` by one IMU interval with the paper's Euler mechanisation (eqs. 5-11).
+
+    The sines and cosines of latitude, roll, pitch and yaw are carried in ``nav`` from step to
+    step, turned by each angle's change (:func:`_turn`: a few multiplications where sin and cos
+    are most of the step's cost), and taken exactly every :data:`TRIG_EXACT_EVERY` steps, at the
+    first step, and whenever an angle is not the one they were carried to (set from outside).
+    Between exact takes they drift from sin and cos of the angle by rounding alone: a few parts
+    in 1e16 per step, a random walk of about 1e-14 over :data:`TRIG_EXACT_EVERY` steps.
+    """
+    lat, h, vn, ve, vd = nav[LAT], nav[H], nav[VN], nav[VE], nav[VD]
+    r, p, y = nav[ROLL], nav[PITCH], nav[YAW]
+    age = nav[TRIG_AGE]
+    if (age >= TRIG_EXACT_EVERY or lat != nav[TRIG_AT] or r != nav[TRIG_AT + 1] or p != nav[TRIG_AT + 2]
+            or y != nav[TRIG_AT + 3]):
+        sl, cl = math.sin(lat), math.cos(lat)
+        sr, cr = math.sin(r), math.cos(r)
+        sp, cp = math.sin(p), math.cos(p)
+        sy, cy = math.sin(y), math.cos(y)
+        age = 0.0
+    else:
+        sl, cl = nav[TRIG0], nav[TRIG0 + 1]
+        sr, cr = nav[TRIG0 + 2], nav[TRIG0 + 3]
+        sp, cp = nav[TRIG0 + 4], nav[TRIG0 + 5]
+        sy, cy = nav[TRIG0 + 6], nav[TRIG0 + 7]
+    rn, re, g = radii_gravity(sl, h)
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = euler_to_dcm_sc(sr, cr, sp, cp, sy, cy)
     fx, fy, fz = dv[0] / dt, dv[1] / dt, dv[2] / dt
     wx, wy, wz = dtheta[0] / dt, dtheta[1] / dt, dtheta[2] / dt
     fn, fe, fd = _rotate(c00, c01, c02, c10, c11, c12, c20, c21, c22, fx, fy, fz)
@@ -119,7 +164,8 @@ def step_euler(nav, dtheta, dv, dt):
     nav[VN] = vn + an * dt
     nav[VE] = ve + ae * dt
     nav[VD] = vd + ad * dt
-    nav[LAT] = lat + dn / (rn + h)
+    new_lat = lat + dn / (rn + h)
+    nav[LAT] = new_lat
     nav[LON] = nav[LON] + de / ((re + h) * cl)
     nav[H] = h - dd
     # eq. 8: body rate relative to NED, w_nb^b = w_ib^b - C_n^b (w_ie + w_en)
@@ -132,9 +178,18 @@ def step_euler(nav, dtheta, dv, dt):
     yaw_rate = (w2 * sr + w3 * cr) / cp
     pitch_rate = w2 * cr - w3 * sr
     roll_rate = w1 + (w2 * sr + w3 * cr) * tp
-    nav[ROLL] = _wrap_pi(r + roll_rate * dt)
-    nav[PITCH] = p + pitch_rate * dt
-    nav[YAW] = _wrap_pi(nav[YAW] + yaw_rate * dt)
+    x_r = r + roll_rate * dt
+    new_p = p + pitch_rate * dt
+    x_y = y + yaw_rate * dt
+    new_r, new_y = _wrap_pi(x_r), _wrap_pi(x_y)
+    nav[ROLL], nav[PITCH], nav[YAW] = new_r, new_p, new_y
+    # the sines and cosines at the new angles (the wrap by 2 pi changes neither)
+    nav[TRIG0], nav[TRIG0 + 1] = _turn(sl, cl, new_lat - lat, new_lat)
+    nav[TRIG0 + 2], nav[TRIG0 + 3] = _turn(sr, cr, x_r - r, new_r)
+    nav[TRIG0 + 4], nav[TRIG0 + 5] = _turn(sp, cp, new_p - p, new_p)
+    nav[TRIG0 + 6], nav[TRIG0 + 7] = _turn(sy, cy, x_y - y, new_y)
+    nav[TRIG_AT], nav[TRIG_AT + 1], nav[TRIG_AT + 2], nav[TRIG_AT + 3] = new_lat, new_r, new_p, new_y
+    nav[TRIG_AGE] = age + 1.0
 
 
 @njit(cache=True, inline="always")
@@ -198,7 +253,7 @@ def sync_attitude(mechanisation, nav):
         quat_to_euler(nav[QW:QZ + 1], nav[ROLL:YAW + 1])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def step(mechanisation, nav, dtheta, dv, dt):
     """Advance ``nav`` by one interval of ``dt`` s with the chosen mechanisation (EULER or QUATERNION)."""
     if mechanisation == EULER:
