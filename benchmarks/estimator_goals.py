@@ -1,6 +1,6 @@
 """Issue 12's goals for the ``ekf`` calibration (hil/estimator.py): prints figures, asserts nothing.
 
-    .venv/bin/python benchmarks/estimator_goals.py [--realisations 50] [--only errors,bound,nees,speed]
+    .venv/bin/python benchmarks/estimator_goals.py [--realisations 50] [--only errors,bound,limit,nees,speed]
 
 Full flights (Brighton -> Edinburgh, ~6052 s), aviation grade, realisations r = 0..N-1 of seed 1
 (common random numbers: realisation r has the same classical IMU in every case):
@@ -9,6 +9,17 @@ Full flights (Brighton -> Edinburgh, ~6052 s), aviation grade, realisations r = 
   ``both`` at 0.02 deg, and the uncalibrated navigator;
 - bound: the straight route, aligned, ``ekf`` and ``both`` against ``bound`` (the filter told each
   realisation's true IMU errors and misalignment), under both readings of the noise figures;
+- limit: what the windows allow against that bound, on the same straight, aligned cases: ``limit``
+  is the bound's navigator told, instead of the true errors, the ``ekf`` filter's own estimate at the
+  end of the flight (from every window of the realisation), from the first sample on.  No estimator
+  that learns the IMU's errors from the windows does better at the end of the flight: the final
+  position error is linear in the error of the biases applied, and the best estimate of the biases
+  from all the windows is the filter's last one (constant biases, linear measurements: the Kalman
+  filter's last estimate is the smoothed one).  ``limit (gyro)`` and ``limit (accel)`` tell the
+  truth but for the gyro or the accelerometer biases, to show which costs what.  The final gyro-bias
+  sigma is printed beside the Cramer-Rao value sigma = (1/s0^2 + N / r)^-1/2 of N windows of T s,
+  each a sample of b_g with variance r = (classical noise over T) / T^2 + (cold-atom sigma)^2
+  (``tests/test_estimator.py`` checks the filter against it);
 - nees: the normalised estimation error squared of the bias and misalignment states (every state
   with a non-zero prior), averaged over the realisations at 60 epochs (every 100 s; the run is cut
   there, in the cold-atom sensor's dead time, which changes nothing: streaming equals batch), then
@@ -33,7 +44,8 @@ sys.path.insert(0, str(ROOT))
 
 from hil import earth, estimator as est, montecarlo as mc, scenario  # noqa: E402
 from hil.cold_atom import ColdAtomMeasurements  # noqa: E402
-from hil.flight import realisation_rngs  # noqa: E402
+from hil.flight import altitude, realisation_rngs  # noqa: E402
+from hil.imu_model import grade, increment_sigma  # noqa: E402
 
 SEED = 1
 GYRO_NOISE = 1e-7  # rad/s per window, Section 5.3's middle case
@@ -80,10 +92,51 @@ def nees_of(flight, c, r, every_s=100.0):
     return np.array(out), int(keep.sum())
 
 
+def limits(flight, n, conv):
+    """Mean horizontal error (m) against time of ``ekf``, ``bound`` and the limits (see the module's
+    docstring) over realisations 0..n-1 of the straight, aligned case; and the filter's final
+    gyro-bias sigma (rad/s, realisation 0)."""
+    ce, cb = case(flight, "ekf", 0.0, conv), case(flight, "bound", 0.0, conv)
+    names = ("ekf", "bound", "limit", "limit (gyro)", "limit (accel)")
+
+    def one(r):
+        rng = lambda: realisation_rngs(SEED, r)  # noqa: E731
+        imu = flight.measured_imu("aviation", conv, rng())
+        alt = altitude(flight.alt_h, flight.scenario.altimeter.noise_m, rng()["altimeter"])
+
+        def fly(c, told=None):
+            nav, cam = mc.prepare(flight, c, rng)
+            if told is not None:
+                nav.know_errors(told)
+            sol = nav.run(flight.imu_t, imu, cam, flight.alt_t, alt)
+            truth = flight.truth_at(sol.t_ns)
+            return earth.horizontal_error(sol.lat, sol.lon, sol.h, truth["lat"], truth["lon"]), nav
+
+        e_ekf, nav = fly(ce)
+        final = nav.estimator_state.copy()
+        sig = float(np.sqrt(nav.estimator_covariance[est.BG, est.BG]))
+        truth = mc.true_state(cb, rng)
+        gyro, accel = truth.copy(), truth.copy()
+        gyro[est.BG:est.BG + 3] = final[est.BG:est.BG + 3]
+        accel[est.BA:est.BA + 3] = final[est.BA:est.BA + 3]
+        return [e_ekf, fly(cb)[0], fly(cb, final)[0], fly(cb, gyro)[0], fly(cb, accel)[0]], \
+            (sig, nav.counters["windows_applied_gyro"])
+
+    with ThreadPoolExecutor(2) as pool:
+        runs = list(pool.map(one, range(n)))
+    sig, windows = runs[0][1]
+    g, cold = grade("aviation"), ce.cold_atom
+    tw, dt = cold.duty_cycle / cold.frequency_hz, 1.0 / flight.scenario.imu.rate_hz
+    s_th, _ = increment_sigma(g, conv, dt)
+    r_window = (tw / dt) * s_th ** 2 / tw ** 2 + cold.gyro_noise ** 2
+    cramer_rao = (1.0 / g.gyro_bias ** 2 + windows / r_window) ** -0.5
+    return {k: np.mean([r[0][i] for r in runs], axis=0) for i, k in enumerate(names)}, (sig, cramer_rao, windows)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--realisations", type=int, default=50)
-    ap.add_argument("--only", default="errors,bound,nees,speed")
+    ap.add_argument("--only", default="errors,bound,limit,nees,speed")
     args = ap.parse_args()
     only = set(args.only.split(","))
     n = args.realisations
@@ -113,6 +166,17 @@ def main() -> int:
             print("| case | final (m) | largest (m) | final / bound | largest / bound |\n|---|---:|---:|---:|---:|")
             for k, (f, m) in e.items():
                 print(f"| {k} | {f:.0f} | {m:.0f} | {f / b[0]:.3f} | {m / b[1]:.3f} |")
+    if "limit" in only:
+        for conv in ("density", "per-sample"):
+            t = time.time()
+            res, (sig, cramer_rao, windows) = limits(straight, n, conv)
+            b = res["bound"]
+            print(f"\n## straight, aligned, {conv} reading: what the windows allow, {n} realisations ({time.time() - t:.0f} s)")
+            print("| case | final (m) | largest (m) | final / bound | largest / bound |\n|---|---:|---:|---:|---:|")
+            for k, m in res.items():
+                print(f"| {k} | {m[-1]:.0f} | {m.max():.0f} | {m[-1] / b[-1]:.3f} | {m.max() / b.max():.3f} |")
+            print(f"final gyro-bias sigma of the filter {sig:.3e} rad/s; Cramer-Rao from {windows} windows "
+                  f"{cramer_rao:.3e}; prior {grade('aviation').gyro_bias:.1e}")
     if "nees" in only:
         from scipy.stats import chi2
         for flight, label, mis in ((man, "manoeuvre, 0.02 deg", 0.02), (man, "manoeuvre, 0.1 deg", 0.1),
