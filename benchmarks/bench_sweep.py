@@ -1,7 +1,7 @@
 """Speed and memory of sweeps (issue 11): prints figures, asserts nothing.
 
     .venv/bin/python benchmarks/bench_sweep.py [--only floor,study,profile,scaling,memory]
-        [--realisations 50] [--scaling-realisations 360] [--memory-realisations 10000]
+        [--realisations 50] [--scaling-realisations 1440] [--memory-realisations 10000]
 
 - floor: this file's own compiled floor, a naive strapdown step (quaternion, velocity, position;
   numba) that draws its own noise (float32 normals in blocks, as the IMU model does), in one
@@ -17,7 +17,8 @@
   assembly, imbalance and the machine's other load);
 - scaling: the same small sweep (600 s flights, 2 cases) on 1 and on 2 local workers: the
   throughput ratio in the steady state (realisations finished per second over the second half
-  of the tasks);
+  of the tasks; 1440 realisations by default: that half lasts about 25 s on 2 workers, where 360
+  gave 6 s and ratios from 1.67 to 1.85 in one sitting);
 - memory: ``qhil sweep`` of ``--memory-realisations`` realisations of a 600 s flight (2 cases) in
   a child process: peak resident memory of it and its workers together (sampled every 0.2 s)
   and the wall time.
@@ -239,7 +240,7 @@ def main() -> int:
     ap.add_argument("--only", default="floor,study,profile,scaling",
                     help="comma-separated sections: floor, study, profile, scaling, memory (default all but memory)")
     ap.add_argument("--realisations", type=int, default=50, help="realisations of the paper study (default 50)")
-    ap.add_argument("--scaling-realisations", type=int, default=360)
+    ap.add_argument("--scaling-realisations", type=int, default=1440)
     ap.add_argument("--memory-realisations", type=int, default=10_000)
     ap.add_argument("--whole-file", action="store_true",
                     help="study: the whole paper-study file, its estimator cases too (default: the paper's "
