@@ -128,8 +128,11 @@ def step_euler(nav, dtheta, dv, dt):
     step, turned by each angle's change (:func:`_turn`: a few multiplications where sin and cos
     are most of the step's cost), and taken exactly every :data:`TRIG_EXACT_EVERY` steps, at the
     first step, and whenever an angle is not the one they were carried to (set from outside).
-    Between exact takes they drift from sin and cos of the angle by rounding alone: a few parts
-    in 1e16 per step, a random walk of about 1e-14 over :data:`TRIG_EXACT_EVERY` steps.
+    Between exact takes they drift from sin and cos of the angle by rounding alone: about 2 ulp
+    (4.4e-16) per step at most, 4.5e-13 over :data:`TRIG_EXACT_EVERY` steps if every rounding went
+    the same way (1.0e-13 at most over the paper's flight with an aviation-grade IMU,
+    ``tests/test_strapdown.py``): over that flight the solution moves by 1e-6 m and 2e-13 rad
+    against the step that takes them exactly every time.
     """
     lat, h, vn, ve, vd = nav[LAT], nav[H], nav[VN], nav[VE], nav[VD]
     r, p, y = nav[ROLL], nav[PITCH], nav[YAW]
