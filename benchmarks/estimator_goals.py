@@ -94,8 +94,8 @@ def nees_of(flight, c, r, every_s=100.0):
 
 def limits(flight, n, conv):
     """Mean horizontal error (m) against time of ``ekf``, ``bound`` and the limits (see the module's
-    docstring) over realisations 0..n-1 of the straight, aligned case; and the filter's final
-    gyro-bias sigma (rad/s, realisation 0)."""
+    docstring) over realisations 0..n-1 of the straight, aligned case; and (the filter's final
+    gyro-bias sigma, its Cramer-Rao value, rad/s, and the gyro windows applied) of realisation 0."""
     ce, cb = case(flight, "ekf", 0.0, conv), case(flight, "bound", 0.0, conv)
     names = ("ekf", "bound", "limit", "limit (gyro)", "limit (accel)")
 
