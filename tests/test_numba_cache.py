@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import hil
 
 HIL = Path(hil.__file__).resolve().parent
@@ -29,18 +31,21 @@ def _copy(tmp_path):
     return dst
 
 
-def _run(tmp_path, extra_env=None):
+def _run(tmp_path, extra_env=None, numba_first=False):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env.update(PYTHONPATH=str(tmp_path), **(extra_env or {}))
-    out = subprocess.run([sys.executable, "-c", STEP], env=env, cwd=tmp_path, capture_output=True, text=True,
+    code = ("import numba\n" if numba_first else "") + STEP
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
                          timeout=300, check=True).stdout.split()
     return float(out[0]), out[1]
 
 
-def test_an_edit_of_an_inlined_module_alone_is_compiled_again(tmp_path):
+@pytest.mark.parametrize("numba_first", [False, True], ids=["hil-first", "numba-imported-first"])
+def test_an_edit_of_an_inlined_module_alone_is_compiled_again(tmp_path, numba_first):
+    """(numba imported before hil has read its configuration already: hil then sets it in numba.)"""
     pkg = _copy(tmp_path)
-    before, cache = _run(tmp_path)
-    again, cache_again = _run(tmp_path)
+    before, cache = _run(tmp_path, numba_first=numba_first)
+    again, cache_again = _run(tmp_path, numba_first=numba_first)
     assert (again, cache_again) == (before, cache)  # the second run loads what the first compiled
     rot = pkg / "rotation.py"
     text = rot.read_text()
@@ -48,7 +53,7 @@ def test_an_edit_of_an_inlined_module_alone_is_compiled_again(tmp_path):
     assert text.count(old) == 1
     # C_b^n's first row doubled: the north velocity after one step must change (strapdown.py is untouched)
     rot.write_text(text.replace(old, "    return (2 * cp * cy, 2 * (sr * sp * cy - cr * sy), 2 * (cr * sp * cy + sr * sy),"))
-    after, cache_after = _run(tmp_path)
+    after, cache_after = _run(tmp_path, numba_first=numba_first)
     assert after != before  # the edit is compiled, not the cached step of the old rotation.py
     assert Path(cache).parent == pkg / "__pycache__" and any(Path(cache).rglob("strapdown.step-*.nbi"))
     assert cache_after != cache
