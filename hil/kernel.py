@@ -87,6 +87,12 @@ WIN_SIZE = 14
 O_LAT, O_LON, O_H, O_VEL, O_QUAT, O_BIAS = 0, 1, 2, 3, 6, 10
 OUT_SIZE = 16
 
+# run_block's scratch (``work``, float64): increments, window sums and corrections (see _run_block)
+S_DTH, S_DVV, S_ZK, S_VAR_CLS, S_USE, S_BIAS_USED, S_APPLIED_USED = 0, 3, 6, 12, 18, 24, 30
+S_RUN_TH = S_APPLIED_USED + est.APPLIED_SIZE
+S_RUN_DV = S_RUN_TH + 3
+WORK_SIZE = S_RUN_DV + 3
+
 
 @njit(cache=True, inline="always")
 def _advance(mech, nav, clock, cal, alt_t, alt_h, ja, t_end, dth, dv, dt, out_period_ns,
@@ -195,7 +201,7 @@ def _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
     return any_used
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=True)  # allocates: reference counting on (callees inherit _run_block's off)
 def _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use):
     """As :func:`_update_filter`, for the EKF modes (:mod:`hil.estimator`): the filter's update from
     the window's valid instruments, then ``zk`` = (classical - R(delta)^-1 cold-atom) / T on their
@@ -349,6 +355,29 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     with its own correction (:func:`_integrate_window`).  A window the block ends inside is
     integrated with the correction in force and left unconsumed.
     """
+    work = np.zeros(WORK_SIZE)
+    shared_t = np.full(2, -(1 << 62), np.int64)
+    shared = np.zeros((1, 6))
+    return _run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h,
+                      out_period_ns, out_t, out, hist_t, hist, work, shared_t, shared)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_t, alt_h,
+               out_period_ns, out_t, out, hist_t, hist, work, shared_t, shared):
+    """:func:`run_block` on its scratch arrays: ``work`` (WORK_SIZE), ``shared_t`` (2, int64, the
+    increment that closed the last window: [start, end] ns, -2^62 for none) and ``shared`` (1, 6,
+    its raw row).
+
+    Compiled without numba's reference counting (``_nrt=False``; it allocates nothing: its scratch
+    comes from :func:`run_block`).  With it, every helper inlined into the per-increment path
+    (:func:`_advance`, the strapdown step) increments and decrements the count of each array it is
+    handed, atomically, and numba's pruning of those pairs gives up where an array's last use lies
+    in a branch (the altimeter fix, the solution row): measured on an AMD EPYC host, 60 % of the
+    kernel's time (``perf record -e cpu-clock``), 189-194 ns a step for ``none`` with it and 81-91 ns
+    without, the same results to the last bit.  :func:`_update_ekf`, which allocates, is compiled
+    with it (callees inherit the flag unless they set it).
+    """
     mode = int(calp[P_MODE])
     sensors = int(calp[P_SENSORS])
     k = 0
@@ -358,20 +387,14 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
     first = 0
     last = -1
     win_ts = clock[T_NS]
-    dth = np.zeros(3)
-    dvv = np.zeros(3)
-    zk = np.zeros(6)
-    var_cls = np.zeros(6)
-    use = np.zeros(6)
-    bias_used = np.zeros(6)
-    applied_used = np.zeros(est.APPLIED_SIZE)
-    run_th = np.zeros(3)
-    run_dv = np.zeros(3)
+    dth, dvv = work[S_DTH:S_DTH + 3], work[S_DVV:S_DVV + 3]
+    zk, var_cls = work[S_ZK:S_ZK + 6], work[S_VAR_CLS:S_VAR_CLS + 6]
+    use, bias_used = work[S_USE:S_USE + 6], work[S_BIAS_USED:S_BIAS_USED + 6]
+    applied_used = work[S_APPLIED_USED:S_APPLIED_USED + est.APPLIED_SIZE]
+    run_th, run_dv = work[S_RUN_TH:S_RUN_TH + 3], work[S_RUN_DV:S_RUN_DV + 3]
     ekf_applied = EKF0 + est.APPLIED
     # the increment that closed the last window, [start, end] ns, and its raw row: the next window
     # may start inside it; at the block's start, the last one of the history
-    shared_t = np.full(2, -(1 << 62), np.int64)
-    shared = np.zeros((1, 6))
     nh = len(hist)
     if nh >= 1:
         _keep_closing(shared_t, shared, hist_t[nh - 1], hist_t[nh], hist[nh - 1])
@@ -438,7 +461,8 @@ def run_block(mech, nav, clock, cal, calp, imu_t, imu, win_t0, win_t1, win, alt_
                     bias_used[j] = cal[BIAS + j]
                 _accumulate(zk, var_cls, calp, t0, t1, win_ts, imu_t, imu, first, last + 1)
                 if mode & EKF:
-                    applied_used[:] = cal[ekf_applied:ekf_applied + est.APPLIED_SIZE]
+                    for j in range(est.APPLIED_SIZE):  # (a slice copy would allocate)
+                        applied_used[j] = cal[ekf_applied + j]
                     any_used = _update_ekf(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
                 else:
                     any_used = _update_filter(cal, calp, sensors, win, k, t0, t1, zk, var_cls, use)
