@@ -128,9 +128,15 @@ class LockstepPacer(Pacer):
 
 
 def install_signal_handlers(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop`` (main thread only)."""
+    """SIGINT and SIGTERM set ``stop`` (main thread only).
+
+    The handler sets it from a thread of its own: Python runs a handler in the main thread between
+    two of its bytecodes, and when those lie inside ``stop.wait()`` (the pacer's sleep) the main
+    thread holds the event's lock, so ``stop.set()`` there waits for itself forever (seen: an emulator
+    that never stopped, its ``qhil run`` killed and the router left behind).  The thread takes the
+    lock once the main thread lets it go."""
     def handler(signum, frame):
-        stop.set()
+        threading.Thread(target=stop.set, name="qhil-stop", daemon=True).start()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, handler)
 

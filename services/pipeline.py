@@ -43,6 +43,10 @@ RECORDER_WAIT_S = 30.0
 """Process run: wall seconds the recorder is given to stop by itself (then SIGINT, and as long again)."""
 STOP_WAIT_S = 10.0
 """Process run: wall seconds a process is given to exit after SIGINT before it is killed."""
+SERVICE_STOP_S = 60.0
+"""Process run: wall seconds the services are given to stop cleanly after the run's SIGINT to them
+(their outputs written, their sessions closed: seconds, more on a loaded machine) before those still
+running are killed and the run fails."""
 
 
 @dataclasses.dataclass
@@ -294,14 +298,16 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         for c in cmds:
             services.append(subprocess.Popen(c))
             procs.append(services[-1])
-        signalled = False
+        signalled = None  # the monotonic time of the SIGINT to the services
         while any(p.poll() is None for p in services[:n_main]):
             failed = any(p.poll() for p in services)  # a service that failed (exit != 0) ends the run
-            if ((stop is not None and stop.is_set()) or failed) and not signalled:  # once: each stops cleanly
-                signalled = True
+            if ((stop is not None and stop.is_set()) or failed) and signalled is None:  # once: each stops cleanly
+                signalled = time.monotonic()
                 for p in services:
                     if p.poll() is None:
                         p.send_signal(signal.SIGINT)
+            elif signalled is not None and time.monotonic() - signalled > SERVICE_STOP_S:
+                _kill_stuck(services[:n_main], names, SERVICE_STOP_S)
             time.sleep(POLL_S)
         for p in services[n_main:]:  # the recorder stops by itself once every emulator is done
             try:
@@ -312,7 +318,8 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         for p, name in zip(services, names):
             if p.returncode:
                 print(f"qhil run: qhil {name} exited with code {p.returncode}", file=sys.stderr)
-        return max(p.returncode for p in services[:n_main])
+        codes = [p.returncode for p in services[:n_main]]
+        return max(codes) if min(codes) >= 0 else 1  # a service killed by a signal fails the run
     finally:
         for p in reversed(procs):  # the router last: the others close their sessions first
             if p.poll() is None:
@@ -322,6 +329,15 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
+
+
+def _kill_stuck(procs, names, waited_s: float) -> None:
+    """Kill the processes still running ``waited_s`` after their SIGINT, one line each on stderr."""
+    for p, name in zip(procs, names):
+        if p.poll() is None:
+            print(f"qhil run: qhil {name} did not stop within {waited_s:g} s of SIGINT; killed", file=sys.stderr)
+            p.kill()
+            p.wait()
 
 
 def save_navigator_run(nav, path: Path) -> None:

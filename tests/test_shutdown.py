@@ -211,3 +211,48 @@ def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
         assert name in stderr, stderr
     assert "qhil run:" in stdout
     assert _processes_with(zenoh) == []
+
+
+STORM = """
+import sys, threading, time
+sys.path.insert(0, {root!r})
+from services.common import install_signal_handlers
+stop = threading.Event()
+install_signal_handlers(stop)
+print("ready", flush=True)
+seen, end = 0, time.monotonic() + {run_s}
+while time.monotonic() < end:
+    stop.wait(0.0002)  # the pacer's sleep, where a signal lands most of the time
+    if stop.is_set():
+        seen += 1
+        stop.clear()
+print(seen, flush=True)
+"""
+
+
+def test_a_storm_of_signals_never_deadlocks_the_stop_event(tmp_path):
+    """Thousands of SIGINTs (one every 0-1 ms for 3 s) at random moments of ``stop.wait()``: each sets the
+    event and none hangs or kills the process.  A handler that set the event itself, in the main thread,
+    waited forever for the lock that its own interrupted ``wait`` held whenever a signal fell between
+    the re-acquire and the release (seen: an altimeter emulator that never stopped), and the signals
+    that came meanwhile nested handlers until a RecursionError: that handler failed this test in 2 of
+    3 runs here, by a hang or by dying of the signal."""
+    from pathlib import Path
+    proc = subprocess.Popen([sys.executable, "-c", STORM.format(root=str(Path(__file__).resolve().parents[1]), run_s=4.0)],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    rng = np.random.default_rng(7)
+    end = time.monotonic() + 3.0
+    sent = 0
+    while time.monotonic() < end:
+        proc.send_signal(signal.SIGINT)
+        sent += 1
+        time.sleep(rng.uniform(0.0, 0.001))
+    try:
+        out, _ = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"the process hung in its stop event after {sent} signals (waited 30 s for its exit)")
+    assert proc.returncode == 0
+    assert int(out.strip()) >= 1, "no signal set the event"
