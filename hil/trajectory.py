@@ -10,7 +10,14 @@ Wright et al. 2022, eqs. 5-11):
       dlat/dt = V_h cos(psi) / (R_N + h),
       dlon/dt = V_h sin(psi) / ((R_E + h) cos(lat)),
       dpsi/dt = [V_h sin(psi) tan(lat) / (R_E + h)]  (geodesic only)  + r_cmd(t)
-  is solved once to 1e-12 relative tolerance with a dense (7th-order) output.
+  is solved once to 1e-12 relative tolerance with a dense (7th-order) output,
+  piecewise: every manoeuvre's start and end is a breakpoint (the solver starts
+  a new piece there), and inside a manoeuvre the step is at most an eighth of
+  the shortest manoeuvre flying then.  An adaptive solver left to itself can
+  step over a whole turn whose profile is zero at every stage it happens to
+  evaluate (seen: one step from 30 s to 295 s over a 60 s turn); the pieces
+  make that impossible, and :meth:`Trajectory._check_turns` verifies at
+  construction that every turn changed the heading as commanded.
 - Height h(t) and commanded turn rate r_cmd(t) are analytic, C2-smooth
   ("smootherstep") manoeuvre profiles; airspeed V is constant, V_h = sqrt(V^2 - h'^2).
 - Attitude: heading psi, pitch = flight-path angle asin(h'/V), roll = the
@@ -35,6 +42,14 @@ from hil.rotation import euler_to_dcm_v
 
 G0 = 9.80665
 """Standard gravity, m/s^2, used only to size the coordinated-turn bank angle."""
+
+TURN_CHECK_RAD = 1e-7
+"""How far (rad) a flown turn's heading change may differ from the commanded change plus the geodesic
+drift over it before the truth is refused: 1e5 times the solver's tolerance, and 1e-6 of the smallest
+turn anyone commands."""
+
+_STEPS_PER_MANOEUVRE = 8
+"""Inside a manoeuvre the ODE's step is at most its duration over this."""
 
 _GL_NODES = np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
 _GL_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 9.0
@@ -89,6 +104,29 @@ def _smootherstep(tau):
     return s, ds, dds
 
 
+class PiecewiseSolution:
+    """Dense output of the route ODE solved piece by piece between breakpoints.
+
+    ``edges`` (s) are the pieces' ends, increasing; ``pieces`` the scipy dense outputs (or None when
+    only the end was asked for); ``y_end`` the state (lat rad, lon rad, psi rad) at the last edge.
+    """
+
+    def __init__(self, edges: np.ndarray, pieces: list, y_end: np.ndarray):
+        self.edges = edges
+        self.pieces = pieces
+        self.y_end = y_end
+
+    def __call__(self, t) -> np.ndarray:
+        """(lat, lon, psi) at times ``t`` (s), shape (3, n); times outside [0, end] use the end pieces."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        which = np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0, len(self.pieces) - 1)
+        out = np.empty((3, t.size))
+        for k in np.unique(which):
+            sel = which == k
+            out[:, sel] = self.pieces[k](t[sel])
+        return out
+
+
 class Trajectory:
     """The true motion along a :class:`Route`, at any time from 0 to ``duration_s``."""
 
@@ -101,6 +139,7 @@ class Trajectory:
         self.heading0, self.time_to_destination_s = self._shoot()
         self.duration_s = float(duration_s if duration_s is not None else self.time_to_destination_s)
         self._sol = self._solve(self.heading0, self.duration_s, dense=True, turns=True)
+        self._check_turns()
 
     # -- analytic profiles ------------------------------------------------
     def height(self, t):
@@ -138,9 +177,80 @@ class Trajectory:
             dpsi = dpsi + self.turn_rate(t)[0]
         return np.array([vh * np.cos(psi) / (rn + h), vh * np.sin(psi) / ((re + h) * np.cos(lat)), dpsi])
 
-    def _solve(self, heading, t_end, dense, turns):
-        return solve_ivp(lambda t, y: self._rhs(t, y, turns), (0.0, t_end), [self.lat0, self.lon0, heading],
-                         method="DOP853", rtol=1e-12, atol=1e-14, dense_output=dense)
+    def _pieces(self, t_end):
+        """Breakpoints (s) from 0 to ``t_end``: every manoeuvre's start and end inside, and each piece's step limit."""
+        edges = {0.0, float(t_end)}
+        for m in self.route.manoeuvres:
+            for e in (m.start_s, m.start_s + m.duration_s):
+                if 0.0 < e < t_end:
+                    edges.add(float(e))
+        edges = np.array(sorted(edges))
+        limits = []
+        for a, b in zip(edges[:-1], edges[1:]):
+            flying = [m.duration_s for m in self.route.manoeuvres
+                      if m.start_s < b and m.start_s + m.duration_s > a]
+            limits.append(min(flying) / _STEPS_PER_MANOEUVRE if flying else np.inf)
+        return edges, limits
+
+    def _solve(self, heading, t_end, dense, turns) -> PiecewiseSolution:
+        edges, limits = self._pieces(t_end)
+        y = np.array([self.lat0, self.lon0, heading], dtype=float)
+        pieces = []
+        for a, b, max_step in zip(edges[:-1], edges[1:], limits):
+            sol = solve_ivp(lambda t, yy: self._rhs(t, yy, turns), (a, b), y, method="DOP853",
+                            rtol=1e-12, atol=1e-14, dense_output=dense, max_step=max_step)
+            if sol.status != 0:
+                raise RuntimeError(f"route ODE failed on [{a}, {b}] s: {sol.message}")
+            y = sol.y[:, -1]
+            pieces.append(sol.sol if dense else None)
+        return PiecewiseSolution(edges, pieces, y)
+
+    def turn_changes(self):
+        """Each turn's flown heading change against what it should be, rad: list of (manoeuvre, flown, expected).
+
+        Expected = the commanded turn rate integrated analytically over the turn's interval (every turn
+        overlapping it included) + the geodesic heading drift dpsi_geo/dt = V_h sin(psi) tan(lat) / (R_E + h)
+        integrated over the flown path by 64-panel Gauss-Legendre quadrature.  Turns beyond the duration are
+        left out; a turn cut by the duration is compared over the part flown.
+        """
+        out = []
+        for m in self._turns:
+            t0, t1 = max(m.start_s, 0.0), min(m.start_s + m.duration_s, self.duration_s)
+            if not t1 > t0:
+                continue
+            lat0, _, psi0 = self._sol([t0])[:, 0]
+            lat1, _, psi1 = self._sol([t1])[:, 0]
+            flown = (psi1 - psi0 + np.pi) % (2 * np.pi) - np.pi
+            commanded = 0.0
+            for k in self._turns:
+                s0 = _smootherstep(np.array([(t0 - k.start_s) / k.duration_s]))[0][0]
+                s1 = _smootherstep(np.array([(t1 - k.start_s) / k.duration_s]))[0][0]
+                commanded += np.radians(k.change) * (s1 - s0)
+            drift = 0.0
+            if self.route.path == "geodesic":
+                edges = np.linspace(t0, t1, 65)
+                mid, half = 0.5 * (edges[:-1] + edges[1:]), 0.5 * np.diff(edges)
+                nodes = (mid[:, None] + half[:, None] * _GL_NODES).reshape(-1)
+                lat, _, psi = self._sol(nodes)
+                h, hd, _ = self.height(nodes)
+                vh = np.sqrt(self.route.speed_mps ** 2 - hd ** 2)
+                _, re = earth.radii(lat)
+                rate = vh * np.sin(psi) * np.tan(lat) / (re + h)
+                drift = float(np.sum((half[:, None] * _GL_WEIGHTS).reshape(-1) * rate))
+            # Wrap the expectation like the flown change (a turn of more than 180 deg is compared modulo 2 pi).
+            expected = (commanded + drift + np.pi) % (2 * np.pi) - np.pi
+            out.append((m, float(flown), float(expected)))
+        return out
+
+    def _check_turns(self):
+        """Refuse a truth in which any turn was not flown as commanded (see :data:`TURN_CHECK_RAD`)."""
+        for m, flown, expected in self.turn_changes():
+            miss = (flown - expected + np.pi) % (2 * np.pi) - np.pi
+            if abs(miss) > TURN_CHECK_RAD:
+                raise RuntimeError(
+                    f"truth integration failed: the turn at {m.start_s} s ({m.change} deg in {m.duration_s} s) "
+                    f"changed the heading by {np.degrees(flown):.6f} deg where {np.degrees(expected):.6f} deg "
+                    f"is commanded plus geodesic drift")
 
     def _shoot(self):
         """Initial heading (rad) and flight time (s) that reach the destination, without manoeuvres."""
@@ -150,7 +260,7 @@ class Trajectory:
         t_end = np.hypot(d[0], d[1]) / self.route.speed_mps
         for _ in range(12):
             def miss(hd, te):
-                y = self._solve(hd, te, dense=False, turns=False).y[:, -1]
+                y = self._solve(hd, te, dense=False, turns=False).y_end
                 return np.array([y[0] - lat1, (y[1] - lon1) * np.cos(lat1)])
             r = miss(heading, t_end)
             jac = np.column_stack([(miss(heading + 1e-7, t_end) - r) / 1e-7, (miss(heading, t_end + 1e-2) - r) / 1e-2])
@@ -164,7 +274,7 @@ class Trajectory:
     def state(self, t):
         """True state at times ``t`` (s): dict of lat, lon (rad), h (m), vel_ned (.., 3) m/s, euler (.., 3) rad."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        lat, lon, psi = self._sol.sol(t)
+        lat, lon, psi = self._sol(t)
         h, hd, _ = self.height(t)
         r, _ = self.turn_rate(t)
         vh = np.sqrt(self.route.speed_mps ** 2 - hd ** 2)
@@ -176,7 +286,7 @@ class Trajectory:
     def body_rates(self, t):
         """True angular rate w_ib^b (rad/s) and specific force f^b (m/s^2) at times ``t``, shape (.., 3)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        lat, _, psi = self._sol.sol(t)
+        lat, _, psi = self._sol(t)
         h, hd, hdd = self.height(t)
         r, rd = self.turn_rate(t)
         v = self.route.speed_mps
