@@ -58,8 +58,8 @@ Authenticated IMU frames (``authenticated=True``: the navigator has the CAN auth
 hands the verdict with the sample), before rule 1:
 
 - every frame that passed its CRC is a *claim* on its sequence number; two different frames (by
-  their digest) claiming one of the last :data:`CLAIM_WINDOW` sequence numbers are a collision of a
-  genuine and a forged frame: counted ``imu.auth.collisions``, logged, and :meth:`InputGate.auth_alarm`
+  their digest) claiming one sequence number within :data:`CLAIM_WINDOW` of the last accepted one
+  (behind or ahead of it) are a collision of a genuine and a forged frame: counted ``imu.auth.collisions``, logged, and :meth:`InputGate.auth_alarm`
   is True for :data:`AUTH_ALARM_HOLD_NS` of data time (the IMU_AUTH_ALARM flag);
 - ``unauthenticated``: no authenticator (FD profile 0, or no classic frame at ``base + 6``);
 - ``mac``: an authenticator that does not verify (forged, or another key);
@@ -96,8 +96,15 @@ RESYNC_SAMPLES = 10
 """Consecutive samples consistent with one another (but not with the accepted stream) after which the
 gate takes them as the sensor's new sequence: a sensor whose counter or clock restarted."""
 CLAIM_WINDOW = 64
-"""Authenticated profile: the last this many sequence numbers are remembered with the digest of the first
-frame that claimed each, to notice a second, different frame claiming one (a collision)."""
+"""Authenticated profile: the sequence numbers within this distance of the last accepted one (either side,
+modulo the 16-bit counter) are remembered with the digest of the first frame that claimed each, to notice a
+second, different frame claiming one (a collision).  The table is bounded by that distance, not by the
+order of insertion: claims further from the stream are neither stored nor able to push one out, so a flood
+of CRC-valid replays or stale sequence numbers cannot make room for a forged frame's claim to be forgotten
+before its genuine frame arrives.  Before the first accepted sample there is no stream to measure from:
+the first :data:`CLAIM_WINDOW` claims are kept, in insertion order."""
+_CLAIM_PRUNE = 4 * CLAIM_WINDOW
+"""The claims table is pruned to the window when it grows past this (amortised: once every ~2 windows)."""
 AUTH_ALARM_HOLD_NS = 10_000_000_000
 """After a collision of two different frames for one sequence, the alarm (IMU_AUTH_ALARM) holds this long (ns)."""
 
@@ -364,14 +371,33 @@ class InputGate:
             return False
         return True
 
+    def _seq_distance(self, seq: int) -> int | None:
+        """Signed distance of ``seq`` from the last accepted sequence number, modulo the counter; None before one."""
+        if self.last_seq is None:
+            return None
+        half = (SEQ_MASK + 1) // 2
+        return ((seq - self.last_seq + half) & SEQ_MASK) - half
+
+    def _prune_claims(self) -> None:
+        """Keep the claims within :data:`CLAIM_WINDOW` of the stream (the first ones before it has started)."""
+        if self.last_seq is None:
+            self._claims = dict(list(self._claims.items())[:CLAIM_WINDOW])
+        else:
+            self._claims = {k: d for k, d in self._claims.items() if abs(self._seq_distance(k)) <= CLAIM_WINDOW}
+
     def _claim(self, seq: int, t_ns: int, digest: bytes) -> None:
         """A frame that passed its CRC claims ``seq``: a second, different one is a collision (the alarm)."""
+        distance = self._seq_distance(seq)
+        if distance is not None and abs(distance) > CLAIM_WINDOW:
+            return  # too far from the stream to be the twin of a frame just taken or still to come
         claims = self._claims
         first = claims.get(seq)
         if first is None:
+            if distance is None and len(claims) >= CLAIM_WINDOW:
+                return
             claims[seq] = digest
-            if len(claims) > CLAIM_WINDOW:
-                del claims[next(iter(claims))]
+            if len(claims) > _CLAIM_PRUNE:
+                self._prune_claims()
             return
         if first == digest:  # the same frame again: a repeat, for the stale rule
             return

@@ -467,6 +467,35 @@ def test_the_gate_state_round_trip_keeps_the_authentication_state(flight_data):
     assert a.counters.snapshot()["imu.auth.collisions"] == 1200 - FORGE_FROM
 
 
+def test_a_flood_of_replays_and_far_sequences_cannot_make_the_gate_forget_a_forged_claim(flight_data):
+    """The forger sends its frame for sample k ahead of the genuine one, then floods the bus with CRC-valid
+    frames that each claim a sequence number the table had not seen: 500 genuine frames replayed from long
+    ago (sequences 0-499, more than CLAIM_WINDOW behind the stream) and 300 forged frames whose sequence
+    numbers run far ahead of it.  Each is rejected (stale; mac), and none may push the forged frame's claim
+    out: when the genuine frame for k arrives the collision is noticed and the alarm raised.  (With the
+    table bounded by insertion, 64 entries, the flood pushed the claim out and the collision went
+    unalarmed.)"""
+    from services.input_gate import CLAIM_WINDOW
+    scn, flight, counts, alt_h = flight_data
+    frames = genuine_frames(counts[:1200], auth.CanAuthKey(KEY))
+    k = 600
+    far = []
+    for j in range(300):  # sequence numbers k + 100 ... k + 399, each its own
+        c = ic.decode_fd_counts(frames[k])
+        f = ic.encode_fd_counts(ic.ImuCounts((c.seq + 100 + j) & 0xFFFF, c.t_ns + (100 + j) * 5_000_000,
+                                             c.dtheta, c.dv, c.status))
+        far.append(auth.sign_fd(auth.CanAuthKey(OTHER_KEY), IDS.fd, f))  # signed, with the wrong key
+    assert 100 > CLAIM_WINDOW and k - 500 > CLAIM_WINDOW
+    bus = frames[:k] + [forged_for(frames[k - 1], copy_mac=True)] + frames[:500] + far + frames[k:]
+    _, gate = navigate(scn, flight, alt_h, bus, KEY)
+    c = gate.counters.snapshot()
+    assert c["imu.auth.collisions"] == 1
+    assert gate.auth_alarm(counts[k].t_ns)
+    assert rejected(gate) == {"mac": 1 + 300, "stale": 500}
+    assert c["imu.received"] == 1200
+    assert len(gate._claims) <= 4 * CLAIM_WINDOW  # bounded however long the flood
+
+
 # -- the navigator service: its flags and what it says --------------------------------------------------------
 def _service(key: bytes | None):
     from services.navigator import NavigatorService

@@ -546,20 +546,25 @@ def test_keyed_rejections_say_which_sample_and_why(caplog):
     assert f"seq=1 t={P} ns" in stale and f"t={P} ns): a replay" in stale
 
 
-def test_a_collision_is_noticed_on_any_of_the_last_claim_window_sequence_numbers():
-    """CLAIM_WINDOW (64) sequence numbers are remembered: a forged frame for the oldest of them
-    collides with the genuine one; for the one claimed before that, it is a first claim."""
-    from services.input_gate import CLAIM_WINDOW
+def test_a_collision_is_noticed_on_any_sequence_number_within_claim_window_of_the_stream():
+    """Claims within CLAIM_WINDOW (64) of the last accepted sequence number, behind or ahead, are
+    remembered: a forged frame for the 64th behind collides with the genuine one, for the 65th it is not
+    looked at; a forged claim 64 ahead waits for its genuine frame and collides with it, one 65 ahead is
+    not stored (its genuine frame is then a first claim)."""
+    from services.input_gate import CLAIM_WINDOW as W
+    n = 200
     g, _ = gate(authenticated=True)
-    for k in range(1, CLAIM_WINDOW + 2):
+    for k in range(1, n + 1):
         _signed(g, k, k * P, _d(k))
-    _signed(g, 1, P, _d(1, forged=True), verdict="mac")          # claimed 65 claims ago: forgotten
+    _signed(g, n - W - 1, (n - W - 1) * P, _d(n - W - 1, forged=True), verdict="mac")  # 65 behind: not looked at
     assert "imu.auth.collisions" not in g.counters.snapshot()
-    g, _ = gate(authenticated=True)
-    for k in range(1, CLAIM_WINDOW + 1):
-        _signed(g, k, k * P, _d(k))
-    _signed(g, 1, P, _d(1, forged=True), verdict="mac")          # the oldest of the last 64
+    _signed(g, n - W, (n - W) * P, _d(n - W, forged=True), verdict="mac")              # 64 behind: remembered
     assert g.counters.snapshot()["imu.auth.collisions"] == 1
+    _signed(g, n + W, (n + W) * P, _d(n + W, forged=True), verdict="mac")              # 64 ahead: stored ...
+    _signed(g, n + W + 1, (n + W + 1) * P, _d(n + W + 1, forged=True), verdict="mac")  # 65 ahead: not stored
+    for k in range(n + 1, n + W + 2):
+        _signed(g, k, k * P, _d(k))
+    assert g.counters.snapshot()["imu.auth.collisions"] == 2  # ... and collides with its genuine frame
 
 
 def test_the_forgery_alarm_holds_auth_alarm_hold_ns_from_the_collision_and_is_said_once_a_raising(caplog):
