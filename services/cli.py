@@ -40,6 +40,17 @@ from services import command_common, commands
 LOG_FORMAT = "%(name)s %(levelname)s: %(message)s"
 
 
+def enable_crash_reports() -> None:
+    """faulthandler on in every ``qhil`` process: a crash in native code (SIGSEGV, SIGFPE, SIGABRT, SIGBUS,
+    SIGILL) prints every thread's Python stack to stderr before the process dies, and SIGUSR2 prints them
+    without stopping it (``qhil run`` asks that of a service that does not stop when told, before it kills it)."""
+    import faulthandler
+    import signal
+    faulthandler.enable(all_threads=True)
+    if hasattr(signal, "SIGUSR2"):
+        faulthandler.register(signal.SIGUSR2, all_threads=True)
+
+
 def configure_logging(level: int = logging.WARNING) -> None:
     """The command line's logging: stderr, :data:`LOG_FORMAT`, warnings and above (once per process)."""
     logging.basicConfig(level=level, format=LOG_FORMAT, stream=sys.stderr)
@@ -66,6 +77,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    enable_crash_reports()
     configure_logging()
     parser = build_parser(core_cli.command_of(argv))
     try:

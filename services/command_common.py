@@ -212,7 +212,9 @@ def _flight(make, scn, duration_s):
     The handler writes the line and leaves with ``os._exit(0)`` there and then, raising nothing: an exception
     raised by a signal can land inside a numba compilation (a clean checkout has no kernel cache), and
     unwinding or tearing down its half-built LLVM objects crashed the process in clean-clone test runs
-    (SIGSEGV, exit -11), with the exit through ``SystemExit`` and with ``os._exit`` after it alike.
+    (SIGSEGV, exit -11), with the exit through ``SystemExit`` and with ``os._exit`` after it alike.  So the
+    truth's compiled functions are compiled (or loaded) first with the signals held
+    (:func:`services.common.signals_held`, :func:`hil.warm.warm_truth`), and the handler acts after them.
     Nothing is open to close at this point."""
     import signal
 
@@ -225,6 +227,10 @@ def _flight(make, scn, duration_s):
     except ValueError:  # not the main thread: leave the handlers alone
         old = []
     try:
+        from hil.warm import warm_truth
+        from services.common import signals_held
+        with signals_held():  # the truth's compiled functions built whole (hil.warm), then the signal
+            warm_truth()
         return make(scn, duration_s)
     finally:
         for sig, handler in old:

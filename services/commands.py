@@ -251,6 +251,13 @@ def _cmd_run(args) -> int:
         fault_args += ["--faults", args.faults] if args.faults else []
         fault_args += [f"--fault=imu_drop_every={args.imu_drop_every}"] if args.imu_drop_every else []
         fault_args += [f"--fault=imu_corrupt_every={args.imu_corrupt_every}"] if args.imu_corrupt_every else []
+        from hil.warm import warm
+        from services.common import signals_held
+        with signals_held():  # compiled here, whole, before any service can be signalled: they load the cache
+            warm()
+        if stop.is_set():
+            print("qhil run: stopped before the services started", file=sys.stderr)
+            return 0
         close_view = None
         if foxglove is not None:  # in this process, a client of the run's router like the services
             from services.foxglove_view import start_beside

@@ -34,6 +34,7 @@ sessions and files are closed by their context managers; exit code 0.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -139,6 +140,27 @@ def install_signal_handlers(stop: threading.Event) -> None:
         threading.Thread(target=stop.set, name="qhil-stop", daemon=True).start()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, handler)
+
+
+@contextlib.contextmanager
+def signals_held(signals=(signal.SIGINT, signal.SIGTERM)):
+    """Hold ``signals`` while the block runs: one that arrives meanwhile is recorded, and raised again when the
+    block ends, to the handler in force before it (each kind once).  For work that must not be cut half-way
+    by a handler that raises or exits, a first numba compilation above all (:mod:`hil.warm`).  Outside the
+    main thread (where handlers cannot be set) it holds nothing."""
+    pending: list[int] = []
+    try:
+        old = [(s, signal.signal(s, lambda signum, frame: pending.append(signum))) for s in signals]
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        for s, handler in old:
+            signal.signal(s, handler)
+        for s in dict.fromkeys(pending):
+            signal.raise_signal(s)
 
 
 def publish_json(session, key: str, doc: dict) -> None:

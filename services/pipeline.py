@@ -47,6 +47,8 @@ SERVICE_STOP_S = 60.0
 """Process run: wall seconds the services are given to stop cleanly after the run's SIGINT to them
 (their outputs written, their sessions closed: seconds, more on a loaded machine) before those still
 running are killed and the run fails."""
+STACK_DUMP_S = 1.0
+"""Process run: wall seconds a stuck service is given to print its threads' stacks (SIGUSR2) before it is killed."""
 
 
 @dataclasses.dataclass
@@ -332,12 +334,20 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
 
 
 def _kill_stuck(procs, names, waited_s: float) -> None:
-    """Kill the processes still running ``waited_s`` after their SIGINT, one line each on stderr."""
-    for p, name in zip(procs, names):
-        if p.poll() is None:
-            print(f"qhil run: qhil {name} did not stop within {waited_s:g} s of SIGINT; killed", file=sys.stderr)
-            p.kill()
-            p.wait()
+    """Kill the processes still running ``waited_s`` after their SIGINT, one line each on stderr; each is first
+    sent SIGUSR2, on which its faulthandler (:func:`services.cli.enable_crash_reports`) prints every thread's
+    stack to the stderr it shares with this one: where it hung."""
+    stuck = [(p, name) for p, name in zip(procs, names) if p.poll() is None]
+    for p, _ in stuck:
+        if hasattr(signal, "SIGUSR2"):
+            p.send_signal(signal.SIGUSR2)
+    if stuck:
+        time.sleep(STACK_DUMP_S)
+    for p, name in stuck:
+        print(f"qhil run: qhil {name} did not stop within {waited_s:g} s of SIGINT (its threads' stacks above); "
+              "killed", file=sys.stderr)
+        p.kill()
+        p.wait()
 
 
 def save_navigator_run(nav, path: Path) -> None:

@@ -1,7 +1,25 @@
-"""Shared fixtures: the Brighton-Edinburgh flight's truth is computed once per test session."""
+"""Shared fixtures: the Brighton-Edinburgh flight's truth is computed once per test session.
+
+Every subprocess a test starts inherits ``PYTHONFAULTHANDLER=1`` (a crash in native code leaves its
+Python stack on stderr), and the guest tests (marker ``vm``) get the guest boot's limit as their timeout.
+"""
+import os
+
 import pytest
 
 from hil import montecarlo, scenario
+
+
+os.environ.setdefault("PYTHONFAULTHANDLER", "1")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The guest tests share one boot (``guest_checks``) of up to GUEST_TIMEOUT_S: their timeout is that
+    plus ten minutes for staging and the host-side comparisons, unless a test names its own."""
+    from vm_harness import GUEST_TIMEOUT_S
+    for item in items:
+        if item.get_closest_marker("vm") is not None and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(GUEST_TIMEOUT_S + 600))
 
 
 @pytest.fixture(scope="session")
