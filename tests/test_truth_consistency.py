@@ -154,22 +154,29 @@ def _perfect_error(scn, rate_hz: float, duration_s: float, mechanisation: str):
     return float(err[-1]), float(vel.max())
 
 
+TURNING = [p for p in SHIPPED if any(m.kind == "turn" for m in scenario.load(str(p)).route.manoeuvres)]
+
+
+@pytest.mark.parametrize("path", TURNING, ids=[p.stem for p in TURNING])
 @pytest.mark.parametrize("mechanisation", ["quaternion", "euler"])
-def test_true_increments_navigated_perfectly_stay_on_the_truth_through_every_manoeuvre(mechanisation):
-    # The manoeuvres scenario's first 600 s: a 90 deg turn, a 1500 m climb and a 135 deg turn, navigated
-    # free-inertial (no altimeter: its vertical loop lags a climb by ~0.03 m/s whatever the step, and
-    # Coriolis carries that into the horizontal channel, an error that is the loop's, not the scheme's).
-    scn = scenario.load("manoeuvres")
-    e1, v1 = _perfect_error(scn, 200.0, 600.0, mechanisation)
-    e2, v2 = _perfect_error(scn, 400.0, 600.0, mechanisation)
-    # First order: halving the step halves the error, to within the O(dt^2) remainder ...
-    assert e2 == pytest.approx(e1 / 2, rel=0.02)
-    assert v2 == pytest.approx(v1 / 2, rel=0.02)
+def test_true_increments_navigated_perfectly_stay_on_the_truth_through_every_manoeuvre(path, mechanisation):
+    # Each shipped scenario with turns, through its manoeuvres (at most 600 s: the manoeuvres scenario's
+    # 90 deg turn, 1500 m climb and 135 deg turn), navigated free-inertial (no altimeter: its vertical loop
+    # lags a climb by ~0.03 m/s whatever the step, and Coriolis carries that into the horizontal channel,
+    # an error that is the loop's, not the scheme's).
+    scn = scenario.load(str(path))
+    dur = min(scn.duration_s or 1e9, max(m.start_s + m.duration_s for m in scn.route.manoeuvres) + 120.0, 600.0)
+    e1, v1 = _perfect_error(scn, 200.0, dur, mechanisation)
+    e2, v2 = _perfect_error(scn, 400.0, dur, mechanisation)
+    # First order: halving the step halves the error, to within the O(dt^2) remainder (and 0.1 mm and
+    # 1 um/s of rounding, which is what is left where the scheme's error is itself under a millimetre) ...
+    assert e2 == pytest.approx(e1 / 2, rel=0.02, abs=1e-4)
+    assert v2 == pytest.approx(v1 / 2, rel=0.02, abs=1e-6)
     # ... so what is left at dt -> 0 (Richardson) is under 1 % of the error at 200 Hz: nothing of a truth
     # whose increments and positions disagree (a turn the positions did not fly is 48 km after 10 minutes,
     # whatever the step).
     assert abs(2 * e2 - e1) < 0.01 * e1 + 1e-3
-    # The scheme's own size at 200 Hz (measured 0.050 m for the quaternion and 25.6 m for the Euler-angle
-    # mechanisation of the paper's eqs. 5-11, whose attitude update takes each step's body rate at the
-    # step's start attitude): an order of magnitude of room for either, and none for a lost turn.
+    # The scheme's own size at 200 Hz (measured on the manoeuvres scenario: 0.050 m for the quaternion and
+    # 25.6 m for the Euler-angle mechanisation of the paper's eqs. 5-11, whose attitude update takes each
+    # step's body rate at the step's start attitude): an order of magnitude of room, and none for a lost turn.
     assert e1 < (0.5 if mechanisation == "quaternion" else 250.0)
