@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from procs import kill_group, popen
+
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "recordings" / "nominal.mcap"
 ROUTE = ("[route]\nstart_lat_deg = 50.8374669\nstart_lon_deg = -0.1412091\n"
@@ -377,10 +379,10 @@ def test_replay_check_names_the_damaged_chunk_in_its_report(damaged):
 def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its_flight(tmp_path, sig):
     """A 100000 s flight (allowed: under the time tag's 78 h) takes minutes to compute before the services start;
     a signal then ends the command at once, cleanly (exit 0, as the README promises) with one line."""
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "--duration", "100000", "--out", "out"],
-                         cwd=tmp_path, stderr=subprocess.PIPE, text=True,
-                         # a crash in native code is shown with its Python stack (seen once: SIGSEGV on SIGINT)
-                         env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"})
+    p = popen([sys.executable, "-m", "services.cli", "run", "--duration", "100000", "--out", "out"],
+              cwd=tmp_path, stderr=subprocess.PIPE, text=True,
+              # a crash in native code is shown with its Python stack (seen once: SIGSEGV on SIGINT)
+              env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"})
     try:
         # qhil run makes its --out directory after its imports and checks, just before it computes the flight
         # (services/commands.py _cmd_run): waited for, not a fixed sleep, so a busy machine still signals it there
@@ -400,6 +402,4 @@ def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its
         assert p.returncode == 0 and err.strip().splitlines() == [
             "qhil: stopped while computing the flight; nothing was started"], (p.returncode, err[-3000:])
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        kill_group(p)  # stopped or not (a failed check): it and anything it started, waited for (30 s at most)

@@ -42,6 +42,7 @@ from google.protobuf import descriptor_pb2
 from hil import earth, scenario
 from protocols import mcap_schemas as ms, zenoh_messages as zm
 import services.derived  # noqa: F401  (registers the qhil.NavBias schema beside the recordings' others)
+from procs import kill_collect, kill_group, popen
 from test_loopback_only import beyond_loopback, inet_sockets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -189,13 +190,17 @@ def flight():
 
 
 def _stop(proc: subprocess.Popen, timeout_s: float = 30) -> tuple[str, str]:
+    """SIGINT (a clean stop) to ``proc`` and its (stdout, stderr) once it has exited; past ``timeout_s`` its
+    process group is killed (the test then fails on its exit code, with what it wrote).  Either way whatever
+    it started and left behind (the services of ``qhil run --can``) is killed with its group."""
     if proc.poll() is None:
         proc.send_signal(2)  # SIGINT: a clean stop
     try:
-        return proc.communicate(timeout=timeout_s)
+        out = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.communicate()
+        return kill_collect(proc)
+    kill_group(proc)
+    return out
 
 
 IMU_TOPIC = "/imu/virtual"  # the embedded run's bus, named as its recording names it
@@ -208,9 +213,9 @@ def embedded_run(tmp_path_factory):
     from the live view (subscribed before the data flows), the process's exit and stderr, and its recording."""
     tmp = tmp_path_factory.mktemp("fgrun")
     port, rec = free_port(), tmp / "run.mcap"
-    proc = subprocess.Popen(QHIL + ["run", "--foxglove", f"127.0.0.1:{port}", "--duration", "60", "--speed", "8",
-                                    "--mavlink", "", "--out", str(tmp / "run"), "--record", str(rec)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = popen(QHIL + ["run", "--foxglove", f"127.0.0.1:{port}", "--duration", "60", "--speed", "8",
+                         "--mavlink", "", "--out", str(tmp / "run"), "--record", str(rec)],
+                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = FoxgloveClient(port)
     seen = {}
 
@@ -399,10 +404,10 @@ def test_qhil_run_can_foxglove_serves_the_process_mode_bus(tmp_path):
     client of that router.  python-can's ``virtual`` bus is per process, so the navigator gets no IMU here
     and sends no position: the check is the emulators' streams and the run's start reaching Foxglove."""
     port, zport = free_port(), free_port()
-    proc = subprocess.Popen(QHIL + ["run", "--can", f"virtual:fg-{port}", "--zenoh", f"tcp/127.0.0.1:{zport}",
-                                    "--foxglove", f"127.0.0.1:{port}", "--duration", "600", "--speed", "5",
-                                    "--mavlink", "", "--out", str(tmp_path / "run")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = popen(QHIL + ["run", "--can", f"virtual:fg-{port}", "--zenoh", f"tcp/127.0.0.1:{zport}",
+                         "--foxglove", f"127.0.0.1:{port}", "--duration", "600", "--speed", "5",
+                         "--mavlink", "", "--out", str(tmp_path / "run")],
+                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = FoxgloveClient(port)
 
     async def session():
@@ -468,9 +473,9 @@ def test_qhil_view_reads_the_imu_from_the_can_bus_it_is_given():
     """``qhil view --can virtual:NAME`` advertises ``/imu/NAME`` (``qhil.ImuSample``) and ``/nav/bias`` from its
     start, on loopback; SIGINT ends it with 0."""
     zport, wport = free_port(), free_port()
-    proc = subprocess.Popen(QHIL + ["view", "--zenoh", f"tcp/127.0.0.1:{zport}", "--zenoh-listen",
-                                    "--can", "virtual:fgview", "--foxglove", f"127.0.0.1:{wport}", "--max-wall", "60"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = popen(QHIL + ["view", "--zenoh", f"tcp/127.0.0.1:{zport}", "--zenoh-listen",
+                         "--can", "virtual:fgview", "--foxglove", f"127.0.0.1:{wport}", "--max-wall", "60"],
+                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = FoxgloveClient(wport)
 
     async def session():
@@ -507,11 +512,11 @@ def test_qhil_view_beside_separate_commands(tmp_path, flight):
     procs = {}
     client = FoxgloveClient(wport)
     try:
-        procs["router"] = subprocess.Popen(QHIL + ["router", "--zenoh", ep], cwd=ROOT, stderr=subprocess.PIPE,
-                                           text=True)
+        procs["router"] = popen(QHIL + ["router", "--zenoh", ep], cwd=ROOT, stderr=subprocess.PIPE,
+                                text=True)
         assert "listening" in procs["router"].stderr.readline()
-        procs["view"] = subprocess.Popen(QHIL + ["view", "--zenoh", ep, "--foxglove", f"127.0.0.1:{wport}"],
-                                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs["view"] = popen(QHIL + ["view", "--zenoh", ep, "--foxglove", f"127.0.0.1:{wport}"],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
         async def session():
             await client.connect(time.monotonic() + 60, alive=lambda: procs["view"].poll() is None)
@@ -522,9 +527,9 @@ def test_qhil_view_beside_separate_commands(tmp_path, flight):
             assert ("tcp", "127.0.0.1", wport) in socks and not beyond_loopback(socks), socks
             await client.subscribe(["/nav/location", "/log", "qhil/qhil1/cold_atom/accel", "qhil/qhil1/altimeter"])
             await asyncio.sleep(0.5)  # the subscription reaches the server before the replay starts
-            procs["replay"] = subprocess.Popen(QHIL + ["replay", str(ROOT / "recordings" / "nominal.mcap"), "--zenoh",
-                                                       ep, "--speed", "20"],
-                                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            procs["replay"] = popen(QHIL + ["replay", str(ROOT / "recordings" / "nominal.mcap"), "--zenoh",
+                                            ep, "--speed", "20"],
+                                    cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             await client.pump(lambda: procs["replay"].poll() is not None, 120)
             await client.pump(lambda: False, 1.0)  # what was still in flight
             await client.ws.close()

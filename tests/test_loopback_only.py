@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 
+from procs import kill_group, popen
 from services.commands import add_commands, zenoh_endpoint
 from services.connections import ConfigError, zenoh_config
 from services.zenoh_security import endpoints, is_loopback
@@ -151,6 +152,8 @@ def wait_sockets(proc, want, timeout_s: float = 60.0) -> list:
 
 
 def stop_all(procs) -> None:
+    """SIGINT to each process still running, 30 s for each to exit, then its process group killed (it, had it
+    not exited, and anything it started)."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
@@ -158,25 +161,27 @@ def stop_all(procs) -> None:
         try:
             p.wait(30)
         except subprocess.TimeoutExpired:
-            p.kill()
+            pass
+        finally:
+            kill_group(p)
 
 
 def test_running_services_bind_only_loopback(tmp_path):
     zport, mport, rport = free_port(), free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     z = ["--zenoh", f"tcp/127.0.0.1:{zport}"]
-    run = subprocess.Popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink",
-                                   f"udpout:127.0.0.1:{mport}", "--out", str(tmp_path / "run")],
-                           stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
-    router = subprocess.Popen(QHIL + ["router", *z], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                              text=True, cwd=ROOT)
+    run = popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink",
+                        f"udpout:127.0.0.1:{mport}", "--out", str(tmp_path / "run")],
+                stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
+    router = popen(QHIL + ["router", *z], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                   text=True, cwd=ROOT)
     procs = [run, router]
     try:
         wait_sockets(router, lambda s: ("tcp", "127.0.0.1", zport) in s)
         for argv in (["navigator", "--can", "virtual:x", "--mavlink", f"udpout:127.0.0.1:{mport}"],
                      ["cold-atom"], ["altimeter"], ["imu", "--can", "virtual:x"],
                      ["record", str(tmp_path / "rec.mcap"), "--mavlink", f"udpin:127.0.0.1:{rport}"]):
-            procs.append(subprocess.Popen(QHIL + argv + z, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                          text=True, cwd=ROOT))
+            procs.append(popen(QHIL + argv + z, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                               text=True, cwd=ROOT))
         # each client has its connection to the router; the recorder its MAVLink socket too
         for p in procs[2:]:
             wait_sockets(p, lambda s: any(proto.startswith("tcp") for proto, _, port in s))

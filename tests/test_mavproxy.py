@@ -23,6 +23,7 @@ import pytest
 
 import mavlink_expect
 from ground_station import free_udp_port
+from procs import kill_collect, kill_group, popen
 
 MAVPROXY = shutil.which("mavproxy.py", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
 pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy)")
@@ -72,13 +73,13 @@ def wait_for_tlog(path: Path, kind: str, count: int, timeout_s: float) -> None:
 def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
     port = free_udp_port()
     tlog = tmp_path / "run.tlog"
-    gcs = subprocess.Popen([MAVPROXY, "--master", f"udpin:127.0.0.1:{port}", "--daemon", "--logfile", str(tlog),
-                            "--state-basedir", str(tmp_path), "--default-modules", "",
-                            # the tlog flushed on every packet, so the test can see it complete before stopping
-                            # MAVProxy: its log writer is a daemon thread, and what is queued at SIGTERM is lost
-                            "--cmd", "set flushlogs True"],
-                           cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                           text=True)
+    gcs = popen([MAVPROXY, "--master", f"udpin:127.0.0.1:{port}", "--daemon", "--logfile", str(tlog),
+                 "--state-basedir", str(tmp_path), "--default-modules", "",
+                 # the tlog flushed on every packet, so the test can see it complete before stopping
+                 # MAVProxy: its log writer is a daemon thread, and what is queued at SIGTERM is lost
+                 "--cmd", "set flushlogs True"],
+                cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                text=True)
     try:
         deadline = time.monotonic() + 60
         while not udp_port_taken(port):
@@ -97,8 +98,8 @@ def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
         try:
             gcs_out = gcs.communicate(timeout=20)[0]
         except subprocess.TimeoutExpired:
-            gcs.kill()
-            gcs_out = gcs.communicate()[0]
+            gcs_out = kill_collect(gcs)[0]  # its process group killed, what it wrote read for at most 30 s
+        kill_group(gcs)
     assert tlog.exists() and tlog.stat().st_size > 0, gcs_out
     sol = np.load(out / "run_solutions.npz")
     expected = mavlink_expect.global_position_ints(sol["t_ns"], sol["rows"], home_height(DURATION_S))

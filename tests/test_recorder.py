@@ -16,6 +16,7 @@ from pathlib import Path
 import can
 import pytest
 
+from procs import kill_group, popen
 from protocols import imu_can, mavlink_mapping as mm, mcap_schemas as ms, zenoh_messages as zm
 from services import recording
 from services.common import RunOptions
@@ -137,9 +138,9 @@ def _recorder_token(session, vehicle: str):
 
 def _record(out: Path, endpoint: str, vehicle: str, *args: str) -> subprocess.Popen:
     """A ``qhil record`` process into ``out``, connected to ``endpoint``; its stderr piped, as text."""
-    return subprocess.Popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
-                             "--vehicle", vehicle, *args], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
+                  "--vehicle", vehicle, *args], cwd=ROOT,
+                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
 def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
@@ -167,8 +168,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path) -> None:
             proc.wait(10)
             pub.undeclare()
         finally:
-            if proc.poll() is None:
-                proc.kill()
+            kill_group(proc)  # killed above, or left running by a failed check: waited for (30 s at most)
             watch.undeclare()
     fixed = tmp_path / "fixed.mcap"
     recover(out, fixed)
@@ -221,9 +221,7 @@ def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path, toke
         finally:
             if nav is not None:
                 nav.undeclare()
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            kill_group(proc)  # stopped by itself, or left running by a failed check: waited for (30 s at most)
             watch.undeclare()
     assert recording.read(out).topics().get("qhil/lag1/altimeter") == 1
 

@@ -42,6 +42,7 @@ from mcap.reader import make_reader
 
 from hil import scenario
 from hil.imu_model import GRADES, increment_sigma
+from procs import popen
 from protocols import zenoh_messages as zm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -310,9 +311,9 @@ def test_receipt_log_time_is_the_old_convention_and_goldens_still_read(tmp_path)
 def test_live_view_shows_truth_and_an_error_within_the_navigators_sigma(tmp_path):
     from test_foxglove_view import FoxgloveClient, _stop, free_port, on_route
     port = free_port()
-    proc = subprocess.Popen(QHIL + ["run", "--foxglove", f"127.0.0.1:{port}", "--duration", "30", "--speed", "6",
-                                    "--mavlink", "", "--out", str(tmp_path / "run")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = popen(QHIL + ["run", "--foxglove", f"127.0.0.1:{port}", "--duration", "30", "--speed", "6",
+                         "--mavlink", "", "--out", str(tmp_path / "run")],
+                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = FoxgloveClient(port)
     topics = ["/truth/location", "/nav/error", "/nav/location"]
 

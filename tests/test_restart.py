@@ -37,6 +37,7 @@ from hil.navigator import Navigator, windows_array
 from protocols import imu_can, zenoh_messages as zm
 from protocols.nav_flags import NavFlags
 from bounds import bridging_sigma_m
+from procs import kill_group, popen
 from services import checkpoint as ckpt
 from services.common import JOIN_LATE_S, RunOptions
 from services.navigator import NavigatorService
@@ -253,7 +254,7 @@ def test_checkpoint_writes_killed_midway_always_leave_a_loadable_file(tmp_path):
     rng = np.random.default_rng(7)
     reads = 0
     for trial in range(5):
-        p = subprocess.Popen([sys.executable, str(script), str(path), str(ROOT), str(trial)])
+        p = popen([sys.executable, str(script), str(path), str(ROOT), str(trial)])
         try:
             deadline = time.monotonic() + 60
             while not path.exists() and time.monotonic() < deadline:  # the first write (after imports)
@@ -264,8 +265,8 @@ def test_checkpoint_writes_killed_midway_always_leave_a_loadable_file(tmp_path):
                     _check_file(path)
                     reads += 1
         finally:
-            p.send_signal(signal.SIGKILL)
-            p.wait(10)
+            p.send_signal(signal.SIGKILL)  # the writer killed at a random moment (the test's point)
+            kill_group(p, 10)
         _check_file(path)
     assert reads > 20
 
@@ -438,9 +439,9 @@ CA_SPEED = 4.0
 
 
 def _cold_atom_process(ep: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services.cli", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
-                             "--duration", str(DURATION_S)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=log.open("w"))
+    return popen([sys.executable, "-m", "services.cli", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
+                  "--duration", str(DURATION_S)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                 stderr=log.open("w"))
 
 
 def test_cold_atom_emulator_process_killed_and_restarted_navigator_degrades_then_calibrates_again(scn, flight, tmp_path):
@@ -475,9 +476,7 @@ def test_cold_atom_emulator_process_killed_and_restarted_navigator_degrades_then
         finally:
             stop_emu.set()
             for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
+                kill_group(p)  # exited (killed or done), or left running by a failed check: 30 s at most
             for t in threads:
                 t.join(10)
             emus[1].close()

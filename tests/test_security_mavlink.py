@@ -30,6 +30,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
+from procs import kill_group, popen  # noqa: E402
 from protocols import mavlink_mapping as mm  # noqa: E402
 from services.connections import open_mavlink  # noqa: E402
 
@@ -76,15 +77,19 @@ RX_BUFFER_BYTES = 8 << 20  # 20 s at 5x is ~4,000 packets: a receiver deschedule
 
 def start_receiver(tmp_path: Path, port: int, key_file: Path, name: str):
     out, ready = tmp_path / f"{name}.jsonl", tmp_path / f"{name}.ready"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "mavlink_receiver.py"), "--url",
-                             f"udpin:127.0.0.1:{port}", "--out", str(out), "--ready", str(ready),
-                             "--signing-key", str(key_file),
-                             "--rcvbuf", str(RX_BUFFER_BYTES)], stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
-    while not ready.exists():
-        assert proc.poll() is None, proc.stderr.read()
-        assert time.monotonic() < deadline, "TIMEOUT: the MAVLink receiver did not bind its port within 30 s"
-        time.sleep(0.05)
+    proc = popen([sys.executable, str(ROOT / "tests" / "mavlink_receiver.py"), "--url",
+                  f"udpin:127.0.0.1:{port}", "--out", str(out), "--ready", str(ready),
+                  "--signing-key", str(key_file),
+                  "--rcvbuf", str(RX_BUFFER_BYTES)], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not ready.exists():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "TIMEOUT: the MAVLink receiver did not bind its port within 30 s"
+            time.sleep(0.05)
+    except BaseException:
+        kill_group(proc)  # not handed to the test: nothing else would stop it
+        raise
     return proc, out
 
 
@@ -101,14 +106,16 @@ def drain_receiver(proc) -> None:
 
 
 def stop_receiver(proc) -> None:
-    """Stop a receiver the test gave up on (the test has already failed)."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
+    """Stop a receiver the test gave up on (the test has already failed): SIGINT, 30 s to exit, then its
+    process group killed (also after a receiver that exited by itself)."""
+    try:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
             proc.communicate(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+    except subprocess.TimeoutExpired:
+        pass  # killed just below; the failure that brought the test here is the one reported
+    finally:
+        kill_group(proc)
 
 
 def qhil_run(tmp_path: Path, port: int, key_file: Path) -> int:

@@ -17,6 +17,8 @@ import time
 import numpy as np
 import pytest
 
+from procs import kill_collect, kill_group, popen
+
 QHIL = [sys.executable, "-m", "services.cli"]
 
 
@@ -102,9 +104,9 @@ def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
     mav = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     mav.bind(("127.0.0.1", 0))
     mav.setblocking(False)
-    p = subprocess.Popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink",
-                                 f"udpout:127.0.0.1:{mav.getsockname()[1]}", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = popen(QHIL + ["run", "--speed", "1", "--duration", "600", "--mavlink",
+                      f"udpout:127.0.0.1:{mav.getsockname()[1]}", "--out", str(out)],
+              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_line(p, "embedded pipeline", 120)
         seen = [0]
@@ -120,8 +122,7 @@ def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
         stdout, stderr = _signal_and_wait(p, sig)
     finally:
         mav.close()
-        if p.poll() is None:
-            p.kill()
+        kill_group(p)  # exited on the signal, or left running by a failed check: waited for (30 s at most)
     assert time.monotonic() - t0 < 60  # _signal_and_wait's own limit: it stopped, not timed out
     assert "qhil run:" in stdout and "IMU samples received" in stdout
     sol = np.load(out / "run_solutions.npz")
@@ -132,12 +133,12 @@ def test_qhil_run_embedded_stops_cleanly_mid_run(tmp_path, sig):
 def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig):
     zenoh = f"tcp/127.0.0.1:{free_port()}"
     common = ["--speed", "1", "--duration", "600", "--zenoh", zenoh]
-    nav = subprocess.Popen(QHIL + ["navigator", "--can", f"virtual:nav-{sig}", "--listen", "--out",
-                                   str(tmp_path)] + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    nav = popen(QHIL + ["navigator", "--can", f"virtual:nav-{sig}", "--listen", "--out",
+                        str(tmp_path)] + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     emus, watch = [], None
     try:
         wait_until(lambda: nav.poll() is not None or _listening(zenoh), 120, f"the navigator listening on {zenoh}")
-        emus = [subprocess.Popen(QHIL + cmd + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        emus = [popen(QHIL + cmd + common, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                 for cmd in (["imu", "--can", f"virtual:imu-{sig}"], ["cold-atom"], ["altimeter"])]
         watch = AltimeterWatch(zenoh)
         # the clock has started and the navigator has had altimeter samples: three on the bus (1 Hz of
@@ -160,8 +161,7 @@ def test_navigator_process_stops_cleanly_with_emulators_connected(tmp_path, sig)
         if watch is not None:
             watch.close()
         for p in [nav] + emus:
-            if p.poll() is None:
-                p.kill()
+            kill_group(p)  # exited on the signal, or left running by a failed check: waited for (30 s at most)
 
 
 def _processes_with(token: str) -> list[str]:
@@ -188,9 +188,9 @@ def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
     The CAN channel is python-can ``virtual`` (per process: the navigator gets no IMU data), which is
     enough for the processes, their Zenoh sessions through the router and the shutdown path."""
     zenoh = f"tcp/127.0.0.1:{free_port()}"
-    p = subprocess.Popen(QHIL + ["run", "--can", f"virtual:pm-{sig}", "--speed", "1", "--duration", "600",
-                                 "--mavlink", "", "--zenoh", zenoh, "--out", str(tmp_path / "run")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = popen(QHIL + ["run", "--can", f"virtual:pm-{sig}", "--speed", "1", "--duration", "600",
+                      "--mavlink", "", "--zenoh", zenoh, "--out", str(tmp_path / "run")],
+              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         while len(_processes_with(zenoh)) < 6:  # run, router, navigator, imu, cold-atom, altimeter
@@ -203,14 +203,15 @@ def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
             watch.close()
         assert p.poll() is None
         stdout, stderr = _signal_and_wait(p, sig)
+        assert "exited with code" not in stderr, stderr
+        for name in ("imu-emulator: sent", "cold-atom-emulator: sent", "altimeter-emulator: sent", "navigator:"):
+            assert name in stderr, stderr
+        assert "qhil run:" in stdout
+        assert _processes_with(zenoh) == []
     finally:
-        if p.poll() is None:
-            p.kill()
-    assert "exited with code" not in stderr, stderr
-    for name in ("imu-emulator: sent", "cold-atom-emulator: sent", "altimeter-emulator: sent", "navigator:"):
-        assert name in stderr, stderr
-    assert "qhil run:" in stdout
-    assert _processes_with(zenoh) == []
+        # only now, after the check that the run itself left none behind: its process group (the run had it
+        # not stopped, and any service it left) killed
+        kill_group(p)
 
 
 STORM = """
@@ -238,21 +239,23 @@ def test_a_storm_of_signals_never_deadlocks_the_stop_event(tmp_path):
     that came meanwhile nested handlers until a RecursionError: that handler failed this test in 2 of
     3 runs here, by a hang or by dying of the signal."""
     from pathlib import Path
-    proc = subprocess.Popen([sys.executable, "-c", STORM.format(root=str(Path(__file__).resolve().parents[1]), run_s=4.0)],
-                            stdout=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().strip() == "ready"
-    rng = np.random.default_rng(7)
-    end = time.monotonic() + 3.0
-    sent = 0
-    while time.monotonic() < end:
-        proc.send_signal(signal.SIGINT)
-        sent += 1
-        time.sleep(rng.uniform(0.0, 0.001))
+    proc = popen([sys.executable, "-c", STORM.format(root=str(Path(__file__).resolve().parents[1]), run_s=4.0)],
+                 stdout=subprocess.PIPE, text=True)
     try:
-        out, _ = proc.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
-        pytest.fail(f"the process hung in its stop event after {sent} signals (waited 30 s for its exit)")
+        assert proc.stdout.readline().strip() == "ready"
+        rng = np.random.default_rng(7)
+        end = time.monotonic() + 3.0
+        sent = 0
+        while time.monotonic() < end:
+            proc.send_signal(signal.SIGINT)
+            sent += 1
+            time.sleep(rng.uniform(0.0, 0.001))
+        try:
+            out, _ = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            kill_collect(proc)
+            pytest.fail(f"the process hung in its stop event after {sent} signals (waited 30 s for its exit)")
+    finally:
+        kill_group(proc)
     assert proc.returncode == 0
     assert int(out.strip()) >= 1, "no signal set the event"

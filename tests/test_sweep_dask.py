@@ -16,6 +16,7 @@ import pytest
 
 from hil import montecarlo as mc
 from hil import sweep, sweep_run
+from procs import kill_group, popen
 
 ROOT = Path(__file__).resolve().parents[1]
 DASK = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
@@ -50,7 +51,7 @@ def cluster(tmp_path):
 
     def start(*args):
         log = open(tmp_path / f"dask-{len(procs)}.log", "w")
-        p = subprocess.Popen([DASK, *args], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        p = popen([DASK, *args], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
         procs.append(p)
         return p
 
@@ -67,9 +68,7 @@ def cluster(tmp_path):
         yield address, workers
     finally:
         for p in reversed(procs):
-            if p.poll() is None:
-                p.kill()
-            p.wait(timeout=30)
+            kill_group(p, 30)  # the worker the test killed, and the others: each with its process group
 
 
 def test_a_sweep_on_a_scheduler_equals_the_local_run_also_when_a_worker_is_killed(cluster, tmp_path, monkeypatch):

@@ -249,7 +249,10 @@ def boot(script: Path, rwdir: Path, timeout_s: float, memory: str = "2G", cpus: 
         out, err = p.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         os.killpg(p.pid, signal.SIGKILL)
-        out, err = p.communicate()
+        try:
+            out, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # a pipe still held open by a process outside the group
+            out, err = "", ""
         err += f"\nvm_harness: guest killed after {timeout_s:.0f} s"
     r = subprocess.CompletedProcess(cmd, p.returncode, out, err)
     r.wall_s = time.monotonic() - t0
