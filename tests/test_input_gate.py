@@ -218,10 +218,13 @@ def test_invalid_and_stale_altimeter_samples_are_rejected():
     assert g.altimeter(zm.AltimeterSample(0, 1_000_000_000, 100.0, 1.0, True)) == "accepted"
     assert g.altimeter(zm.AltimeterSample(1, 2_000_000_000, nan, nan, False)) == "invalid"
     assert g.altimeter(zm.AltimeterSample(2, 3_000_000_000, nan, 1.0, True)) == "invalid"
+    # each rule alone: the flag with a finite altitude, and a non-finite altitude flagged valid
+    assert g.altimeter(zm.AltimeterSample(4, 3_100_000_000, 102.0, 1.0, False)) == "invalid"
+    assert g.altimeter(zm.AltimeterSample(5, 3_200_000_000, float("inf"), 1.0, True)) == "invalid"
     sink.t_ns = 5_000_000_000
     assert g.altimeter(zm.AltimeterSample(3, 4_000_000_000, 101.0, 1.0, True)) == "behind"
     assert sink.alt == [(1_000_000_000, 100.0)]
-    assert rejected(g, "altimeter") == {"invalid": 2, "stale": 1}
+    assert rejected(g, "altimeter") == {"invalid": 4, "stale": 1}
 
 
 # -- state round trip -------------------------------------------------------------------
