@@ -59,8 +59,9 @@ hands the verdict with the sample), before rule 1:
 
 - every frame that passed its CRC is a *claim* on its sequence number; two different frames (by
   their digest) claiming one sequence number within :data:`CLAIM_WINDOW` of the last accepted one
-  (behind or ahead of it) are a collision of a genuine and a forged frame: counted ``imu.auth.collisions``, logged, and :meth:`InputGate.auth_alarm`
-  is True for :data:`AUTH_ALARM_HOLD_NS` of data time (the IMU_AUTH_ALARM flag);
+  (behind or ahead of it) are a collision of a genuine and a forged frame: counted
+  ``imu.auth.collisions``, logged, and :meth:`InputGate.auth_alarm` is True for
+  :data:`AUTH_ALARM_HOLD_NS` of data time (the IMU_AUTH_ALARM flag);
 - ``unauthenticated``: no authenticator (FD profile 0, or no classic frame at ``base + 6``);
 - ``mac``: an authenticator that does not verify (forged, or another key);
 - ``stale``: a verified sample whose freshness (its time tag) is not after the last accepted
