@@ -45,10 +45,19 @@ def enable_crash_reports() -> None:
     SIGILL) prints every thread's Python stack to stderr before the process dies, and SIGUSR2 prints them
     without stopping it (``qhil run`` asks that of a service that does not stop when told, before it kills it)."""
     import faulthandler
+    import io
     import signal
-    faulthandler.enable(all_threads=True)
-    if hasattr(signal, "SIGUSR2"):
-        faulthandler.register(signal.SIGUSR2, all_threads=True)
+    # the process's own stderr: sys.stderr may be replaced by an object without a file descriptor
+    # (main() called from Python with its output captured), which faulthandler cannot write to
+    for stream in (sys.stderr, sys.__stderr__):
+        try:
+            stream.fileno()
+        except (AttributeError, ValueError, io.UnsupportedOperation):
+            continue
+        faulthandler.enable(stream, all_threads=True)
+        if hasattr(signal, "SIGUSR2"):
+            faulthandler.register(signal.SIGUSR2, stream, all_threads=True)
+        return
 
 
 def configure_logging(level: int = logging.WARNING) -> None:
