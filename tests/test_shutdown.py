@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from procs import kill_collect, kill_group, popen
+from procs import describe, kill_collect, kill_group, popen
 
 QHIL = [sys.executable, "-m", "services.cli"]
 
@@ -91,9 +91,19 @@ def mavlink_position_count(sock: socket.socket) -> int:
 
 
 def _signal_and_wait(p: subprocess.Popen, sig) -> tuple[str, str]:
-    """Send ``sig`` to ``p``; its (stdout, stderr) once it has exited, with exit code 0."""
+    """Send ``sig`` to ``p``; its (stdout, stderr) once it has exited, with exit code 0.
+
+    Waited on for longer than ``qhil run`` gives its services to stop (SERVICE_STOP_S, then the stuck one's
+    stacks on SIGUSR2 and a kill): a service that hangs in its shutdown then fails the test with its threads'
+    stacks in the message, not with a bare timeout (seen once in a clean-clone CI: the process-mode navigator
+    had not exited 60 s after the run's SIGINT, cause not yet found)."""
+    from services.pipeline import SERVICE_STOP_S, STACK_DUMP_S
     p.send_signal(sig)
-    stdout, stderr = p.communicate(timeout=60)
+    try:
+        stdout, stderr = p.communicate(timeout=SERVICE_STOP_S + STACK_DUMP_S + 30)
+    except subprocess.TimeoutExpired as exc:
+        raise AssertionError(f"{describe(p)!r} had not exited {exc.timeout:g} s after {sig!r}:\n"
+                             f"{(exc.stderr or b'')[-6000:]!r}") from None
     assert p.returncode == 0, stderr
     return stdout, stderr
 
