@@ -47,6 +47,11 @@ SERVICE_STOP_S = 60.0
 """Process run: wall seconds the services are given to stop cleanly after the run's SIGINT to them
 (their outputs written, their sessions closed: seconds, more on a loaded machine) before those still
 running are killed and the run fails."""
+SIGINT_REPEAT_S = 5.0
+"""Process run: while services are still running after the run's SIGINT, it is sent to them again this often
+(wall seconds).  Their handlers (:func:`services.common.install_signal_handlers`) only set a stop event, so a
+second one changes nothing; but one was seen lost: a navigator whose handler never ran, its main loop still
+polling 60 s later (clean-clone CI, cause not found)."""
 STACK_DUMP_S = 1.0
 """Process run: wall seconds a stuck service is given to print its threads' stacks (SIGUSR2) before it is killed."""
 
@@ -304,12 +309,17 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         while any(p.poll() is None for p in services[:n_main]):
             failed = any(p.poll() for p in services)  # a service that failed (exit != 0) ends the run
             if ((stop is not None and stop.is_set()) or failed) and signalled is None:  # once: each stops cleanly
-                signalled = time.monotonic()
+                signalled = resent = time.monotonic()
                 for p in services:
                     if p.poll() is None:
                         p.send_signal(signal.SIGINT)
             elif signalled is not None and time.monotonic() - signalled > SERVICE_STOP_S:
                 _kill_stuck(services[:n_main], names, SERVICE_STOP_S)
+            elif signalled is not None and time.monotonic() - resent > SIGINT_REPEAT_S:
+                resent = time.monotonic()  # a lost SIGINT is sent again (the services' handlers take it twice)
+                for p in services:
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGINT)
             time.sleep(POLL_S)
         for p in services[n_main:]:  # the recorder stops by itself once every emulator is done
             try:

@@ -194,7 +194,7 @@ def _processes_with(token: str) -> list[str]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
     """``qhil run --can`` starts a router and four service processes; one signal to it stops them all,
-    each with exit code 0 (a second signal to a child would kill it mid-cleanup), and leaves none behind.
+    each with exit code 0 (the run repeats its SIGINT every SIGINT_REPEAT_S to those still running: their handlers take it twice), and leaves none behind.
     The CAN channel is python-can ``virtual`` (per process: the navigator gets no IMU data), which is
     enough for the processes, their Zenoh sessions through the router and the shutdown path."""
     zenoh = f"tcp/127.0.0.1:{free_port()}"
