@@ -34,6 +34,11 @@ import argparse
 import logging
 import sys
 
+from services import early_stop
+
+if __name__ == "__main__":  # python -m services.cli (how qhil run starts its services): before the imports below
+    early_stop.stop_quietly_until_ready(early_stop.command_of(sys.argv[1:]))
+
 from hil import cli as core_cli
 from services import command_common, commands
 
@@ -87,6 +92,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     enable_crash_reports()
+    early_stop.stop_quietly_until_ready(early_stop.command_of(argv))
     configure_logging()
     parser = build_parser(core_cli.command_of(argv))
     try:

@@ -234,7 +234,7 @@ def _cmd_run(args) -> int:
             results = pipeline.run_fleet(scn, options, members, args.mavlink, args.framing, args.rate, args.record,
                                          stop, flight, faults, signing_key=key, overwrite=args.overwrite,
                                          mavlink_out=_mavlink_out(args), can_auth_key=can_key, log_time=args.log_time)
-            print(pipeline.fleet_summary(flight, members, results, out))
+            print(pipeline.fleet_summary(flight, members, results, out, not args.no_plot))
             if args.record:
                 print(f"  recorded every bus to {args.record} (replay one vehicle: qhil replay {args.record} "
                       f"--vehicle {members[-1].vehicle})")
@@ -276,14 +276,18 @@ def _cmd_run(args) -> int:
         if rc != 0:
             print(f"qhil run: a service exited with code {rc}", file=sys.stderr)
             return rc
+        saved = [out / "navigator.npz"] if len(members) == 1 else [out / m.vehicle / "navigator.npz" for m in members]
+        if stop.is_set() and not all(f.exists() for f in saved):  # stopped while a navigator was starting
+            print("qhil run: stopped before every navigator had started; no solutions to summarise", file=sys.stderr)
+            return 0
         if len(members) > 1:
-            results = [pipeline.load_navigator_run(out / m.vehicle / "navigator.npz", scn, args.rate) for m in members]
-            print(pipeline.fleet_summary(flight, members, results, out))
+            results = [pipeline.load_navigator_run(f, scn, args.rate) for f in saved]
+            print(pipeline.fleet_summary(flight, members, results, out, not args.no_plot))
             if args.record:
                 print(f"  recorded every bus to {args.record}")
             return 0
-        result = pipeline.load_navigator_run(out / "navigator.npz", scn, args.rate)
-    print(pipeline.summary(flight, result, out))
+        result = pipeline.load_navigator_run(saved[0], scn, args.rate)
+    print(pipeline.summary(flight, result, out, not args.no_plot))
     if args.record:
         print(f"  recorded every bus to {args.record}")
     return 0
@@ -371,6 +375,8 @@ def _add_run(r: argparse.ArgumentParser) -> None:
                    help="flip one payload bit of every Mth IMU sample (a CRC failure; the fault imu_corrupt_every; "
                         "default 0 = off)")
     r.add_argument("--out", default="out/run", help="directory for the plot and solutions (default out/run)")
+    r.add_argument("--no-plot", action="store_true",
+                   help="write the solutions and print the summary, but no plot (matplotlib is not imported)")
     _checkpoint_options(r)
     _fault_options(r)
     _foxglove_options(r, optional=True)

@@ -268,6 +268,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         common = ["--vehicle", m.vehicle, "--seed", str(m.seed)] + shared
         nav_out = out_dir if len(members) == 1 else out_dir / m.vehicle
         nav_out.mkdir(parents=True, exist_ok=True)
+        (nav_out / "navigator.npz").unlink(missing_ok=True)  # an earlier run's: never summarised as this run's
         imu_id = ["--base-id", str(m.base_id)]
         nav_cmd = (exe + ["navigator", "--can", can, "--rate", str(rate_hz), "--out", str(nav_out)] + common
                    + can_auth + imu_id + ["--system-id", str(m.system_id)])
@@ -303,8 +304,12 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                 return procs[0].wait() or 1
             threading.Thread(target=_forward, args=(procs[0].stderr,), daemon=True).start()  # never let it block
         for c in cmds:
+            if stop is not None and stop.is_set():  # stopped while they were being started: start no more
+                break
             services.append(subprocess.Popen(c))
             procs.append(services[-1])
+        n_main = min(n_main, len(services))
+        names = names[:len(services)]
         signalled = None  # the monotonic time of the SIGINT to the services
         while any(p.poll() is None for p in services[:n_main]):
             failed = any(p.poll() for p in services)  # a service that failed (exit != 0) ends the run
@@ -317,8 +322,10 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
                 _kill_stuck(services[:n_main], names, SERVICE_STOP_S)
             elif signalled is not None and time.monotonic() - resent > SIGINT_REPEAT_S:
                 resent = time.monotonic()  # a lost SIGINT is sent again (the services' handlers take it twice)
-                for p in services:
+                for p, name in zip(services, names):
                     if p.poll() is None:
+                        print(f"qhil run: qhil {name} still running {resent - signalled:.0f} s after SIGINT; "
+                              "sent again", file=sys.stderr)
                         p.send_signal(signal.SIGINT)
             time.sleep(POLL_S)
         for p in services[n_main:]:  # the recorder stops by itself once every emulator is done
@@ -327,11 +334,16 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
             except subprocess.TimeoutExpired:
                 p.send_signal(signal.SIGINT)
                 p.wait(RECORDER_WAIT_S)
+        stopped = stop is not None and stop.is_set()
         for p, name in zip(services, names):
-            if p.returncode:
+            if p.returncode and not (stopped and p.returncode == -signal.SIGINT):
                 print(f"qhil run: qhil {name} exited with code {p.returncode}", file=sys.stderr)
-        codes = [p.returncode for p in services[:n_main]]
-        return max(codes) if min(codes) >= 0 else 1  # a service killed by a signal fails the run
+        # a service killed by a signal fails the run; but one that the run's own SIGINT ended before Python had
+        # set its handlers (in its first milliseconds: the run was stopped as it started them) merely stopped
+        codes = [0 if stopped and p.returncode == -signal.SIGINT else p.returncode for p in services[:n_main]]
+        if not codes:
+            return 0
+        return max(codes) if min(codes) >= 0 else 1
     finally:
         for p in reversed(procs):  # the router last: the others close their sessions first
             if p.poll() is None:
@@ -394,8 +406,10 @@ def horizontal_errors(flight: Flight, sol: Solutions) -> np.ndarray:
     return earth.horizontal_error(sol.lat, sol.lon, sol.h, truth["lat"], truth["lon"])
 
 
-def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
-    """The result a person reads, and a plot of both errors against time in ``out_dir``."""
+def summary(flight: Flight, result: RunResult, out_dir: Path, plot: bool = True) -> str:
+    """The result a person reads; the solutions (``run_solutions.npz``) and, with ``plot``, a plot of both errors
+    against time (``run_error.png``) in ``out_dir``.  Without ``plot`` matplotlib is not imported (seconds of a
+    run's end on a slow machine: 16 s in the QEMU guest of ``tests/vm_harness.py``)."""
     if not len(result.calibrated.t_ns):
         c = result.counters
         return (f"qhil run: stopped before the first solution (IMU samples received {c.get('imu.received', 0)}); "
@@ -415,34 +429,52 @@ def summary(flight: Flight, result: RunResult, out_dir: Path) -> str:
              f"  horizontal error at {t[-1] / 60:.1f} min:  uncalibrated {e_unc[-1]:8.1f} m   "
              f"calibrated online {e_cal[-1]:8.1f} m"]
     out_dir.mkdir(parents=True, exist_ok=True)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(result.uncalibrated.t_ns / 60e9, e_unc, "b-", label="uncalibrated (same IMU stream)")
-    ax.plot(t / 60, e_cal, "r-", label="calibrated online with the cold-atom sensor")
-    ax.set_xlabel("time (min)")
-    ax.set_ylabel("horizontal error (m)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
     # each file whole or not at all (temp file, then rename): a run stopped here leaves no half-written output
     from services.checkpoint import write_atomic
-    png, npz = io.BytesIO(), io.BytesIO()
-    fig.savefig(png, format="png", dpi=110)
-    plt.close(fig)
+    npz = io.BytesIO()
     np.savez(npz, t_ns=result.calibrated.t_ns, rows=result.calibrated.rows,
              unc_t_ns=result.uncalibrated.t_ns, unc_rows=result.uncalibrated.rows)
-    write_atomic(out_dir / "run_error.png", png.getvalue())
     write_atomic(out_dir / "run_solutions.npz", npz.getvalue())
+    if not plot:
+        lines.append(f"  wrote {out_dir / 'run_solutions.npz'}")
+        return "\n".join(lines)
+    fig, ax = _figure()
+    ax.plot(result.uncalibrated.t_ns / 60e9, e_unc, "b-", label="uncalibrated (same IMU stream)")
+    ax.plot(t / 60, e_cal, "r-", label="calibrated online with the cold-atom sensor")
+    _save_figure(fig, ax, "horizontal error (m)", out_dir / "run_error.png")
     lines.append(f"  wrote {out_dir / 'run_error.png'} and {out_dir / 'run_solutions.npz'}")
     return "\n".join(lines)
 
 
-def fleet_summary(flight: Flight, members: list, results: list[RunResult], out_dir: Path) -> str:
+def _figure():
+    """A new figure and axes for an error plot (matplotlib, headless)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt.subplots(figsize=(7, 4))
+
+
+def _save_figure(fig, ax, ylabel: str, path: Path) -> None:
+    """Label ``ax`` (time in minutes against ``ylabel``), write ``fig`` to ``path`` as PNG (whole or not at all),
+    close it."""
+    import matplotlib.pyplot as plt
+    from services.checkpoint import write_atomic
+    ax.set_xlabel("time (min)")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
+    plt.close(fig)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, png.getvalue())
+
+
+def fleet_summary(flight: Flight, members: list, results: list[RunResult], out_dir: Path, plot: bool = True) -> str:
     """A fleet's result (:func:`run_fleet`): a line a vehicle (its identities, its navigator's inputs, the
-    other vehicles' frames and samples it ignored, its error uncalibrated and calibrated at the end) and
-    one plot of every vehicle's calibrated error (``fleet_error.png``) in ``out_dir``."""
+    other vehicles' frames and samples it ignored, its error uncalibrated and calibrated at the end) and,
+    with ``plot``, one plot of every vehicle's calibrated error (``fleet_error.png``) in ``out_dir``."""
     from services.gate_io import OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX
     t_end = max((r.calibrated.t_ns[-1] * 1e-9 for r in results if len(r.calibrated.t_ns)), default=0.0)
     wall = results[0].wall_s
@@ -450,10 +482,7 @@ def fleet_summary(flight: Flight, members: list, results: list[RunResult], out_d
     lines = [f"qhil run: {len(members)} vehicles, {t_end:.0f} s of flight{pace}",
              "  vehicle   base  sysid  IMU recv  rej  lost  other CAN  other Zenoh  "
              "uncalibrated (m)  calibrated (m)"]
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = _figure() if plot else (None, None)
     for m, r in zip(members, results):
         c = r.counters
         other_can = sum(n for k, n in c.items() if k.startswith(OTHER_CAN_PREFIX))
@@ -461,22 +490,14 @@ def fleet_summary(flight: Flight, members: list, results: list[RunResult], out_d
         if len(r.calibrated.t_ns):
             e_cal, e_unc = horizontal_errors(flight, r.calibrated), horizontal_errors(flight, r.uncalibrated)
             errs = f"{e_unc[-1]:16.1f}  {e_cal[-1]:14.1f}"
-            ax.plot(r.calibrated.t_ns / 60e9, e_cal, label=f"{m.vehicle} (seed {m.seed})")
+            if plot:
+                ax.plot(r.calibrated.t_ns / 60e9, e_cal, label=f"{m.vehicle} (seed {m.seed})")
         else:
             errs = f"{'-':>16}  {'-':>14}"
         lines.append(f"  {m.vehicle:<8} 0x{m.base_id:03X}  {m.system_id:5d}  {c.get('imu.received', 0):8d} "
                      f"{c.get('imu.rejected', 0):4d} {c.get('imu.lost', 0):5d} {other_can:10d} {other_z:12d}  {errs}")
-    ax.set_xlabel("time (min)")
-    ax.set_ylabel("horizontal error, calibrated online (m)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    from services.checkpoint import write_atomic
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=110)
-    plt.close(fig)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(out_dir / "fleet_error.png", png.getvalue())
-    lines.append(f"  wrote {out_dir / 'fleet_error.png'}")
+    if plot:
+        _save_figure(fig, ax, "horizontal error, calibrated online (m)", out_dir / "fleet_error.png")
+        lines.append(f"  wrote {out_dir / 'fleet_error.png'}")
     return "\n".join(lines)
 

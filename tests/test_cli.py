@@ -168,3 +168,17 @@ def test_a_speed_that_cannot_be_run_fails_with_one_line(argv, line):
     p = subprocess.run(QHIL + ["run", "--duration", "1"] + argv, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2
     assert p.stderr.strip().splitlines()[-1] == line
+
+
+def test_run_without_plot_writes_the_solutions_and_never_imports_matplotlib(tmp_path):
+    """``qhil run --no-plot``: the summary and ``run_solutions.npz`` as with a plot, no ``run_error.png``, and
+    matplotlib never imported (what the option is for: seconds of a run's end on a slow machine)."""
+    out = tmp_path / "run"
+    code = ("import sys; from services import cli\n"
+            f"rc = cli.main(['run', '--duration', '5', '--mavlink', '', '--no-plot', '--out', {str(out)!r}])\n"
+            "print('matplotlib' in sys.modules, rc)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "False 0", r.stdout[-500:]
+    assert "horizontal error at 0.1 min" in r.stdout
+    assert (out / "run_solutions.npz").is_file() and not (out / "run_error.png").exists()

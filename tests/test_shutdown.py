@@ -269,3 +269,52 @@ def test_a_storm_of_signals_never_deadlocks_the_stop_event(tmp_path):
         kill_group(proc)
     assert proc.returncode == 0
     assert int(out.strip()) >= 1, "no signal set the event"
+
+
+EARLY = """
+import os, signal, sys, time
+sys.path.insert(0, {root!r})
+from services import early_stop
+early_stop.stop_quietly_until_ready({command!r})
+os.kill(os.getpid(), signal.{sig})
+time.sleep(10)
+print("not stopped", flush=True)
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("command", ["navigator", "replay"])
+def test_a_service_signalled_before_it_is_ready_stops_quietly(command, sig):
+    """A service command signalled before its own handlers exist (while it imports) exits 0 at once with one
+    line and no traceback; a command that ``qhil run`` does not start keeps Python's behaviour (SIGINT:
+    KeyboardInterrupt, which exits with -SIGINT; SIGTERM: killed by it)."""
+    from pathlib import Path
+    code = EARLY.format(root=str(Path(__file__).resolve().parents[1]), command=command, sig=sig)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    if command == "navigator":
+        assert (r.returncode, r.stdout) == (0, ""), r
+        assert r.stderr == f"qhil navigator: stopped before it started ({sig})\n"
+    else:
+        assert r.returncode == -getattr(signal, sig) and r.stdout == "", r
+
+
+def test_qhil_run_process_mode_stopped_while_its_services_start(tmp_path):
+    """``qhil run --can`` stopped half a second after its services were spawned (they are importing: a second
+    or more here) exits 0, says it was stopped before the navigator started, leaves no process and prints no
+    traceback.  Before, the services died of KeyboardInterrupt wherever their imports were and the run failed
+    with exit code 1 (seen with a SIGINT 8 s after a run's start on a loaded machine)."""
+    zenoh = f"tcp/127.0.0.1:{free_port()}"
+    p = popen(QHIL + ["run", "--can", "virtual:early", "--speed", "1", "--duration", "600",
+                      "--mavlink", "", "--zenoh", zenoh, "--out", str(tmp_path / "run")],
+              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: len(_processes_with(zenoh)) >= 6 or p.poll() is not None, 120,
+                   "the run, its router and its four services as processes")
+        time.sleep(0.5)
+        assert p.poll() is None
+        stdout, stderr = _signal_and_wait(p, signal.SIGINT)
+        assert "Traceback" not in stderr and "exited with code" not in stderr, stderr
+        assert "stopped" in stdout + stderr, (stdout, stderr)  # by one of the early ways, whichever it met
+        assert _processes_with(zenoh) == []
+    finally:
+        kill_group(p)

@@ -298,8 +298,8 @@ def _wait_for(test: str, what: str, limit_s: int) -> str:
 def pipeline_body(out: Path, speed: float, duration_s: float, seed: int = 1, mav_port: int = 14561,
                   zenoh_port: int = 7447, extra: str = "", run_args: str = "", limit_s: int = RUN_TIMEOUT_S,
                   after: str = "") -> str:
-    """Guest commands: a MAVLink receiver process, ``extra``, then ``qhil run --can socketcan:vcan0`` (services as
-    processes) with ``run_args`` added, then ``after``.
+    """Guest commands: a MAVLink receiver process, ``extra``, then ``qhil run --can socketcan:vcan0 --no-plot``
+    (services as processes) with ``run_args`` added, then ``after``.
 
     Writes into ``out``: ``mavlink.jsonl`` (receiver), ``run/navigator.npz`` and
     ``run/run_solutions.npz`` (the run), ``run.log``, ``run.rc`` (124: it did not end within
@@ -307,7 +307,7 @@ def pipeline_body(out: Path, speed: float, duration_s: float, seed: int = 1, mav
     """
     run = _limit(f"{PYTHON} -m services.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} "
                  f"--mavlink udpout:127.0.0.1:{mav_port} --speed {speed} --duration {duration_s} --seed {seed} "
-                 f"--out {out}/run {run_args}".rstrip(), limit_s)
+                 f"--out {out}/run --no-plot {run_args}".rstrip(), limit_s)  # no plot: 16 s of matplotlib a run
     return f"""
 rm -f /tmp/receiver.ready
 {PYTHON} {ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:{mav_port} --out {out}/mavlink.jsonl \\

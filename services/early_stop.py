@@ -1,0 +1,40 @@
+"""A run's or a service's first seconds: SIGINT or SIGTERM before it can stop cleanly ends it quietly.
+
+``qhil run`` starts each service as a ``python -m services.cli COMMAND`` process and stops them all with
+SIGINT (services/pipeline.py); a run stopped in its first seconds finds them still importing.  This module
+imports nothing but the standard library, so ``services/cli.py`` installs its handler before its own imports.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+COMMANDS = ("run", "navigator", "imu", "cold-atom", "altimeter", "record", "router")
+"""``qhil run`` and the commands it starts as processes (services/pipeline.py), which it stops with SIGINT."""
+
+
+def stop_quietly_until_ready(command: str) -> None:
+    """For one of :data:`COMMANDS`, SIGINT or SIGTERM before the command installs its own handlers (while it
+    imports and opens its buses: tens of seconds on a slow machine) ends it at once with exit code 0 and one
+    line on stderr: nothing has started yet, so nothing is lost.  Without this, Python's default handler raised
+    KeyboardInterrupt wherever the import was (tracebacks, exit 1 or -2, and so a failed ``qhil run`` when it
+    was stopped in its first seconds: seen with a SIGINT to a process-mode run 8 s after its start).  The
+    service's own handler (:func:`services.common.install_signal_handlers`) replaces this one; like the
+    truth's (:func:`services.command_common._flight`), it leaves with ``os._exit`` and raises nothing.  Only in
+    the main thread, and only over Python's default handler (a caller's own handler is left alone)."""
+    if command not in COMMANDS or threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return
+
+    def stopped(signum, frame):
+        os.write(2, f"qhil {command}: stopped before it started ({signal.Signals(signum).name})\n".encode())
+        os._exit(0)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stopped)
+
+
+def command_of(argv) -> str:
+    """The subcommand named on a command line: its first word that is not an option ("" if none)."""
+    return next((a for a in argv if not a.startswith("-")), "")
