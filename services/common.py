@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import queue
 import signal
 import threading
 import time
@@ -126,6 +127,24 @@ class LockstepPacer(Pacer):
                 return True
             stop.wait(LOCKSTEP_POLL_S)
         return False
+
+
+def input_queue() -> queue.Queue:
+    """The queue between a service's input threads and its loop: unbounded, FIFO, thread-safe.
+
+    ``queue.Queue``, not ``queue.SimpleQueue``: on CPython 3.10 to 3.12 (3.11.7 here; 3.13.0 is right), a
+    ``SimpleQueue.get(timeout=T)`` interrupted by a signal whose handler runs past T recomputes its timeout
+    as negative, which means "wait forever": it returns only at the next ``put``.  The navigator's loop polls
+    its queue with a 20 ms timeout, and its SIGINT handler starts a thread (:func:`install_signal_handlers`),
+    which on a loaded machine takes longer than that; with no input arriving any more (the emulators
+    stopped, or nothing on the bus), the loop never came back to see its stop event, whatever the number of
+    SIGINTs (each one re-entered the same wait): the process-mode navigator that did not stop in clean-clone
+    CI runs and after 3 of 34 SIGINTs to process-mode runs on this machine with both cores loaded (found with
+    gdb: the main thread in ``sem_wait`` without a deadline under ``_queue_SimpleQueue_get_impl``,
+    ``microseconds=-2225``).
+    ``Queue.get`` waits on a ``threading.Condition`` whose lock re-checks the deadline after a signal
+    (``tests/test_shutdown.py`` holds both behaviours)."""
+    return queue.Queue()
 
 
 def install_signal_handlers(stop: threading.Event) -> None:

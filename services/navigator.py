@@ -52,7 +52,7 @@ from hil import kernel as kn
 from services import checkpoint as ckpt
 from services.gate_io import OTHER_CAN_PREFIX, OTHER_ZENOH_PREFIX, CanImuDecoder
 from services.input_gate import InputGate
-from services.common import EMULATORS, NAVIGATOR, PeerWatch, RunOptions, publish_json, zenoh_encoding
+from services.common import EMULATORS, NAVIGATOR, PeerWatch, RunOptions, input_queue, publish_json, zenoh_encoding
 from services.trace import LatencyTrace
 
 log = logging.getLogger("qhil.navigator")
@@ -138,7 +138,7 @@ class NavigatorService:
         self.decoder = CanImuDecoder(self.gate, base_id,
                                      None if can_auth_key is None else imu_can_auth.CanAuthKey(can_auth_key))
         self.counters = self.gate.counters
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue: queue.Queue = input_queue()  # not a SimpleQueue: see input_queue
         self.keys = zm.VehicleKeys(options.vehicle)
         # every put declares its payload's encoding and schema name, as the emulators' publishers do
         self._encodings = {t: zenoh_encoding(t) for t in (zm.NavSolution, zm.NavStatus)}

@@ -57,6 +57,7 @@ from pathlib import Path
 
 from protocols import imu_can, mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
+from services.common import input_queue
 from services.derived import (NAV_BIAS_SUFFIX, SCHEMA_NAV_BIAS, TOPIC_NAV_BIAS, NavErrorTracker, StatusLog,
                               nav_bias_message)
 from services.recording import (DEFAULT_LOG_TIME, LOG_TIMES, RAW_ZENOH_PREFIX, TOPIC_LOG, TOPIC_MAVLINK,
@@ -200,7 +201,7 @@ class Recorder:
         self.fleet = dict(fleet or {vehicle: base_id})
         self._derived: dict[str, _VehicleDerived] = {}
         self._chunk_size, self._compression = chunk_size, compression
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._q: queue.Queue = input_queue()  # not a SimpleQueue: see input_queue
         self._stop_inputs = threading.Event()
         self._threads: list[threading.Thread] = []
         self._writer_thread: threading.Thread | None = None

@@ -318,3 +318,36 @@ def test_qhil_run_process_mode_stopped_while_its_services_start(tmp_path):
         assert _processes_with(zenoh) == []
     finally:
         kill_group(p)
+
+
+SLOW_HANDLER = """
+import queue, signal, sys, threading, time
+sys.path.insert(0, {root!r})
+from services.common import input_queue
+q = input_queue()
+signal.signal(signal.SIGALRM, lambda signum, frame: time.sleep(0.05))  # a handler that outlasts the timeout
+timer = threading.Timer(5.0, q.put, args=("a put 5 s later",))
+timer.daemon = True
+timer.start()
+signal.setitimer(signal.ITIMER_REAL, 0.005)  # lands inside the get
+t = time.monotonic()
+try:
+    got = q.get(timeout=0.02)
+except queue.Empty:
+    got = "Empty"
+print(got.replace(" ", "_"), round(time.monotonic() - t, 3), flush=True)
+"""
+
+
+def test_the_input_queue_times_out_when_a_signal_handler_outlasts_its_timeout():
+    """The services' input queue (``services.common.input_queue``, the navigator's loop polls it every 20 ms)
+    times out as asked when a signal lands in ``get(timeout=0.02)`` and its handler takes 50 ms, with no item
+    ever put in that time.  CPython 3.10-3.12's ``queue.SimpleQueue``, which the navigator used, waits there
+    until the next put instead (5 s later in this test; forever in a navigator whose inputs had stopped: its
+    SIGINT handler ran, but the loop never came back to see the stop event)."""
+    from pathlib import Path
+    code = SLOW_HANDLER.format(root=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    got, seconds = r.stdout.rsplit(maxsplit=1)
+    assert got == "Empty" and float(seconds) < 2.0, r.stdout
