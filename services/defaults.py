@@ -22,3 +22,6 @@ IMU_BASE_ID = 0x100
 MAVLINK_COMPONENT_ID = 191
 """The navigator's MAVLink component id, MAV_COMP_ID_ONBOARD_COMPUTER (``--component-id``);
 :data:`protocols.mavlink_mapping.DEFAULT_COMPONENT_ID`, restated as above."""
+MAVLINK_CLOCKS = ("flight", "source", "log")
+"""The clocks ``qhil export-mavlink --clock`` stamps a tlog with, the default first
+(:func:`services.replayer.export_mavlink`)."""

@@ -188,7 +188,9 @@ def _cmd_replay(args) -> int:
 
 def _export(args, command: str, tmp_name: str, write) -> int:
     """An export of recording ``args.file`` to ``args.out``: never onto its input, written as ``tmp_name``
-    beside it and renamed when complete; ``write(rec, tmp)`` writes it and returns the line to print."""
+    beside it and renamed when complete; ``write(rec, tmp)`` writes it and returns the line to print and the
+    number of items written.  None written (a recording without that kind of data, or a filter that matches
+    nothing) is a one-line error, exit code 1, and no output file."""
     import os
     from services import recording
     rec = recording.read(args.file)
@@ -198,7 +200,10 @@ def _export(args, command: str, tmp_name: str, write) -> int:
     recording.check_output_file(out, f"{command}: output")
     tmp = out.with_name(tmp_name)
     try:
-        line = write(rec, tmp)
+        line, n = write(rec, tmp)
+        if n == 0:  # nothing of the asked kind: an error, and no empty file left to be mistaken for a result
+            print(f"qhil {command}: {args.file}: {line}; nothing written", file=sys.stderr)
+            return 1
         tmp.replace(out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -214,7 +219,9 @@ def _cmd_export_can(args) -> int:
     def write(rec, tmp):
         n = replayer.export_can(rec, str(tmp), args.clock, topic, channel=args.channel,
                                 relative=args.timestamps == "relative")
-        return f"{n} frames to {args.out}"
+        if n == 0:
+            return "no CAN frames recorded" + (f" on {topic}" if topic else ""), 0
+        return f"{n} frames to {args.out}", n
     # the suffix picks the format, so the temporary name keeps it
     return _export(args, "export-can", f".{out.stem}.partial{out.suffix}", write)
 
@@ -224,7 +231,10 @@ def _cmd_export_mavlink(args) -> int:
 
     def write(rec, tmp):
         n, bad = replayer.export_mavlink(rec, tmp, args.clock, args.topic)
-        return f"{n} packets to {args.out}" + (f"; {bad} recorded packets do not parse as MAVLink 2" if bad else "")
+        if n == 0:
+            return ("no MAVLink packets recorded" + (f" on {args.topic}" if args.topic else "")
+                    + " (a run with --mavlink '' sends none)", 0)
+        return f"{n} packets to {args.out}" + (f"; {bad} recorded packets do not parse as MAVLink 2" if bad else ""), n
     return _export(args, "export-mavlink", f".{Path(args.out).name}.partial", write)
 
 
@@ -306,12 +316,13 @@ def _add_replay(rp: argparse.ArgumentParser) -> None:
     rp.set_defaults(func=_cmd_replay)
 
 
-def _add_export_file_args(ex: argparse.ArgumentParser, out_help: str, clock_default: str, clock_help: str) -> None:
+def _add_export_file_args(ex: argparse.ArgumentParser, out_help: str, clock_default: str, clock_help: str,
+                          clocks=("source", "log")) -> None:
     """The arguments every export command takes: the recording, the file to write, and ``--clock``
-    (``source``: scenario time; ``log``: the receipt wall clock)."""
+    (``source``: scenario time; ``log``: the receipt wall clock; ``clocks`` the choices)."""
     ex.add_argument("file", help="MCAP recording")
     ex.add_argument("out", help=out_help)
-    ex.add_argument("--clock", choices=("source", "log"), default=clock_default, help=clock_help)
+    ex.add_argument("--clock", choices=clocks, default=clock_default, help=clock_help)
 
 
 def _add_export_can(ex: argparse.ArgumentParser) -> None:
@@ -328,8 +339,11 @@ def _add_export_can(ex: argparse.ArgumentParser) -> None:
 
 
 def _add_export_mavlink(ex: argparse.ArgumentParser) -> None:
+    from services.defaults import MAVLINK_CLOCKS
     _add_export_file_args(ex, "tlog to write (8-byte big-endian microseconds + the raw packet, as MAVProxy writes)",
-                          "log", "timestamps: the receipt wall clock (log, default, as a ground station's tlog has; "
-                          "whichever of the recording's MCAP times holds it, see --log-time) or scenario time (source)")
+                          MAVLINK_CLOCKS[0], "timestamps: the flight's clock (flight, default: scenario time plus "
+                          "the run's start epoch, so the timeline is the flight's at whatever speed it ran), scenario "
+                          "time alone (source), or the receipt wall clock (log; whichever of the recording's MCAP "
+                          "times holds it, see --log-time)", clocks=MAVLINK_CLOCKS)
     ex.add_argument("--topic", default=None, help="only this MAVLink channel (default: every qhil.MavlinkPacket one)")
     ex.set_defaults(func=_cmd_export_mavlink)

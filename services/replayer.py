@@ -50,6 +50,7 @@ from hil.navigator import Navigator, Solutions
 from hil.scenario import dumps
 from protocols import mcap_schemas as ms, zenoh_messages as zm
 from protocols.errors import ProtocolError
+from services.defaults import MAVLINK_CLOCKS
 from services.defaults import TOL_ATTITUDE_RAD as DEFAULT_TOL_ATTITUDE_RAD
 from services.defaults import TOL_POSITION_M as DEFAULT_TOL_POSITION_M
 from services.defaults import TOL_VELOCITY_MPS as DEFAULT_TOL_VELOCITY_MPS
@@ -537,25 +538,49 @@ def export_can(rec: Recording, out: str | Path, clock: str = "source", topic: st
     return len(frames)
 
 
-def export_mavlink(rec: Recording, out: str | Path, clock: str = "log", topic: str | None = None) -> tuple[int, int]:
+def run_epoch_ns(rec: Recording) -> int | None:
+    """The run's epoch as recorded: the wall-clock ns (since the Unix epoch) of scenario time 0 in the
+    navigator's clock start (``qhil/<vehicle>/clock/start``; the earliest of a fleet's), or None when the
+    recording holds none (or none that parses)."""
+    epochs = []
+    for ch, *_, data in rec.of_schema("qhil.ZenohSample"):
+        if not ch.topic.endswith("/clock/start"):
+            continue
+        try:
+            doc = json.loads(ms.from_mcap_json(ch.schema, data)["payload"])
+            epochs.append(int(doc["epoch_wall_ns"]))
+        except (ProtocolError, ValueError, KeyError, TypeError):
+            continue
+    return min(epochs, default=None)
+
+
+def export_mavlink(rec: Recording, out: str | Path, clock: str = "flight", topic: str | None = None) -> tuple[int, int]:
     """Write a recording's MAVLink packets (every ``qhil.MavlinkPacket`` channel, or ``topic``) as a tlog:
     per packet an 8-byte big-endian timestamp in microseconds, then the packet's bytes exactly as recorded,
     in recorded order (what MAVProxy's ``--logfile`` writes; mavlogdump and MAVExplorer read it).
-    ``clock`` "log": the wall-clock receipt time (which the tlog readers show as dates; the MCAP log time of a
-    ``--log-time receipt`` recording, the publish time of a ``--log-time scenario`` one); "source": scenario time.  Returns (packets written, how many of them do not
-    parse as MAVLink 2 common: written all the same, as on the link).  A record whose JSON does not fit
-    its schema is skipped and counted in the second number too."""
+
+    ``clock`` "flight" (the default): scenario time plus the run's epoch (:func:`run_epoch_ns`), so the tlog's
+    timeline is the flight's at its own pace and its dates are the run's, whatever speed it was run at (a
+    60 s flight run at lockstep speed spans 60 s, not the 2 s it took); a recording without the navigator's
+    clock start takes the epoch from its first exported packet (its receipt time less its scenario time).
+    "source": scenario time alone (from the Unix epoch: 1970 dates).  "log": the wall-clock receipt time (the
+    MCAP log time of a ``--log-time receipt`` recording, the publish time of a ``--log-time scenario`` one).
+    Returns (packets written, how many of them do not parse as MAVLink 2 common: written all the same, as on
+    the link).  A record whose JSON does not fit its schema is skipped and counted in the second number too."""
     import struct
     from pymavlink.dialects.v20 import common as mavlink
-    if clock not in ("source", "log"):
-        raise ValueError(f"--clock must be source or log, not {clock!r}")
+    if clock not in MAVLINK_CLOCKS:
+        raise ValueError(f"--clock must be one of {', '.join(MAVLINK_CLOCKS)}, not {clock!r}")
     n = bad = 0
     pack = struct.Struct(">Q").pack
+    offset = run_epoch_ns(rec) if clock == "flight" else 0
     with open(out, "wb") as f:
-        at = rec.source_at if clock == "source" else rec.receipt_at
+        at = rec.receipt_at if clock == "log" else rec.source_at
         for ch, *times, data in rec.of_schema("qhil.MavlinkPacket"):
             if topic is not None and ch.topic != topic:
                 continue
+            if offset is None:  # no clock start recorded: the first packet's receipt less its scenario time
+                offset = times[rec.receipt_at - 1] - times[rec.source_at - 1]
             try:
                 raw = ms.from_mcap_json(ch.schema, data).raw
             except ProtocolError:
@@ -568,12 +593,12 @@ def export_mavlink(rec: Recording, out: str | Path, clock: str = "log", topic: s
             except Exception:
                 ok = False
             bad += not ok
-            f.write(pack(max(times[at - 1], 0) // 1000) + raw)
+            f.write(pack(max(times[at - 1] + offset, 0) // 1000) + raw)
             n += 1
     return n, bad
 
 
 __all__ = ["RunInfo", "run_info", "NavInputs", "decode_inputs", "navigate", "recorded_solutions",
-           "recorded_solution_columns", "compare",
+           "recorded_solution_columns", "compare", "run_epoch_ns",
            "CheckResult", "check", "bless", "replay_to_buses", "export_can", "export_mavlink", "candump_line",
            "quat_angle", "RAW_ZENOH_PREFIX"]

@@ -68,8 +68,21 @@ def mavlogdump(tlog: Path, kind: str) -> list[dict]:
     return [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
 
 
+def recorded_epoch_ns(path: Path) -> int:
+    """The run's epoch (wall-clock ns of scenario time 0) in the recorded clock start, by the mcap package's
+    reader: the raw Zenoh sample's payload is the navigator's JSON (services/common.py)."""
+    with open(path, "rb") as f:
+        docs = [json.loads(m.data) for s, ch, m in make_reader(f).iter_messages()
+                if ch.topic.endswith("/clock/start")]
+    return json.loads(base64.b64decode(docs[0]["payload"]))["epoch_wall_ns"]
+
+
 @pytest.mark.parametrize("name, seconds", [("nominal", 120), ("imu-faults", 60)])
-def test_mavlogdump_reads_every_position_of_the_recording(tmp_path, name, seconds) -> None:
+def test_mavlogdump_reads_every_position_of_the_recording_on_the_flights_clock(tmp_path, name, seconds) -> None:
+    """Every recorded GLOBAL_POSITION_INT back from mavlogdump, stamped by default with the flight's clock:
+    the run's epoch plus the solution's scenario time (its MCAP publish time in these receipt-time
+    recordings), so the first and last positions of an N s flight at 10 Hz are N - 0.1 s apart, whatever
+    the speed it was run at; ``--clock log`` gives the receipt times (the MCAP log times) instead."""
     src = GOLDEN / f"{name}.mcap"
     digest = sha(src)
     p = qhil(["export-mavlink", str(src), str(tmp_path / "out.tlog")], tmp_path)
@@ -79,11 +92,36 @@ def test_mavlogdump_reads_every_position_of_the_recording(tmp_path, name, second
     got = mavlogdump(tmp_path / "out.tlog", "GLOBAL_POSITION_INT")
     assert len(got) == len(expected)
     assert [g["data"] for g in got] == [e for _, e in expected]
-    # the tlog's timestamps are the recording's log times, in microseconds
-    assert [round(g["meta"]["timestamp"] * 1e6) for g in got] == [t // 1000 for t, _ in expected]
+    stamps = [round(g["meta"]["timestamp"] * 1e6) for g in got]
+    assert stamps[-1] - stamps[0] == (seconds - 0.1) * 1e6  # 0.1 s .. N s of scenario time
+    epoch_us = recorded_epoch_ns(src) // 1000
+    assert stamps[0] == epoch_us + 100_000 and stamps[-1] == epoch_us + seconds * 1_000_000
+    pub = [t for _, t, doc in mcap_messages(src, "qhil.MavlinkPacket")]
+    assert max(pub) - min(pub) >= (seconds - 1) * 1e9  # the publish times are the scenario's
     n_packets = len(mcap_messages(src, "qhil.MavlinkPacket"))
     assert f"{n_packets} packets" in p.stdout
     assert sha(src) == digest and sorted(os.listdir(tmp_path)) == ["out.tlog"]  # no partial file left
+    p = qhil(["export-mavlink", str(src), str(tmp_path / "log.tlog"), "--clock", "log"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    got = mavlogdump(tmp_path / "log.tlog", "GLOBAL_POSITION_INT")
+    assert [round(g["meta"]["timestamp"] * 1e6) for g in got] == [t // 1000 for t, _ in expected]
+
+
+def test_an_export_of_nothing_is_a_one_line_error_and_writes_no_file(tmp_path) -> None:
+    """A recording of a run without MAVLink output (``--mavlink ''``) has no packet to export, and a ``--bus``
+    that was not recorded no frame: each export says so in one line, exits 1 and leaves no file behind
+    (before, an empty tlog and exit 0)."""
+    rec = tmp_path / "quiet.mcap"
+    p = qhil(["run", "--duration", "3", "--mavlink", "", "--no-plot", "--out", str(tmp_path / "run"),
+              "--record", str(rec)], tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert mcap_messages(rec, "qhil.MavlinkPacket") == [] and mcap_messages(rec, "qhil.CanFrame")
+    for args, what in ((["export-mavlink", str(rec), "out.tlog"], "no MAVLink packets recorded"),
+                       (["export-can", str(rec), "out.log", "--bus", "nosuch"], "no CAN frames recorded on /can/nosuch")):
+        p = qhil(args, tmp_path)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 1 and len(lines) == 1 and what in lines[0], (args, p.stderr)
+        assert not (tmp_path / args[2]).exists() and not [f for f in os.listdir(tmp_path) if "partial" in f]
 
 
 def test_tlog_layout_is_big_endian_microseconds_then_the_packet(tmp_path) -> None:
