@@ -230,10 +230,15 @@ class Store:
         self.existing = existing
         for tmp in (self.parts.glob("part-*.parquet.tmp") if self.parts.is_dir() else ()):
             tmp.unlink()  # a part being written when the sweep was killed: its tasks are not in `done`
+
+    def begin(self) -> None:
+        """Claim the directory for this sweep (``sweep.json``), once its tasks are about to run: a sweep that
+        never started (its scheduler unreachable) leaves the directory as it found it."""
+        manifest = self.out / "sweep.json"
         if not manifest.exists():
             self.out.mkdir(parents=True, exist_ok=True)
-            manifest.write_text(json.dumps({"format": FORMAT, "digest": self.digest, "name": sweep.name,
-                                            "source": sweep.source, "cases": len(sweep.cases)}, indent=1))
+            manifest.write_text(json.dumps({"format": FORMAT, "digest": self.digest, "name": self.sweep.name,
+                                            "source": self.sweep.source, "cases": len(self.sweep.cases)}, indent=1))
 
     def add(self, task: Task, results: list) -> None:
         """Record a finished task's results (per realisation, one :class:`hil.montecarlo.RunResult`
@@ -265,12 +270,36 @@ class Store:
 
 
 # -- execution ------------------------------------------------------------------------------------
+REACH_TIMEOUT_S = 5.0
+"""Seconds a scheduler's address is given to accept a TCP connection before the sweep says it is unreachable
+(a refused connection is reported at once; Dask's own connect timeout, 30 s here, follows for the handshake)."""
+
+
+def check_reachable(scheduler: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
+    """Raise :class:`hil.sweep.SweepError` in one line when nothing accepts a TCP connection at ``scheduler``
+    (tcp://HOST:PORT or tls://HOST:PORT) within ``timeout_s``: refused at once, or no answer."""
+    import socket
+    from urllib.parse import urlparse
+    u = urlparse(scheduler)
+    try:
+        socket.create_connection((u.hostname, u.port), timeout=timeout_s).close()
+    except ConnectionRefusedError:
+        raise SweepError(f"--scheduler {scheduler}: connection refused (no Dask scheduler listening there); "
+                         "nothing was started") from None
+    except TimeoutError:
+        raise SweepError(f"--scheduler {scheduler}: no answer within {timeout_s:g} s; nothing was started") from None
+    except OSError as exc:
+        raise SweepError(f"--scheduler {scheduler}: {exc.strerror or exc}; nothing was started") from None
+
+
 @contextlib.contextmanager
 def client_for(scheduler: str | None, workers: int | None):
-    """A Dask client: on ``scheduler`` (tcp://HOST:PORT), or on a local cluster of ``workers``
-    single-threaded processes (default: every core) bound to 127.0.0.1, dashboard off."""
+    """A Dask client: on ``scheduler`` (tcp://HOST:PORT, checked reachable first: :func:`check_reachable`), or on
+    a local cluster of ``workers`` single-threaded processes (default: every core) bound to 127.0.0.1,
+    dashboard off."""
     from distributed import Client, LocalCluster
     if scheduler:
+        check_reachable(scheduler)
         with Client(scheduler, timeout=30, set_as_default=False) as client:
             yield client
         return
@@ -312,6 +341,7 @@ def run(sweep: Sweep, out: str | Path, scheduler: str | None = None, workers: in
     try:
         if todo:
             with client_for(scheduler, workers) as client:
+                store.begin()
                 _execute(client, sweep, flights, todo, store, bar, per_case, stop_after, on_task)
     except _Stop:
         raise Interrupted(f"stopped after {stop_after} tasks") from None

@@ -286,3 +286,30 @@ def test_qhil_sweep_killed_with_sigkill_resumes_with_the_same_command(tmp_path, 
     assert len(ran) == 40 - len(done)
     sweep_run.run(sw, tmp_path / "whole", workers=2, progress=False)
     assert _tables(tmp_path / "k") == _tables(tmp_path / "whole")
+
+
+def test_an_unreachable_scheduler_fails_at_once_and_leaves_the_directory_as_it_was(tmp_path, capsys):
+    """``qhil sweep F --scheduler tcp://127.0.0.1:PORT`` with nothing listening on PORT: the refused
+    connection is one line and exit code 2, said by the sweep's own check before any Dask client is made
+    (Dask's says "Timed out trying to connect", after its 30 s connect timeout: before, the sweep waited
+    for it), and no output directory or ``sweep.json`` is left behind; an existing directory keeps exactly
+    what it held."""
+    import socket
+    from hil import cli
+    sw_file = tmp_path / "small.sweep.toml"
+    sw_file.write_text(SMALL)
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens on it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for out in (tmp_path / "new", tmp_path / "old"):
+        if out.name == "old":
+            out.mkdir()
+            (out / "notes.txt").write_text("kept")
+        rc = cli.main(["sweep", str(sw_file), "--out", str(out), "--scheduler", f"tcp://127.0.0.1:{port}",
+                       "--no-progress"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and "connection refused" in err[-1] and f"127.0.0.1:{port}" in err[-1], err
+        if out.name == "new":
+            assert not out.exists()
+        else:
+            assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
