@@ -218,8 +218,8 @@ class Trajectory:
             t0, t1 = max(m.start_s, 0.0), min(m.start_s + m.duration_s, self.duration_s)
             if not t1 > t0:
                 continue
-            lat0, _, psi0 = self._sol([t0])[:, 0]
-            lat1, _, psi1 = self._sol([t1])[:, 0]
+            psi0 = self._sol([t0])[2, 0]
+            psi1 = self._sol([t1])[2, 0]
             flown = (psi1 - psi0 + np.pi) % (2 * np.pi) - np.pi
             commanded = 0.0
             for k in self._turns:
