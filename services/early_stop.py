@@ -22,17 +22,18 @@ def stop_quietly_until_ready(command: str) -> None:
     was stopped in its first seconds: seen with a SIGINT to a process-mode run 8 s after its start).  The
     service's own handler (:func:`services.common.install_signal_handlers`) replaces this one; like the
     truth's (:func:`services.command_common._flight`), it leaves with ``os._exit`` and raises nothing.  Only in
-    the main thread, and only over Python's default handler (a caller's own handler is left alone)."""
+    the main thread, and each signal only over its default disposition: a caller's own handler is left alone,
+    and so is a signal the process was started with ignored (SIGINT in a shell's background job or under
+    ``nohup``), which the service's own handler takes over later as before."""
     if command not in COMMANDS or threading.current_thread() is not threading.main_thread():
-        return
-    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         return
 
     def stopped(signum, frame):
         os.write(2, f"qhil {command}: stopped before it started ({signal.Signals(signum).name})\n".encode())
         os._exit(0)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, stopped)
+    for sig, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
+        if signal.getsignal(sig) is default:
+            signal.signal(sig, stopped)
 
 
 def command_of(argv) -> str:

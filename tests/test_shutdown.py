@@ -274,6 +274,7 @@ def test_a_storm_of_signals_never_deadlocks_the_stop_event(tmp_path):
 EARLY = """
 import os, signal, sys, time
 sys.path.insert(0, {root!r})
+signal.signal(signal.SIGINT, {sigint_at_start})
 from services import early_stop
 early_stop.stop_quietly_until_ready({command!r})
 os.kill(os.getpid(), signal.{sig})
@@ -287,15 +288,32 @@ print("not stopped", flush=True)
 def test_a_service_signalled_before_it_is_ready_stops_quietly(command, sig):
     """A service command signalled before its own handlers exist (while it imports) exits 0 at once with one
     line and no traceback; a command that ``qhil run`` does not start keeps Python's behaviour (SIGINT:
-    KeyboardInterrupt, which exits with -SIGINT; SIGTERM: killed by it)."""
+    KeyboardInterrupt, which exits with -SIGINT; SIGTERM: killed by it).  Started as from a terminal (SIGINT
+    at Python's default, whatever this test process inherited)."""
     from pathlib import Path
-    code = EARLY.format(root=str(Path(__file__).resolve().parents[1]), command=command, sig=sig)
+    code = EARLY.format(root=str(Path(__file__).resolve().parents[1]), command=command, sig=sig,
+                        sigint_at_start="signal.default_int_handler")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     if command == "navigator":
         assert (r.returncode, r.stdout) == (0, ""), r
         assert r.stderr == f"qhil navigator: stopped before it started ({sig})\n"
     else:
         assert r.returncode == -getattr(signal, sig) and r.stdout == "", r
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_service_started_with_sigint_ignored_keeps_it_ignored_but_stops_on_sigterm(sig):
+    """A service started with SIGINT ignored (a shell's background job, ``nohup``) keeps ignoring it while
+    it starts (the launcher's choice), and SIGTERM still stops it quietly."""
+    from pathlib import Path
+    code = EARLY.format(root=str(Path(__file__).resolve().parents[1]), command="navigator", sig=sig,
+                        sigint_at_start="signal.SIG_IGN").replace("time.sleep(10)", "time.sleep(1)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    if sig == "SIGINT":
+        assert (r.returncode, r.stdout, r.stderr) == (0, "not stopped\n", ""), r
+    else:
+        assert (r.returncode, r.stdout) == (0, ""), r
+        assert r.stderr == "qhil navigator: stopped before it started (SIGTERM)\n"
 
 
 def test_qhil_run_process_mode_stopped_while_its_services_start(tmp_path):

@@ -50,14 +50,19 @@ def test_a_sigint_during_a_first_numba_compilation_lets_it_finish_then_interrupt
         os.kill(os.getpid(), signal.SIGINT)
         fired.set()
 
-    threading.Thread(target=fire).start()
-    result = None
-    with pytest.raises(KeyboardInterrupt):
-        with signals_held():
-            t0 = time.perf_counter()
-            result = fresh(x)
-            compile_s = time.perf_counter() - t0
-            assert fired.wait(5)
+    # Python's own SIGINT handler, whatever this process inherited (a shell's background job starts with SIGINT ignored)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=fire).start()
+        result = None
+        with pytest.raises(KeyboardInterrupt):
+            with signals_held():
+                t0 = time.perf_counter()
+                result = fresh(x)
+                compile_s = time.perf_counter() - t0
+                assert fired.wait(5)
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert compile_s > 0.05  # the signal came while it compiled
     assert result == pytest.approx(float(np.sin(x).sum() * scale), rel=1e-12)
 
