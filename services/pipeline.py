@@ -49,9 +49,10 @@ SERVICE_STOP_S = 60.0
 running are killed and the run fails."""
 SIGINT_REPEAT_S = 5.0
 """Process run: while services are still running after the run's SIGINT, it is sent to them again this often
-(wall seconds).  Their handlers (:func:`services.common.install_signal_handlers`) only set a stop event, so a
-second one changes nothing; but one was seen lost: a navigator whose handler never ran, its main loop still
-polling 60 s later (clean-clone CI, cause not found)."""
+(wall seconds), each time named on stderr.  Their handlers (:func:`services.common.install_signal_handlers`) only
+set a stop event, so a second one changes nothing.  It was added for a navigator that did not stop after the
+run's SIGINT; the cause was its input queue, not the signal (:func:`services.common.input_queue`), and the
+repeat stays as a net whose line says when a service was slow to stop."""
 STACK_DUMP_S = 1.0
 """Process run: wall seconds a stuck service is given to print its threads' stacks (SIGUSR2) before it is killed."""
 

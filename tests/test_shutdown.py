@@ -96,7 +96,7 @@ def _signal_and_wait(p: subprocess.Popen, sig) -> tuple[str, str]:
     Waited on for longer than ``qhil run`` gives its services to stop (SERVICE_STOP_S, then the stuck one's
     stacks on SIGUSR2 and a kill): a service that hangs in its shutdown then fails the test with its threads'
     stacks in the message, not with a bare timeout (seen once in a clean-clone CI: the process-mode navigator
-    had not exited 60 s after the run's SIGINT, cause not yet found)."""
+    had not exited 60 s after the run's SIGINT: its input queue, services.common.input_queue)."""
     from services.pipeline import SERVICE_STOP_S, STACK_DUMP_S
     p.send_signal(sig)
     try:
