@@ -232,8 +232,8 @@ def _cmd_export_mavlink(args) -> int:
     def write(rec, tmp):
         n, bad = replayer.export_mavlink(rec, tmp, args.clock, args.topic)
         if n == 0:
-            return ("no MAVLink packets recorded" + (f" on {args.topic}" if args.topic else "")
-                    + " (a run with --mavlink '' sends none)", 0)
+            return ("no MAVLink packets recorded" + (f" on {args.topic}" if args.topic
+                                                     else " (a run with --mavlink '' sends none)"), 0)
         return f"{n} packets to {args.out}" + (f"; {bad} recorded packets do not parse as MAVLink 2" if bad else ""), n
     return _export(args, "export-mavlink", f".{Path(args.out).name}.partial", write)
 
