@@ -2,8 +2,13 @@
 
 Every subprocess a test starts inherits ``PYTHONFAULTHANDLER=1`` (a crash in native code leaves its
 Python stack on stderr), and the guest tests (marker ``vm``) get the guest boot's limit as their timeout.
+Before any test runs, the navigation core's numba kernels are compiled (or loaded) once
+(:func:`pytest_configure`).
 """
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -11,6 +16,30 @@ from hil import montecarlo, scenario
 
 
 os.environ.setdefault("PYTHONFAULTHANDLER", "1")
+
+WARM_TIMEOUT_S = 1800
+"""Seconds the kernels' compilation before the session may take (about 70 s on a quiet 2-core machine from
+a fresh clone; several times that with the cores loaded)."""
+
+
+def pytest_configure(config):
+    """Compile (or load from numba's cache) every kernel of the truth and the navigator once, in a process of
+    its own, before the first test (in the xdist controller, before its workers start; not in a worker).
+    On a fresh clone the first ``qhil run`` otherwise compiles ``hil.kernel.run_block`` inside a test, in
+    each worker at once: with both cores loaded by another process that took over the 120 s that
+    ``tests/test_bad_input.py`` gives a 2 s run (loaded host-suite run 1 of 10, stop 37).  A failure here is
+    reported and the tests then show it themselves."""
+    if hasattr(config, "workerinput") or config.option.collectonly or config.option.help:
+        return
+    root = Path(__file__).resolve().parents[1]
+    try:
+        r = subprocess.run([sys.executable, "-c", "from hil.warm import warm; warm()"], cwd=root,
+                           capture_output=True, text=True, timeout=WARM_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        print(f"conftest: compiling the kernels took over {WARM_TIMEOUT_S} s; the tests compile them", file=sys.stderr)
+        return
+    if r.returncode != 0:
+        print(f"conftest: compiling the kernels failed (exit {r.returncode}): {r.stderr[-2000:]}", file=sys.stderr)
 
 
 def pytest_collection_modifyitems(config, items):
