@@ -20,6 +20,7 @@ The services (:mod:`services.commands`, which lists the options they share):
     qhil replay        put a recording back on the buses, or --check it against the core
     qhil export-can    a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc
     qhil export-mavlink  a recording's MAVLink packets as a tlog (mavlogdump, MAVExplorer)
+    qhil export-ros2   a recording as a ROS bag: rosbag2 (MCAP, CDR) or --format ros1
     qhil view          live view in Foxglove: the Zenoh key space as Foxglove WebSocket on 127.0.0.1
 
 ``qhil COMMAND --help`` gives each command's options.  Start-up is fast: only the
@@ -30,14 +31,15 @@ service's warnings go to stderr as ``LOGGER LEVEL: message`` (e.g.
 """
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
 
 from services import early_stop
 
 if __name__ == "__main__":  # python -m services.cli (how qhil run starts its services): before the imports below
     early_stop.stop_quietly_until_ready(early_stop.command_of(sys.argv[1:]))
+
+import argparse  # noqa: E402  (after the early stop: see above)
+import logging  # noqa: E402
 
 from hil import cli as core_cli
 from services import command_common, commands
@@ -92,9 +94,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     enable_crash_reports()
-    early_stop.stop_quietly_until_ready(early_stop.command_of(argv))
+    command = early_stop.command_of(argv)
+    early_stop.stop_quietly_until_ready(command)
     configure_logging()
-    parser = build_parser(core_cli.command_of(argv))
+    parser = build_parser(command)
     try:
         # every option's bounds (services.command_common.check_options) before the command imports anything heavy
         command_common.check_options(parser.parse_args(argv))

@@ -3,6 +3,11 @@
 ``qhil run`` starts each service as a ``python -m services.cli COMMAND`` process and stops them all with
 SIGINT (services/pipeline.py); a run stopped in its first seconds finds them still importing.  This module
 imports nothing but the standard library, so ``services/cli.py`` installs its handler before its own imports.
+Even that leaves the interpreter's own start-up (tens of ms, seconds on a loaded machine) before the first
+line of ``services/cli.py``, where a SIGINT raised KeyboardInterrupt in an import (seen once in ten loaded
+host-suite runs).  So ``qhil run`` starts each service with SIGINT and SIGTERM blocked (:func:`spawn`): a
+signal sent before the handler is there stays pending, and :func:`stop_quietly_until_ready` unblocks them
+once it is, when the pending one is taken by it.
 """
 from __future__ import annotations
 
@@ -34,6 +39,24 @@ def stop_quietly_until_ready(command: str) -> None:
     for sig, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
         if signal.getsignal(sig) is default:
             signal.signal(sig, stopped)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)  # started by spawn(): a signal held until now is taken here
+
+
+HELD = {signal.SIGINT, signal.SIGTERM}
+"""The signals a service is started with blocked (:func:`spawn`)."""
+
+
+def spawn(cmd, **popen_kwargs):
+    """``subprocess.Popen(cmd, **popen_kwargs)`` of a ``python -m services.cli COMMAND`` process with
+    :data:`HELD` blocked from its first instruction (a child inherits the signal mask of the thread that
+    starts it; the mask is restored here at once): what is sent to it before
+    :func:`stop_quietly_until_ready` stays pending until that handler is there."""
+    import subprocess
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+    try:
+        return subprocess.Popen(cmd, **popen_kwargs)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def command_of(argv) -> str:

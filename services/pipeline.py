@@ -32,6 +32,7 @@ from hil.flight import Flight
 from hil.navigator import Navigator, Solutions
 from hil.scenario import Scenario
 from protocols.mavlink_mapping import DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID
+from services import early_stop
 from services.common import DEFAULT_RATE_HZ, EMULATORS, LOCKSTEP, RunOptions
 from services.connections import DEFAULT_ZENOH
 
@@ -298,7 +299,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
     procs, services = [], []
     try:
         if router is not None:
-            procs.append(subprocess.Popen(router, stderr=subprocess.PIPE, text=True))
+            procs.append(early_stop.spawn(router, stderr=subprocess.PIPE, text=True))
             line = procs[0].stderr.readline()  # "qhil router: ... listening" once it listens
             if procs[0].poll() is not None or "listening" not in line:
                 print(line.rstrip() + procs[0].stderr.read(), file=sys.stderr)
@@ -307,7 +308,7 @@ def run_processes(scenario_path: str | None, options: RunOptions, can: str, zeno
         for c in cmds:
             if stop is not None and stop.is_set():  # stopped while they were being started: start no more
                 break
-            services.append(subprocess.Popen(c))
+            services.append(early_stop.spawn(c))  # SIGINT held until it can stop quietly (services.early_stop)
             procs.append(services[-1])
         n_main = min(n_main, len(services))
         names = names[:len(services)]

@@ -316,6 +316,46 @@ def test_a_service_started_with_sigint_ignored_keeps_it_ignored_but_stops_on_sig
         assert r.stderr == "qhil navigator: stopped before it started (SIGTERM)\n"
 
 
+SLOW_START = """
+import os, signal, sys, time
+sys.path.insert(0, {root!r})
+open({ready!r}, "w").close()
+time.sleep(1.0)  # the interpreter's start-up and the first imports, before services/cli.py installs its handler
+from services import early_stop
+early_stop.stop_quietly_until_ready("imu")
+time.sleep(10)
+print("not stopped", flush=True)
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_service_spawned_by_qhil_run_holds_a_signal_sent_during_its_start_up(tmp_path, sig):
+    """What ``qhil run`` sends a service before its first line has run: started by ``early_stop.spawn`` (as
+    services/pipeline.py starts every service), the signal waits until the early handler is there, which then
+    ends it quietly (one line, exit 0).  Started by a bare ``Popen`` the same signal lands in the start-up: a
+    KeyboardInterrupt traceback for SIGINT (and Python's exit by -SIGINT), death by SIGTERM (a failed service
+    to ``qhil run``;
+    seen in a loaded host-suite run, SIGINT during ``import logging``)."""
+    from pathlib import Path
+    from services import early_stop
+    ready = tmp_path / "ready"
+    code = SLOW_START.format(root=str(Path(__file__).resolve().parents[1]), ready=str(ready))
+    for start in (early_stop.spawn, subprocess.Popen):
+        ready.unlink(missing_ok=True)
+        p = start([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        wait_until(ready.exists, 60, "the child's first line")
+        p.send_signal(getattr(signal, sig))
+        out, err = p.communicate(timeout=60)
+        if start is early_stop.spawn:
+            assert (p.returncode, out, err) == (0, "", f"qhil imu: stopped before it started ({sig})\n")
+        elif sig == "SIGINT":
+            assert p.returncode == -signal.SIGINT and "KeyboardInterrupt" in err, (p.returncode, err)
+        else:
+            assert p.returncode == -signal.SIGTERM, (p.returncode, err)
+    # the parent's own mask is as it was
+    assert not signal.pthread_sigmask(signal.SIG_BLOCK, set()) & early_stop.HELD
+
+
 def test_qhil_run_process_mode_stopped_while_its_services_start(tmp_path):
     """``qhil run --can`` stopped half a second after its services were spawned (they are importing: a second
     or more here) exits 0, says it was stopped before the navigator started, leaves no process and prints no
