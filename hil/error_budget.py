@@ -78,11 +78,13 @@ class HorizontalErrorModel:
 
     lat_rad, h_m: where the radius and gravity are taken; vrw m/s^2/sqrt(Hz) and
     arw rad/s/sqrt(Hz): white-noise densities; accel_bias m/s^2 and gyro_bias
-    rad/s: initial 1-sigma of the biases; step_s: propagation step (s).
+    rad/s: initial 1-sigma of the biases; step_s: propagation step (s); position_sigma m, velocity_sigma
+    m/s and tilt_sigma rad: the initial state's 1-sigma on the axis (0: an exact initial state).
     """
 
     def __init__(self, lat_rad: float, h_m: float, vrw: float, arw: float, accel_bias: float, gyro_bias: float,
-                 step_s: float = 1.0):
+                 step_s: float = 1.0, *, position_sigma: float = 0.0, velocity_sigma: float = 0.0,
+                 tilt_sigma: float = 0.0):
         r, g = radius_gravity(lat_rad, h_m)
         f = np.zeros((5, 5))
         f[0, 1] = 1.0
@@ -93,7 +95,7 @@ class HorizontalErrorModel:
         self.phi, self.qd = van_loan(f, q, step_s)
         self._partial = _StepCache(f, q)
         self.step_s = step_s
-        self.p = np.diag([0.0, 0.0, 0.0, accel_bias ** 2, gyro_bias ** 2])
+        self.p = np.diag([position_sigma ** 2, velocity_sigma ** 2, tilt_sigma ** 2, accel_bias ** 2, gyro_bias ** 2])
         self.t_s = 0.0
         self._p_at = self.p
 
@@ -133,12 +135,17 @@ class VerticalErrorModel:
 
     lat_rad, h_m: where the radius and gravity are taken; noise_m: the altimeter's white-noise 1-sigma
     (m); vrw m/s^2/sqrt(Hz): the velocity random walk density; accel_bias m/s^2: the 1-sigma of the
-    vertical accelerometer bias; t0_s: the time (s) of the initial state, taken as exact.
-    :meth:`fix` is told each altimeter fix the navigator accepts (in time order), :meth:`at` the time
-    of each solution (in time order; fixes may be told ahead of it).
+    vertical accelerometer bias; t0_s: the time (s) of the initial state, whose height and vertical velocity
+    have 1-sigma ``height_sigma`` m and ``velocity_sigma`` m/s (0: exact).
+    :meth:`fix` is told each altimeter fix the navigator accepts (in time order) with the accuracy the
+    altimeter states for it, :meth:`at` the time of each solution (in time order; fixes may be told ahead
+    of it).  The height 1-sigma :meth:`at` gives is never below the stated accuracy of the last fix held:
+    the white-noise model sees the altimeter's noise, not the errors it states beside (a barometric
+    altimeter's are mostly slow), so the stated accuracy is the floor.
     """
 
-    def __init__(self, lat_rad: float, h_m: float, noise_m: float, vrw: float, accel_bias: float, t0_s: float):
+    def __init__(self, lat_rad: float, h_m: float, noise_m: float, vrw: float, accel_bias: float, t0_s: float,
+                 *, height_sigma: float = 0.0, velocity_sigma: float = 0.0):
         r, g = radius_gravity(lat_rad, h_m)
         f = np.zeros((3, 3))
         f[0, 1], f[1, 0], f[1, 2] = 1.0, 2.0 * g / r, 1.0
@@ -146,25 +153,32 @@ class VerticalErrorModel:
         self.noise_var = float(noise_m) ** 2
         self.bias_var = float(accel_bias) ** 2
         self.t0_ns = int(round(t0_s * 1e9))
+        self.initial_var = (float(height_sigma) ** 2, float(velocity_sigma) ** 2)
         self._fixes: list[int] = []  # ns: the last two fixes at or before the last solution time, and later ones
+        self._stated: list[float] = []  # m: the accuracy stated with each of them
 
     def set_bias_variance(self, accel_var: float) -> None:
         """Replace the accelerometer bias variance (m^2/s^4) by the calibration filter's."""
         self.bias_var = max(float(accel_var), 0.0)
 
-    def fix(self, t_s: float) -> None:
-        """An accepted altimeter fix at ``t_s`` (s)."""
+    def fix(self, t_s: float, stated_sigma_m: float = 0.0) -> None:
+        """An accepted altimeter fix at ``t_s`` (s), its accuracy stated as ``stated_sigma_m`` (m, 1-sigma; a
+        value that is not finite and positive states nothing)."""
         t = int(round(t_s * 1e9))
         if not self._fixes or t > self._fixes[-1]:
             self._fixes.append(t)
+            s = float(stated_sigma_m)
+            self._stated.append(s if np.isfinite(s) and s > 0 else 0.0)
 
     def state(self) -> dict:
-        """What later accuracies depend on (a checkpoint's part): the fixes kept (ns), the bias variance."""
-        return {"fixes": list(self._fixes), "bias_var": self.bias_var}
+        """What later accuracies depend on (a checkpoint's part): the fixes kept (ns) and their stated
+        accuracies (m), the bias variance."""
+        return {"fixes": list(self._fixes), "stated": list(self._stated), "bias_var": self.bias_var}
 
     def restore(self, doc: dict) -> None:
-        """Put back what :meth:`state` returned."""
+        """Put back what :meth:`state` returned (a state without stated accuracies: none stated)."""
         self._fixes = [int(t) for t in doc["fixes"]]
+        self._stated = [float(s) for s in doc.get("stated", [0.0] * len(self._fixes))]
         self.bias_var = float(doc["bias_var"])
 
     def at(self, t_s: float) -> tuple[float, float]:
@@ -172,14 +186,16 @@ class VerticalErrorModel:
         t = int(round(t_s * 1e9))
         while len(self._fixes) > 2 and self._fixes[2] <= t:
             del self._fixes[0]
+            del self._stated[0]
         held = [f for f in self._fixes[:2] if f <= t]
+        floor = self._stated[len(held) - 1] if held else 0.0
         b = self.bias_var
         if len(held) == 2:  # height and velocity from the fixes (module docstring)
             period = (held[1] - held[0]) * 1e-9
             n = self.noise_var
             p, since = np.array([[n, n / period, 0.0], [n / period, 2.0 * n / period ** 2, 0.0], [0.0, 0.0, b]]), held[1]
         else:
-            p, since = np.diag([0.0, 0.0, b]), self.t0_ns  # free-inertial from the exact initial state
+            p, since = np.diag([*self.initial_var, b]), self.t0_ns  # free-inertial from the initial state
             if held:  # one fix: the height reset, the velocity still the free-inertial one
                 phi, qd = self._step(held[0] - since)
                 p = phi @ p @ phi.T + qd
@@ -188,4 +204,4 @@ class VerticalErrorModel:
         if t > since:
             phi, qd = self._step(t - since)
             p = phi @ p @ phi.T + qd
-        return float(np.sqrt(max(p[0, 0], 0.0))), float(np.sqrt(max(p[1, 1], 0.0)))
+        return max(float(np.sqrt(max(p[0, 0], 0.0))), floor), float(np.sqrt(max(p[1, 1], 0.0)))

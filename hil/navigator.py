@@ -45,7 +45,11 @@ class NavigatorConfig:
     misalignment_sigma_deg: the ``ekf`` filter's prior 1-sigma of each angle of the cold-atom
     sensor's misalignment (deg: the installation's tolerance; 0 = known to be aligned; None = the
     scenario's ``cold_atom.misalignment_deg``, the tolerance its realisations are drawn with, which
-    :meth:`hil.scenario.Scenario.navigator_config` fills in; 0 where no scenario does).
+    :meth:`hil.scenario.Scenario.navigator_config` fills in; 0 where no scenario does);
+    initial_position_sigma_m (m, each of north, east, down), initial_velocity_sigma_mps (m/s, each axis) and
+    initial_tilt_sigma_rad (rad, roll and pitch): the 1-sigma uncertainty of the initial state the navigator is
+    given (a GNSS fix and a levelling at the hand-over), where the covariance it reports starts
+    (:mod:`hil.error_budget`); they do not change the solution.
     """
     mechanisation: str = "quaternion"
     calibration: str = "running"
@@ -57,6 +61,9 @@ class NavigatorConfig:
     accel_bias_walk: float = 0.0
     output_rate_hz: float = 1.0
     misalignment_sigma_deg: float | None = None
+    initial_position_sigma_m: float = 3.0
+    initial_velocity_sigma_mps: float = 0.05
+    initial_tilt_sigma_rad: float = 5e-5
 
     def __post_init__(self):
         checks = (("mechanisation", sd.MECHANISATIONS), ("calibration", kn.CAL_MODES),
@@ -70,6 +77,10 @@ class NavigatorConfig:
         m = self.misalignment_sigma_deg
         if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float)) or not m >= 0):
             raise ValueError(f"navigator.misalignment_sigma_deg must be >= 0; got {self.misalignment_sigma_deg!r}")
+        for name in ("initial_position_sigma_m", "initial_velocity_sigma_mps", "initial_tilt_sigma_rad"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
+                raise ValueError(f"navigator.{name} must be finite and >= 0; got {v!r}")
 
     @property
     def uses_estimator(self) -> bool:

@@ -9,12 +9,15 @@ Sections and keys (SI units throughout, names as in the dataclasses they fill):
     [imu]        grade ("aviation" | "marine" | "tactical"), rate_hz, noise_convention
     [cold_atom]  frequency_hz, duty_cycle, gyro_noise (rad/s), accel_noise (m/s^2),
                  misalignment_deg, gyro_range (rad/s), accel_range (m/s^2), offset_s
-    [altimeter]  rate_hz, noise_m
+    [altimeter]  rate_hz, noise_m (white noise, m), accuracy_m (the 1-sigma it states with each fix, m;
+                 >= noise_m: a barometric altimeter's error is mostly not white)
     [navigator]  mechanisation, calibration ("none" | "running" | "window" | "both" | "ekf" |
                  "bound"), calibrate, gyro_bias_walk, accel_bias_walk,
                  output_rate_hz (the batch navigator's solution rows per second: qhil reproduce,
                  qhil sweep; the navigator service publishes at its --rate instead),
-                 misalignment_sigma_deg (the ekf filter's prior, deg; unset: cold_atom.misalignment_deg)
+                 misalignment_sigma_deg (the ekf filter's prior, deg; unset: cold_atom.misalignment_deg),
+                 initial_position_sigma_m, initial_velocity_sigma_mps, initial_tilt_sigma_rad (the
+                 initial state's 1-sigma per axis, where the reported covariance starts)
 
 Any unknown section or key, a value of the wrong type, or one outside its physical
 range (:func:`hil.validation.check_scenario`), fails with one line naming the file,
@@ -55,13 +58,18 @@ class ImuConfig:
 
 @dataclass(frozen=True)
 class AltimeterConfig:
-    """Altimeter: fixes per second (Hz) and 1-sigma white noise (m)."""
+    """Altimeter: fixes per second (Hz), 1-sigma white noise (m) and the 1-sigma accuracy it states with each
+    fix (m, ``sigma_m`` on the bus: at least its noise; the floor of the navigator's vertical accuracy)."""
     rate_hz: float = 10.0
     noise_m: float = 0.0
+    accuracy_m: float = 1.0
 
     def __post_init__(self):
         if not self.rate_hz > 0 or self.noise_m < 0:
             raise ValueError("altimeter.rate_hz must be > 0 and altimeter.noise_m >= 0")
+        if not self.noise_m <= self.accuracy_m < float("inf"):
+            raise ValueError(f"altimeter.accuracy_m must be finite and >= altimeter.noise_m ({self.noise_m:g}): "
+                             f"an altimeter states at least its own noise; got {self.accuracy_m!r}")
 
 
 @dataclass(frozen=True)

@@ -327,13 +327,21 @@ def gps_fix_type(flags: int) -> int:
     return mavlink.GPS_FIX_TYPE_3D_FIX if f & NavFlags.ALTIMETER_OK else mavlink.GPS_FIX_TYPE_2D_FIX
 
 
-def gps_input_ignore_flags(fix_type: int, have_speed_accuracy: bool = True) -> int:
+def known_accuracy(sigma: float | None) -> bool:
+    """Whether a 1-sigma accuracy is one to send: finite and above 0 (0 would claim perfection: an accuracy
+    that is unknown is flagged ignored instead)."""
+    return sigma is not None and math.isfinite(sigma) and sigma > 0
+
+
+def gps_input_ignore_flags(fix_type: int, have_speed_accuracy: bool = True, have_horizontal_accuracy: bool = True,
+                           have_vertical_accuracy: bool = True) -> int:
     """GPS_INPUT ``ignore_flags`` for what :func:`gps_input` fills.
 
     Always ignored: HDOP and VDOP (no satellites: a dilution of precision does not exist for an
     inertial solution; the accuracies are given instead).  Without a 3D fix: altitude, vertical
     velocity and vertical accuracy.  Without a fix: everything but the position fields' zeros
-    (horizontal velocity and every accuracy too).  Speed accuracy when none is known."""
+    (horizontal velocity and every accuracy too).  Each accuracy when none is known (the ``have_*``
+    arguments false: :func:`known_accuracy`)."""
     out = _GPS_IGNORE_ALWAYS
     if fix_type < mavlink.GPS_FIX_TYPE_3D_FIX:
         out |= _GPS_IGNORE_VERTICAL
@@ -342,6 +350,10 @@ def gps_input_ignore_flags(fix_type: int, have_speed_accuracy: bool = True) -> i
                 | mavlink.GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY)
     if not have_speed_accuracy:
         out |= mavlink.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
+    if not have_horizontal_accuracy:
+        out |= mavlink.GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY
+    if not have_vertical_accuracy:
+        out |= mavlink.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY
     return out
 
 
@@ -355,7 +367,7 @@ def gps_input(sol: NavSolution, utc_ns: int, speed_accuracy_mps: float | None = 
             time origin of the run + ``sol.t_ns``); gives ``time_week`` / ``time_week_ms``
             (:func:`gps_week_ms`).
         speed_accuracy_mps: 1-sigma velocity accuracy (m/s) from the navigator's covariance, or None
-            (then flagged ignored).
+            (then flagged ignored, as is any accuracy that is not finite and above 0: never sent as 0).
         geoid_separation_m: as for :func:`global_position_int`: ``alt`` = h - N (default 0: ellipsoidal).
         gps_id: the GPS instance (0: the first).
 
@@ -370,16 +382,18 @@ def gps_input(sol: NavSolution, utc_ns: int, speed_accuracy_mps: float | None = 
     fix = gps_fix_type(sol.flags)
     week, week_ms = gps_week_ms(utc_ns)
     valid = fix >= mavlink.GPS_FIX_TYPE_2D_FIX
-    have_sa = valid and speed_accuracy_mps is not None and math.isfinite(speed_accuracy_mps)
+    vertical = fix >= mavlink.GPS_FIX_TYPE_3D_FIX
+    have_sa = valid and known_accuracy(speed_accuracy_mps)
+    have_h = valid and known_accuracy(sol.horiz_accuracy_m)
+    have_v = vertical and known_accuracy(sol.vert_accuracy_m)
     vn, ve, vd = sol.vel_ned
     if valid:
         yaw = round((math.degrees(euler_from_quat(sol.quat_nb)[2]) % 360.0) * 100.0) % 36000
         yaw = yaw or 36000
     else:
         yaw = 0
-    vertical = fix >= mavlink.GPS_FIX_TYPE_3D_FIX
     return mavlink.MAVLink_gps_input_message(
-        time_usec=sol.t_ns // 1000, gps_id=gps_id, ignore_flags=gps_input_ignore_flags(fix, have_sa),
+        time_usec=sol.t_ns // 1000, gps_id=gps_id, ignore_flags=gps_input_ignore_flags(fix, have_sa, have_h, have_v),
         time_week_ms=week_ms, time_week=week, fix_type=fix,
         lat=round(math.degrees(sol.lat_rad) * 1e7) if valid else 0,
         lon=round(math.degrees(sol.lon_rad) * 1e7) if valid else 0,
@@ -387,8 +401,8 @@ def gps_input(sol: NavSolution, utc_ns: int, speed_accuracy_mps: float | None = 
         hdop=0.0, vdop=0.0,
         vn=float(vn) if valid else 0.0, ve=float(ve) if valid else 0.0, vd=float(vd) if vertical else 0.0,
         speed_accuracy=float(speed_accuracy_mps) if have_sa else 0.0,
-        horiz_accuracy=float(sol.horiz_accuracy_m) if valid else 0.0,
-        vert_accuracy=float(sol.vert_accuracy_m) if vertical else 0.0,
+        horiz_accuracy=float(sol.horiz_accuracy_m) if have_h else 0.0,
+        vert_accuracy=float(sol.vert_accuracy_m) if have_v else 0.0,
         satellites_visible=0, yaw=yaw)
 
 

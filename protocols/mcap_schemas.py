@@ -144,7 +144,7 @@ _SCHEMA_DOCS: dict[str, dict] = {
     "qhil.AltimeterSample": _obj("qhil.AltimeterSample", "altimeter reading", {
         "seq": _U32, "t_ns": _NS,
         "altitude_m": _num("WGS-84 ellipsoidal height, m; null when not valid", True),
-        "sigma_m": _num("1-sigma, m; null when not valid", True),
+        "sigma_m": _num("the 1-sigma accuracy the altimeter states, m; null when not valid", True),
         "valid": {"type": "boolean"},
     }),
     "qhil.TruthSample": _obj("qhil.TruthSample", "true vehicle state", {

@@ -202,7 +202,8 @@ class AltimeterSample:
         seq: sample counter, uint32, wrapping.
         t_ns: measurement time, scenario time in ns.
         altitude_m: WGS-84 ellipsoidal height in m.
-        sigma_m: 1-sigma noise in m, finite and >= 0.
+        sigma_m: the 1-sigma accuracy the altimeter states for the reading, m, finite and >= 0 (0: none
+            stated); the navigator's vertical accuracy never reports below it.
         valid: False: no reading; ``altitude_m`` and ``sigma_m`` are NaN.
     """
 

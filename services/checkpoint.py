@@ -170,12 +170,13 @@ def _seed_vertical(service) -> None:
     restored core holds it, at the last fix it applied (the fix before taken a nominal period earlier),
     and the fixes it holds queued."""
     clock = service.nav.clock
+    stated = service.scenario.altimeter.accuracy_m  # the accuracy the scenario's altimeter states with a fix
     if clock[kn.HAVE_ALT]:
         last_s, period_s = clock[kn.LAST_ALT_NS] * 1e-9, 1.0 / service.scenario.altimeter.rate_hz
-        service.vertical.fix(last_s - period_s)
-        service.vertical.fix(last_s)
+        service.vertical.fix(last_s - period_s, stated)
+        service.vertical.fix(last_s, stated)
     for t in service.nav.state()["alt_t"]:  # queued, not yet applied
-        service.vertical.fix(int(t) * 1e-9)
+        service.vertical.fix(int(t) * 1e-9, stated)
 
 
 def restore(service, arrays: dict, meta: dict, path="checkpoint") -> None:

@@ -210,7 +210,7 @@ class AltimeterEmulator:
     def __init__(self, flight: Flight, options: RunOptions, session, truth_rate_hz: float = TRUTH_RATE_HZ):
         self.t_ns = flight.alt_t
         self.h = flight.altitude(realisation_rngs(options.seed, 0)["altimeter"])
-        self.sigma = flight.scenario.altimeter.noise_m
+        self.sigma = flight.scenario.altimeter.accuracy_m  # the accuracy it states with each fix (sigma_m)
         self.options, self.session = options, session
         keys = zm.VehicleKeys(options.vehicle)
         self.pub = _publisher(session, keys.altimeter, zm.AltimeterSample)

@@ -125,11 +125,16 @@ class NavigatorService:
         s_th, s_dv = increment_sigma(g, cfg.noise_convention, 1.0 / cfg.imu_rate_hz)
         rate = np.sqrt(cfg.imu_rate_hz)
         self._gyro_bias_sigma = g.gyro_bias
+        # the reported covariance starts from the initial state's stated uncertainty (hil/error_budget.py)
         self.errors = HorizontalErrorModel(self.initial.lat, self.initial.h, s_dv * rate, s_th * rate,
-                                           g.accel_bias, g.gyro_bias)
-        # the vertical accuracy: the altimeter-held channel's (hil/error_budget.py), told each accepted fix
+                                           g.accel_bias, g.gyro_bias, position_sigma=cfg.initial_position_sigma_m,
+                                           velocity_sigma=cfg.initial_velocity_sigma_mps,
+                                           tilt_sigma=cfg.initial_tilt_sigma_rad)
+        # the vertical accuracy: the altimeter-held channel's, told each accepted fix with its stated accuracy
         self.vertical = VerticalErrorModel(self.initial.lat, self.initial.h, scenario.altimeter.noise_m,
-                                           s_dv * rate, g.accel_bias, self.initial.t_ns * 1e-9)
+                                           s_dv * rate, g.accel_bias, self.initial.t_ns * 1e-9,
+                                           height_sigma=cfg.initial_position_sigma_m,
+                                           velocity_sigma=cfg.initial_velocity_sigma_mps)
         self.gate = InputGate(self.nav, int(round(1e9 / cfg.imu_rate_hz)), self.use_cold_atom,
                               {"gyro": scenario.cold_atom.gyro_noise, "accel": scenario.cold_atom.accel_noise},
                               keep_log=True, authenticated=can_auth_key is not None)
@@ -276,7 +281,7 @@ class NavigatorService:
             return
         outcome = self.gate.cold_atom(msg) if kind != "altimeter" else self.gate.altimeter(msg)
         if kind == "altimeter" and outcome == "accepted":
-            self.vertical.fix(msg.t_ns * 1e-9)
+            self.vertical.fix(msg.t_ns * 1e-9, msg.sigma_m)
         peer = _PEER_OF_STREAM[kind]
         if outcome == "behind":
             self._rejoining(peer)

@@ -61,6 +61,10 @@ def test_bad_scenario_fails_with_one_line(tmp_path):
     ("[wind]\nspeed = 3\n", "unknown section(s) wind"),
     ("[route\n", "not valid TOML"),
     ("[[route.manoeuvres]]\nkind = 'loop'\nstart_s = 1.0\nduration_s = 2.0\nchange = 3.0\n", "'turn' or 'climb'"),
+    # an altimeter states at least its own noise; an initial uncertainty is a finite 1-sigma
+    ("[altimeter]\nnoise_m = 2.0\naccuracy_m = 1.0\n", "altimeter.accuracy_m must be finite and >= altimeter.noise_m"),
+    ("[navigator]\ninitial_position_sigma_m = -1.0\n", "initial_position_sigma_m must be finite and >= 0"),
+    ("[navigator]\ninitial_tilt_sigma_rad = inf\n", "initial_tilt_sigma_rad must be finite and >= 0"),
 ])
 def test_scenario_errors_say_what_to_fix(tmp_path, text, needle):
     p = tmp_path / "s.toml"
@@ -84,7 +88,7 @@ SUBCOMMANDS = {"reproduce": "--no-matrix", "benchmark": "--full-study", "sweep":
                "altimeter": "--zenoh-listen",
                "router": "--max-wall", "navigator": "--system-id", "record": "--until-done", "recover": "broken",
                "replay": "--tol-position", "export-can": "--timestamps",
-               "export-mavlink": "--topic", "view": "--foxglove-allow-remote"}
+               "export-mavlink": "--topic", "export-ros2": "--format", "view": "--foxglove-allow-remote"}
 
 
 def test_the_entry_point_offers_every_command_and_its_docstring_lists_them():

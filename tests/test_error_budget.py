@@ -134,3 +134,56 @@ def test_vertical_calibrated_bias_variance_tightens_the_free_channel():
     tight = VerticalErrorModel(LAT, H, 1.0, 0.0, b, 0.0)
     tight.set_bias_variance((b / 10.0) ** 2)
     assert tight.at(600.0)[0] == pytest.approx(loose.at(600.0)[0] / 10.0, rel=1e-9)
+
+
+# -- the initial state's uncertainty and the altimeter's stated accuracy ------------------------------
+# Closed forms of the same channels from an uncertain initial state (no biases, no noise), solved by hand:
+#   horizontal, dr(0) = r0:      dr(t) = r0 (constant: nothing drives it back or away)
+#   horizontal, dv(0) = v0:      dr(t) = v0 sin(omega_s t) / omega_s
+#   horizontal, phi(0) = p0:     dr(t) = -(g p0 / omega_s^2) (1 - cos(omega_s t)) = -R p0 (1 - cos(omega_s t))
+#   vertical, e(0) = e0, v(0) = v0: e(t) = e0 cosh(omega_v t) + v0 sinh(omega_v t) / omega_v
+
+
+@pytest.mark.parametrize("t_s", [0.0, 600.0, 2532.0])
+def test_the_horizontal_accuracy_starts_from_the_given_initial_uncertainty(t_s):
+    r, g = _radius_gravity()
+    w = np.sqrt(g / r)
+    r0, v0, p0 = 3.0, 0.05, 5e-5
+    for kw, axis in (({"position_sigma": r0}, r0), ({"velocity_sigma": v0}, v0 * abs(np.sin(w * t_s)) / w),
+                     ({"tilt_sigma": p0}, r * p0 * (1.0 - np.cos(w * t_s)))):
+        m = HorizontalErrorModel(LAT, H, 0.0, 0.0, 0.0, 0.0, **kw)
+        assert m.advance(t_s) == pytest.approx(np.sqrt(2.0) * axis, rel=1e-6, abs=1e-12), kw
+    # all three: dr(t) is linear in independent initial errors, so the three variances add
+    m = HorizontalErrorModel(LAT, H, 0.0, 0.0, 0.0, 0.0, position_sigma=r0, velocity_sigma=v0, tilt_sigma=p0)
+    both = np.hypot(np.hypot(r0, v0 * np.sin(w * t_s) / w), r * p0 * (1.0 - np.cos(w * t_s)))
+    assert m.advance(t_s) == pytest.approx(np.sqrt(2.0) * both, rel=1e-6)
+
+
+@pytest.mark.parametrize("t_s", [0.0, 60.0, 600.0])
+def test_the_vertical_accuracy_before_any_fix_starts_from_the_given_initial_uncertainty(t_s):
+    r, g = _radius_gravity()
+    w = np.sqrt(2.0 * g / r)
+    e0, v0 = 3.0, 0.05
+    m = VerticalErrorModel(LAT, H, 1.0, 0.0, 0.0, 0.0, height_sigma=e0, velocity_sigma=v0)
+    sigma_h, sigma_v = m.at(t_s)
+    assert sigma_h == pytest.approx(np.hypot(e0 * np.cosh(w * t_s), v0 * np.sinh(w * t_s) / w), rel=1e-6)
+    assert sigma_v == pytest.approx(np.hypot(e0 * w * np.sinh(w * t_s), v0 * np.cosh(w * t_s)), rel=1e-6)
+
+
+def test_the_stated_altimeter_accuracy_is_the_floor_of_the_vertical_one():
+    """White noise s = 0.1 m, stated accuracy 0.2 m, fixes every T = 1 s: at a fix the channel's 1-sigma is s
+    and the stated 0.2 m is reported; 0.9 s on it is s sqrt(1.9^2 + 0.9^2) = 0.210 m, above the floor."""
+    s, stated = 0.1, 0.2
+    m = VerticalErrorModel(LAT, H, s, 0.0, 0.0, 0.0)
+    for k in (1, 2, 3):
+        m.fix(float(k), stated)
+    assert m.at(3.0)[0] == stated
+    assert m.at(3.9)[0] == pytest.approx(s * np.hypot(1.9, 0.9), rel=1e-6)
+    # a fix that states nothing (0, NaN) sets no floor; a checkpoint's state keeps what was stated
+    n = VerticalErrorModel(LAT, H, s, 0.0, 0.0, 0.0)
+    n.fix(1.0, float("nan"))
+    n.fix(2.0, 0.0)
+    assert n.at(2.0)[0] == pytest.approx(s, rel=1e-9)
+    again = VerticalErrorModel(LAT, H, s, 0.0, 0.0, 0.0)
+    again.restore(m.state())
+    assert again.at(3.0)[0] == stated and again.at(3.9) == m.at(3.9)

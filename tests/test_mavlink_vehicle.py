@@ -123,6 +123,21 @@ def test_gps_input_fix_type_and_ignore_flags_follow_the_navigator_state() -> Non
     assert degraded.fix_type == 3 and degraded.ignore_flags == IGN_HDOP | IGN_VDOP | IGN_SA
 
 
+def test_an_accuracy_that_is_unknown_is_flagged_ignored_never_sent_as_zero() -> None:
+    """0 would claim perfection and NaN or infinity is no number: each is flagged ignored (common.xml
+    GPS_INPUT_IGNORE_FLAGS) and its field left 0, the rest of the message unchanged."""
+    import dataclasses
+    utc = unix_ns("2026-06-01T12:00:00+00:00")
+    sol = solution(VEHICLE_VERTICAL_OK)
+    for bad in (0.0, float("nan"), float("inf"), -1.0):
+        g = mm.gps_input(dataclasses.replace(sol, horiz_accuracy_m=bad), utc, 0.125)
+        assert g.ignore_flags == IGN_HDOP | IGN_VDOP | IGN_HA and g.horiz_accuracy == 0.0 and g.vert_accuracy == 2.25
+        g = mm.gps_input(dataclasses.replace(sol, vert_accuracy_m=bad), utc, 0.125)
+        assert g.ignore_flags == IGN_HDOP | IGN_VDOP | IGN_VA and g.vert_accuracy == 0.0 and g.horiz_accuracy == 12.5
+        g = mm.gps_input(sol, utc, bad)
+        assert g.ignore_flags == IGN_HDOP | IGN_VDOP | IGN_SA and g.speed_accuracy == 0.0
+
+
 # ---------------------------------------------------------------------------
 # End to end: qhil run --gps-input --mavlink-vehicle, received by pymavlink.
 
@@ -130,18 +145,22 @@ DURATION_S = 20.0
 ORIGIN = "2026-06-01T12:00:00+00:00"
 ALT_NOISE_M = 0.001
 ALT_RATE_HZ = 15.0  # not a divisor of the 10 Hz solutions: each solution is a different time after its fix
+ALT_ACCURACY_M = 2.0 * ALT_NOISE_M  # stated: between the channel's s sqrt(2.5) and s sqrt(5), so the floor binds at times
+POS0_M, VEL0_MPS, TILT0_RAD = 2.0, 0.1, 1e-4  # the initial state's 1-sigma per axis, given to the navigator
 SCENARIO = (ROOT / "hil" / "scenarios" / "brighton-edinburgh.toml").read_text() \
-    .replace('calibration = "running"', 'calibration = "none"').replace("noise_m = 0.0", f"noise_m = {ALT_NOISE_M}") \
+    .replace('calibration = "running"', f'calibration = "none"\ninitial_position_sigma_m = {POS0_M}\n'
+             f'initial_velocity_sigma_mps = {VEL0_MPS}\ninitial_tilt_sigma_rad = {TILT0_RAD}') \
+    .replace("noise_m = 0.0", f"noise_m = {ALT_NOISE_M}\naccuracy_m = {ALT_ACCURACY_M}") \
     .replace("rate_hz = 10.0\nnoise_m", f"rate_hz = {ALT_RATE_HZ}\nnoise_m")
-WANTED = ("GPS_INPUT", "HEARTBEAT", "GLOBAL_POSITION_INT")
+WANTED = ("GPS_INPUT", "HEARTBEAT", "GLOBAL_POSITION_INT", "ESTIMATOR_STATUS")
 
 
 def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(horizontal position 1-sigma m, horizontal velocity 1-sigma m/s) at each time, of the error model in
     hil/error_budget.py's docstring (per axis: dr' = dv, dv' = -g phi + b_a + w_a, phi' = dv/R + eps + w_g,
-    biases constant at the aviation grade's 1-sigma, no calibration), propagated here by RK4 on
-    P' = F P + P F^T + Q at 1 ms and sampled at each time itself (the times fall on the ms grid): an
-    honest accuracy, never 0 after the start."""
+    biases constant at the aviation grade's 1-sigma, no calibration), from the initial state's given 1-sigma
+    (position, velocity, tilt), propagated here by RK4 on P' = F P + P F^T + Q at 1 ms and sampled at each
+    time itself (the times fall on the ms grid): an honest accuracy, never 0."""
     from hil.imu_model import grade
     g_ = grade("aviation")
     vrw, arw = g_.accel_noise, g_.gyro_noise  # density convention: the figures are the densities
@@ -153,7 +172,7 @@ def expected_sigmas(times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     f = np.zeros((5, 5))
     f[0, 1], f[1, 2], f[1, 3], f[2, 1], f[2, 4] = 1.0, -grav, 1.0, 1.0 / r, 1.0
     q = np.diag([0.0, vrw ** 2, arw ** 2, 0.0, 0.0])
-    p = np.diag([0.0, 0.0, 0.0, g_.accel_bias ** 2, g_.gyro_bias ** 2])
+    p = np.diag([POS0_M ** 2, VEL0_MPS ** 2, TILT0_RAD ** 2, g_.accel_bias ** 2, g_.gyro_bias ** 2])
     dot = lambda m: f @ m + m @ f.T + q  # noqa: E731
     dt_s = 1e-3
     want_ms = np.round(np.asarray(times_s) * 1000).astype(int)
@@ -179,8 +198,10 @@ def expected_vertical_sigmas(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
       two or more fixes:  e = n_k + (n_k - n_{k-1}) tau / T + b tau^2 / 2 + noise,
                           var e = s^2 ((1 + tau/T)^2 + (tau/T)^2) + b^2 tau^4 / 4 + q^2 tau^3 / 3,
                           var v = 2 s^2 / T^2 + b^2 tau^2 + q^2 tau
-      one fix, at t1:     v(t1) = b t1 + noise, so var e = s^2 + b^2 (t1 tau + tau^2 / 2)^2 + q^2 (t1 tau^2 + tau^3 / 3),
-                          var v = b^2 (t1 + tau)^2 + q^2 (t1 + tau)."""
+      one fix, at t1:     v(t1) = v0 + b t1 + noise (v0 the initial vertical velocity error, 1-sigma VEL0_MPS), so
+                          var e = s^2 + v0^2 tau^2 + b^2 (t1 tau + tau^2 / 2)^2 + q^2 (t1 tau^2 + tau^3 / 3),
+                          var v = v0^2 + b^2 (t1 + tau)^2 + q^2 (t1 + tau).
+    The height 1-sigma reported is never below the accuracy the altimeter states, ALT_ACCURACY_M."""
     from hil.imu_model import grade
     g_ = grade("aviation")
     b, q, s = g_.accel_bias, g_.accel_noise, ALT_NOISE_M
@@ -195,9 +216,11 @@ def expected_vertical_sigmas(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             eh.append(s * s * ((1 + r) ** 2 + r * r) + b * b * tau ** 4 / 4 + q * q * tau ** 3 / 3)
             ev.append(2 * s * s / (period_ns * 1e-9) ** 2 + b * b * tau ** 2 + q * q * tau)
         else:
-            eh.append(s * s + b * b * (tk * tau + tau ** 2 / 2) ** 2 + q * q * (tk * tau ** 2 + tau ** 3 / 3))
-            ev.append(b * b * (tk + tau) ** 2 + q * q * (tk + tau))
-    return np.sqrt(eh), np.sqrt(ev)
+            v0 = VEL0_MPS
+            eh.append(s * s + v0 * v0 * tau * tau + b * b * (tk * tau + tau ** 2 / 2) ** 2
+                      + q * q * (tk * tau ** 2 + tau ** 3 / 3))
+            ev.append(v0 * v0 + b * b * (tk + tau) ** 2 + q * q * (tk + tau))
+    return np.maximum(np.sqrt(eh), ALT_ACCURACY_M), np.sqrt(ev)
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +234,7 @@ def vehicle_run(tmp_path_factory):
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         gcs.wait_for("GPS_INPUT", int(DURATION_S * 10))
+        gcs.wait_for("ESTIMATOR_STATUS", int(DURATION_S * 10))
     got = gcs.got
     return d, got
 
@@ -237,8 +261,17 @@ def test_gps_input_carries_the_navigators_position_and_accuracies(vehicle_run) -
     # the 10 Hz solutions fall half a period and (within ns) a whole period after a 15 Hz fix: s sqrt(2.5)
     # and s sqrt(5), not the s of a solution at its fix
     assert vert_exp[1:].min() > 1.5 * ALT_NOISE_M and vert_exp.max() > 2.2 * ALT_NOISE_M
-    assert h_exp[-1] > 5 * h_exp[20]  # the accuracy grows with time: not a constant that happens to fit
-    assert min(m.horiz_accuracy for m in gps) > 0 and min(m.speed_accuracy for m in gps) > 0  # never "perfect"
+    # the stated accuracy is the floor: it binds at some solutions and not at others
+    assert (vert_exp == ALT_ACCURACY_M).any() and (vert_exp > ALT_ACCURACY_M).any()
+    # the first solution's horizontal accuracy is the given initial uncertainty, sqrt(2) x per axis (0.1 s on)
+    assert gps[0].horiz_accuracy == pytest.approx(math.sqrt(2) * POS0_M, rel=1e-3)
+    assert h_exp[-1] > 1.3 * h_exp[0]  # the accuracy grows with time: not a constant that happens to fit
+    assert min(min(m.horiz_accuracy, m.speed_accuracy, m.vert_accuracy) for m in gps) > 0  # never "perfect"
+    # ESTIMATOR_STATUS of each solution carries the same numbers (both float32 on the wire)
+    est = {m.time_usec: m for m in got if m.get_type() == "ESTIMATOR_STATUS"}
+    assert sorted(est) == [m.time_usec for m in gps]
+    assert all((est[m.time_usec].pos_horiz_accuracy, est[m.time_usec].pos_vert_accuracy)
+               == (m.horiz_accuracy, m.vert_accuracy) for m in gps)
     # an aided, valid solution with the altimeter: a 3D fix, only the DOPs ignored
     assert {m.fix_type for m in gps} == {3} and {m.ignore_flags for m in gps} == {IGN_HDOP | IGN_VDOP}
     origin = dt.datetime.fromisoformat(ORIGIN)

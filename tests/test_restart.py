@@ -97,7 +97,8 @@ def _events(scn, flight):
             ev.append((int(m.t1[k]), 1, f"cold_atom_{sensor}", msg))
     h = flight.altitude(rngs["altimeter"])
     for k, t in enumerate(flight.alt_t.tolist()):
-        ev.append((t, 2, "altimeter", zm.AltimeterSample(k, t, float(h[k]), 0.0, True)))
+        # the accuracy the emulator states with each fix (services/emulators.py)
+        ev.append((t, 2, "altimeter", zm.AltimeterSample(k, t, float(h[k]), scn.altimeter.accuracy_m, True)))
     ev.sort(key=lambda e: (e[0], e[1]))
     return [(kind, msg) for _, _, kind, msg in ev]
 
