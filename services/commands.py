@@ -1,5 +1,5 @@
 """The service subcommands of ``qhil`` (the entry point is :mod:`services.cli`): run, faults, imu,
-cold-atom, altimeter, router, navigator, record, recover, replay, export-can, export-mavlink, view.
+cold-atom, altimeter, router, navigator, record, recover, replay, export-can, export-mavlink, export-ros2, view.
 
 Every command takes the same options where they apply:
 
@@ -35,7 +35,7 @@ stop a service cleanly: sessions closed, files finished, exit code 0.
 Each command's parser is built by its own ``_add_*`` function, and only for the
 command being run (:func:`add_commands`' ``only``), so that start-up imports only
 what that command needs; the handlers ``_cmd_*`` import the rest.  The recording
-commands (record, recover, replay, export-can, export-mavlink) are in
+commands (record, recover, replay, export-can, export-mavlink, export-ros2) are in
 :mod:`services.recording_commands`; the options and checks every command shares in
 :mod:`services.command_common`.
 """
@@ -51,8 +51,8 @@ from services.command_common import (POLL_S, PROCESS_SPEED, _base_id_option, _ca
                                      _stop_event, _utc_ns, _vehicles_option, _without, _zenoh_listen,
                                      zenoh_endpoint)
 from services.connections import DEFAULT_FOXGLOVE, DEFAULT_MAVLINK, DEFAULT_ZENOH
-from services.recording_commands import (_add_export_can, _add_export_mavlink, _add_record, _add_recover,
-                                         _add_replay)
+from services.recording_commands import (_add_export_can, _add_export_mavlink, _add_export_ros2, _add_record,
+                                         _add_recover, _add_replay)
 
 
 def _cmd_imu(args) -> int:
@@ -494,6 +494,7 @@ COMMANDS = {
     "export-can": (_add_export_can, "write a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc"),
     "view": (_add_view, "live view in Foxglove: the Zenoh key space served as Foxglove WebSocket on 127.0.0.1"),
     "export-mavlink": (_add_export_mavlink, "write a recording's MAVLink packets as a tlog (mavlogdump, MAVExplorer)"),
+    "export-ros2": (_add_export_ros2, "write a recording as a ROS bag: rosbag2 (MCAP, CDR) or --format ros1"),
 }
 """Subcommand -> (the function that adds its options, its one-line help)."""
 

@@ -25,3 +25,8 @@ MAVLINK_COMPONENT_ID = 191
 MAVLINK_CLOCKS = ("flight", "source", "log")
 """The clocks ``qhil export-mavlink --clock`` stamps a tlog with, the default first
 (:func:`services.replayer.export_mavlink`)."""
+ROS_FORMATS = ("ros2", "ros1")
+"""``qhil export-ros2 --format``, the default first: rosbag2 with MCAP storage (a directory), or a ROS 1 bag (a file)."""
+ROS_CLOCKS = ("source", "flight")
+"""``qhil export-ros2 --clock``, the default first: scenario time, or scenario time plus the run's epoch
+(:mod:`services.ros_export`)."""

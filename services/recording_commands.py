@@ -1,5 +1,5 @@
-"""The recording subcommands of ``qhil``: record, recover, replay, export-can, export-mavlink; each command's
-parser (``_add_*``, registered by :data:`services.commands.COMMANDS`) and handler (``_cmd_*``).  What a
+"""The recording subcommands of ``qhil``: record, recover, replay, export-can, export-mavlink, export-ros2; each
+command's parser (``_add_*``, registered by :data:`services.commands.COMMANDS`) and handler (``_cmd_*``).  What a
 recording holds is :mod:`services.recording`; what replay checks is :mod:`services.replayer`.
 """
 from __future__ import annotations
@@ -186,27 +186,41 @@ def _cmd_replay(args) -> int:
     return 0
 
 
-def _export(args, command: str, tmp_name: str, write) -> int:
+def _export(args, command: str, tmp_name: str, write, directory: bool = False) -> int:
     """An export of recording ``args.file`` to ``args.out``: never onto its input, written as ``tmp_name``
     beside it and renamed when complete; ``write(rec, tmp)`` writes it and returns the line to print and the
     number of items written.  None written (a recording without that kind of data, or a filter that matches
-    nothing) is a one-line error, exit code 1, and no output file."""
+    nothing) is a one-line error, exit code 1, and no output file.  ``directory``: the output is a new
+    directory (a rosbag2), which must not exist yet."""
     import os
+    import shutil
     from services import recording
     rec = recording.read(args.file)
     out = Path(args.out)
     if out.exists() and os.path.samefile(out, args.file):
         raise ValueError(f"{command} {args.file} {out}: the output is the input; give another file")
-    recording.check_output_file(out, f"{command}: output")
+    if directory:
+        if out.exists():
+            raise ValueError(f"{command}: output {out}: exists; give a new directory (a rosbag2 is written whole)")
+        recording.check_output_dir(out.parent if str(out.parent) else Path("."), f"{command}: output")
+    else:
+        recording.check_output_file(out, f"{command}: output")
     tmp = out.with_name(tmp_name)
+    if directory:  # the directory is made under its own name (a rosbag2 names its files after it) in a hidden one
+        shutil.rmtree(tmp, ignore_errors=True)  # a killed export's leftover of this same name
+        tmp.mkdir()
+    target = tmp / out.name if directory else tmp
     try:
-        line, n = write(rec, tmp)
+        line, n = write(rec, target)
         if n == 0:  # nothing of the asked kind: an error, and no empty file left to be mistaken for a result
             print(f"qhil {command}: {args.file}: {line}; nothing written", file=sys.stderr)
             return 1
-        tmp.replace(out)
+        target.replace(out)
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
     print(f"qhil {command}: {line}")
     return _damage_status(command, rec)
 
@@ -236,6 +250,18 @@ def _cmd_export_mavlink(args) -> int:
                                                      else " (a run with --mavlink '' sends none)"), 0)
         return f"{n} packets to {args.out}" + (f"; {bad} recorded packets do not parse as MAVLink 2" if bad else ""), n
     return _export(args, "export-mavlink", f".{Path(args.out).name}.partial", write)
+
+
+def _cmd_export_ros2(args) -> int:
+    from services import ros_export
+
+    def write(rec, tmp):
+        result = ros_export.export_ros(rec, tmp, args.format, args.clock, args.vehicle)
+        if result.written == 0:
+            return "no IMU samples, solutions, truth or cold-atom windows recorded", 0
+        return result.line(args.out), result.written
+    out = Path(args.out)
+    return _export(args, "export-ros2", f".{out.name}.partial", write, directory=args.format == "ros2")
 
 
 def _damage_status(command: str, rec) -> int:
@@ -347,3 +373,16 @@ def _add_export_mavlink(ex: argparse.ArgumentParser) -> None:
                           "times holds it, see --log-time)", clocks=MAVLINK_CLOCKS)
     ex.add_argument("--topic", default=None, help="only this MAVLink channel (default: every qhil.MavlinkPacket one)")
     ex.set_defaults(func=_cmd_export_mavlink)
+
+
+def _add_export_ros2(ex: argparse.ArgumentParser) -> None:
+    from services.defaults import ROS_CLOCKS, ROS_FORMATS as FORMATS
+    _add_export_file_args(ex, "rosbag2 directory to create (--format ros2), or ROS 1 .bag file (--format ros1)",
+                          ROS_CLOCKS[0], "header stamps and bag times: scenario time (source, default: from 0, as a "
+                          "ROS simulation's /clock) or the flight's clock (flight: plus the run's start epoch)",
+                          clocks=ROS_CLOCKS)
+    ex.add_argument("--format", choices=FORMATS, default=FORMATS[0],
+                    help="ros2: rosbag2 with MCAP storage and CDR messages (default); ros1: a ROS 1 bag")
+    ex.add_argument("--vehicle", default=None,
+                    help="a fleet's recording: the vehicle to export (default: its first, the only one of most)")
+    ex.set_defaults(func=_cmd_export_ros2)
