@@ -70,17 +70,16 @@ def short_flight(paper_scenario):
 
 @pytest.fixture(scope="session")
 def guest_checks(request, tmp_path_factory):
-    """One QEMU guest boot (``tests/vm_harness.py``) for every guest check this session runs: the
-    equality run on vcan0 (``test_vm_vcan.py``), the fault run (``test_vm_faults.py``), can-utils'
-    canplayer (``test_vm_canplayer.py``, first: the shortest) and the forgery runs with a hostile node on
-    vcan0 (``test_vm_forgery.py``, and ``test_vm_run_options.py`` on the same run; last), a fleet of two
-    aircraft on one vcan0 (``test_vm_fleet.py``) and the services on three hosts (``test_vm_hosts.py``), one
-    after the other in the same guest, so the boot and the
-    staging are paid once."""
+    """One QEMU guest boot (``tests/vm_harness.py``) for every guest check this session runs: can-utils'
+    canplayer (``test_vm_canplayer.py``, first: the shortest), the fault run (``test_vm_faults.py``), the
+    process-mode run with a hostile node on vcan0 (``test_vm_vcan.py``'s equality with the embedded run,
+    ``test_vm_forgery.py`` and ``test_vm_run_options.py``, all on the same run), a fleet of two aircraft on
+    one vcan0 (``test_vm_fleet.py``) and the services on three hosts (``test_vm_hosts.py``), one after the
+    other in the same guest, so the boot and the staging are paid once."""
     import vm_harness
-    files = {"canplayer": ("test_vm_canplayer.py",), "vcan": ("test_vm_vcan.py",), "faults": ("test_vm_faults.py",),
+    files = {"canplayer": ("test_vm_canplayer.py",), "faults": ("test_vm_faults.py",),
              "fleet": ("test_vm_fleet.py",), "hosts": ("test_vm_hosts.py",),
-             "forgery": ("test_vm_forgery.py", "test_vm_run_options.py")}
+             "forgery": ("test_vm_vcan.py", "test_vm_forgery.py", "test_vm_run_options.py")}
     wanted = [name for name, fs in files.items()
               if any(f in item.nodeid for f in fs for item in request.session.items)]
     return vm_harness.run_checks(tmp_path_factory.mktemp("guest"), wanted)

@@ -7,7 +7,7 @@ forwards them and the processes act on them; the host tests check the forwarding
 checks the two together on a real vcan0 (stock Debian kernel in QEMU, ``tests/vm_harness.py``).
 
 Marker ``vm``; it reads the run of the forgery check (:data:`vm_harness.FORGERY`,
-``tests/test_vm_forgery.py``: 10 s of scenario time at 0.5x, a hostile node on vcan0, the IMU frames
+``tests/test_vm_forgery.py``: 30 s of scenario time at 0.5x, a hostile node on vcan0, the IMU frames
 authenticated) in the one guest boot of the ``guest_checks`` fixture (``tests/conftest.py``).  The
 recorder is given the non-default ``--log-time receipt``, so that one left on the default would fail.
 

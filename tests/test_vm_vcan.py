@@ -1,15 +1,14 @@
 """Services as separate processes on a real vcan0 (stock Debian kernel in QEMU) equal the embedded run.
 
 Marker ``vm``; skipped with the reason when qemu, a /boot kernel, busybox or vng
-is missing.  It shares one guest boot with
-``tests/test_vm_faults.py`` (the ``guest_checks`` fixture); its own part takes about
-5 minutes on a 2-core host without KVM (296 s measured): 30 s of scenario time at 0.5x (the guest
-emulates the CPU 20-40x slower), the services' start-up (imports alone take
-40-50 s each) and the run's summary.  Inside the guest: ``qhil run --can socketcan:vcan0 --zenoh
-tcp/127.0.0.1:7447 --mavlink udpout:127.0.0.1:14561`` starts the navigator and
-the three emulators as processes; a separate receiver process
-(``tests/mavlink_receiver.py``) records the MAVLink stream into the shared
-directory.  On the host: the same scenario, seed and duration, embedded.
+is missing.  It reads the process-mode run of the one guest boot of the ``guest_checks`` fixture
+(:data:`vm_harness.FORGERY`, shared with ``tests/test_vm_forgery.py`` and ``tests/test_vm_run_options.py``):
+30 s of scenario time at 0.5x (the guest emulates the CPU 20-40x slower) in CAN FD, the IMU frames
+authenticated, with a hostile node on the same vcan0 whose every frame the navigator rejects.  Inside the
+guest: ``qhil run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:7448 --mavlink udpout:127.0.0.1:14563`` starts
+the navigator, the three emulators and a recorder as processes; a separate receiver process
+(``tests/mavlink_receiver.py``) records the MAVLink stream into the shared directory.  On the host: the same
+scenario, seed, key and duration, embedded, with nothing hostile on its bus.
 
 Equality.  The navigator's output depends on the data only (its horizon), so
 the two runs must agree message for message.  Arithmetic must also agree:
@@ -37,19 +36,19 @@ import vm_harness as vm
 REASON = vm.missing()
 pytestmark = [pytest.mark.vm, pytest.mark.skipif(REASON is not None, reason=f"no QEMU guest: {REASON}")]
 
-DURATION_S, SPEED, SEED = vm.VCAN["duration_s"], vm.VCAN["speed"], vm.VCAN["seed"]
+F = vm.FORGERY
+DURATION_S, SPEED, SEED = F["duration_s"], F["speed"], F["seed"]
 
 
 def test_processes_on_real_vcan0_stream_equals_embedded_run(guest_checks, tmp_path):
     stage = guest_checks["stage"]
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(stage / "numba"))
+    guest_out = vm.finished_run(guest_checks, "forgery", F["timeout_s"])
     emb = tmp_path / "embedded"
     r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
-                        "--mavlink", "", "--out", str(emb)], cwd=vm.ROOT, env=env, capture_output=True, text=True,
-                       timeout=300)
+                        "--can-auth-key", str(guest_out / "imu.key"), "--mavlink", "", "--out", str(emb)],
+                       cwd=vm.ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-
-    guest_out = vm.finished_run(guest_checks, "vcan")
     run_log = (guest_out / "run.log").read_text()
 
     nav = np.load(guest_out / "run" / "navigator.npz")
@@ -58,7 +57,9 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(guest_checks, tmp_pa
     gaps = [(int(a), int(b)) for a, b in zip(t[:-1], t[1:]) if b - a != 5_000_000][:10]
     why = f"{counters}\nIMU time-tag gaps (ns) among accepted samples: {gaps}\n{run_log}"
     assert counters["imu.received"] == int(DURATION_S * 200) and counters["imu.lost"] == 0, why
-    assert counters["imu.rejected"] == 0, why
+    # what was rejected is the hostile node's, every frame of it (sent.json: what it sent), nothing genuine
+    sent = json.loads((guest_out / "sent.json").read_text())
+    assert counters["imu.rejected"] == sum(sent.values()), why
 
     ref = np.load(emb / "run_solutions.npz")
     home = float(nav["initial"][2])

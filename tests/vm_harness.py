@@ -266,9 +266,6 @@ def write_script(out: Path, body: str, stage: Path, name: str = "guest.sh") -> P
     return path
 
 
-VCAN = {"duration_s": 30.0, "speed": 0.5, "seed": 3}
-"""The equality check (``tests/test_vm_vcan.py``): 30 s of scenario time at 0.5x, CAN FD (6,000 IMU samples,
-300 solutions: enough for a rounding or ordering difference to show, and a minute of guest time)."""
 
 FAULTS = {"duration_s": 150.0, "speed": 0.5, "seed": 4, "bus_down_at_s": 15.0, "bus_down_s": 1.0,
           "kill_ca_at_s": 10.0, "kill_nav_at_s": 50.0}
@@ -379,14 +376,18 @@ echo $? > {out}/nocap.rc
 """
 
 
-FORGERY = {"duration_s": 10.0, "speed": 0.5, "seed": 5, "first": 400, "last": 1600,
+FORGERY = {"duration_s": 30.0, "speed": 0.5, "seed": 3, "first": 400, "last": 1600,
            "key_hex": "8f2b61d4a7c03e95b1e6d2a4f07c9b33", "gps_time_origin": "2026-06-01T12:00:00+00:00",
            "timeout_s": 600}
-"""The forgery check of :func:`run_checks` (``tests/test_vm_forgery.py``, ``tests/test_vm_run_options.py``): one
-run of ``qhil run --can socketcan:vcan0 --can-auth-key`` with the hostile node of ``tests/hostile_can_node.py``
+"""The process-mode check of :func:`run_checks` (``tests/test_vm_vcan.py``, ``tests/test_vm_forgery.py``,
+``tests/test_vm_run_options.py``): one run of ``qhil run --can socketcan:vcan0 --can-auth-key``, its services
+as processes, 30 s of scenario time at 0.5x in CAN FD (6,000 IMU samples, 300 solutions: enough for a rounding
+or ordering difference to show against the embedded run), with the hostile node of ``tests/hostile_can_node.py``
 (keyed mode) on vcan0 answering genuine samples [first, last), recorded; the run also carries the
 process-mode options: a recorder process with ``--log-time receipt``, the navigator's ``--gps-input
---mavlink-vehicle``.  (The same bus without the key is its recording replayed, on the host.)"""
+--mavlink-vehicle``.  (The same bus without the key is its recording replayed, on the host.)  One run for
+what were two checks (a clean equality run and this one): its solutions must equal the clean embedded run
+all the same, and every process start costs tens of seconds in the emulated guest."""
 
 
 def forgery_body(d: Path) -> str:
@@ -461,10 +462,14 @@ def hosts_run_body(d: Path, cfg: Path, name: str, duration_s: float, cut: dict |
              f"{ns['nav']} {PYTHON} {ROOT}/tests/mavlink_receiver.py --url udpin:127.0.0.1:{mav_port} "
              f"--out {out}/mavlink.jsonl --ready /tmp/hosts-rx.ready > {out}/receiver.log 2>&1 &", "RX=$!",
              _wait_for("[ -e /tmp/hosts-rx.ready ]", "MAVLink receiver ready", 120)]
+    # the three routers start together (each is a Python start-up of tens of seconds in the emulated guest): the
+    # IMU's and the cold-atom host's keep trying their link to the navigator host's until it listens
     for host in ("nav", "imu", "ca"):
         lines += [f"{ns[host]} {q} router --zenoh-config router-{host}.json5 --zenoh-allow-remote "
-                  f"> {out}/router-{host}.log 2>&1 &", f"R_{host.upper()}=$!",
-                  _wait_for(f"grep -q listening {out}/router-{host}.log", f"router of the {host} host listening", 180)]
+                  f"> {out}/router-{host}.log 2>&1 &", f"R_{host.upper()}=$!"]
+    for host in ("nav", "imu", "ca"):
+        lines.append(_wait_for(f"grep -q listening {out}/router-{host}.log", f"router of the {host} host listening",
+                               180))
     services = {
         "nav": (ns["nav"], f"navigator --can socketcan:can-nav --zenoh-config nav-local.json5 --mavlink "
                            f"udpout:127.0.0.1:{mav_port} --checkpoint {ckpt} --out {out}/nav"),
@@ -573,7 +578,7 @@ def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
 
 
 def run_checks(base: Path, checks: list[str]) -> dict:
-    """Boot one guest that runs ``checks`` (of "vcan", "faults", "canplayer", "forgery", "fleet", "hosts") one after
+    """Boot one guest that runs ``checks`` (of "faults", "canplayer", "forgery", "fleet", "hosts") one after
     the other, each into ``base/NAME``; returns {"stage": Path, "boot": CompletedProcess, "log": guest log text,
     NAME: output directory}.  One boot and one staging for every check of a test session."""
     stage = base / "stage"
@@ -586,9 +591,7 @@ def run_checks(base: Path, checks: list[str]) -> dict:
         d = base / name
         d.mkdir(parents=True, exist_ok=True)
         result[name] = d
-        if name == "vcan":
-            body = pipeline_body(d, VCAN["speed"], VCAN["duration_s"], VCAN["seed"])
-        elif name == "canplayer":
+        if name == "canplayer":
             body = canplayer_body(d, export_candump(d / "in.log"))
         elif name == "forgery":
             body = forgery_body(d)
