@@ -342,7 +342,13 @@ def test_a_service_spawned_by_qhil_run_holds_a_signal_sent_during_its_start_up(t
     code = SLOW_START.format(root=str(Path(__file__).resolve().parents[1]), ready=str(ready))
     for start in (early_stop.spawn, subprocess.Popen):
         ready.unlink(missing_ok=True)
-        p = start([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # started as from a terminal: SIGINT not ignored, whatever this process inherited (a CI shell's background
+        # job ignores it, and a child would inherit that and keep it ignored, by the early stop's own rule)
+        inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            p = start([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        finally:
+            signal.signal(signal.SIGINT, inherited)
         wait_until(ready.exists, 60, "the child's first line")
         p.send_signal(getattr(signal, sig))
         out, err = p.communicate(timeout=60)
