@@ -26,7 +26,7 @@ HEAVY = ("numba", "scipy", "matplotlib", "zenoh", "foxglove", "pymavlink", "can"
 def commands() -> list[str]:
     """Every subcommand's name, as the entry point lists them."""
     sys.path.insert(0, str(ROOT))
-    from services.cli import build_parser
+    from services.cli.app import build_parser
     sub = next(a for a in build_parser("")._actions if a.dest == "command")
     return sorted(sub.choices)
 
@@ -42,7 +42,7 @@ def wall(argv: list[str], repeat: int) -> list[float]:
 
 def heavy_imports(args: list[str]) -> list[str]:
     """The heavy top-level packages ``qhil ARGS`` imports (from ``-X importtime``'s report on stderr)."""
-    code = "import sys; from services.cli import main; sys.argv[0] = 'qhil'; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from services.cli.app import main; sys.argv[0] = 'qhil'; sys.exit(main(sys.argv[1:]))"
     r = subprocess.run([sys.executable, "-X", "importtime", "-c", code, *args], cwd=ROOT, capture_output=True,
                        text=True)
     seen = {line.rsplit("|", 1)[-1].strip().split(".")[0] for line in r.stderr.splitlines() if "|" in line}

@@ -3,7 +3,7 @@
 Figures, not assertions (``.venv/bin/python benchmarks/bench_fleet.py [--vehicles 1,2,4,6,8] [--duration 60]
 [--speed 1] [--framing fd]``).
 
-Real time: for each fleet size N, ``qhil run --vehicles N`` embedded (services/pipeline.py ``run_fleet``: every
+Real time: for each fleet size N, ``qhil run --vehicles N`` embedded (services/cli/pipeline.py ``run_fleet``: every
 vehicle's IMU on one python-can virtual bus, its cold-atom sensor and altimeter on one in-process Zenoh session,
 one navigator thread a vehicle, each sending MAVLink to a discarding UDP receiver in another process), paced at
 ``--speed``.  A monitor samples every navigator's *lag* five times a second: the data time due by the wall clock
@@ -39,9 +39,9 @@ sys.path.insert(0, str(ROOT))
 from hil import scenario  # noqa: E402
 from hil.flight import Flight  # noqa: E402
 from protocols import can_bus_load  # noqa: E402
-from services import fleet  # noqa: E402
-from services.common import RunOptions  # noqa: E402
-from services.pipeline import run_fleet  # noqa: E402
+from services.emulators import fleet  # noqa: E402
+from services.bus.common import RunOptions  # noqa: E402
+from services.cli.pipeline import run_fleet  # noqa: E402
 
 BUSES = [("classic 1 Mbit/s", "classic", 1e6, None), ("FD 1/5 Mbit/s", "fd", 1e6, 5e6)]
 DISCARD = ("import socket,sys\ns=socket.socket(socket.AF_INET,socket.SOCK_DGRAM)\n"

@@ -96,9 +96,9 @@ def auth_cost(n: int = 20_000) -> dict[str, float]:
             lambda: auth.classic_auth_frame(key, ic.DEFAULT_BASE_ID, frames), n),
         "classic verify (MAC)": _us_per_call(lambda: auth.verify_classic(key, ic.DEFAULT_BASE_ID, raw, mac), n),
     }
-    # what the navigator's CAN reader does per FD frame (services.gate_io.CanImuDecoder.frame): decode, and
+    # what the navigator's CAN reader does per FD frame (services.navigator.gate_io.CanImuDecoder.frame): decode, and
     # with the key also the MAC and the frame's digest for the collision check
-    from services.gate_io import CanImuDecoder
+    from services.navigator.gate_io import CanImuDecoder
     plain_rx, keyed_rx = CanImuDecoder(None), CanImuDecoder(None, auth_key=key)
     out["fd receive, no key (decoder)"] = _us_per_call(lambda: plain_rx.frame(ids.fd, plain), n)
     out["fd receive, key (decoder: + MAC, digest)"] = _us_per_call(lambda: keyed_rx.frame(ids.fd, signed), n)

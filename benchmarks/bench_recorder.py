@@ -31,9 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import can  # noqa: E402
 
 from protocols import imu_can, mavlink_mapping as mm, zenoh_messages as zm  # noqa: E402
-from services.common import LOCKSTEP, RunOptions  # noqa: E402
-from services.connections import open_can, open_zenoh  # noqa: E402
-from services.recorder import Recorder  # noqa: E402
+from services.bus.common import LOCKSTEP, RunOptions  # noqa: E402
+from services.bus.connections import open_can, open_zenoh  # noqa: E402
+from services.recording.recorder import Recorder  # noqa: E402
 
 
 class _TapLink:
@@ -93,8 +93,8 @@ def bench_throughput(n_imu: int) -> dict:
 
 def bench_flight(path: Path | None) -> dict:
     from hil import scenario
-    from services import replayer
-    from services.pipeline import run_embedded
+    from services.recording import replayer
+    from services.cli.pipeline import run_embedded
     made = None
     if path is None:
         path = Path("out/bench/flight.mcap")

@@ -7,7 +7,7 @@ Figures, not assertions.  Three modes (``.venv/bin/python benchmarks/bench_servi
     ``virtual`` bus, in-process Zenoh) paced at ``--speed``, MAVLink out to a
     separate receiver process (``tests/mavlink_receiver.py``) on
     ``udpin:127.0.0.1:<free port>``.  The navigator's trace
-    (``services/trace.py``, ``QHIL_TRACE_DIR``) gives the CLOCK_MONOTONIC instant
+    (``services/bus/trace.py``, ``QHIL_TRACE_DIR``) gives the CLOCK_MONOTONIC instant
     each IMU sample's frame was read off the bus; the receiver stamps each
     GLOBAL_POSITION_INT on arrival.  Printed (ms of wall time):
 
@@ -187,9 +187,9 @@ class ThreadCpu:
 def embedded(speed: float, duration_s: float, receiver: bool, seed: int = 1) -> dict:
     """One embedded run at ``speed`` with the trace on; returns counters, trace, received messages, CPU."""
     from hil import scenario
-    from hil.montecarlo import Flight
-    from services import pipeline
-    from services.common import RunOptions
+    from hil.study.montecarlo import Flight
+    from services.cli import pipeline
+    from services.bus.common import RunOptions
     scn = scenario.load(None)
     options = RunOptions(speed=speed, duration_s=duration_s, seed=seed)
     flight = Flight(scn, duration_s)
@@ -267,7 +267,7 @@ def cmd_sweep(a) -> None:
 
 # -- the QEMU guest --------------------------------------------------------------------------------
 def proc_sampler(out: str) -> None:
-    """Guest side: every 1 s, utime+stime of each ``services.cli`` / receiver process; written at SIGINT/SIGTERM."""
+    """Guest side: every 1 s, utime+stime of each ``services.cli.app`` / receiver process; written at SIGINT/SIGTERM."""
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
@@ -282,8 +282,8 @@ def proc_sampler(out: str) -> None:
             except OSError:
                 continue
             args = [x.decode() for x in cmd if x]
-            if "services.cli" in args:
-                name = args[args.index("services.cli") + 1]
+            if "services.cli.app" in args:
+                name = args[args.index("services.cli.app") + 1]
             elif any(x.endswith("mavlink_receiver.py") for x in args):
                 name = "mavlink-receiver"
             else:

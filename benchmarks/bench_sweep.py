@@ -9,7 +9,7 @@
   what 1100 flights of the paper study would take at that rate;
 - study: the paper study (the ``paper-study`` sweep's paper cases and matrix, 50 realisations: 22
   distinct navigation runs per realisation = 1100 flights; ``--whole-file`` adds the file's
-  ``estimator/`` cases) through ``hil.sweep_run.run`` on 2 local workers: wall time and its
+  ``estimator/`` cases) through ``hil.study.sweep_run.run`` on 2 local workers: wall time and its
   ratio to the floor's time for the same number of steps;
 - profile: where the time goes, one realisation in this process: drawing the IMU per noise
   reading, each distinct navigation run by calibration mode, the errors; then the CPU seconds
@@ -42,8 +42,8 @@ from numba import njit
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hil import montecarlo as mc  # noqa: E402
-from hil import sweep, sweep_run  # noqa: E402
+from hil.study import montecarlo as mc  # noqa: E402
+from hil.study import sweep, sweep_run  # noqa: E402
 from hil.flight import realisation_rngs  # noqa: E402
 
 
@@ -177,7 +177,7 @@ def profile(everything: bool = False) -> float:
 
 def scaling(realisations: int) -> tuple[float, float, int]:
     """Steady-state realisations per second on 1 and on 2 local workers for the same sweep, and
-    the realisations per task (:data:`hil.sweep_run.TASK_S`)."""
+    the realisations per task (:data:`hil.study.sweep_run.TASK_S`)."""
     text = ('[sweep]\nname = "scaling"\nrealisations = %d\nseed = 2\n[base]\nduration_s = 600.0\n'
             'navigator.mechanisation = "euler"\n[grid]\nnavigator.calibration = ["none", "both"]\n' % realisations)
     rates = []
@@ -203,7 +203,7 @@ def memory(realisations: int) -> tuple[float, float]:
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "memory.sweep.toml"
         p.write_text(text)
-        cmd = [sys.executable, "-m", "hil.cli", "sweep", str(p), "--out", str(Path(d) / "out"), "--workers", "2",
+        cmd = [sys.executable, "-m", "hil.study.cli", "sweep", str(p), "--out", str(Path(d) / "out"), "--workers", "2",
                "--no-progress"]
         t = time.perf_counter()
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

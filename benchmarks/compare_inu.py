@@ -6,7 +6,7 @@ drift from the truth (m, at 1 s epochs) and the wall time of one flight.
 
 Data and conventions (SI units: rad, m, s):
 
-- Truth and sensors come from qhil (``hil.montecarlo.Flight``): true IMU
+- Truth and sensors come from qhil (``hil.study.montecarlo.Flight``): true IMU
   increments over each 5 ms interval (k T, (k+1) T], body axes x forward,
   y right, z down; NED navigation frame; roll, pitch, yaw (zyx) Euler angles;
   geodetic lat, lon (rad) and ellipsoidal height (m).
@@ -40,7 +40,8 @@ sys.dont_write_bytecode = True
 import numpy as np  # noqa: E402
 import inu  # noqa: E402
 
-from hil import earth, montecarlo, scenario  # noqa: E402
+from hil import earth, scenario  # noqa: E402
+from hil.study import montecarlo
 from hil.navigator import Navigator, NavigatorConfig  # noqa: E402
 
 inu.W_EI = earth.OMEGA_IE  # inu.mech_step reads this module constant on every call

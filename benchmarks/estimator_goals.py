@@ -42,7 +42,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hil import earth, estimator as est, montecarlo as mc, scenario  # noqa: E402
+from hil import earth, estimator as est, scenario  # noqa: E402
+from hil.study import montecarlo as mc
 from hil.cold_atom import ColdAtomMeasurements  # noqa: E402
 from hil.flight import altitude, realisation_rngs  # noqa: E402
 from hil.imu_model import grade, increment_sigma  # noqa: E402

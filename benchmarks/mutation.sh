@@ -37,9 +37,9 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 py=${PYTHON:-$root/.venv/bin/python}
 declare -A TESTS=(
-  [services/input_gate.py]="tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_reorder_buffer.py tests/test_can_auth.py tests/test_faults.py"
-  [services/imu_reorder.py]="tests/test_reorder_buffer.py tests/test_input_gate.py"
-  [services/gate_io.py]="tests/test_gate_io.py tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
+  [services/navigator/input_gate.py]="tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_reorder_buffer.py tests/test_can_auth.py tests/test_faults.py"
+  [services/navigator/imu_reorder.py]="tests/test_reorder_buffer.py tests/test_input_gate.py"
+  [services/navigator/gate_io.py]="tests/test_gate_io.py tests/test_input_gate.py tests/test_input_gate_rules.py tests/test_protocols_imu_can.py tests/test_can_auth.py"
   [protocols/imu_can.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py"
   [protocols/imu_can_classic.py]="tests/test_protocols_imu_can.py tests/test_protocols_dbc.py tests/test_can_auth.py"
   [hil/navigator.py]="tests/test_navigator.py tests/test_navigator_setup.py tests/test_kernel_rules.py tests/test_kernel_windows.py tests/test_calibration.py tests/test_estimator.py tests/test_layers.py"
@@ -54,8 +54,8 @@ plain() { sed -E 's/^@njit(\(.*\))?$//' "$1"; }
 FAST="not embedded and not keyed_run and not live_navigator and not bad_key and not hostile and not alarm_shows"
 FAST="$FAST and not keyed_recording and not qhil_replay"
 declare -A SELECT=(
-  [services/input_gate.py]="$FAST"
-  [services/gate_io.py]="$FAST"
+  [services/navigator/input_gate.py]="$FAST"
+  [services/navigator/gate_io.py]="$FAST"
   [protocols/imu_can_classic.py]="$FAST"
 )
 # The first pass leaves these out too: the live service against replay with every fault (15 s a mutant),
@@ -64,7 +64,7 @@ QUICK="not live_service_and_replay"
 # a module's own first-pass selection instead of QUICK ("" for its whole table: one pass then)
 declare -A QUICK_OF=([hil/kernel.py]="")
 mods=("$@")
-[ ${#mods[@]} -gt 0 ] || mods=(services/input_gate.py services/imu_reorder.py services/gate_io.py
+[ ${#mods[@]} -gt 0 ] || mods=(services/navigator/input_gate.py services/navigator/imu_reorder.py services/navigator/gate_io.py
                                protocols/imu_can.py protocols/imu_can_classic.py hil/navigator.py hil/kernel.py)
 # results.txt of the first pass (argv[2]) and of the second (argv[3], only its mutants count): the score,
 # then every mutant not killed, with its verdict

@@ -6,7 +6,7 @@ put on ``qhil-order/a`` then one on ``qhil-order/b`` from this thread.  Prints h
 the publishing thread, how many pairs arrived b before a, and whether each key's own samples kept
 their order.  Why it matters: an emulator publishes its last data, then its done message, then
 removes its liveliness token, on three keys; the navigator and the recorder must not take the later
-ones as proof that the earlier arrived (``services.common.PeerWatch``).
+ones as proof that the earlier arrived (``services.bus.common.PeerWatch``).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 
-from services.connections import open_zenoh
+from services.bus.connections import open_zenoh
 
 
 def main(pairs: int = 1000) -> None:

@@ -1,7 +1,7 @@
 """The shared truth of one flight, and the seeds of its realisations.
 
-:class:`Flight` is what the emulators (``services/emulators.py``) and the Monte
-Carlo runner (:mod:`hil.montecarlo`, :mod:`hil.sweep_run`) fly: the true
+:class:`Flight` is what the emulators (``services/emulators/sensors.py``) and the Monte
+Carlo runner (:mod:`hil.study.montecarlo`, :mod:`hil.study.sweep_run`) fly: the true
 trajectory of a scenario's route (:class:`hil.trajectory.Trajectory`), the true
 200 Hz increments, the altimeter epochs and heights, and caches of the true
 cold-atom windows and of the truth at solution epochs.  It is computed once per

@@ -4,8 +4,8 @@ Every check raises :class:`BoundsError` (a ``ValueError``) whose message names t
 key, the value given and the accepted range, e.g.
 ``imu.rate_hz = 1e+09: must be in [2.452, 5896] Hz (the CAN FD bus at 5 Mbit/s carries no more)``.
 The scenario loader (:mod:`hil.scenario`), the fault configuration
-(:mod:`services.faults`) and the command line (:mod:`services.commands`,
-:mod:`services.cli`) call these; nothing here imports numpy, so the command
+(:mod:`services.emulators.faults`) and the command line (:mod:`services.cli.commands`,
+:mod:`services.cli.app`) call these; nothing here imports numpy, so the command
 line can check its options before anything heavy is imported.
 
 Where a bound comes from physics or a wire format it is derived below, not typed in.

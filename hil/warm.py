@@ -6,7 +6,7 @@ their half-built objects to the process's teardown (seen as SIGSEGV, exit -11, i
 runs).  :func:`warm` runs every compiled function that the truth and the navigator use once, on a few
 samples of their real argument types, so that the compilation happens where the caller chooses:
 ``qhil run`` in process mode calls it, with SIGINT and SIGTERM held
-(:func:`services.common.signals_held`), before it starts any service, and the services it starts then
+(:func:`services.bus.common.signals_held`), before it starts any service, and the services it starts then
 only load the cache.  :func:`warm_truth` is the part the truth needs (``hil.earth``'s radii and gravity),
 seconds at most.
 """

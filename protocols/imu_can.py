@@ -421,7 +421,7 @@ def decode_fd_batch(blob: bytes, crc32_rows=None) -> tuple[np.ndarray, np.ndarra
         its bytes say, and a receiver drops it.
 
     ``crc32_rows``: a function giving ``zlib.crc32`` of each row of an (n, k) uint8 array (replay passes
-    the compiled :func:`services.can_scan.crc32_rows`); by default ``zlib.crc32`` frame by frame.
+    the compiled :func:`services.recording.can_scan.crc32_rows`); by default ``zlib.crc32`` frame by frame.
 
     Raises:
         ProtocolError: ``LENGTH`` unless ``len(blob)`` is a multiple of 64.

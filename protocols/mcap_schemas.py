@@ -29,7 +29,7 @@ Schemas:
 Every message has a ``timestamp`` ``{sec, nsec}`` of scenario time (for a
 cold-atom window, its end ``t1_ns``).  The
 recorder uses it as MCAP log time and its own clock as publish time (or the
-other way round, ``--log-time receipt``: :mod:`services.recording`).
+other way round, ``--log-time receipt``: :mod:`services.recording.store`).
 :func:`from_mcap_json` turns a channel's JSON back into the message it
 mirrors (the replayer's side).
 """

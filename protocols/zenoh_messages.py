@@ -9,7 +9,7 @@ Key expressions (``<vehicle>`` is a vehicle id, see :func:`validate_chunk`)::
     qhil/<vehicle>/nav/solution        NavSolution
     qhil/<vehicle>/nav/status          NavStatus
     qhil/<vehicle>/health/<service>    liveliness token of a running service
-    qhil/<vehicle>/clock/start         JSON epoch of the run (services.common)
+    qhil/<vehicle>/clock/start         JSON epoch of the run (services.bus.common)
     qhil/<vehicle>/clock/done/<svc>    JSON end-of-stream notice of one emulator
 
 Every payload carries its own scenario time (Zenoh re-stamps its

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from hil import montecarlo, scenario
+from hil import scenario
+from hil.study import montecarlo
 
 
 os.environ.setdefault("PYTHONFAULTHANDLER", "1")

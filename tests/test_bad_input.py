@@ -1,7 +1,7 @@
 """Issue 15: bad input gets one short line that says what to fix (exit code 2), nothing half-written is
 left, nothing that was there before is lost, and nothing hangs.
 
-Every case runs the real command (``python -m services.cli``) with a timeout; most are start-up refusals
+Every case runs the real command (``python -m services.cli.app``) with a timeout; most are start-up refusals
 and take about a second.  The bounds themselves are derived in :mod:`hil.validation` (from the IMU frame's
 48-bit time tag and int32 fields, the CAN FD bus's capacity, the sensor's declared range, the Earth), so
 each case here is a value well outside its physical range, and the expected line names the key.
@@ -30,7 +30,7 @@ ROUTE = ("[route]\nstart_lat_deg = 50.8374669\nstart_lon_deg = -0.1412091\n"
 
 
 def qhil(args, cwd: Path, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *map(str, args)], cwd=cwd, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "services.cli.app", *map(str, args)], cwd=cwd, capture_output=True,
                           text=True, timeout=timeout, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -168,7 +168,7 @@ def test_the_scenario_output_rate_is_not_taken_silently_by_the_services(tmp_path
     (["run", "--zenoh", "garbage"], ["--zenoh"]),
     (["run", "--mavlink", "/dev/doesnotexist"], ["/dev/doesnotexist"]),  # was "No module named 'serial'"
     (["replay", GOLDEN], ["nothing to replay onto"]),                    # sent 0 messages, exit 0
-    # a fleet (services/fleet.py): identities that do not fit the ICD's 11-bit blocks or MAVLink's one byte
+    # a fleet (services/emulators/fleet.py): identities that do not fit the ICD's 11-bit blocks or MAVLink's one byte
     (["run", "--vehicles", "0"], ["--vehicles"]),
     (["run", "--vehicles", "3", "--base-id", "0x7E0"], ["--vehicles 3", "2 vehicles fit"]),  # 0x7E0, 0x7F0
     (["run", "--vehicles", "2", "--system-id", "255"], ["--vehicles 2", "1 vehicle fit"]),
@@ -200,14 +200,14 @@ def _checkpoint(tmp_path) -> Path:
 
 
 def _rewrite(ck: Path, change) -> None:
-    from services import checkpoint
+    from services.navigator import checkpoint
     arrays, meta = checkpoint.read(ck)
     arrays, meta = change(arrays, meta)
     ck.write_bytes(checkpoint.encode(arrays, meta))
 
 
 def test_checkpoints_another_seed_nan_state_and_a_list_meta_are_refused(tmp_path):
-    from services import checkpoint
+    from services.navigator import checkpoint
     ck = _checkpoint(tmp_path)
     _rewrite(ck, lambda arrays, meta: (arrays, {**meta, "finished": False}))  # as if killed mid-run
     ok = ck.read_bytes()
@@ -282,10 +282,10 @@ def test_a_recording_is_not_written_over_an_existing_file(tmp_path, command):
 def test_overwrite_replaces_the_old_recording_only_once_the_new_one_is_finished(tmp_path):
     """With --overwrite the new recording is written beside the old file: while it is written (and
     after a crash) the old file is untouched; once finished, it replaces the old one."""
-    from services.common import RunOptions
-    from services.connections import open_can
-    from services.recorder import Recorder
-    from services.recording import read
+    from services.bus.common import RunOptions
+    from services.bus.connections import open_can
+    from services.recording.recorder import Recorder
+    from services.recording.store import read
     old = tmp_path / "old.mcap"
     old.write_bytes(GOLDEN.read_bytes())
     digest = sha(old)
@@ -327,7 +327,7 @@ def damaged(tmp_path_factory, request):
 
 
 def test_a_damaged_chunk_is_named_skipped_and_the_rest_kept(damaged):
-    from services import recording
+    from services.recording import store as recording
     good = recording.read(GOLDEN)
     bad = recording.read(damaged / "bad.mcap")
     chunks = [x for x in bad.damaged if x.kind == "chunk"]
@@ -341,7 +341,7 @@ def test_a_damaged_chunk_is_named_skipped_and_the_rest_kept(damaged):
 
 
 def test_recover_and_export_can_carry_on_past_a_damaged_chunk(damaged):
-    from services import recording
+    from services.recording import store as recording
     digest = sha(damaged / "bad.mcap")
     good = recording.read(GOLDEN)
     p = qhil(["recover", "bad.mcap", "fixed.mcap"], damaged, timeout=60)
@@ -367,7 +367,7 @@ def test_recover_and_export_can_carry_on_past_a_damaged_chunk(damaged):
 def test_replay_check_names_the_damaged_chunk_in_its_report(damaged):
     """A check of a damaged recording fails (what the chunk held is missing) and its report says why,
     with the number of messages the chunk held (its message index), not only "epochs differ"."""
-    from services import recording
+    from services.recording import store as recording
     lost = [x for x in recording.read(damaged / "bad.mcap").damaged if x.kind == "chunk"][0]
     p = qhil(["replay", "bad.mcap", "--check"], damaged, timeout=120)
     assert p.returncode == 1, p.stdout + p.stderr
@@ -379,13 +379,13 @@ def test_replay_check_names_the_damaged_chunk_in_its_report(damaged):
 def test_a_long_run_stops_on_a_signal_within_a_second_even_while_it_computes_its_flight(tmp_path, sig):
     """A 100000 s flight (allowed: under the time tag's 78 h) takes minutes to compute before the services start;
     a signal then ends the command at once, cleanly (exit 0, as the README promises) with one line."""
-    p = popen([sys.executable, "-m", "services.cli", "run", "--duration", "100000", "--out", "out"],
+    p = popen([sys.executable, "-m", "services.cli.app", "run", "--duration", "100000", "--out", "out"],
               cwd=tmp_path, stderr=subprocess.PIPE, text=True,
               # a crash in native code is shown with its Python stack (seen once: SIGSEGV on SIGINT)
               env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"})
     try:
         # qhil run makes its --out directory after its imports and checks, just before it computes the flight
-        # (services/commands.py _cmd_run): waited for, not a fixed sleep, so a busy machine still signals it there
+        # (services/cli/commands.py _cmd_run): waited for, not a fixed sleep, so a busy machine still signals it there
         deadline = time.monotonic() + 120.0
         while not (tmp_path / "out").is_dir():
             assert p.poll() is None, p.stderr.read()

@@ -35,9 +35,9 @@ from hil.navigator import Navigator
 from protocols import imu_can as ic, imu_can_auth as auth, imu_can_classic as icc
 from protocols.imu_can_encoder import ImuEncoder
 from protocols.nav_flags import NavFlags
-from services.common import LOCKSTEP, RunOptions
-from services.gate_io import CanImuDecoder, Collector
-from services.input_gate import AUTH_ALARM_HOLD_NS, InputGate
+from services.bus.common import LOCKSTEP, RunOptions
+from services.navigator.gate_io import CanImuDecoder, Collector
+from services.navigator.input_gate import AUTH_ALARM_HOLD_NS, InputGate
 
 from ground_station import GroundStation
 from hostile_can_node import TILT_COUNTS, HostileNode, forged_for
@@ -243,7 +243,7 @@ def test_classic_sample_without_its_authenticator_frame_is_unauthenticated():
 def test_classic_release_times_digests_and_dropped_authenticators(caplog):
     """The keyed classic decoder, frame by frame: a sample waiting for its authenticator is released by the
     next sample's frame 0 (that call returns it, unauthenticated), not by a later frame; each sample's digest
-    is BLAKE2b-64 of its six frames' 41 bytes and its authenticator frame as received (services/gate_io.py,
+    is BLAKE2b-64 of its six frames' 41 bytes and its authenticator frame as received (services/navigator/gate_io.py,
     AuthenticatedSample), so two authenticators for one sample differ and a repeat does not; an
     authenticator with no sample waiting is a dropped frame, counted each time; at the end of the stream
     (flush) a sample still waiting is released unauthenticated."""
@@ -288,7 +288,7 @@ def test_classic_release_times_digests_and_dropped_authenticators(caplog):
 
 
 def test_the_first_of_a_counter_is_told_once():
-    from services.gate_io import Counters
+    from services.navigator.gate_io import Counters
     c = Counters()
     assert c.add_first("imu.auth.unverified") is True
     assert c.add_first("imu.auth.unverified") is False
@@ -475,7 +475,7 @@ def test_a_flood_of_replays_and_far_sequences_cannot_make_the_gate_forget_a_forg
     out: when the genuine frame for k arrives the collision is noticed and the alarm raised.  (With the
     table bounded by insertion, 64 entries, the flood pushed the claim out and the collision went
     unalarmed.)"""
-    from services.input_gate import CLAIM_WINDOW
+    from services.navigator.input_gate import CLAIM_WINDOW
     scn, flight, counts, alt_h = flight_data
     frames = genuine_frames(counts[:1200], auth.CanAuthKey(KEY))
     k = 600
@@ -498,7 +498,7 @@ def test_a_flood_of_replays_and_far_sequences_cannot_make_the_gate_forget_a_forg
 
 # -- the navigator service: its flags and what it says --------------------------------------------------------
 def _service(key: bytes | None):
-    from services.navigator import NavigatorService
+    from services.navigator.service import NavigatorService
     return NavigatorService(scenario.load(), RunOptions(duration_s=DURATION_S), None, None, can_auth_key=key)
 
 
@@ -551,7 +551,7 @@ def test_a_navigator_without_the_key_on_an_authenticated_bus_says_what_it_sees(f
 def test_the_keyed_embedded_run_equals_the_unkeyed_one(framing):
     """``qhil run`` embedded (every service, python-can virtual bus): the IMU signs, the navigator verifies,
     and the solutions are bit for bit those of the run without the key."""
-    from services.pipeline import run_embedded
+    from services.cli.pipeline import run_embedded
     scn = scenario.load()
     flight = Flight(scn, 10.0)
     runs = [run_embedded(scn, RunOptions(speed=LOCKSTEP, duration_s=10.0), None, framing=framing, flight=flight,
@@ -564,12 +564,12 @@ def test_the_keyed_embedded_run_equals_the_unkeyed_one(framing):
 
 @pytest.mark.parametrize("framing", ["fd", "classic"])
 def test_the_keyed_run_on_a_faulty_bus_equals_the_unkeyed_one_and_raises_no_alarm(framing):
-    """Lost, bit-flipped, duplicated and reordered genuine frames (services/faults.py) are no forgery: the
+    """Lost, bit-flipped, duplicated and reordered genuine frames (services/emulators/faults.py) are no forgery: the
     keyed navigator counts the same rejections (an FD frame sent twice is ``stale`` instead of ``duplicate``:
     a verified frame that is not fresh; the classic reassembler already calls a repeated frame a duplicate),
     no collision, and navigates the same."""
-    from services.faults import FaultConfig
-    from services.pipeline import run_embedded
+    from services.emulators.faults import FaultConfig
+    from services.cli.pipeline import run_embedded
     scn = scenario.load()
     flight = Flight(scn, 20.0)
     faults = FaultConfig(imu_duplicate_rate=0.01, imu_reorder_rate=0.01, imu_flip_rate=0.01, imu_loss_rate=0.01)
@@ -591,9 +591,9 @@ def test_a_live_navigator_without_the_key_on_an_authenticated_bus_says_so_in_its
     unverified, and the navigator says so: one warning, and ``imu.auth.unverified`` (one per authenticated FD frame,
     or per classic authenticator frame: one per sample) in the NavStatus it publishes on Zenoh."""
     from protocols import zenoh_messages as zm
-    from services.connections import open_can, open_zenoh
-    from services.emulators import ImuEmulator
-    from services.navigator import NavigatorService
+    from services.bus.connections import open_can, open_zenoh
+    from services.emulators.sensors import ImuEmulator
+    from services.navigator.service import NavigatorService
     duration = 5.0
     n = int(duration * 200)
     scn, opts = scenario.load(), RunOptions(speed=LOCKSTEP, duration_s=duration)
@@ -635,7 +635,7 @@ def test_key_files_hex_or_raw():
 
 
 def qhil(args, cwd: Path, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *map(str, args)], cwd=cwd, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "services.cli.app", *map(str, args)], cwd=cwd, capture_output=True,
                           text=True, timeout=timeout, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -671,7 +671,7 @@ IMU_SENSOR_BITS, SEVERITY_CRITICAL = 1 | 2, 2
 def hostile_run(tmp_path_factory):
     """``qhil run`` embedded with the key, paced, recorded, MAVLink to a ground station on udpin:127.0.0.1 (pymavlink),
     the hostile node on its CAN bus: (run result, hostile node, recording path, MAVLink messages in receipt order)."""
-    from services.pipeline import run_embedded
+    from services.cli.pipeline import run_embedded
     path = tmp_path_factory.mktemp("hostile") / "hostile.mcap"
     channel = f"qhil-hostile-{os.getpid()}"
     # the node of tests/hostile_can_node.py, mode keyed: forged (MAC copied), unauthenticated and repeated frames
@@ -714,7 +714,7 @@ def test_the_alarm_shows_in_mavlink_as_a_ground_station_sees_it(hostile_run):
     ([a0, a1): from the first collision to 10 s after the last); one STATUSTEXT at CRITICAL when it is raised,
     right before the first solution at or after a0; HEARTBEAT custom_mode carries bit 11 as long."""
     import json
-    from services import recording
+    from services.recording import store as recording
     res, _, path, got = hostile_run
     a0, a1 = res.services["navigator"].gate.auth_alarm_ns
     rec = recording.read(path)
@@ -766,7 +766,7 @@ def test_the_sys_status_mapping_of_the_alarm():
 def test_a_keyed_recording_replays_with_the_key_as_the_live_run(hostile_run):
     """The recording, replayed with the key: the live run's accepted samples, counters by reason and solutions,
     to the last bit (the MAC of every recorded frame checked as the live navigator checked it)."""
-    from services import replayer
+    from services.recording import replayer
     res, _, path, _ = hostile_run
     nav = res.services["navigator"]
     rec = replayer.read(path)
@@ -788,7 +788,7 @@ def test_a_keyed_recording_replayed_without_the_key_says_what_it_sees(hostile_ru
     """Without the key, replay decodes the frames as a live navigator without the key would: every frame that
     carries an authenticator (the genuine ones, the forgeries with a copied MAC, the repeats; not those of
     profile 0) counted ``imu.auth.unverified``, said once, and noted against the live navigator's counters."""
-    from services import replayer
+    from services.recording import replayer
     res, node, path, _ = hostile_run
     rec = replayer.read(path)
     with caplog.at_level(logging.WARNING, logger="qhil.input_gate"):
@@ -807,9 +807,9 @@ def test_a_classic_keyed_recording_on_a_faulty_bus_replays_as_the_live_run(tmp_p
     """Classic framing (six frames and the authenticator frame per sample), lockstep, lost, bit-flipped,
     duplicated and reordered frames: replay with the key gives the live counters by reason and its solutions;
     without the key, one ``imu.auth.unverified`` per authenticator frame the IMU sent (one per transmission)."""
-    from services import replayer
-    from services.faults import FaultConfig
-    from services.pipeline import run_embedded
+    from services.recording import replayer
+    from services.emulators.faults import FaultConfig
+    from services.cli.pipeline import run_embedded
     path = tmp_path / "classic.mcap"
     faults = FaultConfig(imu_duplicate_rate=0.01, imu_reorder_rate=0.01, imu_flip_rate=0.01, imu_loss_rate=0.01)
     res = run_embedded(scenario.load(), RunOptions(speed=LOCKSTEP, duration_s=20.0, seed=2), None, framing="classic",

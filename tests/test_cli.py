@@ -11,7 +11,7 @@ from hil import scenario
 CASES = ["uncalibrated", "calibrated_perfect", "gyro_only", "accel_only", "misalign_0.005deg", "misalign_0.01deg",
          "misalign_0.02deg", "gyro_noise_0.05urad", "gyro_noise_0.10urad", "gyro_noise_0.20urad", "duty_0.3",
          "duty_0.4", "duty_0.5", "freq_0.5hz", "freq_1hz", "freq_2hz", "freq_4hz", "freq_5hz"]
-QHIL = [sys.executable, "-m", "services.cli"]
+QHIL = [sys.executable, "-m", "services.cli.app"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -92,7 +92,7 @@ SUBCOMMANDS = {"reproduce": "--no-matrix", "benchmark": "--full-study", "sweep":
 
 
 def test_the_entry_point_offers_every_command_and_its_docstring_lists_them():
-    from services import cli
+    from services.cli import app as cli
     parser = cli.build_parser("")
     sub = next(a for a in parser._actions if a.dest == "command")
     assert set(sub.choices) == set(SUBCOMMANDS)
@@ -103,7 +103,7 @@ def test_the_entry_point_offers_every_command_and_its_docstring_lists_them():
 
 @pytest.mark.parametrize("name", sorted(SUBCOMMANDS))
 def test_each_command_builds_its_own_options(name, capsys):
-    from services import cli
+    from services.cli import app as cli
     with pytest.raises(SystemExit) as e:
         cli.build_parser(name).parse_args([name, "--help"])
     assert e.value.code == 0
@@ -121,7 +121,7 @@ def test_help_imports_nothing_heavy(name):
     """``qhil --help`` and ``qhil COMMAND --help`` build their parser without the heavy packages (what makes
     start-up slow; the wall time itself is measured by benchmarks/bench_cli_startup.py, not here)."""
     argv = [name, "--help"] if name else ["--help"]
-    code = ("import sys; from services import cli\n"
+    code = ("import sys; from services.cli import app as cli\n"
             "try:\n    cli.main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -131,11 +131,11 @@ def test_help_imports_nothing_heavy(name):
 
 def test_option_tables_restated_for_a_fast_parser_equal_their_sources():
     """The parser's copies of defaults and choices (kept out of heavy modules) equal what they restate."""
-    from hil import cli as core_cli
+    from hil.study import cli as core_cli
     from hil.kernel import CAL_MODES
     from hil.strapdown import MECHANISATIONS
     from protocols import mavlink_mapping as mm
-    from services import defaults
+    from services.bus import defaults
     assert core_cli.CALIBRATIONS == tuple(m for m in CAL_MODES if m != "none")
     assert core_cli.MECHANISATIONS == tuple(MECHANISATIONS)
     assert (defaults.MAVLINK_SYSTEM_ID, defaults.MAVLINK_COMPONENT_ID) == (mm.DEFAULT_SYSTEM_ID, mm.DEFAULT_COMPONENT_ID)
@@ -144,9 +144,9 @@ def test_option_tables_restated_for_a_fast_parser_equal_their_sources():
 
 
 def test_run_fault_options_are_one_fault_config(tmp_path):
-    from services.cli import build_parser
-    from services.commands import _faults
-    from services.faults import FaultConfig
+    from services.cli.app import build_parser
+    from services.cli.commands import _faults
+    from services.emulators.faults import FaultConfig
     parse = build_parser("run").parse_args
     assert _faults(parse(["run"])) == FaultConfig()
     assert _faults(parse(["run", "--imu-drop-every", "97", "--imu-corrupt-every", "89"])) == \
@@ -178,7 +178,7 @@ def test_run_without_plot_writes_the_solutions_and_never_imports_matplotlib(tmp_
     """``qhil run --no-plot``: the summary and ``run_solutions.npz`` as with a plot, no ``run_error.png``, and
     matplotlib never imported (what the option is for: seconds of a run's end on a slow machine)."""
     out = tmp_path / "run"
-    code = ("import sys; from services import cli\n"
+    code = ("import sys; from services.cli import app as cli\n"
             f"rc = cli.main(['run', '--duration', '5', '--mavlink', '', '--no-plot', '--out', {str(out)!r}])\n"
             "print('matplotlib' in sys.modules, rc)")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)

@@ -6,7 +6,7 @@ import pytest
 
 from hil import scenario
 from hil.cold_atom import ColdAtomConfig, PhaseModel, measure
-from hil.montecarlo import Flight
+from hil.study.montecarlo import Flight
 
 
 @pytest.mark.parametrize("freq,duty", [(2.0, 0.5), (0.5, 0.3), (5.0, 0.4), (4.0, 0.5)])

@@ -32,7 +32,7 @@ CASES = [
 
 @pytest.mark.parametrize("argv,words", CASES, ids=[" ".join(c[0][:3]) for c in CASES])
 def test_bad_string_one_line(argv, words, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=60,
+    p = subprocess.run([sys.executable, "-m", "services.cli.app", *argv], capture_output=True, text=True, timeout=60,
                        cwd=tmp_path)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2, p.stderr
@@ -43,7 +43,7 @@ def test_bad_string_one_line(argv, words, tmp_path):
 def test_bad_signing_key_content(tmp_path):
     key = tmp_path / "key"
     key.write_text("not a key")
-    p = subprocess.run([sys.executable, "-m", "services.cli", "navigator", "--can", "virtual:x",
+    p = subprocess.run([sys.executable, "-m", "services.cli.app", "navigator", "--can", "virtual:x",
                         "--mavlink-signing-key", str(key)], capture_output=True, text=True, timeout=60)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and str(key) in lines[0], p.stderr
@@ -56,7 +56,7 @@ def test_a_receiving_socket_gets_the_larger_buffer():
     net.core.rmem_max, so the expectation is read from there."""
     import socket
     from types import SimpleNamespace
-    from services.connections import RX_BUFFER_BYTES, _enlarge_rx_buffer, _has_net_admin
+    from services.bus.connections import RX_BUFFER_BYTES, _enlarge_rx_buffer, _has_net_admin
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         before = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         got = _enlarge_rx_buffer(SimpleNamespace(socket=s))
@@ -72,11 +72,11 @@ def test_bus_down_fault_without_the_capability_is_refused_before_anything_slow(t
     (in the QEMU guest those take a minute): the scenario named here does not exist, so a refusal that
     came after loading it would name the scenario instead.  No interface is opened: vcan0 need not exist."""
     import shutil
-    from services.connections import _has_net_admin
+    from services.bus.connections import _has_net_admin
     drop = (["setpriv", "--bounding-set=-net_admin"] if os.geteuid() == 0 and shutil.which("setpriv") else [])
     if not drop and _has_net_admin():
         pytest.skip("cannot drop CAP_NET_ADMIN here")
-    p = subprocess.run([*drop, sys.executable, "-m", "services.cli", "imu", "--can", "socketcan:vcan0",
+    p = subprocess.run([*drop, sys.executable, "-m", "services.cli.app", "imu", "--can", "socketcan:vcan0",
                         "--scenario", str(tmp_path / "missing.toml"), "--fault", "imu_bus_down_s=1"],
                        capture_output=True, text=True, timeout=60, cwd=tmp_path)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]

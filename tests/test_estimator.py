@@ -10,7 +10,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hil import earth, estimator as est, montecarlo, scenario
+from hil import earth, estimator as est, scenario
+from hil.study import montecarlo
 from hil.cold_atom import observe
 from hil.imu_model import ImuErrors, grade, measure
 from hil.navigator import Navigator
@@ -163,7 +164,7 @@ def test_the_bound_is_told_the_errors_the_imu_was_made_with(short_flight):
 
 
 def test_the_shipped_estimator_study_gives_each_case_its_misalignment_prior_and_a_bound():
-    from hil import sweep
+    from hil.study import sweep
     sw = sweep.load("estimator-study")
     assert len(sw.cases) == 5 * 5 * 2 * 2 * 2
     for sc in sw.cases:
@@ -177,7 +178,7 @@ def test_the_shipped_estimator_study_gives_each_case_its_misalignment_prior_and_
 
 
 def test_every_case_is_given_as_a_ratio_to_the_bound_with_the_same_other_parameters():
-    from hil.sweep_report import _add_bound_ratios
+    from hil.study.sweep_report import _add_bound_ratios
     def stat(cal, mis, final, peak):
         return {"params": {"navigator.calibration": cal, "cold_atom.misalignment_deg": mis},
                 "final_mean": final, "max_mean": peak}

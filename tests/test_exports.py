@@ -1,7 +1,7 @@
 """Exports that open in the tools people already use: a tlog for mavlogdump, a candump log for can-utils.
 
 Expected values come from reading the golden MCAP files with the ``mcap`` package's own reader
-(not :mod:`services.recording`) and from the scenario rates of recordings/README.md; the outputs are
+(not :mod:`services.recording.store`) and from the scenario rates of recordings/README.md; the outputs are
 read back by the tools themselves: pymavlink's ``mavlogdump.py``, python-can's log reader and
 ``cantools decode``.  The candump line format is the one can-utils' ``candump -L`` writes and
 ``canplayer`` reads: ``(SECONDS.USEC) IFACE ID#DATA``, ``ID##FDATA`` for CAN FD.
@@ -30,7 +30,7 @@ CANPLAYER_LINE = re.compile(r"^\((\d{10})\.(\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]
 
 
 def qhil(args, cwd, timeout=300):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "services.cli.app", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -70,7 +70,7 @@ def mavlogdump(tlog: Path, kind: str) -> list[dict]:
 
 def recorded_epoch_ns(path: Path) -> int:
     """The run's epoch (wall-clock ns of scenario time 0) in the recorded clock start, by the mcap package's
-    reader: the raw Zenoh sample's payload is the navigator's JSON (services/common.py)."""
+    reader: the raw Zenoh sample's payload is the navigator's JSON (services/bus/common.py)."""
     with open(path, "rb") as f:
         docs = [json.loads(m.data) for s, ch, m in make_reader(f).iter_messages()
                 if ch.topic.endswith("/clock/start")]

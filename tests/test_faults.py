@@ -1,4 +1,4 @@
-"""Fault injection (services/faults.py) and the navigator surviving it.
+"""Fault injection (services/emulators/faults.py) and the navigator surviving it.
 
 Expected counts are derived here from the documented rules (the generator
 ``default_rng([seed, 0x51F4, stream])`` and the interval definitions), not by
@@ -12,11 +12,11 @@ import pytest
 from hil import scenario
 from protocols import imu_can, mcap_schemas as ms
 from protocols.nav_flags import NavFlags
-from services import recording
-from services.common import LOCKSTEP, RunOptions
-from services.fault_matrix import wrongly_accepted
-from services.faults import FaultConfig, imu_plan
-from services.pipeline import horizontal_errors, run_embedded
+from services.recording import store as recording
+from services.bus.common import LOCKSTEP, RunOptions
+from services.cli.fault_matrix import wrongly_accepted
+from services.emulators.faults import FaultConfig, imu_plan
+from services.cli.pipeline import horizontal_errors, run_embedded
 
 from bounds import bridging_sigma_m
 
@@ -40,7 +40,7 @@ def edge_trimmed(missing: np.ndarray) -> int:
 
 @pytest.fixture(scope="module")
 def flight():
-    from hil.montecarlo import Flight
+    from hil.study.montecarlo import Flight
     return Flight(scenario.load(), DUR)
 
 

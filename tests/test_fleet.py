@@ -1,9 +1,9 @@
-"""Several vehicles on one bus system (services/fleet.py, issue 14 section 2).
+"""Several vehicles on one bus system (services/emulators/fleet.py, issue 14 section 2).
 
 What is expected comes from the interfaces, not from a run: the ICD gives each IMU the 16 identifiers
 from its base ``B`` and says how many frames a sample takes (one FD frame; six classic frames), MAVLink's
 system id is one byte with 0 broadcast, and a navigator's output depends on its own vehicle's data alone
-(services/navigator.py, the horizon), so a vehicle flown in a fleet must give, to the last bit, what the
+(services/navigator/service.py, the horizon), so a vehicle flown in a fleet must give, to the last bit, what the
 same vehicle flown alone gives.
 """
 import base64
@@ -18,10 +18,11 @@ import pytest
 from hil import scenario
 from hil.flight import Flight
 from protocols import imu_can
-from services import fleet, replayer
-from services.common import LOCKSTEP, RunOptions
-from services.pipeline import run_embedded, run_fleet
-from services.recording import read
+from services.emulators import fleet
+from services.recording import replayer
+from services.bus.common import LOCKSTEP, RunOptions
+from services.cli.pipeline import run_embedded, run_fleet
+from services.recording.store import read
 
 DURATION_S = 20.0
 FRAMES_PER_SAMPLE = {"fd": 1, "classic": 6}
@@ -141,9 +142,9 @@ def test_a_navigator_that_has_finished_holds_no_lockstep_emulator_back():
     no more: the frames another IMU still sends must not count as its backlog, or that IMU waits for good,
     and so does its own navigator (a fleet run hung so when one vehicle finished before the other)."""
     import can
-    from services.common import LOCKSTEP_BACKLOG, LockstepPacer
-    from services.connections import open_can, open_zenoh
-    from services.navigator import NavigatorService
+    from services.bus.common import LOCKSTEP_BACKLOG, LockstepPacer
+    from services.bus.connections import open_can, open_zenoh
+    from services.navigator.service import NavigatorService
     scn = scenario.load()
     stop = threading.Event()
     stop.set()  # the run ends at once, as a navigator whose streams have all ended
@@ -162,9 +163,9 @@ def test_a_navigator_that_has_finished_holds_no_lockstep_emulator_back():
 def test_a_navigator_at_the_wrong_base_id_says_what_it_sees(caplog):
     """The vehicle's IMU sends at 0x100; its navigator listens at 0x110.  It takes none of the frames (they
     are another IMU's, counted apart, not rejected), and within IDENTITY_HINT_S says which IMUs it does hear."""
-    from services.connections import CanLink, open_can, open_zenoh
-    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
-    from services.navigator import IDENTITY_HINT_S, NavigatorService
+    from services.bus.connections import CanLink, open_can, open_zenoh
+    from services.emulators.sensors import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    from services.navigator.service import IDENTITY_HINT_S, NavigatorService
     scn = scenario.load()
     duration = IDENTITY_HINT_S + 3.0
     opts = RunOptions(speed=1.0, duration_s=duration)  # paced: the run lasts past the hint's time
@@ -198,9 +199,9 @@ def test_a_navigator_at_the_wrong_base_id_says_what_it_sees(caplog):
 def test_a_navigator_waiting_for_another_vehicle_id_names_the_vehicles_it_sees(caplog):
     """The emulators are qhil1's; the navigator was told --vehicle qhil7.  Nothing of its own is alive, so it
     waits; after IDENTITY_HINT_S it says which vehicles' services are (their liveliness tokens on Zenoh)."""
-    from services.connections import open_can, open_zenoh
-    from services.emulators import ColdAtomEmulator
-    from services.navigator import IDENTITY_HINT_S, NavigatorService
+    from services.bus.connections import open_can, open_zenoh
+    from services.emulators.sensors import ColdAtomEmulator
+    from services.navigator.service import IDENTITY_HINT_S, NavigatorService
     scn = scenario.load()
     flight = Flight(scn, 10.0)
     stop = threading.Event()
@@ -227,7 +228,7 @@ def test_one_vehicle_of_a_fleet_recording_goes_back_on_the_buses_alone(tmp_path)
     """``qhil replay REC --vehicle qhil2`` onto a CAN bus and a Zenoh session: the frames of qhil2's IMU alone
     (its block from base 0x110, one FD frame a sample, every sample of the flight) and the samples of its key
     space alone: nothing of the other vehicle."""
-    from services.connections import open_can, open_zenoh
+    from services.bus.connections import open_can, open_zenoh
     scn = scenario.load()
     duration = 5.0
     members = fleet.plan(2, "qhil1", 3)

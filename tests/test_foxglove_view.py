@@ -41,12 +41,12 @@ from google.protobuf import descriptor_pb2
 
 from hil import earth, scenario
 from protocols import mcap_schemas as ms, zenoh_messages as zm
-import services.derived  # noqa: F401  (registers the qhil.NavBias schema beside the recordings' others)
+import services.navigator.derived  # noqa: F401  (registers the qhil.NavBias schema beside the recordings' others)
 from procs import kill_collect, kill_group, popen
 from test_loopback_only import beyond_loopback, inet_sockets
 
 ROOT = Path(__file__).resolve().parents[1]
-QHIL = [sys.executable, "-m", "services.cli"]
+QHIL = [sys.executable, "-m", "services.cli.app"]
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 OP_MESSAGE_DATA = 1
 ROUTE = scenario.load("brighton-edinburgh").route
@@ -139,7 +139,7 @@ def _check_advertised(client: FoxgloveClient, vehicle: str = "qhil1") -> None:
         assert ch["schema"].encode() == ms.SCHEMAS[name][1]  # the recordings' schema, byte for byte
 
 
-LAYOUT = ROOT / "services" / "foxglove-layout.json"
+LAYOUT = ROOT / "services" / "view" / "foxglove-layout.json"
 
 
 def layout_topics() -> set[str]:
@@ -368,7 +368,7 @@ def test_bias_channel_sigma_is_the_root_of_the_navigators_variances(embedded_run
     the recording's ``/nav/bias`` the same messages; the running calibration estimates no misalignment."""
     from protocols.mcap_schemas import SCHEMAS, from_mcap_json
     from hil.imu_model import grade
-    from services.recording import RAW_ZENOH_PREFIX
+    from services.recording.store import RAW_ZENOH_PREFIX
     assert embedded_run["proc"].returncode == 0, embedded_run["stderr"]
     ch = embedded_run["channels"][BIAS_TOPIC]
     assert ch["schemaName"] == "qhil.NavBias" and ch["schema"].encode() == SCHEMAS["qhil.NavBias"][1]
@@ -435,7 +435,7 @@ def test_imu_decimator_means_over_the_samples_received():
     shortens its window's span (``dt_s``) and leaves its mean unbiased; a window whose last sample is lost
     goes out when the next window's first sample comes."""
     from protocols.imu_can import ImuSample
-    from services.foxglove_view import ImuDecimator
+    from services.view.foxglove_view import ImuDecimator
     dt = 0.005
     w, f = (7e-5, -2e-5, -5.6e-5), (0.01, -0.02, -9.80)
     dec = ImuDecimator(dt)
@@ -454,7 +454,7 @@ def test_imu_decimator_means_over_the_samples_received():
 
 
 def test_nav_bias_message_refuses_what_is_not_a_filter_state():
-    from services.derived import nav_bias_doc, nav_bias_message
+    from services.navigator.derived import nav_bias_doc, nav_bias_message
     good = nav_bias_doc(5, [0.0] * 6, [1e-14] * 3 + [1e-8] * 3)
     t, doc = nav_bias_message(json.dumps(good).encode())
     assert t == 5 and json.loads(doc)["gyro_bias_sigma"] == [1e-7] * 3
@@ -638,8 +638,8 @@ def test_every_service_publication_declares_its_encoding(tmp_path):
     """One embedded run recorded: the recorder keeps each Zenoh sample's encoding in its channel's metadata."""
     import threading
     from mcap.reader import make_reader
-    from services import pipeline
-    from services.common import LOCKSTEP, RunOptions
+    from services.cli import pipeline
+    from services.bus.common import LOCKSTEP, RunOptions
     rec = tmp_path / "run.mcap"
     pipeline.run_embedded(scenario.load("brighton-edinburgh"), RunOptions(speed=LOCKSTEP, duration_s=5.0), None,
                           record=str(rec), stop=threading.Event())

@@ -1,4 +1,4 @@
-"""The CAN side of the input gate (services/gate_io.py): what a received frame becomes, and how the
+"""The CAN side of the input gate (services/navigator/gate_io.py): what a received frame becomes, and how the
 frames that are not this IMU's are counted.
 
 Expected values come from the ICD (protocols/IMU_CAN_ICD.md): an IMU owns the 16 identifiers of
@@ -15,8 +15,8 @@ import numpy as np
 
 from hil import kernel as kn
 from protocols import imu_can, imu_can_auth as auth, imu_can_classic as icc
-from services.gate_io import Collector, Counters, CanImuDecoder, RejectCounter, count_other_frames, other_can_key
-from services.input_gate import InputGate
+from services.navigator.gate_io import Collector, Counters, CanImuDecoder, RejectCounter, count_other_frames, other_can_key
+from services.navigator.input_gate import InputGate
 
 P = 5_000_000
 SIGMA = {"gyro": 1e-7, "accel": 1e-5}

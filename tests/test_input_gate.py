@@ -1,4 +1,4 @@
-"""The input gate (services/input_gate.py): its rules one by one, its state round trip, and the
+"""The input gate (services/navigator/input_gate.py): its rules one by one, its state round trip, and the
 live service and replay agreeing on a stream that carries every fault kind.
 
 Expected values come from the rules as the module docstring states them (a 200 Hz stream, 5 ms
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from protocols import imu_can, zenoh_messages as zm
-from services.gate_io import Collector
-from services.imu_reorder import REORDER_NS
-from services.input_gate import LONG_GAP_NS, RESYNC_SAMPLES, TROUBLE_HOLD_NS, InputGate
+from services.navigator.gate_io import Collector
+from services.navigator.imu_reorder import REORDER_NS
+from services.navigator.input_gate import LONG_GAP_NS, RESYNC_SAMPLES, TROUBLE_HOLD_NS, InputGate
 
 P = 5_000_000
 OK = int(imu_can.NOMINAL_STATUS)
@@ -314,10 +314,10 @@ EVERY_FAULT = {"imu_loss_rate": 0.01, "imu_burst_rate": 0.1, "imu_burst_len": 20
 @pytest.mark.parametrize("framing", ["fd", "classic"])
 def test_live_service_and_replay_accept_the_same_inputs_with_every_fault(framing, tmp_path):
     from hil import scenario
-    from services import replayer
-    from services.common import RunOptions
-    from services.faults import FaultConfig
-    from services.pipeline import run_embedded
+    from services.recording import replayer
+    from services.bus.common import RunOptions
+    from services.emulators.faults import FaultConfig
+    from services.cli.pipeline import run_embedded
     path = tmp_path / "faults.mcap"
     res = run_embedded(scenario.load(), RunOptions(speed=100.0, duration_s=60.0, seed=3), None, framing=framing,
                        record=str(path), faults=FaultConfig(**EVERY_FAULT))
@@ -420,8 +420,8 @@ def test_a_checkpoint_taken_during_a_restart_resync_still_drops_the_windows_over
 
 
 def test_malformed_records_in_a_recording_are_counted_and_skipped_not_fatal(tmp_path):
-    from services import replayer
-    from services.mcap_records import copy_records
+    from services.recording import replayer
+    from services.recording.mcap_records import copy_records
     src, out = "recordings/nominal.mcap", tmp_path / "edited.mcap"
     seen = {"can": 0, "alt": 0}
     spoilt = [b'{"not": "a frame"', b'{"arbitration_id": 264, "data": "@@@@"}', b"[]", b'{"data": "AAAA"}']
@@ -457,7 +457,7 @@ def _restarted_counter(g: InputGate, t_first_ns: int, n: int = RESYNC_SAMPLES) -
 
 @pytest.mark.parametrize("t_last_s", [1.0, 2000.0])  # 2000 s: t + t_last exceeds MAX_GAP_NS (1 h)
 def test_a_restarted_counter_is_followed_up_to_max_gap_ahead_and_not_beyond(t_last_s):
-    from services.input_gate import MAX_GAP_NS
+    from services.navigator.input_gate import MAX_GAP_NS
     k_last = int(t_last_s * 1e9) // P
     # the RESYNC_SAMPLES-th agreeing sample lands exactly MAX_GAP_NS after the last accepted one: followed
     g, sink = gate()
@@ -497,11 +497,11 @@ def test_a_gate_that_has_seen_nothing_checkpoints_and_restores():
 
 
 def test_compiled_base64_equals_binascii_and_refuses_what_it_would_not_read_the_same():
-    """Replay's compiled base64 (services.can_scan.fd_payloads) against the standard library's decoder on
+    """Replay's compiled base64 (services.recording.can_scan.fd_payloads) against the standard library's decoder on
     random 64-byte payloads; an 88-character text with a character outside the alphabet, "=" before the
     padding, or no "==" padding is not ok (it goes through binascii alone)."""
     import base64
-    from services import can_scan
+    from services.recording import can_scan
     rng = np.random.default_rng(7)
     raw = [rng.integers(0, 256, 64, dtype=np.uint8).tobytes() for _ in range(500)]
     texts = [base64.b64encode(r) for r in raw]
@@ -522,19 +522,19 @@ def test_compiled_base64_equals_binascii_and_refuses_what_it_would_not_read_the_
 
 def test_compiled_crc32_equals_zlib():
     import zlib
-    from services import can_scan
+    from services.recording import can_scan
     rows = np.random.default_rng(8).integers(0, 256, (300, 60), dtype=np.uint8)
     assert can_scan.crc32_rows(rows).tolist() == [zlib.crc32(r.tobytes()) for r in rows]
     assert can_scan.crc32_rows(np.frombuffer(b"123456789", np.uint8).reshape(1, 9))[0] == 0xCBF43926  # check value
 
 
 def test_compiled_can_document_reader_takes_the_recorders_form_and_leaves_the_rest_to_json():
-    """services.can_scan.fields against json.loads on documents the recorder writes
+    """services.recording.can_scan.fields against json.loads on documents the recorder writes
     (protocols.mcap_schemas.to_mcap_json of CanFrame): the arbitration id and the base64 text; every
     document that is not exactly that form (an error or remote frame, a flag more, spaces, a reordered or
     escaped field, trailing bytes, an id of 19 digits) gets id -1, for the JSON parser."""
     from protocols import mcap_schemas as ms
-    from services import can_scan
+    from services.recording import can_scan
     frames = [ms.CanFrame(123_456_789_012, 0x100 + k, bytes(range(k, k + 8 * (k % 9))), k % 2 == 0, k % 3 == 0,
                           "vcan0" if k % 4 else "", bitrate_switch=k % 5 == 0) for k in range(60)]
     good = [ms.to_mcap_json(f) for f in frames]
@@ -561,9 +561,9 @@ def test_compiled_can_document_reader_takes_the_recorders_form_and_leaves_the_re
 def test_replay_reads_documents_outside_the_recorders_form_as_the_service_does(tmp_path):
     """A recording whose CAN documents are rewritten (spaces: valid JSON, not the recorder's form) replays
     to the same accepted samples as the original: the JSON path and the compiled path agree."""
-    from services import recording
-    from services.mcap_records import copy_records
-    from services.recorded_inputs import decode_inputs, run_info
+    from services.recording import store as recording
+    from services.recording.mcap_records import copy_records
+    from services.recording.recorded_inputs import decode_inputs, run_info
     src = "recordings/imu-faults.mcap"
     out = tmp_path / "spaced.mcap"
 

@@ -1,4 +1,4 @@
-"""The input gate's rules at their boundaries (services/input_gate.py), one rule at a time.
+"""The input gate's rules at their boundaries (services/navigator/input_gate.py), one rule at a time.
 
 Each expectation is the rule as the module's docstrings state it, worked by hand: an increment *at*
 the sensor's range is a measurement and one beyond it is not (``imu_rejection``); a gap of 1.5
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from protocols import imu_can, zenoh_messages as zm
-from services.gate_io import Collector
-from services.input_gate import CA_FRESH_NS, InputGate, bridge, imu_rejection, increment_limits
+from services.navigator.gate_io import Collector
+from services.navigator.input_gate import CA_FRESH_NS, InputGate, bridge, imu_rejection, increment_limits
 
 P = 5_000_000
 """The ICD's 200 Hz sample period (ns)."""
@@ -332,12 +332,12 @@ LATE_STREAMS = {
 @pytest.mark.parametrize("case", LATE_STREAMS)
 def test_the_fast_path_equals_one_sample_at_a_time_around_a_late_sample(case):
     """A sample older than the newest one pushed goes through the reorder buffer
-    (services/imu_reorder.py): held while under REORDER_NS (4 periods) behind the newest, the samples
+    (services/navigator/imu_reorder.py): held while under REORDER_NS (4 periods) behind the newest, the samples
     after it waiting behind it, or released at once.  The fast path must take nothing the one-by-one
     rules would hold, and count what they count: the two ways agree at every point of the stream,
     compared here before the end of stream (flush) releases what is held, where an end-of-stream
     comparison would not see the difference."""
-    from services.imu_reorder import REORDER_NS
+    from services.navigator.imu_reorder import REORDER_NS
     assert 2 * P < REORDER_NS <= 4 * P  # the streams' "under" and "at least REORDER_NS behind"
     stream, rejected, counts = LATE_STREAMS[case]
     got = []
@@ -385,7 +385,7 @@ def test_only_a_gap_longer_than_long_gap_ns_marks_the_imu_unhealthy():
     """LONG_GAP_NS is 50 ms (10 periods): a gap of exactly that is bridged and flagged but is no
     degradation; one period more is, for TROUBLE_HOLD_NS after the sample that closes it.  A short
     gap late in a stream is no degradation either."""
-    from services.input_gate import LONG_GAP_NS, TROUBLE_HOLD_NS
+    from services.navigator.input_gate import LONG_GAP_NS, TROUBLE_HOLD_NS
     assert LONG_GAP_NS == 10 * P
     g, _ = gate()
     _stream(g, [(k, k * P) for k in range(1, 2001)] + [(2002, 2002 * P)])   # 2 periods, 10 s in
@@ -400,7 +400,7 @@ def test_only_a_gap_longer_than_long_gap_ns_marks_the_imu_unhealthy():
 def test_a_stuck_sample_marks_the_imu_unhealthy_on_its_own():
     """One sample whose increments repeat its predecessor's bit for bit: rejected ``stuck``, and the
     IMU is unhealthy for TROUBLE_HOLD_NS from it, though the gap it leaves is one period."""
-    from services.input_gate import TROUBLE_HOLD_NS
+    from services.navigator.input_gate import TROUBLE_HOLD_NS
     g, _ = gate()
     _stream(g, [(k, k * P) for k in range(1, 6)])
     g.imu(6, 6 * P, OK, row(5))
@@ -412,7 +412,7 @@ def test_a_stuck_sample_marks_the_imu_unhealthy_on_its_own():
 def test_a_sample_exactly_max_gap_ns_ahead_is_bridged_and_one_beyond_is_an_outlier():
     """MAX_GAP_NS (one hour) is the longest gap bridged: a sample that far ahead, its counter
     agreeing, is taken; 1 ns further (its counter agrees just as well) it is ``time_tag``."""
-    from services.input_gate import MAX_GAP_NS
+    from services.navigator.input_gate import MAX_GAP_NS
     for extra, accepted in ((0, True), (1, False)):
         g, sink = gate()
         _stream(g, [(1, P)])
@@ -551,7 +551,7 @@ def test_a_collision_is_noticed_on_any_sequence_number_within_claim_window_of_th
     remembered: a forged frame for the 64th behind collides with the genuine one, for the 65th it is not
     looked at; a forged claim 64 ahead waits for its genuine frame and collides with it, one 65 ahead is
     not stored (its genuine frame is then a first claim)."""
-    from services.input_gate import CLAIM_WINDOW as W
+    from services.navigator.input_gate import CLAIM_WINDOW as W
     n = 200
     g, _ = gate(authenticated=True)
     for k in range(1, n + 1):
@@ -571,7 +571,7 @@ def test_the_forgery_alarm_holds_auth_alarm_hold_ns_from_the_collision_and_is_sa
     """A collision raises the alarm over [now, now + AUTH_ALARM_HOLD_NS) of data time (now: the last
     accepted sample's time, 0 before any); another while it is raised (from its first instant on)
     extends it and is not logged again; one at the moment it ends raises (and logs) a new one."""
-    from services.input_gate import AUTH_ALARM_HOLD_NS as H
+    from services.navigator.input_gate import AUTH_ALARM_HOLD_NS as H
     g, _ = gate(authenticated=True)
     with caplog.at_level(logging.WARNING, logger="qhil"):
         _signed(g, 9, 9 * P, _d(9, forged=True), verdict="mac")
@@ -646,7 +646,7 @@ def test_a_sample_held_across_a_resynchronisation_is_out_of_order_or_with_the_ke
     last of them re-synchronises the gate.  At the end of the stream the held 7 comes out behind the
     new stream: ``order``, which the keyed profile names ``stale`` (it passed the freshness check
     when it arrived)."""
-    from services.input_gate import RESYNC_SAMPLES
+    from services.navigator.input_gate import RESYNC_SAMPLES
     g, _ = gate(authenticated=keyed)
     pairs = [(k, k * P) for k in (1, 2, 3, 4, 5, 7)]
     pairs += [(1000 + k, (100 + k) * P) for k in range(RESYNC_SAMPLES)]  # then the end of the stream

@@ -1,4 +1,10 @@
-"""The layers point one way, protocols <- hil <- services, and no module imports itself back.
+"""The layers point one way, protocols <- hil <- services, the rooms inside them too, and no module imports
+itself back.
+
+Rooms (each folder's ``__init__.py`` says what lives there and what it may import): in ``services/``,
+``bus`` <- ``navigator``, ``emulators`` <- ``recording`` <- ``view`` <- ``cli`` (:data:`ROOMS`); in ``hil/``,
+the core (``hil/*.py``) <- ``study`` (the core imports nothing of the study).  Every module of
+``services/`` sits in a room: the package's own folder holds no module but ``__init__.py``.
 
 Every ``import`` and ``from ... import`` statement of every module under ``protocols/``,
 ``hil/`` and ``services/`` is read with :mod:`ast` (those inside functions too: a
@@ -62,7 +68,7 @@ def imports_of(name: str, path: Path, modules) -> set[str]:
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            for alias in node.names:  # ``from services import pipeline`` imports services.pipeline
+            for alias in node.names:  # ``from services.cli import pipeline`` imports services.cli.pipeline
                 if f"{mod}.{alias.name}" in modules:
                     out.add(f"{mod}.{alias.name}")
                 else:
@@ -126,6 +132,40 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return [c for c in strongly_connected(graph) if len(c) > 1 or c[0] in graph[c[0]]]
 
 
+ROOMS = {"services.bus": set(),
+         "services.navigator": {"services.bus"},
+         "services.emulators": {"services.bus"},
+         "services.recording": {"services.bus", "services.navigator", "services.emulators"},
+         "services.view": {"services.bus", "services.navigator", "services.recording"},
+         "services.cli": {"services.bus", "services.navigator", "services.emulators", "services.recording",
+                          "services.view"},
+         "hil": set(),
+         "hil.study": {"hil"}}
+"""Room -> the other rooms of its own layer it may import (any lower layer it may, as :data:`RANK` says)."""
+
+
+def room_of(module: str) -> str:
+    """``services.<room>`` for a services module, ``hil.study`` or ``hil`` for a hil one, the package otherwise."""
+    parts = module.split(".")
+    if parts[0] == "services" and len(parts) > 1:
+        return ".".join(parts[:2])
+    if parts[0] == "hil" and len(parts) > 1 and parts[1] == "study":
+        return "hil.study"
+    return parts[0]
+
+
+def across_rooms(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """Imports between two rooms of one layer that :data:`ROOMS` does not allow (a module of ``services/``
+    outside any room counts as a room of its own, which may import nothing of its layer)."""
+    bad = []
+    for a, deps in graph.items():
+        for b in deps:
+            ra, rb = room_of(a), room_of(b)
+            if ra != rb and ra.split(".")[0] == rb.split(".")[0] and rb not in ROOMS.get(ra, set()):
+                bad.append((a, b))
+    return sorted(bad)
+
+
 def upward(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
     """Imports from a lower layer into a higher one."""
     return sorted((a, b) for a, deps in graph.items() for b in deps
@@ -142,11 +182,22 @@ def test_no_import_cycles():
     assert cycles(import_graph()) == []
 
 
+def test_rooms_point_one_way():
+    assert across_rooms(import_graph()) == []
+
+
+def test_every_service_module_is_in_a_room():
+    loose = sorted(p.name for p in (ROOT / "services").glob("*.py") if p.name != "__init__.py")
+    assert loose == []
+    rooms = {p.parent.name for p in (ROOT / "services").glob("*/__init__.py")}
+    assert {f"services.{r}" for r in rooms} == {r for r in ROOMS if r.startswith("services.")}
+
+
 def test_the_graph_is_read():
     """A graph that lost its edges would pass the two checks above: known edges are there."""
     g = import_graph()
-    assert "services.connections" in g["services.commands"]  # inside a function
-    assert "protocols.imu_can" in g["services.emulators"]  # ``from protocols import imu_can``
+    assert "services.bus.connections" in g["services.cli.commands"]  # inside a function
+    assert "protocols.imu_can" in g["services.emulators.sensors"]  # ``from protocols import imu_can``
     assert "hil.rotation" in g["hil.cold_atom"]  # ``from hil.rotation import small_angle_dcm``
 
 
@@ -157,6 +208,7 @@ def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
         (tmp_path / pkg).mkdir()
         (tmp_path / pkg / "__init__.py").write_text("")
     for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(text)
     return tmp_path
 
@@ -178,6 +230,17 @@ def test_a_cycle_through_a_deferred_import_is_found(tmp_path):
     assert cycles(g) == [["services.a", "services.b", "services.c"]]
 
 
+def test_an_import_against_the_rooms_is_found(tmp_path):
+    root = _tree(tmp_path, {"services/bus/__init__.py": "", "services/cli/__init__.py": "",
+                            "hil/study/__init__.py": "",
+                            "services/bus/common.py": "def f():\n    from services.cli import app\n",
+                            "services/cli/app.py": "from services.bus import common\n",
+                            "hil/earth.py": "from hil.study import report\n",
+                            "hil/study/report.py": "from hil import earth\n"})
+    assert across_rooms(import_graph(root)) == [("hil.earth", "hil.study.report"),
+                                                ("services.bus.common", "services.cli.app")]
+
+
 def test_a_module_importing_itself_is_a_cycle(tmp_path):
     root = _tree(tmp_path, {"hil/x.py": "def f():\n    import hil.x\n"})
     assert cycles(import_graph(root)) == [["hil.x"]]
@@ -186,13 +249,13 @@ def test_a_module_importing_itself_is_a_cycle(tmp_path):
 # -- start-up and logging -------------------------------------------------------
 
 def test_help_imports_neither_numba_nor_scipy():
-    code = "import sys; from services.cli import main; sys.exit(main(['--help']))"
+    code = "import sys; from services.cli.app import main; sys.exit(main(['--help']))"
     p = subprocess.run([sys.executable, "-X", "importtime", "-c", code], capture_output=True, text=True,
                        cwd=ROOT, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "reproduce" in p.stdout and "replay" in p.stdout
     imported = {line.split("|")[-1].strip() for line in p.stderr.splitlines() if line.startswith("import time:")}
-    assert "services.cli" in imported  # the log is read
+    assert "services.cli.app" in imported  # the log is read
     heavy = sorted(m for m in imported if m.split(".")[0] in ("numba", "scipy"))
     assert heavy == []
 
@@ -212,13 +275,13 @@ def logging_configured_in(pkg: str) -> dict[str, set[str]]:
 
 @pytest.mark.parametrize("pkg", PACKAGES)
 def test_only_the_entry_point_configures_logging(pkg):
-    expected = {"services/cli.py": {"basicConfig"}} if pkg == "services" else {}
+    expected = {"services/cli/app.py": {"basicConfig"}} if pkg == "services" else {}
     assert logging_configured_in(pkg) == expected
 
 
 def test_service_warnings_carry_level_and_source():
     """The entry point's format, as a fresh interpreter that runs it prints a logger's warning."""
-    code = ("import logging, sys; from services import cli; cli.configure_logging(); "
+    code = ("import logging, sys; from services.cli import app as cli; cli.configure_logging(); "
             "logging.getLogger('qhil.navigator').warning('IMU gap of %d samples', 3)")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert p.returncode == 0, p.stderr

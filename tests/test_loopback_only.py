@@ -28,12 +28,12 @@ from pathlib import Path
 import pytest
 
 from procs import kill_group, popen
-from services.commands import add_commands, zenoh_endpoint
-from services.connections import ConfigError, zenoh_config
-from services.zenoh_security import endpoints, is_loopback
+from services.cli.commands import add_commands, zenoh_endpoint
+from services.bus.connections import ConfigError, zenoh_config
+from services.bus.zenoh_security import endpoints, is_loopback
 
 ROOT = Path(__file__).resolve().parents[1]
-QHIL = [sys.executable, "-m", "services.cli"]
+QHIL = [sys.executable, "-m", "services.cli.app"]
 
 
 def parse(argv: list[str]):

@@ -228,7 +228,7 @@ def vehicle_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("gps_input")
     (d / "scn.toml").write_text(SCENARIO)
     with GroundStation(WANTED) as gcs:
-        r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--scenario", str(d / "scn.toml"),
+        r = subprocess.run([sys.executable, "-m", "services.cli.app", "run", "--scenario", str(d / "scn.toml"),
                             "--duration", str(DURATION_S), "--speed", "5", "--mavlink", f"udpout:127.0.0.1:{gcs.port}",
                             "--gps-input", "--mavlink-vehicle", "--gps-time-origin", ORIGIN, "--out", str(d / "run")],
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -291,7 +291,7 @@ def test_vehicle_option_gives_an_autopilot_heartbeat_from_component_1(vehicle_ru
 
 def test_gps_options_need_a_mavlink_output_and_a_zoned_time() -> None:
     def qhil(*a):
-        return subprocess.run([sys.executable, "-m", "services.cli", *a], cwd=ROOT, capture_output=True, text=True,
+        return subprocess.run([sys.executable, "-m", "services.cli.app", *a], cwd=ROOT, capture_output=True, text=True,
                               timeout=120)
     p = qhil("run", "--mavlink", "", "--gps-input")
     assert p.returncode == 2 and "--gps-input needs a --mavlink output" in p.stderr
@@ -301,8 +301,8 @@ def test_gps_options_need_a_mavlink_output_and_a_zoned_time() -> None:
 
 def test_navigator_command_speaks_as_component_1_only_as_a_vehicle() -> None:
     """``qhil navigator``'s link identity, and the options ``qhil run --can`` hands its navigator process."""
-    from services.cli import build_parser
-    from services.commands import _component_id, _mavlink_out, _mavlink_out_args
+    from services.cli.app import build_parser
+    from services.cli.commands import _component_id, _mavlink_out, _mavlink_out_args
     nav = build_parser("navigator").parse_args
     base = ["navigator", "--can", "virtual:x", "--mavlink", "udpout:127.0.0.1:14550"]
     assert _component_id(nav(base)) == 191

@@ -88,7 +88,7 @@ def test_mavproxy_tlog_positions_equal_navigator_solutions(tmp_path):
         out = tmp_path / "run"
         # 5x: 50 solutions/s (200 messages/s); at 20x MAVProxy, a Python process sharing the 2 cores, dropped
         # datagrams from its full UDP buffer while the run's own threads held the CPU
-        r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(DURATION_S), "--speed", "5",
+        r = subprocess.run([sys.executable, "-m", "services.cli.app", "run", "--duration", str(DURATION_S), "--speed", "5",
                             "--mavlink", f"udpout:127.0.0.1:{port}", "--out", str(out)],
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr

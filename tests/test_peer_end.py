@@ -2,7 +2,7 @@
 
 Zenoh hands each subscriber's samples to a callback thread of its own, so the navigator may hear
 an emulator's done message (or its liveliness token's removal) before the samples that emulator
-published just before it (``services.common.PeerWatch``).  In a lockstep run an emulator held back by
+published just before it (``services.bus.common.PeerWatch``).  In a lockstep run an emulator held back by
 the navigator's backlog may also have sent nothing for longer than ``PEER_QUIET_S``.  The two together
 once made an embedded run take the altimeter for one whose last data was lost: it carried on
 without the last 3.8 s of fixes, and the run's heights were no longer those of the same data
@@ -29,10 +29,10 @@ import pytest
 
 from hil import scenario
 from hil.flight import Flight
-from services.common import LOCKSTEP, EmulatorStartup, RunOptions
-from services.connections import open_can, open_zenoh
-from services.emulators import AltimeterEmulator, ImuEmulator
-from services.navigator import PEER_QUIET_S, NavigatorService
+from services.bus.common import LOCKSTEP, EmulatorStartup, RunOptions
+from services.bus.connections import open_can, open_zenoh
+from services.emulators.sensors import AltimeterEmulator, ImuEmulator
+from services.navigator.service import PEER_QUIET_S, NavigatorService
 
 DURATION_S = 10.0
 ALT = "altimeter-emulator"

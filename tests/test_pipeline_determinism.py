@@ -11,9 +11,9 @@ default), whose emulators wait on the navigator's backlog instead of the wall cl
 import numpy as np
 
 from hil import scenario
-from hil.montecarlo import Flight
-from services.common import LOCKSTEP, RunOptions
-from services.pipeline import run_embedded
+from hil.study.montecarlo import Flight
+from services.bus.common import LOCKSTEP, RunOptions
+from services.cli.pipeline import run_embedded
 
 
 def test_repeated_embedded_runs_are_identical(tmp_path):

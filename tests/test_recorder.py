@@ -18,10 +18,10 @@ import pytest
 
 from procs import kill_group, popen
 from protocols import imu_can, mavlink_mapping as mm, mcap_schemas as ms, zenoh_messages as zm
-from services import recording
-from services.common import RunOptions
-from services.connections import open_can, open_zenoh
-from services.recorder import Recorder, recover
+from services.recording import store as recording
+from services.bus.common import RunOptions
+from services.bus.connections import open_can, open_zenoh
+from services.recording.recorder import Recorder, recover
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -138,7 +138,7 @@ def _recorder_token(session, vehicle: str):
 
 def _record(out: Path, endpoint: str, vehicle: str, *args: str) -> subprocess.Popen:
     """A ``qhil record`` process into ``out``, connected to ``endpoint``; its stderr piped, as text."""
-    return popen([sys.executable, "-m", "services.cli", "record", str(out), "--zenoh", endpoint,
+    return popen([sys.executable, "-m", "services.cli.app", "record", str(out), "--zenoh", endpoint,
                   "--vehicle", vehicle, *args], cwd=ROOT,
                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -187,13 +187,13 @@ def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path, toke
     the bus has been quiet for ``QUIET_S``: a navigator still computing (quiet for several ``QUIET_S``
     after its emulators finished, as on a loaded machine) has its last output recorded.  Also when the
     navigator's token removal reaches the recorder before that last output (Zenoh hands each subscriber's
-    samples to a thread of its own, :class:`services.common.PeerWatch`): the quiet time counts from then.
+    samples to a thread of its own, :class:`services.bus.common.PeerWatch`): the quiet time counts from then.
 
-    The peers are real Zenoh liveliness tokens and done messages (:class:`services.common.EmulatorStartup`,
+    The peers are real Zenoh liveliness tokens and done messages (:class:`services.bus.common.EmulatorStartup`,
     as the emulators send them); the expected behaviour is the option's contract (``qhil record --help``)."""
     from protocols.zenoh_messages import key_altimeter, key_health
-    from services.common import EMULATORS, EmulatorStartup
-    from services.recording_commands import QUIET_S
+    from services.bus.common import EMULATORS, EmulatorStartup
+    from services.cli.recording_commands import QUIET_S
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     out = tmp_path / "lag.mcap"
     with open_zenoh(endpoint, True) as session:
@@ -229,8 +229,8 @@ def test_until_done_waits_for_a_navigator_that_lags_its_emulators(tmp_path, toke
 @pytest.mark.parametrize("framing", ["fd", "classic"])
 def test_embedded_run_records(tmp_path, framing) -> None:
     from hil import scenario
-    from services.pipeline import run_embedded
-    from services import replayer
+    from services.cli.pipeline import run_embedded
+    from services.recording import replayer
     path = tmp_path / "run.mcap"
     res = run_embedded(scenario.load(), RunOptions(speed=400.0, duration_s=10.0), "udpout:127.0.0.1:%d"
                        % _free_port(socket.SOCK_DGRAM), framing, 10.0, str(path))

@@ -46,7 +46,7 @@ from procs import popen
 from protocols import zenoh_messages as zm
 
 ROOT = Path(__file__).resolve().parents[1]
-QHIL = [sys.executable, "-m", "services.cli"]
+QHIL = [sys.executable, "-m", "services.cli.app"]
 DURATION_S = 20
 SEED = 1
 SCENARIO = scenario.load("brighton-edinburgh")
@@ -263,13 +263,13 @@ def test_log_channel_holds_the_navigator_status_lines(run):
 
 
 def test_truth_is_recorded_and_never_reaches_the_navigator(run):
-    from services import recording, replayer
+    from services.recording import store as recording, replayer
     msgs = run["msgs"]
     truth = msgs[zm.key_truth("qhil1")]
     assert len(truth) == 2 * DURATION_S  # 2 Hz
     fixes = msgs["/truth/location"]
     assert len(fixes) == len(truth) and all(f["frame_id"] == "truth" for _, _, f in fixes)
-    # published with its declared encoding (services.common.zenoh_encoding), kept in the channel's metadata
+    # published with its declared encoding (services.bus.common.zenoh_encoding), kept in the channel's metadata
     enc = {ch.metadata.get("zenoh_key"): ch.metadata.get("zenoh_encoding") for ch in run["summary"].channels.values()}
     assert enc[zm.key_truth("qhil1")] == "application/octet-stream;qhil.TruthSample/1"
     from hil.flight import Flight
@@ -289,8 +289,9 @@ def test_truth_is_recorded_and_never_reaches_the_navigator(run):
 
 def test_receipt_log_time_is_the_old_convention_and_goldens_still_read(tmp_path):
     import threading
-    from services import pipeline, recording, replayer
-    from services.common import LOCKSTEP, RunOptions
+    from services.cli import pipeline
+    from services.recording import store as recording, replayer
+    from services.bus.common import LOCKSTEP, RunOptions
     path = tmp_path / "receipt.mcap"
     wall0 = time.time_ns()
     pipeline.run_embedded(SCENARIO, RunOptions(speed=LOCKSTEP, duration_s=3.0), None, record=str(path),
@@ -364,7 +365,7 @@ def test_live_view_shows_truth_and_an_error_within_the_navigators_sigma(tmp_path
 def test_bless_recomputes_the_error_against_truth(run, tmp_path):
     """After an intended change, bless gives ``/nav/error`` the new solutions' error against the recorded truth."""
     import shutil
-    from services import replayer
+    from services.recording import replayer
     path = tmp_path / "blessed.mcap"
     shutil.copy(run["path"], path)
     res = replayer.bless(path, gyro_bias_walk=1e-6)
@@ -391,8 +392,8 @@ def test_bus_replay_paces_by_scenario_time_in_either_convention(run, which):
     time of a golden one.  Paced by the receipt clock instead, the replay would take the recording's wall
     span / speed (a few seconds of lockstep / speed), not its flight / speed."""
     import threading
-    from services import recording, replayer
-    from services.connections import open_zenoh
+    from services.recording import store as recording, replayer
+    from services.bus.connections import open_zenoh
     path = run["path"] if which == "new" else ROOT / "recordings" / "nominal.mcap"
     rec = recording.read(path)
     flight_s = (DURATION_S if which == "new" else 120.0)

@@ -22,7 +22,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from protocols import mcap_schemas as ms
-from services import recording, replayer
+from services.recording import store as recording, replayer
 
 from bounds import CROSS_MACHINE_ROUNDOFF
 from test_protocols_mcap import validate
@@ -111,7 +111,7 @@ def test_changed_navigator_fails_the_check(changes, recordings) -> None:
 
 
 def test_check_exit_codes(tmp_path, capsys) -> None:
-    from services.cli import main
+    from services.cli.app import main
     assert main(["replay", str(GOLDEN / "imu-faults.mcap"), "--check"]) == 0
     assert main(["replay", str(GOLDEN / "imu-faults.mcap"), "--check", "--nav-set", "gyro_bias_walk=1e-7"]) == 1
     out = capsys.readouterr().out
@@ -204,7 +204,7 @@ def test_export_can(tmp_path, suffix, recordings) -> None:
 
 
 def test_replay_onto_the_buses(recordings) -> None:
-    from services.connections import open_can, open_zenoh
+    from services.bus.connections import open_can, open_zenoh
     rec = recordings["imu-faults"]
     got: dict[str, int] = {}
     lock = threading.Lock()
@@ -241,9 +241,9 @@ def test_replay_onto_the_buses(recordings) -> None:
 
 def test_replay_drives_a_live_navigator_to_the_recorded_output(recordings) -> None:
     """The recorded inputs, replayed in front of a live navigator service, give the recorded solutions."""
-    from services.common import RunOptions
-    from services.connections import open_can, open_zenoh
-    from services.navigator import NavigatorService
+    from services.bus.common import RunOptions
+    from services.bus.connections import open_can, open_zenoh
+    from services.navigator.service import NavigatorService
     rec = recordings["imu-faults"]
     info = replayer.run_info(rec)
     channel = f"virtual:live-{id(rec)}"
@@ -291,7 +291,7 @@ def test_the_estimator_golden_learnt_the_cold_atom_sensors_misalignment_on_the_b
 
 @pytest.mark.parametrize("name", ["imu-faults", "calibration"])
 def test_the_message_columns_hold_what_the_mcap_library_reads(name):
-    """services.recording.read's message columns (tuples through ``messages``) against the mcap library's
+    """services.recording.store.read's message columns (tuples through ``messages``) against the mcap library's
     own reader (``iter_messages`` in file order): every message, its channel, times and data; and a read
     that keeps some channels holds exactly their messages, with the metadata and channels of the whole."""
     path = GOLDEN / f"{name}.mcap"

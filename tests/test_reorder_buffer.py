@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from protocols.imu_can import SAMPLE_RATE_HZ
-from services.imu_reorder import REORDER_NS, SEQ_MASK, ReorderBuffer, consistent
+from services.navigator.imu_reorder import REORDER_NS, SEQ_MASK, ReorderBuffer, consistent
 
 P = 5_000_000
 

@@ -32,15 +32,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import cold_atom, kernel as kn, montecarlo, scenario
+from hil import cold_atom, kernel as kn, scenario
+from hil.study import montecarlo
 from hil.navigator import Navigator, windows_array
 from protocols import imu_can, zenoh_messages as zm
 from protocols.nav_flags import NavFlags
 from bounds import bridging_sigma_m
 from procs import kill_group, popen
-from services import checkpoint as ckpt
-from services.common import JOIN_LATE_S, RunOptions
-from services.navigator import NavigatorService
+from services.navigator import checkpoint as ckpt
+from services.bus.common import JOIN_LATE_S, RunOptions
+from services.navigator.service import NavigatorService
 
 DURATION_S = 60.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,7 +98,7 @@ def _events(scn, flight):
             ev.append((int(m.t1[k]), 1, f"cold_atom_{sensor}", msg))
     h = flight.altitude(rngs["altimeter"])
     for k, t in enumerate(flight.alt_t.tolist()):
-        # the accuracy the emulator states with each fix (services/emulators.py)
+        # the accuracy the emulator states with each fix (services/emulators/sensors.py)
         ev.append((t, 2, "altimeter", zm.AltimeterSample(k, t, float(h[k]), scn.altimeter.accuracy_m, True)))
     ev.sort(key=lambda e: (e[0], e[1]))
     return [(kind, msg) for _, _, kind, msg in ev]
@@ -232,7 +233,7 @@ def test_checkpoint_round_trip_is_bitwise_identical(tmp_path, scn, flight, fault
 WRITER = textwrap.dedent("""
     import sys, numpy as np
     sys.path.insert(0, sys.argv[2])
-    from services import checkpoint as ckpt
+    from services.navigator import checkpoint as ckpt
     rng = np.random.default_rng(int(sys.argv[3]))
     i = 0
     while True:
@@ -288,7 +289,7 @@ def test_bad_checkpoint_files_are_refused_with_one_line(tmp_path, scn):
         NavigatorService(scn, RunOptions(duration_s=DURATION_S, vehicle="other"), None, _Session(), None,
                          rate_hz=10.0, checkpoint=str(path))
     path.write_bytes(good[:100])
-    r = subprocess.run([sys.executable, "-m", "services.cli", "navigator", "--can", "virtual:x", "--zenoh",
+    r = subprocess.run([sys.executable, "-m", "services.cli.app", "navigator", "--can", "virtual:x", "--zenoh",
                         f"tcp/127.0.0.1:{_free_port()}", "--listen", "--duration", str(DURATION_S),
                         "--checkpoint", str(path)], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "corrupt" in r.stderr, r.stderr
@@ -305,8 +306,8 @@ def test_a_peer_that_hears_the_epoch_after_its_time_is_late_only_if_it_began_lis
     epoch's own time.  It must still send everything (it is at the run's start); only one that began
     listening after the epoch was issued (a restart) joins late and skips what is overdue.  Real Zenoh
     session on tcp/127.0.0.1; the start documents are published as the navigator publishes them."""
-    from services.common import EmulatorStartup, publish_json
-    from services.connections import open_zenoh
+    from services.bus.common import EmulatorStartup, publish_json
+    from services.bus.connections import open_zenoh
     stop = threading.Event()
     with open_zenoh(f"tcp/127.0.0.1:{_free_port()}", True) as session:
         key = zm.key_clock_start("qhil1")
@@ -368,8 +369,8 @@ KILLED_SPEED = 5.0
 
 
 def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, scn, flight):
-    from services.connections import open_can, open_zenoh
-    from services.emulators import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
+    from services.bus.connections import open_can, open_zenoh
+    from services.emulators.sensors import AltimeterEmulator, ColdAtomEmulator, ImuEmulator
     # 5x, not SPEED: the emulators must still be streaming when the second navigator starts, however far
     # the first lags them on a busy machine (at 20x the 60 s flight ended 3 s of wall in, and a lag of
     # 2 s at data time 20 s, seen in a full run beside other work, left no emulator alive to resume on)
@@ -424,7 +425,7 @@ def test_navigator_killed_and_restarted_resumes_from_its_checkpoint(tmp_path, sc
     assert sol.t_ns[-1] >= (DURATION_S - 0.1) * 1e9
     applied = nav2.nav.counters["windows_applied_gyro"] - int(arrays["core.cal"][kn.N_APPLIED_G])
     assert applied > 0.8 * 2.0 * (DURATION_S - t_gap1 * 1e-9 - 1)  # calibration goes on at 2 windows/s
-    from services.pipeline import horizontal_errors
+    from services.cli.pipeline import horizontal_errors
     err = horizontal_errors(flight, sol)
     # Bound: the uninterrupted 60 s run's error (0.05 m, tests/test_faults.py's baseline; 0.5 m allows
     # ten times that for this run's own timing) plus 4 sigma of the error that bridging the gap with
@@ -440,7 +441,7 @@ CA_SPEED = 4.0
 
 
 def _cold_atom_process(ep: str, log: Path) -> subprocess.Popen:
-    return popen([sys.executable, "-m", "services.cli", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
+    return popen([sys.executable, "-m", "services.cli.app", "cold-atom", "--zenoh", ep, "--speed", str(CA_SPEED),
                   "--duration", str(DURATION_S)], cwd=ROOT, stdout=subprocess.DEVNULL,
                  stderr=log.open("w"))
 
@@ -448,8 +449,8 @@ def _cold_atom_process(ep: str, log: Path) -> subprocess.Popen:
 def test_cold_atom_emulator_process_killed_and_restarted_navigator_degrades_then_calibrates_again(scn, flight, tmp_path):
     """(d) The cold-atom emulator is a real ``qhil cold-atom`` process on Zenoh tcp/127.0.0.1, killed
     with SIGKILL (no goodbye: its session's link just drops) and started again."""
-    from services.connections import open_can, open_zenoh
-    from services.emulators import AltimeterEmulator, ImuEmulator
+    from services.bus.connections import open_can, open_zenoh
+    from services.emulators.sensors import AltimeterEmulator, ImuEmulator
     options = RunOptions(speed=CA_SPEED, duration_s=DURATION_S)
     ep = f"tcp/127.0.0.1:{_free_port()}"
     channel = f"virtual:ca-rejoin-{os.getpid()}"

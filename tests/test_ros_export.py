@@ -34,7 +34,7 @@ A, E2 = 6378137.0, 6.69437999014e-3  # WGS-84 semi-major axis (m), first eccentr
 
 
 def qhil(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "services.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "services.cli.app", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -40,7 +40,7 @@ def folder(tmp_path):
 
 
 def qhil(argv, cwd):
-    p = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True, text=True, timeout=60, cwd=cwd)
+    p = subprocess.run([sys.executable, "-m", "services.cli.app", *argv], capture_output=True, text=True, timeout=60, cwd=cwd)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     return p.returncode, lines, p.stderr
 

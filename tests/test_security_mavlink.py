@@ -32,10 +32,10 @@ from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 from procs import kill_group, popen  # noqa: E402
 from protocols import mavlink_mapping as mm  # noqa: E402
-from services.connections import open_mavlink  # noqa: E402
+from services.bus.connections import open_mavlink  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-QHIL = [sys.executable, "-m", "services.cli"]
+QHIL = [sys.executable, "-m", "services.cli.app"]
 FORGED_LAT = 123456789   # the marker every forged packet carries
 CONTROL_LAT = 111111111  # the marker of the one genuine packet the test itself sends
 

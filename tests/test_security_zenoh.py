@@ -4,7 +4,7 @@ The shipped example files (services/zenoh-configs/: a router with TLS, mutual
 TLS, user/password and access control; navigator, emulator and ground
 clients) are copied into a temporary folder with a throwaway CA and
 certificates (tests/tls_certs.py), their port replaced by a free one, and
-opened through :func:`services.connections.open_zenoh`, as the services do.
+opened through :func:`services.bus.connections.open_zenoh`, as the services do.
 A client that does not trust the router's CA, a client without a certificate
 (or with one from another CA), a wrong password or an unknown user are
 refused; the ground station, which may only listen, cannot put a sample that
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from services.connections import ConfigError, open_zenoh
+from services.bus.connections import ConfigError, open_zenoh
 from tls_certs import make_pki
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "services" / "zenoh-configs"

@@ -19,7 +19,7 @@ import pytest
 
 from procs import describe, kill_collect, kill_group, popen
 
-QHIL = [sys.executable, "-m", "services.cli"]
+QHIL = [sys.executable, "-m", "services.cli.app"]
 
 
 def _listening(endpoint: str) -> bool:
@@ -65,7 +65,7 @@ class AltimeterWatch:
 
     def __init__(self, endpoint: str):
         from protocols import zenoh_messages as zm
-        from services.connections import open_zenoh
+        from services.bus.connections import open_zenoh
         self.n = 0
         self._session = open_zenoh(endpoint, False, mode="client")
         self._sub = self._session.declare_subscriber(zm.key_altimeter("qhil1"), self._got)
@@ -96,8 +96,8 @@ def _signal_and_wait(p: subprocess.Popen, sig) -> tuple[str, str]:
     Waited on for longer than ``qhil run`` gives its services to stop (SERVICE_STOP_S, then the stuck one's
     stacks on SIGUSR2 and a kill): a service that hangs in its shutdown then fails the test with its threads'
     stacks in the message, not with a bare timeout (seen once in a clean-clone CI: the process-mode navigator
-    had not exited 60 s after the run's SIGINT: its input queue, services.common.input_queue)."""
-    from services.pipeline import SERVICE_STOP_S, STACK_DUMP_S
+    had not exited 60 s after the run's SIGINT: its input queue, services.bus.common.input_queue)."""
+    from services.cli.pipeline import SERVICE_STOP_S, STACK_DUMP_S
     p.send_signal(sig)
     try:
         stdout, stderr = p.communicate(timeout=SERVICE_STOP_S + STACK_DUMP_S + 30)
@@ -227,7 +227,7 @@ def test_qhil_run_process_mode_stops_every_process_cleanly(tmp_path, sig):
 STORM = """
 import sys, threading, time
 sys.path.insert(0, {root!r})
-from services.common import install_signal_handlers
+from services.bus.common import install_signal_handlers
 stop = threading.Event()
 install_signal_handlers(stop)
 print("ready", flush=True)
@@ -275,7 +275,7 @@ EARLY = """
 import os, signal, sys, time
 sys.path.insert(0, {root!r})
 signal.signal(signal.SIGINT, {sigint_at_start})
-from services import early_stop
+from services.cli import early_stop
 early_stop.stop_quietly_until_ready({command!r})
 os.kill(os.getpid(), signal.{sig})
 time.sleep(10)
@@ -320,8 +320,8 @@ SLOW_START = """
 import os, signal, sys, time
 sys.path.insert(0, {root!r})
 open({ready!r}, "w").close()
-time.sleep(1.0)  # the interpreter's start-up and the first imports, before services/cli.py installs its handler
-from services import early_stop
+time.sleep(1.0)  # the interpreter's start-up and the first imports, before services/cli/app.py installs its handler
+from services.cli import early_stop
 early_stop.stop_quietly_until_ready("imu")
 time.sleep(10)
 print("not stopped", flush=True)
@@ -331,13 +331,13 @@ print("not stopped", flush=True)
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_a_service_spawned_by_qhil_run_holds_a_signal_sent_during_its_start_up(tmp_path, sig):
     """What ``qhil run`` sends a service before its first line has run: started by ``early_stop.spawn`` (as
-    services/pipeline.py starts every service), the signal waits until the early handler is there, which then
+    services/cli/pipeline.py starts every service), the signal waits until the early handler is there, which then
     ends it quietly (one line, exit 0).  Started by a bare ``Popen`` the same signal lands in the start-up: a
     KeyboardInterrupt traceback for SIGINT (and Python's exit by -SIGINT), death by SIGTERM (a failed service
     to ``qhil run``;
     seen in a loaded host-suite run, SIGINT during ``import logging``)."""
     from pathlib import Path
-    from services import early_stop
+    from services.cli import early_stop
     ready = tmp_path / "ready"
     code = SLOW_START.format(root=str(Path(__file__).resolve().parents[1]), ready=str(ready))
     for start in (early_stop.spawn, subprocess.Popen):
@@ -387,7 +387,7 @@ def test_qhil_run_process_mode_stopped_while_its_services_start(tmp_path):
 SLOW_HANDLER = """
 import queue, signal, sys, threading, time
 sys.path.insert(0, {root!r})
-from services.common import input_queue
+from services.bus.common import input_queue
 q = input_queue()
 signal.signal(signal.SIGALRM, lambda signum, frame: time.sleep(0.05))  # a handler that outlasts the timeout
 timer = threading.Timer(5.0, q.put, args=("a put 5 s later",))
@@ -404,7 +404,7 @@ print(got.replace(" ", "_"), round(time.monotonic() - t, 3), flush=True)
 
 
 def test_the_input_queue_times_out_when_a_signal_handler_outlasts_its_timeout():
-    """The services' input queue (``services.common.input_queue``, the navigator's loop polls it every 20 ms)
+    """The services' input queue (``services.bus.common.input_queue``, the navigator's loop polls it every 20 ms)
     times out as asked when a signal lands in ``get(timeout=0.02)`` and its handler takes 50 ms, with no item
     ever put in that time.  CPython 3.10-3.12's ``queue.SimpleQueue``, which the navigator used, waits there
     until the next put instead (5 s later in this test; forever in a navigator whose inputs had stopped: its

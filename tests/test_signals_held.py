@@ -1,4 +1,4 @@
-"""Signals held over work that must not be cut half-way (services.common.signals_held, hil.warm).
+"""Signals held over work that must not be cut half-way (services.bus.common.signals_held, hil.warm).
 
 A first numba compilation interrupted by a handler that raised or exited crashed processes (SIGSEGV) in
 clean-clone runs; the compiled functions are therefore built with SIGINT and SIGTERM held, and the signal
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from services.common import signals_held
+from services.bus.common import signals_held
 
 
 def test_a_signal_during_the_block_is_raised_after_it_to_the_handler_before_it():

@@ -9,7 +9,7 @@ from hil import earth
 from hil import strapdown as sd
 from hil.flight import realisation_rngs
 from hil.navigator import InitialState, Navigator, NavigatorConfig
-from hil.report import schuler_period_s
+from hil.study.report import schuler_period_s
 
 
 def _fly(flight, mechanisation, initial=None):

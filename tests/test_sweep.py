@@ -1,5 +1,5 @@
 """Sweeps (issue 11): the file format, a local run against the direct Monte Carlo call, resuming,
-damaged and foreign results files.  Expected values come from :func:`hil.montecarlo.run_study` on
+damaged and foreign results files.  Expected values come from :func:`hil.study.montecarlo.run_study` on
 each case alone (its own truth, no grouping or de-duplication), never from the sweep's output."""
 import dataclasses
 import json
@@ -10,8 +10,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from hil import montecarlo as mc
-from hil import scenario, sweep, sweep_run
+from hil.study import montecarlo as mc
+from hil import scenario
+from hil.study import sweep, sweep_run
 
 SMALL = """
 [sweep]
@@ -87,7 +88,7 @@ def test_a_bad_sweep_file_is_one_line_naming_the_key(tmp_path, text, key):
 
 
 def test_qhil_sweep_reports_a_bad_file_in_one_line_and_exit_2(tmp_path, capsys):
-    from hil import cli
+    from hil.study import cli
     p = tmp_path / "bad.sweep.toml"
     p.write_text('[grid]\ncold_atom.duty_cycle = []\n')
     assert cli.main(["sweep", str(p), "--out", str(tmp_path / "o")]) == 2
@@ -265,7 +266,7 @@ def test_qhil_sweep_killed_with_sigkill_resumes_with_the_same_command(tmp_path, 
     src.write_text('[sweep]\nrealisations = 40\nseed = 4\n[base]\nduration_s = 120.0\n'
                    '[grid]\nnavigator.calibration = ["none", "both"]\n')
     sw = sweep.load(src)
-    cmd = [sys.executable, "-m", "hil.cli", "sweep", str(src), "--out", str(tmp_path / "k"), "--workers", "2",
+    cmd = [sys.executable, "-m", "hil.study.cli", "sweep", str(src), "--out", str(tmp_path / "k"), "--workers", "2",
            "--no-progress"]
     env = {**os.environ, "QHIL_SWEEP_FLUSH_S": "0", "PYTHONPATH": str(root)}
     p = subprocess.Popen(cmd, cwd=root, env=env, start_new_session=True,
@@ -295,7 +296,7 @@ def test_an_unreachable_scheduler_fails_at_once_and_leaves_the_directory_as_it_w
     for it), and no output directory or ``sweep.json`` is left behind; an existing directory keeps exactly
     what it held."""
     import socket
-    from hil import cli
+    from hil.study import cli
     sw_file = tmp_path / "small.sweep.toml"
     sw_file.write_text(SMALL)
     with socket.socket() as s:  # a port that was free a moment ago: nothing listens on it

@@ -14,8 +14,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from hil import montecarlo as mc
-from hil import sweep, sweep_run
+from hil.study import montecarlo as mc
+from hil.study import sweep, sweep_run
 from procs import kill_group, popen
 
 ROOT = Path(__file__).resolve().parents[1]

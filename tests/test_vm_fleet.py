@@ -6,7 +6,7 @@ Zenoh router, each vehicle's navigator, IMU, cold-atom and altimeter emulators (
 ``--seed S/S+1``, ``--base-id 0x100/0x110``, the navigators' ``--system-id 1/2``) and one recorder, each its
 own process; both navigators send MAVLink to one receiver.
 
-Expected, from the interfaces (services/fleet.py, protocols/IMU_CAN_ICD.md), not from a run:
+Expected, from the interfaces (services/emulators/fleet.py, protocols/IMU_CAN_ICD.md), not from a run:
 - each navigator takes every sample of its own IMU (scenario rate times duration), loses and rejects none, and
   counts the other IMU's FD frames apart, under the other's base identifier (at most one a sample: those
   sent while it listened);
@@ -42,7 +42,7 @@ def fleet_run(guest_checks):
 
 
 def _members():
-    from services import fleet
+    from services.emulators import fleet
     return fleet.plan(F["vehicles"], "qhil1", F["seed"])
 
 
@@ -69,7 +69,7 @@ def test_each_vehicle_equals_its_run_alone(fleet_run, guest_checks, tmp_path):
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(guest_checks["stage"] / "numba"))
     for m in _members():
         out = tmp_path / m.vehicle
-        r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(F["duration_s"]),
+        r = subprocess.run([sys.executable, "-m", "services.cli.app", "run", "--duration", str(F["duration_s"]),
                             "--vehicle", m.vehicle, "--seed", str(m.seed), "--base-id", str(m.base_id),
                             "--system-id", str(m.system_id), "--mavlink", "", "--out", str(out)],
                            cwd=vm.ROOT, env=env, capture_output=True, text=True, timeout=300)
@@ -83,7 +83,7 @@ def test_each_vehicle_equals_its_run_alone(fleet_run, guest_checks, tmp_path):
 def test_the_fleet_recording_replays_each_vehicle(fleet_run, guest_checks):
     """Replayed with the guest's generic-x86-64 code, as the recording was made."""
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(guest_checks["stage"] / "numba"))
-    r = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(fleet_run / "run.mcap"), "--check"],
+    r = subprocess.run([sys.executable, "-m", "services.cli.app", "replay", str(fleet_run / "run.mcap"), "--check"],
                        cwd=vm.ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     for m in _members():

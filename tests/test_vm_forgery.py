@@ -17,7 +17,7 @@ samples old again), recorded by a recorder process on the same vcan0.
   a clean embedded run of the same seed and key on the host (to 1e-9 in latitude, longitude and height:
   the arithmetic of ``tests/test_vm_vcan.py``, numba compiled for a generic CPU on both sides).
 - Without the key: the same bus, as the recorder received it from vcan0, through the navigator's gate
-  without the key (``services.replayer.decode_inputs``, the live service's rules).  Of each pair with
+  without the key (``services.recording.replayer.decode_inputs``, the live service's rules).  Of each pair with
   one sequence number the gate takes the first frame and rejects the second as a repeat; where the
   forged frame came first its increments are the ones navigated: where the accepted samples differ from
   the keyed navigator's (the genuine stream), each is the genuine sample before it with exactly
@@ -70,7 +70,7 @@ def test_with_the_key_every_hostile_frame_is_rejected_and_the_solution_is_the_cl
     stage = guest_checks["stage"]
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(stage / "numba"))
     emb = tmp_path / "embedded"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(F["duration_s"]),
+    r = subprocess.run([sys.executable, "-m", "services.cli.app", "run", "--duration", str(F["duration_s"]),
                         "--seed", str(F["seed"]), "--can-auth-key", str(out / "imu.key"),
                         "--mavlink", "", "--out", str(emb)], cwd=vm.ROOT, env=env, capture_output=True, text=True,
                        timeout=300)
@@ -86,7 +86,7 @@ def test_with_the_key_every_hostile_frame_is_rejected_and_the_solution_is_the_cl
 
 
 def test_without_the_key_the_hostile_nodes_increments_are_navigated(forgery_run):
-    from services import recording, replayer
+    from services.recording import store as recording, replayer
     out, sent, nav, _ = forgery_run
     rec = recording.read(out / "run.mcap")
     info = replayer.run_info(rec)

@@ -71,7 +71,7 @@ def test_three_hosts_stream_equals_the_single_host_run(hosts, guest_checks, tmp_
     assert nc["windows_applied_gyro"] >= 2 * (H["duration_s"] - 2), nc
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(guest_checks["stage"] / "numba"))
     emb = tmp_path / "embedded"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(H["duration_s"]),
+    r = subprocess.run([sys.executable, "-m", "services.cli.app", "run", "--duration", str(H["duration_s"]),
                         "--seed", str(H["seed"]), "--mavlink", "", "--out", str(emb)],
                        cwd=vm.ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

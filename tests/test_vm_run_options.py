@@ -11,7 +11,7 @@ Marker ``vm``; it reads the run of the forgery check (:data:`vm_harness.FORGERY`
 authenticated) in the one guest boot of the ``guest_checks`` fixture (``tests/conftest.py``).  The
 recorder is given the non-default ``--log-time receipt``, so that one left on the default would fail.
 
-Expected, from the options' definitions (README, ``services/recording.py``):
+Expected, from the options' definitions (README, ``services/recording/store.py``):
 - the recording's ``qhil`` metadata says ``log_time: receipt``; the MCAP log time of each
   ``/nav/location`` fix is the receipt wall clock (ns since 1970, so > 1.7e18 after 2023-11) and its
   publish time the solution's scenario time (below the duration), read with the ``mcap`` package's own

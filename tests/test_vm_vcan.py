@@ -45,7 +45,7 @@ def test_processes_on_real_vcan0_stream_equals_embedded_run(guest_checks, tmp_pa
     env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(stage / "numba"))
     guest_out = vm.finished_run(guest_checks, "forgery", F["timeout_s"])
     emb = tmp_path / "embedded"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
+    r = subprocess.run([sys.executable, "-m", "services.cli.app", "run", "--duration", str(DURATION_S), "--seed", str(SEED),
                         "--can-auth-key", str(guest_out / "imu.key"), "--mavlink", "", "--out", str(emb)],
                        cwd=vm.ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

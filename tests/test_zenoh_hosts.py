@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from services.connections import open_zenoh
+from services.bus.connections import open_zenoh
 from test_security_zenoh import free_port, subscribe, until_routed, wait_for
 from tls_certs import make_host_pki
 

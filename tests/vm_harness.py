@@ -9,7 +9,7 @@ unchanged.  Test code only; nothing in ``hil/``, ``services/`` or
 
 Why the staging: under QEMU's software emulation every page fault on the
 host filesystem (9p, mounted ``cache=none``) costs tens of ms, so a cold
-``import services.navigator`` (numpy, scipy, numba + 178 MB llvmlite) took
+``import services.navigator.service`` (numpy, scipy, numba + 178 MB llvmlite) took
 90 s in the guest.  :func:`prepare_host_caches` therefore builds on the host,
 into the run's writable directory, the byte code (``PYTHONPYCACHEPREFIX``),
 numba's compiled kernels for a *generic* x86-64 CPU (so the cache is valid
@@ -152,12 +152,12 @@ def _collect(listing: str, warm: str) -> None:
             opened.add(args[0])
     sys.addaudithook(hook)
     import importlib
-    for m in ("services.navigator", "services.emulators", "services.pipeline", "services.commands",
-              "services.connections", "pymavlink.mavutil", "pymavlink.dialects.v20.common",
+    for m in ("services.navigator.service", "services.emulators.sensors", "services.cli.pipeline", "services.cli.commands",
+              "services.bus.connections", "pymavlink.mavutil", "pymavlink.dialects.v20.common",
               "pymavlink.dialects.v20.ardupilotmega", "can.interfaces.socketcan", "can.interfaces.virtual",
-              "matplotlib.pyplot", "zenoh", "json", "runpy", "tomllib", "services.recorder", "mcap.writer"):
+              "matplotlib.pyplot", "zenoh", "json", "runpy", "tomllib", "services.recording.recorder", "mcap.writer"):
         importlib.import_module(m)
-    from services import cli
+    from services.cli import app as cli
     try:
         cli.main(["run", "--duration", "5", "--mavlink", "", "--out", warm])
     except SystemExit:
@@ -271,7 +271,7 @@ FAULTS = {"duration_s": 150.0, "speed": 0.5, "seed": 4, "bus_down_at_s": 15.0, "
           "kill_ca_at_s": 10.0, "kill_nav_at_s": 50.0}
 """The fault check (``tests/test_vm_faults.py``): data times (s) of its events.  The cold-atom
 emulator is killed early, because its replacement needs minutes of guest time to start (in a guest
-on this 2-core host, alone: ``import services.emulators`` 41 s, the flight's truth ~25 s per minute of
+on this 2-core host, alone: ``import services.emulators.sensors`` 41 s, the flight's truth ~25 s per minute of
 flight; with the other services running, the restart took 181 s of wall time in CI), and the run is
 long enough for it to join with margin."""
 
@@ -302,7 +302,7 @@ def pipeline_body(out: Path, speed: float, duration_s: float, seed: int = 1, mav
     ``run/run_solutions.npz`` (the run), ``run.log``, ``run.rc`` (124: it did not end within
     ``limit_s``), ``receiver.rc``.
     """
-    run = _limit(f"{PYTHON} -m services.cli run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} "
+    run = _limit(f"{PYTHON} -m services.cli.app run --can socketcan:vcan0 --zenoh tcp/127.0.0.1:{zenoh_port} "
                  f"--mavlink udpout:127.0.0.1:{mav_port} --speed {speed} --duration {duration_s} --seed {seed} "
                  f"--out {out}/run --no-plot {run_args}".rstrip(), limit_s)  # no plot: 16 s of matplotlib a run
     return f"""
@@ -329,7 +329,7 @@ def faults_body(out: Path, duration_s: float, speed: float, seed: int, bus_down_
     code (``NAME.log``, ``NAME.rc``; 124: timed out) go into ``out``.  The processes that are killed
     (the first navigator and cold-atom emulator) and those stopped with SIGINT at the end (router,
     receiver) run without ``timeout``, so the signal reaches them and not a wrapper."""
-    q = f"{PYTHON} -m services.cli"
+    q = f"{PYTHON} -m services.cli.app"
     ep = f"tcp/127.0.0.1:{zenoh_port}"
     common = f"--zenoh {ep} --speed {speed} --duration {duration_s} --seed {seed}"
     nav = (f"{q} navigator --can socketcan:vcan0 {common} --mavlink udpout:127.0.0.1:{mav_port} --rate 10 "
@@ -454,7 +454,7 @@ def hosts_run_body(d: Path, cfg: Path, name: str, duration_s: float, cut: dict |
     MAVLink receiver on their hosts, each process's log and exit code (``NAME.log``, ``NAME.rc``)."""
     f = HOSTS
     out = d / name
-    q = f"env PYTHONPATH={ROOT} {PYTHON} -m services.cli"
+    q = f"env PYTHONPATH={ROOT} {PYTHON} -m services.cli.app"
     common = f"--speed {f['speed']} --duration {duration_s} --seed {f['seed']}"
     ns = {"imu": "ip netns exec qh-imu", "ca": "ip netns exec qh-ca", "nav": "ip netns exec qh-nav"}
     ckpt = f"/tmp/hosts-{name}.ckpt"
@@ -570,7 +570,7 @@ killed at the old limit of 2400 s.  A limit costs nothing while the guest is on 
 
 def export_candump(log: Path, recording: str = CANPLAYER["recording"]) -> Path:
     """``qhil export-can`` of a golden recording into ``log`` as candump text for vcan0, on the host."""
-    r = subprocess.run([sys.executable, "-m", "services.cli", "export-can", str(ROOT / "recordings" / f"{recording}.mcap"),
+    r = subprocess.run([sys.executable, "-m", "services.cli.app", "export-can", str(ROOT / "recordings" / f"{recording}.mcap"),
                         str(log), "--channel", "vcan0"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     if r.returncode != 0:
         raise RuntimeError(f"export-can for the canplayer check failed: {r.stderr}")
